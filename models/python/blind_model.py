@@ -1,0 +1,353 @@
+"""PyTorch reference of the BLInD driver-intent network (paper, Method section).
+
+Three graphs share one contract (see models/README.md):
+
+    Encoder   speed f32 [B,12] m/s, curvature f32 [B,12] 1/m, indicator i64 [B,12],
+              vehicle_type i64 [B]                                  -> tokens f32 [B,37,64]
+    ARHead    tokens f32 [1,37,64] -> mode_prob f32 [1,K], speed_bin i64 [1,K,T],
+              curvature_bin i64 [1,K,T]
+    FlowHead  tokens f32 [1,37,64], x_t f32 [K,T,2], t f32 [K]       -> velocity f32 [K,T,2]
+
+Everything a consumer needs to interpret outputs (bins, dt, scaling) is defined
+here once and copied into the .onnx metadata by export.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+# ---------------------------------------------------------------------------
+# Contract constants
+# ---------------------------------------------------------------------------
+D_MODEL = 64
+HEADS = 4
+FFN_DIM = 256
+HISTORY_LEN = 12  # samples, oldest first, the last one is "now"
+HISTORY_DT_S = 0.1  # 10 Hz history
+STEPS = 10  # future waypoints / decode steps
+STEP_S = 0.2  # seconds between future waypoints (0.2 ... 2.0 s)
+HORIZON_S = STEPS * STEP_S
+MODES = 16  # M intent modes
+K = 10  # decoded modes (AR) / flow candidates
+EULER_STEPS = 10
+N_SPEED_BINS = 64
+N_CURV_BINS = 256
+SPEED_MAX = 40.0  # m/s, speed bins span [0, SPEED_MAX]
+CURV_MAX = 0.25  # 1/m, curvature bins span [-CURV_MAX, CURV_MAX]
+CURV_SINH_A = 4.0  # non-uniformity of the curvature bins
+N_VEHICLE_TYPES = 4  # 0 car, 1 van, 2 truck, 3 bus
+N_INDICATOR = 3  # 0 off, 1 left, 2 right
+# Flow head works on the ego-frame trajectory (x forward, y left, metres)
+# divided per axis by TRAJ_SCALE: x_t[..., 0] = x / 40, x_t[..., 1] = y / 5.
+TRAJ_SCALE = (40.0, 5.0)
+# Input normalisation inside the encoder graph.
+SPEED_NORM = 40.0
+CURV_NORM = 0.25
+
+
+# ---------------------------------------------------------------------------
+# Bins (float64; the AR head emits indices into these)
+# ---------------------------------------------------------------------------
+def speed_bin_edges() -> np.ndarray:
+    """65 uniform edges over [0, 40] m/s."""
+    return np.arange(N_SPEED_BINS + 1, dtype=np.float64) * (SPEED_MAX / N_SPEED_BINS)
+
+
+def speed_bin_centers() -> np.ndarray:
+    """64 centres (i + 0.5) * 40 / 64 m/s."""
+    return (np.arange(N_SPEED_BINS, dtype=np.float64) + 0.5) * (SPEED_MAX / N_SPEED_BINS)
+
+
+def curvature_bin_edges() -> np.ndarray:
+    """257 edges e_j = 0.25 * sinh(a u_j) / sinh(a), u_j uniform on [-1, 1], a = 4.
+
+    Finest near zero (width ~2.9e-4 1/m), coarsest at the ends (~7.8e-3 1/m);
+    the middle edge is exactly 0 and the set is antisymmetric.
+    """
+    u = np.linspace(-1.0, 1.0, N_CURV_BINS + 1, dtype=np.float64)
+    e = CURV_MAX * np.sinh(CURV_SINH_A * u) / math.sinh(CURV_SINH_A)
+    e = 0.5 * (e - e[::-1])  # exact antisymmetry
+    e[0], e[-1] = -CURV_MAX, CURV_MAX
+    return e
+
+
+def curvature_bin_centers() -> np.ndarray:
+    """256 midpoints of curvature_bin_edges()."""
+    e = curvature_bin_edges()
+    return 0.5 * (e[:-1] + e[1:])
+
+
+def speed_to_bin(v: np.ndarray) -> np.ndarray:
+    return np.clip(np.floor(np.asarray(v) / (SPEED_MAX / N_SPEED_BINS)), 0, N_SPEED_BINS - 1).astype(np.int64)
+
+
+def curvature_to_bin(k: np.ndarray) -> np.ndarray:
+    e = curvature_bin_edges()
+    return np.clip(np.searchsorted(e, np.asarray(k), side="right") - 1, 0, N_CURV_BINS - 1).astype(np.int64)
+
+
+# ---------------------------------------------------------------------------
+# Encoder
+# ---------------------------------------------------------------------------
+class FFN(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(D_MODEL, FFN_DIM)
+        self.fc2 = nn.Linear(FFN_DIM, D_MODEL)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x)))  # exact (erf) GELU
+
+
+class EncoderBlock(nn.Module):
+    """Pre-LN: x += MHA(LN(x)); x += FFN(LN(x))."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ln1 = nn.LayerNorm(D_MODEL)
+        self.attn = nn.MultiheadAttention(D_MODEL, HEADS, batch_first=True)
+        self.ln2 = nn.LayerNorm(D_MODEL)
+        self.ffn = FFN()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.ln1(x)
+        x = x + self.attn(h, h, h, need_weights=False)[0]
+        return x + self.ffn(self.ln2(x))
+
+
+class Encoder(nn.Module):
+    """History -> 37 tokens.
+
+    Token order: for each step i = 0..11 (oldest first) the speed, curvature and
+    indicator tokens of that step (token 3*i + v, v = 0 speed, 1 curvature,
+    2 indicator), then the vehicle-type token (token 36).
+    """
+
+    def __init__(self, n_blocks: int = 4) -> None:
+        super().__init__()
+        self.speed_proj = nn.Linear(1, D_MODEL)
+        self.curv_proj = nn.Linear(1, D_MODEL)
+        self.indicator_emb = nn.Embedding(N_INDICATOR, D_MODEL)
+        self.vehicle_emb = nn.Embedding(N_VEHICLE_TYPES, D_MODEL)
+        self.var_emb = nn.Parameter(torch.randn(3, D_MODEL) * 0.02)
+        self.time_emb = nn.Parameter(torch.randn(HISTORY_LEN, D_MODEL) * 0.02)
+        self.blocks = nn.ModuleList(EncoderBlock() for _ in range(n_blocks))
+        self.ln_f = nn.LayerNorm(D_MODEL)
+
+    def forward(
+        self,
+        speed: torch.Tensor,
+        curvature: torch.Tensor,
+        indicator: torch.Tensor,
+        vehicle_type: torch.Tensor,
+    ) -> torch.Tensor:
+        b = speed.shape[0]
+        s = self.speed_proj((speed / SPEED_NORM).unsqueeze(-1))  # [B,12,64]
+        c = self.curv_proj((curvature / CURV_NORM).unsqueeze(-1))
+        i = self.indicator_emb(indicator)
+        steps = torch.stack((s, c, i), dim=2)  # [B,12,3,64]
+        steps = steps + self.var_emb.unsqueeze(0) + self.time_emb.unsqueeze(1)
+        steps = steps.reshape(b, HISTORY_LEN * 3, D_MODEL)
+        veh = self.vehicle_emb(vehicle_type).unsqueeze(1)  # [B,1,64]
+        x = torch.cat((steps, veh), dim=1)  # [B,37,64]
+        for blk in self.blocks:
+            x = blk(x)
+        return self.ln_f(x)
+
+
+# ---------------------------------------------------------------------------
+# Autoregressive head
+# ---------------------------------------------------------------------------
+class ARHead(nn.Module):
+    """Top-K intent modes, then a greedy GRU decode of T speed/curvature bins per mode.
+
+    use_nn_gru=True runs the same recurrence through nn.GRU (seq_len 1 per step),
+    which exports to the ONNX GRU op; its parameters have the same layout as the
+    GRUCell's (load_gru_cell_weights copies them).
+    """
+
+    def __init__(self, use_nn_gru: bool = False) -> None:
+        super().__init__()
+        self.use_nn_gru = use_nn_gru
+        self.ctx_proj = nn.Linear(D_MODEL, D_MODEL)
+        self.mode_head = nn.Linear(D_MODEL, MODES)
+        self.mode_emb = nn.Embedding(MODES, D_MODEL)
+        self.h0_proj = nn.Linear(2 * D_MODEL, D_MODEL)
+        self.speed_emb = nn.Embedding(N_SPEED_BINS + 1, D_MODEL)  # row 64 = start
+        self.curv_emb = nn.Embedding(N_CURV_BINS + 1, D_MODEL)  # row 256 = start
+        if use_nn_gru:
+            self.gru = nn.GRU(4 * D_MODEL, D_MODEL)
+        else:
+            self.gru = nn.GRUCell(4 * D_MODEL, D_MODEL)
+        self.speed_head = nn.Linear(D_MODEL, N_SPEED_BINS)
+        self.speed_cond_emb = nn.Embedding(N_SPEED_BINS, D_MODEL)
+        self.curv_head = nn.Linear(2 * D_MODEL, N_CURV_BINS)
+
+    def load_gru_cell_weights(self, cell_head: "ARHead") -> None:
+        """Copy all weights of a GRUCell head into this nn.GRU head."""
+        sd = {}
+        for k, v in cell_head.state_dict().items():
+            if k.startswith("gru."):
+                k = k + "_l0"
+            sd[k] = v
+        self.load_state_dict(sd)
+
+    def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        if self.use_nn_gru:
+            _, hn = self.gru(x.unsqueeze(0), h.unsqueeze(0))
+            return hn.squeeze(0)
+        return self.gru(x, h)
+
+    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        ctx = F.gelu(self.ctx_proj(tokens.mean(dim=1)))  # [1,64]
+        probs = torch.softmax(self.mode_head(ctx), dim=-1)  # [1,16]
+        mode_prob, mode_idx = torch.topk(probs, K, dim=-1)  # [1,K], descending
+        mode = self.mode_emb(mode_idx.reshape(K))  # [K,64]
+        ctx_k = ctx.expand(K, D_MODEL)
+        h = torch.tanh(self.h0_proj(torch.cat((ctx_k, mode), dim=-1)))
+        prev_s = torch.full((K,), N_SPEED_BINS, dtype=torch.long)
+        prev_c = torch.full((K,), N_CURV_BINS, dtype=torch.long)
+        speeds, curvs = [], []
+        for _ in range(STEPS):
+            x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k), dim=-1)
+            h = self.step(x, h)
+            s = torch.argmax(self.speed_head(h), dim=-1)
+            c = torch.argmax(self.curv_head(torch.cat((h, self.speed_cond_emb(s)), dim=-1)), dim=-1)
+            speeds.append(s)
+            curvs.append(c)
+            prev_s, prev_c = s, c
+        speed_bin = torch.stack(speeds, dim=1).unsqueeze(0)  # [1,K,T]
+        curvature_bin = torch.stack(curvs, dim=1).unsqueeze(0)
+        return mode_prob, speed_bin, curvature_bin
+
+    @torch.no_grad()
+    def decode_margins(self, tokens: torch.Tensor) -> dict[str, float]:
+        """Smallest gap between the chosen and the runner-up score at every discrete
+        choice (top-K ranks incl. the K-th vs the (K+1)-th, and every argmax).
+        Large margins mean other implementations will pick the same indices."""
+        ctx = F.gelu(self.ctx_proj(tokens.mean(dim=1)))
+        probs = torch.softmax(self.mode_head(ctx), dim=-1)
+        sp = torch.sort(probs, dim=-1, descending=True).values[0]
+        topk_gap = float((sp[: K] - sp[1 : K + 1]).min())
+        _, mode_idx = torch.topk(probs, K, dim=-1)
+        mode = self.mode_emb(mode_idx.reshape(K))
+        ctx_k = ctx.expand(K, D_MODEL)
+        h = torch.tanh(self.h0_proj(torch.cat((ctx_k, mode), dim=-1)))
+        prev_s = torch.full((K,), N_SPEED_BINS, dtype=torch.long)
+        prev_c = torch.full((K,), N_CURV_BINS, dtype=torch.long)
+        gap = math.inf
+        for _ in range(STEPS):
+            x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k), dim=-1)
+            h = self.step(x, h)
+            sl = self.speed_head(h)
+            top2 = torch.topk(sl, 2, dim=-1).values
+            gap = min(gap, float((top2[:, 0] - top2[:, 1]).min()))
+            s = torch.argmax(sl, dim=-1)
+            cl = self.curv_head(torch.cat((h, self.speed_cond_emb(s)), dim=-1))
+            top2 = torch.topk(cl, 2, dim=-1).values
+            gap = min(gap, float((top2[:, 0] - top2[:, 1]).min()))
+            prev_s, prev_c = s, torch.argmax(cl, dim=-1)
+        return {"topk_prob_gap": topk_gap, "argmax_logit_gap": gap}
+
+
+# ---------------------------------------------------------------------------
+# Flow-matching head
+# ---------------------------------------------------------------------------
+class Attention(nn.Module):
+    """Hand-written multi-head attention: separate q/k/v/out Linear layers and
+    F.scaled_dot_product_attention (4 heads of 16, default 1/sqrt(16) scale)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.q = nn.Linear(D_MODEL, D_MODEL)
+        self.k = nn.Linear(D_MODEL, D_MODEL)
+        self.v = nn.Linear(D_MODEL, D_MODEL)
+        self.out = nn.Linear(D_MODEL, D_MODEL)
+
+    def forward(self, x: torch.Tensor, mem: torch.Tensor) -> torch.Tensor:
+        b, lq, _ = x.shape
+        lk = mem.shape[1]
+        dh = D_MODEL // HEADS
+        q = self.q(x).reshape(b, lq, HEADS, dh).transpose(1, 2)
+        k = self.k(mem).reshape(b, lk, HEADS, dh).transpose(1, 2)
+        v = self.v(mem).reshape(b, lk, HEADS, dh).transpose(1, 2)
+        o = F.scaled_dot_product_attention(q, k, v)
+        return self.out(o.transpose(1, 2).reshape(b, lq, D_MODEL))
+
+
+class FlowBlock(nn.Module):
+    """x += CrossAttn(LN(x), tokens); x += SelfAttn(LN(x)); x += FFN(LN(x))."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ln1 = nn.LayerNorm(D_MODEL)
+        self.cross = Attention()
+        self.ln2 = nn.LayerNorm(D_MODEL)
+        self.self_attn = Attention()
+        self.ln3 = nn.LayerNorm(D_MODEL)
+        self.ffn = FFN()
+
+    def forward(self, x: torch.Tensor, mem: torch.Tensor) -> torch.Tensor:
+        x = x + self.cross(self.ln1(x), mem)
+        h = self.ln2(x)
+        x = x + self.self_attn(h, h)
+        return x + self.ffn(self.ln3(x))
+
+
+class FlowHead(nn.Module):
+    """Rectified-flow velocity field over the scaled trajectory x_t [K,10,2].
+
+    Convention: x_t = (1 - t) x0 + t x1 with x0 the base (zero or Gaussian) and
+    x1 the data (trajectory / TRAJ_SCALE); velocity estimates x1 - x0; the
+    sampler integrates t = 0 -> 1 in EULER_STEPS Euler steps.
+    """
+
+    TIME_FREQ_MAX = 1000.0  # sinusoidal features of t * 1000, DiT style
+
+    def __init__(self, n_blocks: int = 2) -> None:
+        super().__init__()
+        half = D_MODEL // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
+        self.register_buffer("time_freqs", freqs * self.TIME_FREQ_MAX)
+        self.wp_proj = nn.Linear(2, D_MODEL)
+        self.step_emb = nn.Parameter(torch.randn(STEPS, D_MODEL) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(D_MODEL, D_MODEL), nn.SiLU(), nn.Linear(D_MODEL, D_MODEL))
+        self.blocks = nn.ModuleList(FlowBlock() for _ in range(n_blocks))
+        self.ln_f = nn.LayerNorm(D_MODEL)
+        self.out = nn.Linear(D_MODEL, 2)
+
+    def forward(self, tokens: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        k = x_t.shape[0]
+        mem = tokens.expand(k, tokens.shape[1], D_MODEL)
+        args = t.unsqueeze(-1) * self.time_freqs  # [K,32]
+        temb = self.time_mlp(torch.cat((torch.sin(args), torch.cos(args)), dim=-1))  # [K,64]
+        x = self.wp_proj(x_t) + self.step_emb + temb.unsqueeze(1)  # [K,10,64]
+        for blk in self.blocks:
+            x = blk(x, mem)
+        return self.out(self.ln_f(x))
+
+
+AR_INIT_GAIN = 8.0
+
+
+def build_models(seed: int = 0) -> dict[str, nn.Module]:
+    """Random-init models (until trained), deterministic for a seed, eval mode."""
+    torch.manual_seed(seed)
+    enc = Encoder().eval()
+    ar = ARHead().eval()
+    # Untrained logits are nearly flat, so top-k ranks and argmaxes would sit
+    # within ~1e-4 of a tie; scale the output layers so that the discrete
+    # choices have clear margins and any correct implementation agrees on them.
+    with torch.no_grad():
+        for lin in (ar.mode_head, ar.speed_head, ar.curv_head):
+            lin.weight.mul_(AR_INIT_GAIN)
+            lin.bias.mul_(AR_INIT_GAIN)
+    flow = FlowHead().eval()
+    ar_gru = ARHead(use_nn_gru=True).eval()
+    ar_gru.load_gru_cell_weights(ar)
+    return {"encoder": enc, "ar_head": ar, "flow_head": flow, "ar_head_nngru": ar_gru}
