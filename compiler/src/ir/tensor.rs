@@ -105,7 +105,7 @@ impl fmt::Display for DType {
 
 /// The largest tensor (in elements) the compiler accepts anywhere: a claimed shape beyond this is
 /// rejected before anything is allocated for it.
-pub const MAX_ELEMENTS: usize = 1 << 28;
+pub const MAX_ELEMENTS: usize = 1 << 24;
 
 /// Dtype and fully static shape of a value.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
