@@ -8,8 +8,10 @@
 //! | [`ops`] | one file per op: attributes, shape rule, reference evaluation |
 //! | [`passes`] | shape inference with constant folding, dead-node and identity elimination |
 //! | [`interp`] | the reference interpreter: the oracle for every later stage |
+//! | [`codegen`] | lowering to `blind-runtime` calls, memory plan, weight blob, module emission |
 //! | [`testset`] | ONNX test-set folders (`test_data_set_N/input_K.pb`) and tolerance checks |
 
+pub mod codegen;
 pub mod error;
 pub mod import;
 pub mod interp;

@@ -3,6 +3,7 @@
 use super::common::{Num, binary_map, infer_binary, numel_u64, tensor};
 use super::{EvalCtx, Fact, OpResult, Operator, ParseCtx, ParseOp};
 use crate::for_each_num;
+use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_binary};
 use crate::ir::{Tensor, TensorType};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -27,5 +28,15 @@ impl Operator for Add {
 
     fn flops(&self, _inputs: &[Option<&TensorType>], outputs: &[TensorType]) -> u64 {
         numel_u64(&outputs[0])
+    }
+}
+
+impl Lower for Add {
+    fn rule(&self, n: &NodeView) -> Rule {
+        elementwise_rule(n)
+    }
+
+    fn lower(&self, cx: &mut LowerCx) -> OpResult<proc_macro2::TokenStream> {
+        lower_binary(cx, quote::quote!(Add))
     }
 }

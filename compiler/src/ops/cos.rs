@@ -1,6 +1,7 @@
-//! `Cos`: TODO (being implemented).
+//! `Cos`: cosine elementwise (f32 computed in f32, f64 in f64).
 
-use super::{EvalCtx, Fact, OpError, OpResult, Operator, ParseCtx, ParseOp};
+use super::common::{FLOATS, infer_unary, numel_u64, tensor, unary_float};
+use super::{EvalCtx, Fact, OpResult, Operator, ParseCtx, ParseOp};
 use crate::ir::{Tensor, TensorType};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -8,16 +9,21 @@ pub struct Cos;
 
 impl ParseOp for Cos {
     fn parse(_ctx: &ParseCtx) -> OpResult<Self> {
-        Err(OpError::new("not implemented yet"))
+        Ok(Cos)
     }
 }
 
 impl Operator for Cos {
-    fn infer(&self, _inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
-        Err(OpError::new("not implemented yet"))
+    fn infer(&self, inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
+        infer_unary(inputs, FLOATS)
     }
 
-    fn eval(&self, _inputs: &[Option<&Tensor>], _ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
-        Err(OpError::new("not implemented yet"))
+    fn eval(&self, inputs: &[Option<&Tensor>], _ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
+        let x = tensor(inputs, 0, "X")?;
+        Ok(vec![unary_float(x, f32::cos, f64::cos)?])
+    }
+
+    fn flops(&self, _inputs: &[Option<&TensorType>], outputs: &[TensorType]) -> u64 {
+        outputs.first().map_or(0, numel_u64)
     }
 }

@@ -1,6 +1,9 @@
-//! `Div`: TODO (being implemented).
+//! `Div`: elementwise quotient (integers truncate toward zero; integer division by zero gives 0) with numpy broadcasting.
 
-use super::{EvalCtx, Fact, OpError, OpResult, Operator, ParseCtx, ParseOp};
+use super::common::{NUMERIC, Num, check_dtype, infer_binary, numel_u64, tensor};
+use super::where_op::binary_checked;
+use super::{EvalCtx, Fact, OpResult, Operator, ParseCtx, ParseOp};
+use crate::for_each_num;
 use crate::ir::{Tensor, TensorType};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -8,16 +11,48 @@ pub struct Div;
 
 impl ParseOp for Div {
     fn parse(_ctx: &ParseCtx) -> OpResult<Self> {
-        Err(OpError::new("not implemented yet"))
+        Ok(Div)
     }
 }
 
 impl Operator for Div {
-    fn infer(&self, _inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
-        Err(OpError::new("not implemented yet"))
+    fn infer(&self, inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
+        let out = infer_binary(inputs, None)?;
+        check_dtype(out[0].dtype, NUMERIC, "A")?;
+        Ok(out)
     }
 
-    fn eval(&self, _inputs: &[Option<&Tensor>], _ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
-        Err(OpError::new("not implemented yet"))
+    fn eval(&self, inputs: &[Option<&Tensor>], _ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
+        let a = tensor(inputs, 0, "A")?;
+        let b = tensor(inputs, 1, "B")?;
+        for_each_num!(a.dtype(), "A", T => Ok(vec![binary_checked::<T, T>(a, b, |x, y| x.div(y))?]))
+    }
+
+    fn flops(&self, _inputs: &[Option<&TensorType>], outputs: &[TensorType]) -> u64 {
+        outputs.first().map_or(0, numel_u64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn integer_division() {
+        let a = Tensor::from_vec(vec![4], vec![-7i32, 7, i32::MIN, 3]).unwrap();
+        let b = Tensor::from_vec(vec![4], vec![2i32, -2, -1, 0]).unwrap();
+        let out = Div
+            .eval(&[Some(&a), Some(&b)], &EvalCtx::default())
+            .unwrap();
+        assert_eq!(out[0].view::<i32>().unwrap(), &[-3, -3, i32::MIN, 0]);
+        let a = Tensor::from_vec(vec![2], vec![1.0f32, -1.0]).unwrap();
+        let b = Tensor::scalar(0.0f32);
+        let out = Div
+            .eval(&[Some(&a), Some(&b)], &EvalCtx::default())
+            .unwrap();
+        assert_eq!(
+            out[0].view::<f32>().unwrap(),
+            &[f32::INFINITY, f32::NEG_INFINITY]
+        );
     }
 }

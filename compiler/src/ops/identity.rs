@@ -1,6 +1,7 @@
-//! `Identity`: TODO (being implemented).
+//! `Identity`: the input unchanged (the passes reroute its readers to the input).
 
-use super::{EvalCtx, Fact, OpError, OpResult, Operator, ParseCtx, ParseOp};
+use super::common::{ALL, infer_unary, tensor};
+use super::{EvalCtx, Fact, OpResult, Operator, ParseCtx, ParseOp};
 use crate::ir::{Tensor, TensorType};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -8,16 +9,29 @@ pub struct Identity;
 
 impl ParseOp for Identity {
     fn parse(_ctx: &ParseCtx) -> OpResult<Self> {
-        Err(OpError::new("not implemented yet"))
+        Ok(Identity)
     }
 }
 
 impl Operator for Identity {
-    fn infer(&self, _inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
-        Err(OpError::new("not implemented yet"))
+    fn infer(&self, inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
+        infer_unary(inputs, ALL)
     }
 
-    fn eval(&self, _inputs: &[Option<&Tensor>], _ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
-        Err(OpError::new("not implemented yet"))
+    fn eval(&self, inputs: &[Option<&Tensor>], _ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
+        Ok(vec![tensor(inputs, 0, "input")?.clone()])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn passes_any_type() {
+        let x = Tensor::from_vec(vec![2], vec![true, false]).unwrap();
+        let out = Identity.eval(&[Some(&x)], &EvalCtx::default()).unwrap();
+        assert_eq!(out[0], x);
+        assert!(Identity.eval(&[], &EvalCtx::default()).is_err());
     }
 }

@@ -6,6 +6,7 @@
 
 mod attrs;
 pub mod common;
+pub mod index;
 
 pub use attrs::{Attr, Attrs};
 
@@ -125,6 +126,13 @@ macro_rules! registry {
 
             /// The op's facets.
             pub fn operator(&self) -> &dyn Operator {
+                match self {
+                    $(Op::$variant(o) => o,)*
+                }
+            }
+
+            /// The op's lowering to generated code.
+            pub fn lowering(&self) -> &dyn crate::codegen::Lower {
                 match self {
                     $(Op::$variant(o) => o,)*
                 }

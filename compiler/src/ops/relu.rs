@@ -2,6 +2,7 @@
 
 use super::common::{FLOATS, infer_unary, numel_u64, tensor, unary_float};
 use super::{EvalCtx, Fact, OpResult, Operator, ParseCtx, ParseOp};
+use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_unary};
 use crate::ir::{Tensor, TensorType};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -25,5 +26,15 @@ impl Operator for Relu {
 
     fn flops(&self, _inputs: &[Option<&TensorType>], outputs: &[TensorType]) -> u64 {
         numel_u64(&outputs[0])
+    }
+}
+
+impl Lower for Relu {
+    fn rule(&self, n: &NodeView) -> Rule {
+        elementwise_rule(n)
+    }
+
+    fn lower(&self, cx: &mut LowerCx) -> OpResult<proc_macro2::TokenStream> {
+        lower_unary(cx, quote::quote!(Relu))
     }
 }

@@ -1,0 +1,51 @@
+//! Ops whose lowering is not written yet: they fail codegen with a clear error.
+
+use super::Lower;
+
+impl Lower for crate::ops::argmax::ArgMax {}
+impl Lower for crate::ops::attention::Attention {}
+impl Lower for crate::ops::cast::Cast {}
+impl Lower for crate::ops::clip::Clip {}
+impl Lower for crate::ops::concat::Concat {}
+impl Lower for crate::ops::constant::Constant {}
+impl Lower for crate::ops::constant_of_shape::ConstantOfShape {}
+impl Lower for crate::ops::cos::Cos {}
+impl Lower for crate::ops::cumsum::CumSum {}
+impl Lower for crate::ops::div::Div {}
+impl Lower for crate::ops::equal::Equal {}
+impl Lower for crate::ops::erf::Erf {}
+impl Lower for crate::ops::exp::Exp {}
+impl Lower for crate::ops::expand::Expand {}
+impl Lower for crate::ops::gather::Gather {}
+impl Lower for crate::ops::gelu::Gelu {}
+impl Lower for crate::ops::gemm::Gemm {}
+impl Lower for crate::ops::gru::GRU {}
+impl Lower for crate::ops::identity::Identity {}
+impl Lower for crate::ops::layer_normalization::LayerNormalization {}
+impl Lower for crate::ops::less::Less {}
+impl Lower for crate::ops::matmul::MatMul {}
+impl Lower for crate::ops::max::Max {}
+impl Lower for crate::ops::min::Min {}
+impl Lower for crate::ops::modulo::Mod {}
+impl Lower for crate::ops::mul::Mul {}
+impl Lower for crate::ops::neg::Neg {}
+impl Lower for crate::ops::not::Not {}
+impl Lower for crate::ops::pow::Pow {}
+impl Lower for crate::ops::range::Range {}
+impl Lower for crate::ops::reduce_mean::ReduceMean {}
+impl Lower for crate::ops::reduce_sum::ReduceSum {}
+impl Lower for crate::ops::reshape::Reshape {}
+impl Lower for crate::ops::shape::Shape {}
+impl Lower for crate::ops::sigmoid::Sigmoid {}
+impl Lower for crate::ops::sin::Sin {}
+impl Lower for crate::ops::slice::Slice {}
+impl Lower for crate::ops::softmax::Softmax {}
+impl Lower for crate::ops::split::Split {}
+impl Lower for crate::ops::sqrt::Sqrt {}
+impl Lower for crate::ops::squeeze::Squeeze {}
+impl Lower for crate::ops::sub::Sub {}
+impl Lower for crate::ops::tanh::Tanh {}
+impl Lower for crate::ops::topk::TopK {}
+impl Lower for crate::ops::transpose::Transpose {}
+impl Lower for crate::ops::unsqueeze::Unsqueeze {}
+impl Lower for crate::ops::where_op::Where {}
