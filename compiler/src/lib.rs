@@ -9,8 +9,11 @@
 //! | [`passes`] | shape inference with constant folding, dead-node and identity elimination |
 //! | [`interp`] | the reference interpreter: the oracle for every later stage |
 //! | [`codegen`] | lowering to `blind-runtime` calls, memory plan, weight blob, module emission |
+//! | [`builder`] | the `build.rs` API ([`Build`]) |
 //! | [`testset`] | ONNX test-set folders (`test_data_set_N/input_K.pb`) and tolerance checks |
+//! | [`verify`] | `blindc verify`: generated code built into a testbench and run on test sets |
 
+pub mod builder;
 pub mod codegen;
 pub mod error;
 pub mod import;
@@ -20,5 +23,7 @@ pub mod onnx;
 pub mod ops;
 pub mod passes;
 pub mod testset;
+pub mod verify;
 
+pub use builder::Build;
 pub use error::{Error, Result};

@@ -104,11 +104,18 @@ pub fn split<'a, T, const M: usize, const N: usize>(
         let Some(gap_len) = off.checked_sub(cursor) else {
             continue;
         };
-        if gap_len > rest.len() || len > rest.len() - gap_len {
+        if gap_len
+            .checked_add(len)
+            .is_none_or(|need| need > rest.len())
+        {
             continue;
         }
-        let (gap, tail) = rest.split_at_mut(gap_len);
-        let (region, tail) = tail.split_at_mut(len);
+        let Some((gap, tail)) = core::mem::take(&mut rest).split_at_mut_checked(gap_len) else {
+            continue;
+        };
+        let Some((region, tail)) = tail.split_at_mut_checked(len) else {
+            continue;
+        };
         fill_inputs(gap, cursor, &ins, &valid_in, &mut in_views);
         if let Some(v) = out_views.get_mut(i) {
             *v = region;
@@ -183,10 +190,17 @@ mod tests {
     #[test]
     fn split_inputs_may_overlap_and_trail() {
         let mut p = pool();
-        let ([o], [a, b, c, d]) =
-            ok(|| split(&mut p, [(4, 4)], [(0, 4), (1, 2), (8, 8), (0, 4)]));
+        let ([o], [a, b, c, d]) = ok(|| split(&mut p, [(4, 4)], [(0, 4), (1, 2), (8, 8), (0, 4)]));
         assert_eq!(o, &[4, 5, 6, 7]);
-        assert_eq!((a, b, c, d), (&[0, 1, 2, 3][..], &[1, 2][..], &p_tail()[..], &[0, 1, 2, 3][..]));
+        assert_eq!(
+            (a, b, c, d),
+            (
+                &[0, 1, 2, 3][..],
+                &[1, 2][..],
+                &p_tail()[..],
+                &[0, 1, 2, 3][..]
+            )
+        );
     }
 
     fn p_tail() -> [u32; 8] {
@@ -220,8 +234,13 @@ mod tests {
         let ([a], [x, y]) = violates(|| split(&mut p, [(4, 4)], [(6, 4), (0, 4)]));
         assert_eq!((a.len(), x.len(), y.len()), (4, 0, 4));
         // Out of range, including overflow.
-        let ([a, b], [x, y]) =
-            violates(|| split(&mut p, [(14, 3), (usize::MAX, 2)], [(0, 17), (usize::MAX, 1)]));
+        let ([a, b], [x, y]) = violates(|| {
+            split(
+                &mut p,
+                [(14, 3), (usize::MAX, 2)],
+                [(0, 17), (usize::MAX, 1)],
+            )
+        });
         assert!(a.is_empty() && b.is_empty() && x.is_empty() && y.is_empty());
         // A refused output frees its inputs: they overlap nothing that was handed out.
         let ([a, b], [x]) = violates(|| split(&mut p, [(0, 8), (4, 8)], [(8, 4)]));
@@ -246,12 +265,14 @@ mod tests {
                     let t0 = r0.1 > 0 && inside(r0);
                     let t1 = r1.1 > 0 && inside(r1) && !(t0 && ov(r0, r1));
                     let ti = ri.1 > 0 && inside(ri) && !(t0 && ov(ri, r0)) && !(t1 && ov(ri, r1));
-                    let ([a, b], [x]) = crate::test_support::count_violations(|| {
-                        split(&mut p, [r0, r1], [ri])
-                    })
-                    .0;
+                    let ([a, b], [x]) =
+                        crate::test_support::count_violations(|| split(&mut p, [r0, r1], [ri])).0;
                     let want = |t: bool, r: (usize, usize)| -> std::vec::Vec<u8> {
-                        if t { (r.0..r.0 + r.1).map(|v| v as u8).collect() } else { std::vec![] }
+                        if t {
+                            (r.0..r.0 + r.1).map(|v| v as u8).collect()
+                        } else {
+                            std::vec![]
+                        }
                     };
                     assert_eq!(&*a, &want(t0, r0)[..], "{r0:?} {r1:?} {ri:?}");
                     assert_eq!(&*b, &want(t1, r1)[..], "{r0:?} {r1:?} {ri:?}");

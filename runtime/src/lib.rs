@@ -46,6 +46,7 @@ macro_rules! contract {
         {
             debug_assert!(
                 $cond,
+                "{}",
                 concat!("blind-runtime size contract violated: ", stringify!($cond))
             );
         }

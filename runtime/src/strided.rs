@@ -137,8 +137,7 @@ fn coalesce<const N: usize>(
             (Some(te), Some(ts))
                 if e != 0
                     && *te != 0
-                    && s
-                        .iter()
+                    && s.iter()
                         .zip(ts)
                         .all(|(&o, &i)| o == i.wrapping_mul(*te as isize)) =>
             {
@@ -164,7 +163,7 @@ pub(crate) fn ustride(s: &[usize], axis: usize) -> isize {
     s.get(axis).map_or(0, |&v| v as isize)
 }
 
-/// Row-major contiguous strides of `shape`, right-aligned like the shape itself.
+/// Row-major contiguous strides of `shape` (`out[d]` for axis `d`; unused slots 0).
 pub(crate) fn contiguous_strides(shape: &[usize]) -> [usize; MAX_RANK] {
     let mut out = [0usize; MAX_RANK];
     let mut acc = 1usize;
@@ -235,9 +234,7 @@ impl<'a, T: Copy> Lane<'a, T> {
         match *self {
             Lane::Slice(s) => s.get(j).copied(),
             Lane::Splat(v) => Some(v),
-            Lane::Strided(x, base, step) => {
-                at(x, base.wrapping_add(step.wrapping_mul(j as isize)))
-            }
+            Lane::Strided(x, base, step) => at(x, base.wrapping_add(step.wrapping_mul(j as isize))),
         }
     }
 }
@@ -292,14 +289,7 @@ mod tests {
         let got: Vec<[isize; 2]> = collect(it);
         assert_eq!(
             got,
-            [
-                [0, 100],
-                [1, 102],
-                [2, 104],
-                [3, 101],
-                [4, 103],
-                [5, 105]
-            ]
+            [[0, 100], [1, 102], [2, 104], [3, 101], [4, 103], [5, 105]]
         );
     }
 
@@ -307,7 +297,7 @@ mod tests {
     fn coalesce_merges_contiguous_and_broadcast() {
         // Contiguous [2,3,4] merges into one row of 24.
         let s = contiguous_strides(&[2, 3, 4]);
-        let r = rows(&[2, 3, 4], [0], |_, a| s[MAX_RANK - 3 + a] as isize).unwrap();
+        let r = rows(&[2, 3, 4], [0], |_, a| s[a] as isize).unwrap();
         assert_eq!((r.len, r.step, r.outer.count()), (24, [1], 1));
         // A scalar broadcast merges too.
         let r = rows(&[2, 3, 4], [0], |_, _| 0).unwrap();

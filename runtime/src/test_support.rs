@@ -76,7 +76,10 @@ pub(crate) fn assert_close(got: &[f32], want: &[f32], tol: f32) {
             continue;
         }
         let ok = g == w || (g - w).abs() <= tol * (1.0 + w.abs());
-        assert!(ok, "[{i}]: got {g}, want {w} (tol {tol})\n got {got:?}\nwant {want:?}");
+        assert!(
+            ok,
+            "[{i}]: got {g}, want {w} (tol {tol})\n got {got:?}\nwant {want:?}"
+        );
     }
 }
 

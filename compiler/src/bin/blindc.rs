@@ -11,7 +11,9 @@ use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::interp::Interpreter;
 use blind_compiler::ir::Graph;
 use blind_compiler::passes;
-use blind_compiler::testset::{self, Tolerance};
+use blind_compiler::builder;
+use blind_compiler::testset::{self, Comparison, Tolerance};
+use blind_compiler::verify::{self, Bench, Subject};
 
 #[derive(Parser)]
 #[command(
@@ -49,18 +51,63 @@ enum Cmd {
         /// test_data_set_* folders in MODEL's folder named after it (X.onnx → X/) or beside it.
         #[arg(long, num_args = 1..)]
         data: Vec<PathBuf>,
-        /// Absolute tolerance for float outputs.
-        #[arg(long, default_value_t = 1e-5)]
-        atol: f64,
-        /// Relative tolerance for float outputs.
-        #[arg(long, default_value_t = 1e-4)]
-        rtol: f64,
+        #[command(flatten)]
+        tol: TolArgs,
         /// Accumulate sums in f64 instead of f32.
         #[arg(long)]
         f64: bool,
         #[command(flatten)]
         shapes: ShapeArgs,
     },
+    /// Generate the Rust module for a model: `<module>.rs` and `<module>.weights.bin`.
+    Compile {
+        /// The ONNX model file.
+        model: PathBuf,
+        /// Output folder.
+        #[arg(short, long)]
+        out: PathBuf,
+        /// Module name (default: the model's file stem).
+        #[arg(long)]
+        module: Option<String>,
+        #[command(flatten)]
+        shapes: ShapeArgs,
+    },
+    /// Check the generated code itself: build the modules into a testbench crate with cargo,
+    /// run it on ONNX test sets and compare, with the same rules and exit codes as `check`.
+    ///
+    /// Several models share one testbench build. Each model's test sets are the
+    /// test_data_set_* folders beside it unless --data is given (then only one model).
+    Verify {
+        /// ONNX model files.
+        #[arg(required = true)]
+        models: Vec<PathBuf>,
+        /// Test-set folders (only with a single model).
+        #[arg(long, num_args = 1..)]
+        data: Vec<PathBuf>,
+        #[command(flatten)]
+        tol: TolArgs,
+        /// Testbench folder, kept between runs so that cargo reuses its builds.
+        #[arg(long, default_value_os_t = std::env::temp_dir().join("blindc-verify"))]
+        workdir: PathBuf,
+        /// The blind-runtime crate folder to build against.
+        #[arg(long, default_value_os_t = blind_compiler::verify::Bench::default_runtime())]
+        runtime: PathBuf,
+        /// Build the testbench in debug mode (faster to build, slower to run).
+        #[arg(long)]
+        debug: bool,
+        #[command(flatten)]
+        shapes: ShapeArgs,
+    },
+}
+
+#[derive(Args)]
+struct TolArgs {
+    /// Absolute tolerance for float outputs.
+    #[arg(long, default_value_t = 1e-5)]
+    atol: f64,
+    /// Relative tolerance for float outputs.
+    #[arg(long, default_value_t = 1e-4)]
+    rtol: f64,
 }
 
 #[derive(Args)]
@@ -69,6 +116,15 @@ struct ShapeArgs {
     /// inputs with dynamic dimensions.
     #[arg(long = "input-shape", value_name = "NAME=D1,D2,...", value_parser = ImportOptions::parse_input_shape)]
     input_shapes: Vec<(String, Vec<usize>)>,
+}
+
+impl TolArgs {
+    fn get(&self) -> Tolerance {
+        Tolerance {
+            atol: self.atol,
+            rtol: self.rtol,
+        }
+    }
 }
 
 impl ShapeArgs {
@@ -86,11 +142,35 @@ fn main() -> ExitCode {
         Cmd::Check {
             model,
             data,
-            atol,
-            rtol,
+            tol,
             f64,
             shapes,
-        } => check(&model, &data, Tolerance { atol, rtol }, f64, &shapes.options()),
+        } => check(&model, &data, tol.get(), f64, &shapes.options()),
+        Cmd::Compile {
+            model,
+            out,
+            module,
+            shapes,
+        } => compile(&model, &out, module, &shapes.options()),
+        Cmd::Verify {
+            models,
+            data,
+            tol,
+            workdir,
+            runtime,
+            debug,
+            shapes,
+        } => verify(
+            &models,
+            &data,
+            tol.get(),
+            Bench {
+                dir: workdir,
+                runtime,
+                release: !debug,
+            },
+            &shapes.options(),
+        ),
     };
     match result {
         Ok(true) => ExitCode::SUCCESS,
@@ -231,23 +311,9 @@ fn check(
             .with_context(|| format!("running on {}", dir.display()))?;
         println!("  {}", dir.display());
         for (k, (w, a)) in want.iter().zip(&got).enumerate() {
-            let name = &g.values[g.outputs[k]].name;
             let c = testset::compare(w, a, tol);
-            let verdict = if c.ok() { "ok" } else { "MISMATCH" };
             all_ok &= c.ok();
-            if let Some(e) = &c.type_error {
-                println!("    {name:<16} {verdict}: {e}");
-            } else if c.exact {
-                println!(
-                    "    {name:<16} {verdict:<8} exact, {} of {} differ",
-                    c.mismatches, c.numel
-                );
-            } else {
-                println!(
-                    "    {name:<16} {verdict:<8} max abs {:.2e}, max rel {:.2e}, {} of {} outside",
-                    c.max_abs, c.max_rel, c.mismatches, c.numel
-                );
-            }
+            print_comparison(&g.values[g.outputs[k]].name, &c);
         }
     }
     println!(
@@ -256,6 +322,115 @@ fn check(
             format!("all {} test set(s) match", dirs.len())
         } else {
             "MISMATCH: some outputs are outside the tolerance".to_string()
+        }
+    );
+    Ok(all_ok)
+}
+
+fn print_comparison(name: &str, c: &Comparison) {
+    let verdict = if c.ok() { "ok" } else { "MISMATCH" };
+    if let Some(e) = &c.type_error {
+        println!("    {name:<16} {verdict}: {e}");
+    } else if c.exact {
+        println!(
+            "    {name:<16} {verdict:<8} exact, {} of {} differ",
+            c.mismatches, c.numel
+        );
+    } else {
+        println!(
+            "    {name:<16} {verdict:<8} max abs {:.2e}, max rel {:.2e}, {} of {} outside",
+            c.max_abs, c.max_rel, c.mismatches, c.numel
+        );
+    }
+}
+
+fn compile(model: &Path, out: &Path, module: Option<String>, opts: &ImportOptions) -> Result<bool> {
+    let module = module.unwrap_or_else(|| builder::default_module_name(model));
+    let start = std::time::Instant::now();
+    let generated = builder::compile(model, &module, opts)?;
+    let built = builder::write(out, &module, &generated)?;
+    let r = &built.report;
+    println!(
+        "{} -> {} + {} in {:.2} s",
+        model.display(),
+        built.source_path.display(),
+        built.weights_path.display(),
+        start.elapsed().as_secs_f64()
+    );
+    println!(
+        "  arena       {} bytes (lower bound {}, naive sum {})",
+        r.arena_bytes, r.arena_lower_bound_bytes, r.arena_naive_bytes
+    );
+    println!(
+        "  weights     {} bytes (parameters {} bytes)",
+        r.weight_bytes, r.parameter_bytes
+    );
+    println!(
+        "  code        {} lines, {} kernel calls, {} FLOPs per run",
+        r.lines, r.kernel_calls, r.flops
+    );
+    Ok(true)
+}
+
+fn verify(
+    models: &[PathBuf],
+    data: &[PathBuf],
+    tol: Tolerance,
+    bench: Bench,
+    opts: &ImportOptions,
+) -> Result<bool> {
+    if !data.is_empty() && models.len() != 1 {
+        bail!("--data is only allowed with a single model");
+    }
+    let mut subjects = Vec::new();
+    let mut names: Vec<String> = Vec::new();
+    for m in models {
+        let base = builder::default_module_name(m);
+        let mut module = base.clone();
+        let mut k = 2;
+        while names.contains(&module) {
+            module = format!("{base}_{k}");
+            k += 1;
+        }
+        names.push(module.clone());
+        let (_, graph) = load(m, opts)?;
+        let generated = blind_compiler::codegen::generate(&graph, &blind_compiler::codegen::Options::new(&module))?;
+        let sets = if data.is_empty() {
+            testset::default_dirs(m)
+        } else {
+            data.to_vec()
+        };
+        if sets.is_empty() {
+            bail!("{}: no test sets found; give them with --data DIR...", m.display());
+        }
+        subjects.push(Subject {
+            module,
+            graph,
+            generated,
+            sets,
+        });
+    }
+    let results = verify::verify(&subjects, &bench, tol, |step| eprintln!("blindc verify: {step}"))?;
+    let mut all_ok = true;
+    let mut current = String::new();
+    for r in &results {
+        if r.module != current {
+            let m = subjects.iter().position(|s| s.module == r.module).unwrap_or(0);
+            println!("{} (module {}, atol {:e}, rtol {:e})", models[m].display(), r.module, tol.atol, tol.rtol);
+            current = r.module.clone();
+        }
+        println!("  {}", r.dir.display());
+        for o in &r.outputs {
+            all_ok &= o.comparison.ok();
+            print_comparison(&o.name, &o.comparison);
+        }
+    }
+    println!(
+        "{}",
+        if all_ok {
+            format!("generated code matches on all {} test set(s)", results.len())
+        } else {
+            "MISMATCH: some outputs of the generated code are outside the tolerance".to_string()
         }
     );
     Ok(all_ok)

@@ -180,6 +180,8 @@ pub struct LowerCx<'a> {
     t: usize,
     weights: &'a mut WeightBlob,
     bindings: Vec<Binding>,
+    /// Operands already bound: ('i' | 'o', slot) → ident.
+    bound: Vec<(char, usize, TokenStream)>,
     /// Which of `inputs`, `outputs`, and which pools the emitted code touches.
     pub(super) uses_inputs: bool,
     pub(super) uses_outputs: bool,
@@ -203,6 +205,7 @@ impl<'a> LowerCx<'a> {
             t,
             weights,
             bindings: Vec::new(),
+            bound: Vec::new(),
             uses_inputs: false,
             uses_outputs: false,
             uses_weights: false,
@@ -244,8 +247,18 @@ impl<'a> LowerCx<'a> {
         })
     }
 
-    /// A shared slice of input `i`.
+    fn memo(&self, kind: char, slot: usize) -> Option<TokenStream> {
+        self.bound
+            .iter()
+            .find(|(k, s, _)| *k == kind && *s == slot)
+            .map(|(_, _, t)| t.clone())
+    }
+
+    /// A shared slice of input `i` (the same binding when asked again).
     pub fn input(&mut self, i: usize) -> OpResult<TokenStream> {
+        if let Some(t) = self.memo('i', i) {
+            return Ok(t);
+        }
         let v = self
             .node
             .inputs
@@ -254,7 +267,9 @@ impl<'a> LowerCx<'a> {
             .flatten()
             .ok_or_else(|| OpError::new(format!("missing input {i}")))?;
         let src = self.src_of(v, &format!("input {i}"))?;
-        Ok(self.bind("i", src, false))
+        let t = self.bind("i", src, false);
+        self.bound.push(('i', i, t.clone()));
+        Ok(t)
     }
 
     /// `Some(slice)` for an optional input that is present, else `None`.
@@ -267,8 +282,11 @@ impl<'a> LowerCx<'a> {
         }
     }
 
-    /// A mutable slice of output `j`.
+    /// A mutable slice of output `j` (the same binding when asked again).
     pub fn output(&mut self, j: usize) -> OpResult<TokenStream> {
+        if let Some(t) = self.memo('o', j) {
+            return Ok(t);
+        }
         let v = self
             .node
             .outputs
@@ -285,7 +303,9 @@ impl<'a> LowerCx<'a> {
                 )));
             }
         };
-        Ok(self.bind("o", src, true))
+        let t = self.bind("o", src, true);
+        self.bound.push(('o', j, t.clone()));
+        Ok(t)
     }
 
     /// `Some(slice)` for an optional output that is present, else `None`.
@@ -357,6 +377,11 @@ impl<'a> LowerCx<'a> {
                     let (o, l) = (lit(r.offset), lit(r.len));
                     lets.push(quote!(let #id = rt::arena::view(&#var[..], #o, #l);));
                 }
+            } else if outs.len() == 1 && ins.is_empty() {
+                let id = &outs[0].ident;
+                let Src::Arena(r) = outs[0].src else { continue };
+                let (o, l) = (lit(r.offset), lit(r.len));
+                lets.push(quote!(let #id = rt::arena::view_mut(&mut #var[..], #o, #l);));
             } else {
                 let oi: Vec<&Ident> = outs.iter().map(|b| &b.ident).collect();
                 let ii: Vec<&Ident> = ins.iter().map(|b| &b.ident).collect();

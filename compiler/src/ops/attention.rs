@@ -181,7 +181,7 @@ impl Attention {
                 ));
             };
             let split = |what: &str, t: &[usize], heads: usize| {
-                if t[2] % heads != 0 {
+                if !t[2].is_multiple_of(heads) {
                     Err(OpError::new(format!(
                         "input '{what}' has hidden size {}, not a multiple of {heads} heads",
                         t[2]
@@ -243,7 +243,7 @@ impl Attention {
                 "K has sequence length {lkv} but V has {lv}"
             )));
         }
-        if hkv == 0 || hq % hkv != 0 {
+        if hkv == 0 || !hq.is_multiple_of(hkv) {
             return Err(OpError::new(format!(
                 "q_num_heads ({hq}) must be a multiple of kv_num_heads ({hkv})"
             )));

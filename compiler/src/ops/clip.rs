@@ -31,6 +31,12 @@ impl ParseOp for Clip {
                 )),
             })
         } else {
+            if ctx.n_inputs > 3 {
+                op_bail!(
+                    "Clip takes at most 3 inputs (input, min, max), the node has {}",
+                    ctx.n_inputs
+                );
+            }
             Ok(Clip { attr_bounds: None })
         }
     }

@@ -123,7 +123,7 @@ impl ParseOp for GRU {
         }
         let clip = a.float("clip")?;
         if let Some(c) = clip
-            && !(c > 0.0)
+            && (c.is_nan() || c <= 0.0)
         {
             return Err(OpError::new(format!(
                 "attribute 'clip'={c} must be positive"

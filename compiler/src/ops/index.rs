@@ -175,7 +175,7 @@ mod tests {
 
     #[test]
     fn nan_sorts_last() {
-        let mut v = vec![2.0f32, f32::NAN, -1.0, f32::NAN, 0.5];
+        let mut v = [2.0f32, f32::NAN, -1.0, f32::NAN, 0.5];
         v.sort_by(total_cmp);
         assert_eq!(&v[..3], &[-1.0, 0.5, 2.0]);
         assert!(v[3].is_nan() && v[4].is_nan());

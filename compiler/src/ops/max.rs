@@ -24,7 +24,7 @@ impl ParseOp for Max {
 }
 
 /// Every input of a variadic op, all present.
-fn all_present<'a, T: Copy>(inputs: &[Option<T>]) -> OpResult<Vec<T>> {
+fn all_present<T: Copy>(inputs: &[Option<T>]) -> OpResult<Vec<T>> {
     if inputs.is_empty() {
         op_bail!("at least one input is required");
     }

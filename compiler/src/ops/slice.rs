@@ -79,13 +79,13 @@ fn windows(
             (0..n).collect()
         }
     };
-    if let Some(s) = steps {
-        if s.len() != n {
-            return Err(OpError::new(format!(
-                "'starts' has {n} entries but 'steps' has {}",
-                s.len()
-            )));
-        }
+    if let Some(s) = steps
+        && s.len() != n
+    {
+        return Err(OpError::new(format!(
+            "'starts' has {n} entries but 'steps' has {}",
+            s.len()
+        )));
     }
     let mut out: Vec<Window> = shape
         .iter()

@@ -66,10 +66,14 @@ impl Split {
         let dim = shape[axis];
         let given = match (&self.split, split) {
             (Some(a), _) => Some(("attribute 'split'", a.as_slice())),
-            (None, Some(s)) => Some(("input 'split'", s)),
-            (None, None) => None,
+            // An empty `split` input counts as absent (as in onnxruntime).
+            (None, Some(s)) if !s.is_empty() => Some(("input 'split'", s)),
+            (None, _) => None,
         };
         let n = self.n_outputs;
+        if n == 0 {
+            return Err(OpError::new("the node declares no outputs"));
+        }
         let sizes = if let Some((what, s)) = given {
             if self.num_outputs.is_some() {
                 return Err(OpError::new(format!(
@@ -99,7 +103,7 @@ impl Split {
         } else if self.num_outputs.is_some() {
             // ceil(dim / n) per piece; the last one takes what is left.
             let chunk = dim.div_ceil(n);
-            let before_last = chunk * (n - 1);
+            let before_last = chunk.saturating_mul(n - 1);
             if before_last > dim {
                 return Err(OpError::new(format!(
                     "cannot split axis {axis} of size {dim} into {n} outputs of {chunk} \
@@ -110,7 +114,7 @@ impl Split {
             out.push(dim - before_last);
             out
         } else {
-            if dim % n != 0 {
+            if !dim.is_multiple_of(n) {
                 return Err(OpError::new(format!(
                     "axis {axis} of size {dim} cannot be split into {n} equal outputs; give \
                      'split'"
@@ -149,6 +153,8 @@ impl Operator for Split {
     fn infer(&self, inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
         let x = fact(inputs, 0, "input")?;
         let given = match opt_fact(inputs, 1) {
+            // Known to be empty from its type alone.
+            Some(f) if f.value.is_none() && f.ty.numel() == 0 => None,
             Some(f) => Some(const_ints(f, "split")?),
             None => None,
         };

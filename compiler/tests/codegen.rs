@@ -1,0 +1,146 @@
+//! Code generation: snapshots of the emitted code for small graphs (reviewed as diffs),
+//! byte-identical output for identical input, and the memory plan's sharing.
+
+use std::path::PathBuf;
+
+use blind_compiler::codegen::{self, Generated, Options};
+use blind_compiler::import::{self, ImportOptions};
+use blind_compiler::ir::Graph;
+use blind_compiler::onnx::Source;
+use blind_compiler::onnx::proto::{
+    GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto,
+    TypeProto, ValueInfoProto,
+};
+use blind_compiler::passes;
+
+fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
+    use blind_compiler::onnx::proto::tensor_shape_proto::{Dimension, dimension::Value as D};
+    ValueInfoProto {
+        name: Some(name.into()),
+        r#type: Some(TypeProto {
+            value: Some(blind_compiler::onnx::proto::type_proto::Value::TensorType(
+                blind_compiler::onnx::proto::type_proto::Tensor {
+                    elem_type: Some(1),
+                    shape: Some(TensorShapeProto {
+                        dim: dims
+                            .iter()
+                            .map(|&d| Dimension {
+                                value: Some(D::DimValue(d)),
+                                ..Default::default()
+                            })
+                            .collect(),
+                    }),
+                },
+            )),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str]) -> NodeProto {
+    NodeProto {
+        op_type: Some(op.into()),
+        name: Some(name.into()),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: outputs.iter().map(|s| s.to_string()).collect(),
+        ..Default::default()
+    }
+}
+
+fn weight(name: &str, dims: &[i64], values: &[f32]) -> TensorProto {
+    TensorProto {
+        name: Some(name.into()),
+        dims: dims.to_vec(),
+        data_type: Some(1),
+        raw_data: Some(values.iter().flat_map(|v| v.to_le_bytes()).collect()),
+        ..Default::default()
+    }
+}
+
+/// x[2,3] → Relu → +w → Relu → +w → y: a chain whose intermediates can all share one buffer.
+fn chain() -> Graph {
+    let m = ModelProto {
+        ir_version: Some(8),
+        opset_import: vec![OperatorSetIdProto {
+            domain: Some(String::new()),
+            version: Some(17),
+        }],
+        graph: Some(GraphProto {
+            name: Some("chain".into()),
+            node: vec![
+                node("Relu", "relu_1", &["x"], &["a"]),
+                node("Add", "add_1", &["a", "w"], &["b"]),
+                node("Relu", "relu_2", &["b"], &["c"]),
+                node("Add", "add_2", &["c", "w"], &["y"]),
+            ],
+            initializer: vec![weight("w", &[3], &[0.5, -1.0, 2.0])],
+            input: vec![value_info("x", &[2, 3])],
+            output: vec![value_info("y", &[2, 3])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let mut g = import::import(&m, &Source::bytes("chain.onnx"), &ImportOptions::default()).unwrap();
+    passes::simplify(&mut g).unwrap();
+    g
+}
+
+fn node_test(name: &str) -> Graph {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/onnx-node")
+        .join(name)
+        .join("model.onnx");
+    let mut g = import::load(&p, &ImportOptions::default()).unwrap();
+    g.source = format!("{name}/model.onnx");
+    passes::simplify(&mut g).unwrap();
+    g
+}
+
+fn generate(g: &Graph, module: &str) -> Generated {
+    codegen::generate(g, &Options::new(module)).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// One snapshot per graph: the whole generated module.
+fn check(name: &str, g: &Graph) {
+    let out = generate(g, name);
+    insta::assert_snapshot!(name, out.source);
+}
+
+#[test]
+fn snapshot_chain_in_place() {
+    check("chain", &chain());
+}
+
+#[test]
+fn snapshot_broadcast_add() {
+    check("add_bcast", &node_test("test_add_bcast"));
+}
+
+#[test]
+fn snapshot_gemm_with_bias() {
+    check("gemm_bias", &node_test("test_gemm_default_matrix_bias"));
+}
+
+#[test]
+fn chain_plan_shares_one_buffer_in_place() {
+    let out = generate(&chain(), "chain");
+    let r = &out.report;
+    // a, b, c are 6 floats each and die one after the other: one 64-byte region holds them.
+    assert_eq!(r.arena_naive_bytes, 3 * 6 * 4);
+    assert_eq!(r.arena_lower_bound_bytes, 6 * 4);
+    assert_eq!(r.arena_bytes, 64);
+    // The weight w is packed once although two nodes read it.
+    assert_eq!(r.weight_payload_bytes, 12);
+    assert_eq!(r.weight_bytes, 64);
+}
+
+#[test]
+fn codegen_is_deterministic() {
+    for g in [chain(), node_test("test_gemm_default_matrix_bias")] {
+        let a = generate(&g, "m");
+        let b = generate(&g, "m");
+        assert_eq!(a.source, b.source);
+        assert_eq!(a.weights, b.weights);
+    }
+}

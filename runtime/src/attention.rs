@@ -1,0 +1,664 @@
+//! Fused scaled-dot-product attention (ONNX `Attention`, or the MatMul–Softmax–MatMul pattern
+//! the compiler fuses), one query row at a time with a `kv_len` scratch row.
+
+use crate::linalg::dot;
+use crate::strided::{sub, sub_mut};
+
+/// Sizes of one attention call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AttnDims {
+    /// Batch size.
+    pub batch: usize,
+    /// Query heads.
+    pub q_heads: usize,
+    /// Key/value heads; `q_heads` must be a multiple (grouped-query attention when smaller).
+    pub kv_heads: usize,
+    /// Query rows per head.
+    pub q_len: usize,
+    /// Key/value rows per head.
+    pub kv_len: usize,
+    /// Width of a query and key row.
+    pub head_dim: usize,
+    /// Width of a value and output row.
+    pub v_head_dim: usize,
+}
+
+/// Element strides of a `[batch, head, row, col]` tensor whose `col`s are contiguous, so the
+/// kernel reads and writes both 4-D `[B, H, L, d]` and 3-D `[B, L, H·d]` tensors without a
+/// transpose: element `(b, h, i, c)` is at `b·batch + h·head + i·row + c`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layout {
+    /// Stride between batches.
+    pub batch: usize,
+    /// Stride between heads.
+    pub head: usize,
+    /// Stride between rows.
+    pub row: usize,
+}
+
+impl Layout {
+    /// Contiguous 4-D `[B, heads, len, dim]`.
+    pub const fn bhld(heads: usize, len: usize, dim: usize) -> Layout {
+        Layout {
+            batch: heads.saturating_mul(len).saturating_mul(dim),
+            head: len.saturating_mul(dim),
+            row: dim,
+        }
+    }
+
+    /// Contiguous 3-D `[B, len, heads·dim]` (heads side by side in each row).
+    pub const fn blhd(heads: usize, len: usize, dim: usize) -> Layout {
+        Layout {
+            batch: len.saturating_mul(heads).saturating_mul(dim),
+            head: dim,
+            row: heads.saturating_mul(dim),
+        }
+    }
+
+    /// Offset of row `(b, h, i)`.
+    #[inline]
+    fn at(self, b: usize, h: usize, i: usize) -> usize {
+        b.wrapping_mul(self.batch)
+            .wrapping_add(h.wrapping_mul(self.head))
+            .wrapping_add(i.wrapping_mul(self.row))
+    }
+}
+
+/// Attention mask. The element for (batch `b`, query head `h`, query row `i`, key `j`) is at
+/// `b·s[0] + h·s[1] + i·s[2] + j·s[3]` for strides `s` (0 broadcasts that axis).
+#[derive(Clone, Copy, Debug)]
+pub enum Mask<'a> {
+    /// No mask.
+    None,
+    /// Added to the scores; −inf excludes the key.
+    Additive(&'a [f32], [usize; 4]),
+    /// `false` excludes the key (an additive −inf).
+    Keep(&'a [bool], [usize; 4]),
+}
+
+impl Mask<'_> {
+    /// The bias for one score: `Some(0 or the additive value)`, or `None` when excluded.
+    /// An element outside the mask slice (a broken contract) excludes the key.
+    #[inline]
+    fn bias(&self, b: usize, h: usize, i: usize, j: usize) -> Option<f32> {
+        let off = |s: &[usize; 4]| {
+            b.wrapping_mul(s[0])
+                .wrapping_add(h.wrapping_mul(s[1]))
+                .wrapping_add(i.wrapping_mul(s[2]))
+                .wrapping_add(j.wrapping_mul(s[3]))
+        };
+        match self {
+            Mask::None => Some(0.0),
+            Mask::Additive(m, s) => m.get(off(s)).copied().filter(|&v| v != f32::NEG_INFINITY),
+            Mask::Keep(m, s) => m.get(off(s)).copied().filter(|&k| k).map(|_| 0.0),
+        }
+    }
+
+    /// Whether every element the strides reach over `dims` lies inside the mask.
+    fn fits(&self, d: &AttnDims) -> bool {
+        let reach = |len: usize, s: &[usize; 4]| {
+            let ext = [d.batch, d.q_heads, d.q_len, d.kv_len];
+            ext.contains(&0)
+                || ext.iter().zip(s).fold(0usize, |a, (&e, &st)| {
+                    a.saturating_add((e - 1).saturating_mul(st))
+                }) < len
+        };
+        match self {
+            Mask::None => true,
+            Mask::Additive(m, s) => reach(m.len(), s),
+            Mask::Keep(m, s) => reach(m.len(), s),
+        }
+    }
+}
+
+/// Scratch elements [`attention`] needs: one row of scores, `kv_len`.
+pub const fn attention_scratch_len(dims: &AttnDims) -> usize {
+    dims.kv_len
+}
+
+/// Scaled-dot-product attention with optional mask, causal masking, grouped-query heads and
+/// softcap; `q`, `k`, `v` and `out` are addressed through their [`Layout`]s.
+///
+/// For each batch `b`, query head `h` (reading key/value head `h / (q_heads / kv_heads)`) and
+/// query row `i`:
+///
+/// 1. `s[j] = scale · Σ_c q[i][c]·k[j][c]` (ascending `c`); with `softcap > 0`,
+///    `s[j] = softcap · tanh(s[j] / softcap)` (before the mask, as ONNX);
+/// 2. key `j` is excluded if the mask excludes it or, with `causal = Some(offset)`, if
+///    `j > i + offset`; otherwise the additive mask value is added. ONNX `is_causal` is
+///    `Some(0)` without a KV cache (top-left aligned, as onnxruntime and the ONNX reference) and
+///    `Some(past_len)` = `Some(kv_len − q_len)` when `k`/`v` hold a cache followed by the new rows;
+/// 3. softmax over `j`: `p[j] = exp(s[j] − max) / Σ exp(s[j] − max)` (ascending `j`);
+/// 4. `out[i] = Σ_j p[j]·v[j]` (ascending `j`).
+///
+/// A row where every key is excluded, or whose largest score is −inf, is written as zeros (as the
+/// ONNX reference and onnxruntime: no NaN). A NaN score makes its row NaN.
+///
+/// `scores` is scratch of at least [`attention_scratch_len`] = `kv_len` elements.
+///
+/// Contract: `kv_heads > 0` and `q_heads % kv_heads == 0`; every row the layouts address for
+/// `dims` lies inside its slice (`q`, `k`: `head_dim` wide; `v`, `out`: `v_head_dim` wide); the
+/// mask strides stay inside the mask; `scores.len() >= kv_len`.
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    q: &[f32],
+    ql: Layout,
+    k: &[f32],
+    kl: Layout,
+    v: &[f32],
+    vl: Layout,
+    out: &mut [f32],
+    ol: Layout,
+    mask: Mask,
+    scores: &mut [f32],
+    dims: AttnDims,
+    scale: f32,
+    causal: Option<usize>,
+    softcap: f32,
+) {
+    let d = dims;
+    let group = d.q_heads.checked_div(d.kv_heads).unwrap_or(0);
+    contract!(
+        group > 0
+            && d.q_heads % d.kv_heads == 0
+            && layout_fits(q.len(), ql, [d.batch, d.q_heads, d.q_len, d.head_dim])
+            && layout_fits(k.len(), kl, [d.batch, d.kv_heads, d.kv_len, d.head_dim])
+            && layout_fits(v.len(), vl, [d.batch, d.kv_heads, d.kv_len, d.v_head_dim])
+            && layout_fits(out.len(), ol, [d.batch, d.q_heads, d.q_len, d.v_head_dim])
+            && mask.fits(&d)
+            && scores.len() >= d.kv_len
+    );
+    if group == 0 {
+        return;
+    }
+    let Some(scores) = scores.get_mut(..d.kv_len) else {
+        return;
+    };
+    for b in 0..d.batch {
+        for h in 0..d.q_heads {
+            let kvh = h / group;
+            for i in 0..d.q_len {
+                let (Some(qrow), Some(orow)) = (
+                    sub(q, ql.at(b, h, i), d.head_dim),
+                    sub_mut(out, ol.at(b, h, i), d.v_head_dim),
+                ) else {
+                    return;
+                };
+                let mut any_allowed = false;
+                let mut max = f32::NEG_INFINITY;
+                for (j, s) in scores.iter_mut().enumerate() {
+                    let Some(krow) = sub(k, kl.at(b, kvh, j), d.head_dim) else {
+                        return;
+                    };
+                    let mut x = scale * dot(qrow, krow);
+                    if softcap > 0.0 {
+                        x = softcap * libm::tanhf(x / softcap);
+                    }
+                    let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
+                    *s = match mask.bias(b, h, i, j) {
+                        Some(bias) if allowed_by_causal => {
+                            any_allowed = true;
+                            x + bias
+                        }
+                        _ => f32::NEG_INFINITY,
+                    };
+                    if *s > max || s.is_nan() {
+                        max = *s;
+                    }
+                }
+                orow.fill(0.0);
+                if !any_allowed || max == f32::NEG_INFINITY {
+                    continue;
+                }
+                let mut sum = 0.0f32;
+                for s in scores.iter_mut() {
+                    *s = libm::expf(*s - max);
+                    sum += *s;
+                }
+                for (j, &e) in scores.iter().enumerate() {
+                    let Some(vrow) = sub(v, vl.at(b, kvh, j), d.v_head_dim) else {
+                        return;
+                    };
+                    let p = e / sum;
+                    for (o, &vv) in orow.iter_mut().zip(vrow) {
+                        *o += p * vv;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Whether every row of a `[n0, n1, n2]` × `width` tensor addressed by `l` lies inside `len`.
+fn layout_fits(len: usize, l: Layout, [n0, n1, n2, width]: [usize; 4]) -> bool {
+    if n0 == 0 || n1 == 0 || n2 == 0 {
+        return true;
+    }
+    let last = (n0 - 1)
+        .saturating_mul(l.batch)
+        .saturating_add((n1 - 1).saturating_mul(l.head))
+        .saturating_add((n2 - 1).saturating_mul(l.row));
+    last.saturating_add(width) <= len
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{Rng, assert_close, ok, violates};
+    use std::vec;
+    use std::vec::Vec;
+
+    /// Straightforward f64 reference over contiguous [B, H, L, d] tensors, following the ONNX
+    /// reference (`op_attention.py`): bias = mask (+ causal), softcap before the bias, rows whose
+    /// bias is all −inf give 0.
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        d: AttnDims,
+        bias: &dyn Fn(usize, usize, usize, usize) -> f64,
+        scale: f32,
+        causal: Option<usize>,
+        softcap: f32,
+    ) -> Vec<f32> {
+        let mut out = vec![0.0f32; d.batch * d.q_heads * d.q_len * d.v_head_dim];
+        let group = d.q_heads / d.kv_heads;
+        for b in 0..d.batch {
+            for h in 0..d.q_heads {
+                let kh = h / group;
+                for i in 0..d.q_len {
+                    let mut s = vec![0.0f64; d.kv_len];
+                    let mut all_masked = true;
+                    for j in 0..d.kv_len {
+                        let mut x = 0.0f64;
+                        for c in 0..d.head_dim {
+                            x += q[((b * d.q_heads + h) * d.q_len + i) * d.head_dim + c] as f64
+                                * k[((b * d.kv_heads + kh) * d.kv_len + j) * d.head_dim + c] as f64;
+                        }
+                        x *= scale as f64;
+                        if softcap > 0.0 {
+                            x = softcap as f64 * (x / softcap as f64).tanh();
+                        }
+                        let mut bv = bias(b, h, i, j);
+                        if causal.is_some_and(|off| j > i + off) {
+                            bv = f64::NEG_INFINITY;
+                        }
+                        if bv != f64::NEG_INFINITY {
+                            all_masked = false;
+                        }
+                        s[j] = x + bv;
+                    }
+                    if all_masked {
+                        continue;
+                    }
+                    let max = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|&x| (x - max).exp()).collect();
+                    let sum: f64 = e.iter().sum();
+                    for c in 0..d.v_head_dim {
+                        let mut acc = 0.0;
+                        for j in 0..d.kv_len {
+                            acc += e[j] / sum
+                                * v[((b * d.kv_heads + kh) * d.kv_len + j) * d.v_head_dim + c]
+                                    as f64;
+                        }
+                        out[((b * d.q_heads + h) * d.q_len + i) * d.v_head_dim + c] = acc as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn dims(
+        b: usize,
+        hq: usize,
+        hk: usize,
+        lq: usize,
+        lk: usize,
+        dq: usize,
+        dv: usize,
+    ) -> AttnDims {
+        AttnDims {
+            batch: b,
+            q_heads: hq,
+            kv_heads: hk,
+            q_len: lq,
+            kv_len: lk,
+            head_dim: dq,
+            v_head_dim: dv,
+        }
+    }
+
+    fn run4(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        d: AttnDims,
+        mask: Mask,
+        scale: f32,
+        causal: Option<usize>,
+        softcap: f32,
+    ) -> Vec<f32> {
+        let mut out = vec![f32::NAN; d.batch * d.q_heads * d.q_len * d.v_head_dim];
+        let mut scores = vec![0.0; attention_scratch_len(&d)];
+        ok(|| {
+            attention(
+                q,
+                Layout::bhld(d.q_heads, d.q_len, d.head_dim),
+                k,
+                Layout::bhld(d.kv_heads, d.kv_len, d.head_dim),
+                v,
+                Layout::bhld(d.kv_heads, d.kv_len, d.v_head_dim),
+                &mut out,
+                Layout::bhld(d.q_heads, d.q_len, d.v_head_dim),
+                mask,
+                &mut scores,
+                d,
+                scale,
+                causal,
+                softcap,
+            )
+        });
+        out
+    }
+
+    #[test]
+    fn matches_onnxruntime_golden() {
+        // onnxruntime 1.32, Attention-23, Q [1,2,3,4], K [1,1,5,4], V [1,1,5,2] (GQA 2:1),
+        // q = sin(0.7·n), k = cos(0.3·n), v = sin(0.5·n + 1) over the flat index n.
+        let d = dims(1, 2, 1, 3, 5, 4, 2);
+        let make =
+            |n: usize, f: fn(f32) -> f32| -> Vec<f32> { (0..n).map(|i| f(i as f32)).collect() };
+        let q = make(24, |x| libm::sinf(0.7 * x));
+        let k = make(20, |x| libm::cosf(0.3 * x));
+        let v = make(10, |x| libm::sinf(0.5 * x + 1.0));
+        // Bool mask [3, 5] with query row 1 fully masked and row 2 keeping keys 0, 2, 4.
+        let keep: Vec<bool> = (0..15)
+            .map(|n| n / 5 == 0 || (n / 5 == 2 && n % 2 == 0))
+            .collect();
+        let out = run4(
+            &q,
+            &k,
+            &v,
+            d,
+            Mask::Keep(&keep, [0, 0, 5, 1]),
+            0.5,
+            None,
+            0.0,
+        );
+        let want = [
+            0.062_690_46,
+            0.136_127_05,
+            0.0,
+            0.0,
+            -0.152_018_17,
+            -0.045_728_86,
+            0.253_977_06,
+            0.091_316_69,
+            0.0,
+            0.0,
+            0.254_601_66,
+            0.360_354_54,
+        ];
+        assert_close(&out, &want, 2e-6);
+        // is_causal without a cache: top-left.
+        let out = run4(&q, &k, &v, d, Mask::None, 0.5, Some(0), 0.0);
+        let want = [
+            0.841_471,
+            0.997_495,
+            0.891_849_9,
+            0.701_115_67,
+            0.704_017_64,
+            0.596_787_33,
+            0.841_471,
+            0.997_495,
+            0.878_609_2,
+            0.779_010_65,
+            0.781_689_05,
+            0.719_989_9,
+        ];
+        assert_close(&out, &want, 2e-6);
+        // softcap = 1.5.
+        let out = run4(&q, &k, &v, d, Mask::None, 0.5, None, 1.5);
+        let want = [
+            0.047_518_447,
+            0.105_452_046,
+            0.100_535_2,
+            -0.172_186_29,
+            -0.128_468_84,
+            -0.139_188_62,
+            0.249_809_49,
+            0.088_049_82,
+            -0.200_315_92,
+            -0.360_072_85,
+            0.294_744_94,
+            0.272_642_08,
+        ];
+        assert_close(&out, &want, 2e-6);
+    }
+
+    #[test]
+    fn matches_naive_with_masks_causal_gqa_softcap() {
+        let mut rng = Rng::new(40);
+        let cases = [
+            dims(1, 1, 1, 1, 1, 1, 1),
+            dims(1, 4, 4, 6, 6, 16, 16),
+            dims(2, 4, 2, 3, 7, 8, 5),
+            dims(2, 6, 1, 5, 4, 3, 6),
+            dims(1, 2, 2, 10, 37, 16, 16),
+        ];
+        for d in cases {
+            let q: Vec<f32> = rng.vec(d.batch * d.q_heads * d.q_len * d.head_dim);
+            let k = rng.vec(d.batch * d.kv_heads * d.kv_len * d.head_dim);
+            let v = rng.vec(d.batch * d.kv_heads * d.kv_len * d.v_head_dim);
+            let scale = 2.0 / (d.head_dim as f32).sqrt();
+            // Additive mask [B, 1, Lq, Lk] broadcast over heads, with some −inf.
+            let add: Vec<f32> = (0..d.batch * d.q_len * d.kv_len)
+                .map(|_| {
+                    if rng.below(4) == 0 {
+                        f32::NEG_INFINITY
+                    } else {
+                        rng.f32()
+                    }
+                })
+                .collect();
+            let add_s = [d.q_len * d.kv_len, 0, d.kv_len, 1];
+            // Keep mask [H, Lk] broadcast over batch and rows.
+            let keep: Vec<bool> = (0..d.q_heads * d.kv_len)
+                .map(|_| rng.below(3) != 0)
+                .collect();
+            let keep_s = [0, d.kv_len, 0, 1];
+            let none = |_: usize, _: usize, _: usize, _: usize| 0.0;
+            let addf = |b: usize, _: usize, i: usize, j: usize| {
+                add[b * add_s[0] + i * add_s[2] + j] as f64
+            };
+            let keepf = |_: usize, h: usize, _: usize, j: usize| {
+                if keep[h * keep_s[1] + j] {
+                    0.0
+                } else {
+                    f64::NEG_INFINITY
+                }
+            };
+            let masks: [(Mask, &dyn Fn(usize, usize, usize, usize) -> f64); 3] = [
+                (Mask::None, &none),
+                (Mask::Additive(&add, add_s), &addf),
+                (Mask::Keep(&keep, keep_s), &keepf),
+            ];
+            for (mask, f) in masks {
+                for causal in [
+                    None,
+                    Some(0),
+                    Some(d.kv_len.saturating_sub(d.q_len)),
+                    Some(2),
+                ] {
+                    for softcap in [0.0, 1.5] {
+                        let got = run4(&q, &k, &v, d, mask, scale, causal, softcap);
+                        let want = naive(&q, &k, &v, d, f, scale, causal, softcap);
+                        assert_close(&got, &want, 2e-5);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn fully_masked_rows_are_zero() {
+        let d = dims(1, 1, 1, 2, 3, 2, 2);
+        let q = [1.0, 2.0, 3.0, 4.0];
+        let k = [1.0; 6];
+        let v = [5.0; 6];
+        let add = [f32::NEG_INFINITY; 6];
+        let out = run4(
+            &q,
+            &k,
+            &v,
+            d,
+            Mask::Additive(&add, [0, 0, 3, 1]),
+            1.0,
+            None,
+            0.0,
+        );
+        assert_eq!(out, [0.0; 4]);
+        let keep = [false, false, false, true, true, true];
+        let out = run4(
+            &q,
+            &k,
+            &v,
+            d,
+            Mask::Keep(&keep, [0, 0, 3, 1]),
+            1.0,
+            None,
+            0.0,
+        );
+        assert_eq!(out, [0.0, 0.0, 5.0, 5.0]);
+        // A score of −inf on every allowed key also gives 0, not NaN.
+        let kinf = [f32::NEG_INFINITY; 6];
+        let out = run4(&[1.0; 4], &kinf, &v, d, Mask::None, 1.0, None, 0.0);
+        assert_eq!(out, [0.0; 4]);
+    }
+
+    #[test]
+    fn three_d_layout_equals_four_d() {
+        let mut rng = Rng::new(41);
+        let d = dims(2, 4, 2, 5, 6, 8, 8);
+        let (b, hq, hk, lq, lk, e) = (
+            d.batch, d.q_heads, d.kv_heads, d.q_len, d.kv_len, d.head_dim,
+        );
+        let q4 = rng.vec(b * hq * lq * e);
+        let k4 = rng.vec(b * hk * lk * e);
+        let v4 = rng.vec(b * hk * lk * e);
+        let want = run4(&q4, &k4, &v4, d, Mask::None, 0.3, Some(1), 0.0);
+        // [B, H, L, d] → [B, L, H·d].
+        let to3 = |x: &[f32], h: usize, l: usize| {
+            let mut y = vec![0.0; x.len()];
+            for bb in 0..b {
+                for hh in 0..h {
+                    for ll in 0..l {
+                        for c in 0..e {
+                            y[((bb * l + ll) * h + hh) * e + c] =
+                                x[((bb * h + hh) * l + ll) * e + c];
+                        }
+                    }
+                }
+            }
+            y
+        };
+        let (q3, k3, v3) = (to3(&q4, hq, lq), to3(&k4, hk, lk), to3(&v4, hk, lk));
+        let mut out3 = vec![0.0; want.len()];
+        let mut scores = vec![0.0; lk];
+        ok(|| {
+            attention(
+                &q3,
+                Layout::blhd(hq, lq, e),
+                &k3,
+                Layout::blhd(hk, lk, e),
+                &v3,
+                Layout::blhd(hk, lk, e),
+                &mut out3,
+                Layout::blhd(hq, lq, e),
+                Mask::None,
+                &mut scores,
+                d,
+                0.3,
+                Some(1),
+                0.0,
+            )
+        });
+        assert_eq!(out3, to3(&want, hq, lq));
+    }
+
+    #[test]
+    fn short_slices_do_not_panic() {
+        let d = dims(1, 2, 1, 3, 4, 2, 2);
+        let x = [0.5f32; 64];
+        let l = Layout::bhld(2, 4, 2);
+        let mut out = [0.0f32; 12];
+        let mut scores = [0.0f32; 4];
+        let run = |q: &[f32], k: &[f32], out: &mut [f32], scores: &mut [f32], mask: Mask, d| {
+            attention(q, l, k, l, k, l, out, l, mask, scores, d, 1.0, Some(0), 0.0)
+        };
+        violates(|| run(&x[..3], &x, &mut out, &mut scores, Mask::None, d));
+        violates(|| run(&x, &x[..5], &mut out, &mut scores, Mask::None, d));
+        violates(|| run(&x, &x, &mut out[..5], &mut scores, Mask::None, d));
+        violates(|| run(&x, &x, &mut out, &mut scores[..2], Mask::None, d));
+        violates(|| {
+            run(
+                &x,
+                &x,
+                &mut out,
+                &mut scores,
+                Mask::Keep(&[true; 3], [0, 0, 1, 1]),
+                d,
+            )
+        });
+        violates(|| {
+            run(
+                &x,
+                &x,
+                &mut out,
+                &mut scores,
+                Mask::Additive(&[0.0; 2], [9, 9, 9, 9]),
+                d,
+            )
+        });
+        violates(|| {
+            run(
+                &x,
+                &x,
+                &mut out,
+                &mut scores,
+                Mask::None,
+                AttnDims { kv_heads: 0, ..d },
+            )
+        });
+        violates(|| {
+            run(
+                &x,
+                &x,
+                &mut out,
+                &mut scores,
+                Mask::None,
+                AttnDims {
+                    q_heads: 3,
+                    kv_heads: 2,
+                    ..d
+                },
+            )
+        });
+        violates(|| {
+            run(
+                &x,
+                &x,
+                &mut out,
+                &mut scores,
+                Mask::None,
+                AttnDims {
+                    batch: usize::MAX,
+                    q_len: usize::MAX,
+                    ..d
+                },
+            )
+        });
+    }
+}

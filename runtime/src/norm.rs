@@ -1,0 +1,291 @@
+//! Normalisations: layer norm and softmax.
+
+/// ONNX `LayerNormalization` over the last `cols` elements of each of `rows` rows.
+///
+/// Per row, in this order: `mean = Σx / cols`, then the biased variance
+/// `var = Σ(x − mean)² / cols` (two passes, ascending), `inv_std = 1 / sqrt(var + epsilon)`, and
+/// `out = (x − mean) · inv_std · scale + bias` (as onnxruntime: multiply by the reciprocal).
+/// `scale` and `bias` have `cols` elements (`None`: 1 and 0). `x` and `out` are `[rows, cols]`.
+///
+/// Contract: `x.len() == out.len() == rows·cols`, `scale.len() == bias.len() == cols`.
+pub fn layer_norm(
+    x: &[f32],
+    scale: Option<&[f32]>,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    rows: usize,
+    cols: usize,
+    epsilon: f32,
+) {
+    layer_norm_stats(x, scale, bias, out, None, None, rows, cols, epsilon);
+}
+
+/// [`layer_norm`] that also writes each row's `mean` and `inv_std` (ONNX `LayerNormalization`'s
+/// optional `Mean` and `InvStdDev` outputs), `rows` elements each, when given.
+#[allow(clippy::too_many_arguments)]
+pub fn layer_norm_stats(
+    x: &[f32],
+    scale: Option<&[f32]>,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    mut mean: Option<&mut [f32]>,
+    mut inv_std: Option<&mut [f32]>,
+    rows: usize,
+    cols: usize,
+    epsilon: f32,
+) {
+    let n = rows.saturating_mul(cols);
+    contract!(
+        x.len() == n
+            && out.len() == n
+            && scale.is_none_or(|s| s.len() == cols)
+            && bias.is_none_or(|b| b.len() == cols)
+            && mean.as_ref().is_none_or(|m| m.len() == rows)
+            && inv_std.as_ref().is_none_or(|s| s.len() == rows)
+    );
+    if cols == 0 {
+        return;
+    }
+    let n_cols = cols as f32;
+    for (r, (xr, or)) in x
+        .chunks_exact(cols)
+        .zip(out.chunks_exact_mut(cols))
+        .take(rows)
+        .enumerate()
+    {
+        let mu = xr.iter().fold(0.0f32, |s, &v| s + v) / n_cols;
+        let var = xr.iter().fold(0.0f32, |s, &v| s + (v - mu) * (v - mu)) / n_cols;
+        let is = 1.0 / libm::sqrtf(var + epsilon);
+        for (o, &v) in or.iter_mut().zip(xr) {
+            *o = (v - mu) * is;
+        }
+        if let Some(s) = scale {
+            for (o, &g) in or.iter_mut().zip(s) {
+                *o *= g;
+            }
+        }
+        if let Some(b) = bias {
+            for (o, &bv) in or.iter_mut().zip(b) {
+                *o += bv;
+            }
+        }
+        if let Some(m) = mean.as_deref_mut().and_then(|m| m.get_mut(r)) {
+            *m = mu;
+        }
+        if let Some(s) = inv_std.as_deref_mut().and_then(|s| s.get_mut(r)) {
+            *s = is;
+        }
+    }
+}
+
+/// ONNX `Softmax` over the middle axis of an `[outer, axis, inner]` view:
+/// `out = exp(x − max) / Σ exp(x − max)`, max and sum taken along `axis` (sum ascending),
+/// `exp` by `libm::expf`.
+///
+/// NaN and infinities behave as in onnxruntime: a slice containing NaN, or one whose elements are
+/// all −inf, becomes all NaN (use [`crate::attention`] for masked rows that should give 0).
+///
+/// Contract: `x.len() == out.len() == outer·axis·inner`.
+pub fn softmax(x: &[f32], out: &mut [f32], outer: usize, axis: usize, inner: usize) {
+    let n = outer.saturating_mul(axis).saturating_mul(inner);
+    contract!(x.len() == n && out.len() == n);
+    for (o, &v) in out.iter_mut().zip(x).take(n) {
+        *o = v;
+    }
+    softmax_body(out, outer, axis, inner);
+}
+
+/// [`softmax`] in place. Contract: `x.len() == outer·axis·inner`.
+pub fn softmax_inplace(x: &mut [f32], outer: usize, axis: usize, inner: usize) {
+    contract!(x.len() == outer.saturating_mul(axis).saturating_mul(inner));
+    softmax_body(x, outer, axis, inner);
+}
+
+fn softmax_body(x: &mut [f32], outer: usize, axis: usize, inner: usize) {
+    let Some(slab) = axis.checked_mul(inner) else {
+        return;
+    };
+    if slab == 0 {
+        return;
+    }
+    for block in x.chunks_exact_mut(slab).take(outer) {
+        for c in 0..inner {
+            if let Some(lane) = block.get_mut(c..) {
+                softmax_lane(lane, inner);
+            }
+        }
+    }
+}
+
+/// Softmax, in place, of the elements `x[0], x[stride], x[2·stride], …` (`stride > 0`).
+#[inline]
+fn softmax_lane(x: &mut [f32], stride: usize) {
+    // A NaN makes the max NaN (and so every output), like numpy and onnxruntime.
+    let max =
+        x.iter().step_by(stride).fold(
+            f32::NEG_INFINITY,
+            |m, &v| {
+                if v > m || v.is_nan() { v } else { m }
+            },
+        );
+    let mut sum = 0.0f32;
+    for v in x.iter_mut().step_by(stride) {
+        *v = libm::expf(*v - max);
+        sum += *v;
+    }
+    for v in x.iter_mut().step_by(stride) {
+        *v /= sum;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{Rng, assert_close, ok, violates};
+    use std::vec;
+    use std::vec::Vec;
+
+    fn naive_ln(x: &[f32], g: &[f32], b: &[f32], cols: usize, eps: f32) -> Vec<f32> {
+        let mut out = Vec::new();
+        for row in x.chunks(cols) {
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / cols as f64;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / cols as f64;
+            for (j, &v) in row.iter().enumerate() {
+                out.push(
+                    (((v as f64 - mean) / (var + eps as f64).sqrt()) * g[j] as f64 + b[j] as f64)
+                        as f32,
+                );
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn layer_norm_matches_onnxruntime_value() {
+        // onnxruntime 1.32: x = [1, 2, 4], eps = 1e-5.
+        let mut out = [0.0; 3];
+        let mut mean = [0.0];
+        let mut is = [0.0];
+        ok(|| {
+            layer_norm_stats(
+                &[1.0, 2.0, 4.0],
+                None,
+                None,
+                &mut out,
+                Some(&mut mean),
+                Some(&mut is),
+                1,
+                3,
+                1e-5,
+            )
+        });
+        assert_close(&out, &[-1.069_041_4, -0.267_260_28, 1.336_301_8], 1e-6);
+        assert_close(&mean, &[2.333_333_3], 1e-7);
+        assert_close(&is, &[0.801_781_06], 1e-7);
+    }
+
+    #[test]
+    fn layer_norm_matches_naive() {
+        let mut rng = Rng::new(20);
+        for &(rows, cols) in &[(1, 1), (3, 7), (37, 64), (2, 256)] {
+            let x: Vec<f32> = rng.vec(rows * cols).iter().map(|v| v * 3.0 + 1.0).collect();
+            let g = rng.vec(cols);
+            let b = rng.vec(cols);
+            let mut out = vec![0.0; x.len()];
+            ok(|| layer_norm(&x, Some(&g), Some(&b), &mut out, rows, cols, 1e-5));
+            assert_close(&out, &naive_ln(&x, &g, &b, cols, 1e-5), 2e-5);
+            let ones = vec![1.0; cols];
+            let zeros = vec![0.0; cols];
+            ok(|| layer_norm(&x, None, None, &mut out, rows, cols, 1e-5));
+            assert_close(&out, &naive_ln(&x, &ones, &zeros, cols, 1e-5), 2e-5);
+        }
+        // A constant row normalises to 0 (no 0/0).
+        let mut out = [9.0; 4];
+        layer_norm(&[3.0; 4], None, Some(&[1.0; 4]), &mut out, 1, 4, 1e-5);
+        assert_eq!(out, [1.0; 4]);
+    }
+
+    fn naive_softmax(x: &[f32], outer: usize, axis: usize, inner: usize) -> Vec<f32> {
+        let mut out = vec![0.0; x.len()];
+        for o in 0..outer {
+            for i in 0..inner {
+                let at = |a: usize| o * axis * inner + a * inner + i;
+                let max = (0..axis)
+                    .map(|a| x[at(a)])
+                    .fold(f32::NEG_INFINITY, f32::max);
+                let sum: f64 = (0..axis).map(|a| ((x[at(a)] - max) as f64).exp()).sum();
+                for a in 0..axis {
+                    out[at(a)] = (((x[at(a)] - max) as f64).exp() / sum) as f32;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn softmax_matches_naive_any_axis() {
+        let mut rng = Rng::new(21);
+        for &(outer, axis, inner) in &[(1, 1, 1), (2, 5, 1), (3, 4, 6), (1, 37, 1), (4, 1, 3)] {
+            let x: Vec<f32> = rng
+                .vec(outer * axis * inner)
+                .iter()
+                .map(|v| v * 10.0)
+                .collect();
+            let want = naive_softmax(&x, outer, axis, inner);
+            let mut out = vec![0.0; x.len()];
+            ok(|| softmax(&x, &mut out, outer, axis, inner));
+            assert_close(&out, &want, 1e-6);
+            let mut y = x.clone();
+            ok(|| softmax_inplace(&mut y, outer, axis, inner));
+            assert_eq!(y, out);
+        }
+        // Large values do not overflow; sums are 1.
+        let mut out = [0.0; 3];
+        softmax(&[1000.0, 1000.0, -1000.0], &mut out, 1, 3, 1);
+        assert_eq!(out, [0.5, 0.5, 0.0]);
+    }
+
+    #[test]
+    fn softmax_nan_and_all_neg_inf_like_onnxruntime() {
+        let mut out = [0.0; 4];
+        softmax(
+            &[f32::NEG_INFINITY, f32::NEG_INFINITY, 1.0, f32::NAN],
+            &mut out,
+            2,
+            2,
+            1,
+        );
+        assert!(out.iter().all(|v| v.is_nan()));
+        softmax(&[f32::NEG_INFINITY, 0.0, f32::NAN, 0.0], &mut out, 1, 4, 1);
+        assert!(out.iter().all(|v| v.is_nan()));
+        softmax(&[f32::NEG_INFINITY, 0.0], &mut out[..2], 1, 2, 1);
+        assert_eq!(&out[..2], &[0.0, 1.0]);
+    }
+
+    #[test]
+    fn short_slices_do_not_panic() {
+        let x = [1.0; 12];
+        let mut out = [0.0; 12];
+        violates(|| layer_norm(&x[..5], None, None, &mut out, 3, 4, 1e-5));
+        violates(|| layer_norm(&x, Some(&x[..2]), Some(&x[..1]), &mut out, 3, 4, 1e-5));
+        violates(|| layer_norm(&x, None, None, &mut out[..3], 3, 4, 1e-5));
+        violates(|| layer_norm(&x, None, None, &mut out, usize::MAX, usize::MAX, 1e-5));
+        violates(|| {
+            layer_norm_stats(
+                &x,
+                None,
+                None,
+                &mut out,
+                Some(&mut [0.0; 1]),
+                Some(&mut []),
+                3,
+                4,
+                1e-5,
+            )
+        });
+        violates(|| softmax(&x[..3], &mut out, 2, 3, 2));
+        violates(|| softmax(&x, &mut out[..1], 2, 3, 2));
+        violates(|| softmax_inplace(&mut out[..7], 2, 3, 2));
+        violates(|| softmax_inplace(&mut out, usize::MAX, 3, usize::MAX));
+    }
+}

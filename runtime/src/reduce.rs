@@ -1,0 +1,494 @@
+//! Reductions along the middle axis of an `[outer, axis, inner]` view (the compiler merges the
+//! reduced axes into `axis` and their neighbours into `outer` / `inner`, or calls a kernel
+//! repeatedly). Outputs are `[outer, inner]` unless said otherwise.
+
+use core::cmp::Ordering;
+
+use crate::strided::sub_mut;
+
+/// `out[o][i] = Σ_a x[o][a][i]`, summed in ascending `a` from 0 (an empty axis gives 0).
+///
+/// Contract: `x.len() == outer·axis·inner`, `out.len() == outer·inner`.
+pub fn reduce_sum(x: &[f32], out: &mut [f32], outer: usize, axis: usize, inner: usize) {
+    contract!(sizes_ok(x.len(), out.len(), outer, axis, inner, 1));
+    sum_body(x, out, outer, axis, inner);
+}
+
+/// `out[o][i] = (Σ_a x[o][a][i]) / axis`, the sum as in [`reduce_sum`]. An empty axis gives 0
+/// (as onnxruntime). Contract as [`reduce_sum`].
+pub fn reduce_mean(x: &[f32], out: &mut [f32], outer: usize, axis: usize, inner: usize) {
+    contract!(sizes_ok(x.len(), out.len(), outer, axis, inner, 1));
+    sum_body(x, out, outer, axis, inner);
+    if axis > 0 {
+        let n = axis as f32;
+        for o in out.iter_mut() {
+            *o /= n;
+        }
+    }
+}
+
+fn sizes_ok(x: usize, out: usize, outer: usize, axis: usize, inner: usize, k: usize) -> bool {
+    x == outer.saturating_mul(axis).saturating_mul(inner)
+        && out == outer.saturating_mul(k).saturating_mul(inner)
+}
+
+fn sum_body(x: &[f32], out: &mut [f32], outer: usize, axis: usize, inner: usize) {
+    if inner == 0 {
+        return;
+    }
+    let Some(slab) = axis.checked_mul(inner) else {
+        return;
+    };
+    if slab == 0 {
+        out.iter_mut()
+            .take(outer.saturating_mul(inner))
+            .for_each(|o| *o = 0.0);
+        return;
+    }
+    for (os, xs) in out
+        .chunks_exact_mut(inner)
+        .zip(x.chunks_exact(slab))
+        .take(outer)
+    {
+        os.fill(0.0);
+        for row in xs.chunks_exact(inner) {
+            for (o, &v) in os.iter_mut().zip(row) {
+                *o += v;
+            }
+        }
+    }
+}
+
+/// ONNX `ArgMax` along `axis` (`out` is `[outer, inner]`, indices in `0..axis`).
+///
+/// Scans `a` ascending keeping the running best, replacing it when `x > best` (first index wins
+/// ties) or, with `select_last_index`, when `x >= best` (last index wins). NaN is handled exactly
+/// as onnxruntime's scan does: a NaN never replaces the running best, and if element 0 is NaN
+/// nothing replaces it, so the result is 0. An empty axis writes 0.
+///
+/// Contract: `x.len() == outer·axis·inner`, `out.len() == outer·inner`, `axis > 0`.
+pub fn argmax(
+    x: &[f32],
+    out: &mut [i64],
+    outer: usize,
+    axis: usize,
+    inner: usize,
+    select_last_index: bool,
+) {
+    contract!(axis > 0 && sizes_ok(x.len(), out.len(), outer, axis, inner, 1));
+    if select_last_index {
+        arg_scan(x, out, outer, axis, inner, |v, best| v >= best);
+    } else {
+        arg_scan(x, out, outer, axis, inner, |v, best| v > best);
+    }
+}
+
+/// ONNX `ArgMin`: as [`argmax`] with `<` / `<=` (NaN handled the same way).
+pub fn argmin(
+    x: &[f32],
+    out: &mut [i64],
+    outer: usize,
+    axis: usize,
+    inner: usize,
+    select_last_index: bool,
+) {
+    contract!(axis > 0 && sizes_ok(x.len(), out.len(), outer, axis, inner, 1));
+    if select_last_index {
+        arg_scan(x, out, outer, axis, inner, |v, best| v <= best);
+    } else {
+        arg_scan(x, out, outer, axis, inner, |v, best| v < best);
+    }
+}
+
+fn arg_scan(
+    x: &[f32],
+    out: &mut [i64],
+    outer: usize,
+    axis: usize,
+    inner: usize,
+    replaces: impl Fn(f32, f32) -> bool,
+) {
+    if inner == 0 {
+        return;
+    }
+    let Some(slab) = axis.checked_mul(inner) else {
+        return;
+    };
+    if slab == 0 {
+        out.iter_mut()
+            .take(outer.saturating_mul(inner))
+            .for_each(|o| *o = 0);
+        return;
+    }
+    for (os, xs) in out
+        .chunks_exact_mut(inner)
+        .zip(x.chunks_exact(slab))
+        .take(outer)
+    {
+        for (c, o) in os.iter_mut().enumerate() {
+            let mut lane = xs.iter().skip(c).step_by(inner).copied().enumerate();
+            let Some((_, mut best)) = lane.next() else {
+                continue;
+            };
+            let mut best_i = 0;
+            for (a, v) in lane {
+                if replaces(v, best) {
+                    best = v;
+                    best_i = a;
+                }
+            }
+            *o = best_i as i64;
+        }
+    }
+}
+
+/// Value order used by [`topk`]: NaN above every number (NaNs equal), −0 equal to +0.
+#[inline]
+fn value_cmp(a: f32, b: f32) -> Ordering {
+    match (a.is_nan(), b.is_nan()) {
+        (true, true) => Ordering::Equal,
+        (true, false) => Ordering::Greater,
+        (false, true) => Ordering::Less,
+        (false, false) => a.partial_cmp(&b).unwrap_or(Ordering::Equal),
+    }
+}
+
+/// ONNX `TopK` (`sorted = 1`) along `axis`: `values` and `indices` are `[outer, k, inner]`.
+///
+/// Output `r` of each lane is the `r`-th element in the order: larger value first (`largest`) or
+/// smaller value first (otherwise), equal values by lower index first. NaN counts as larger than
+/// every number, so it comes first when `largest` and last otherwise (as onnxruntime). Selection
+/// is O(k·axis) with no scratch.
+///
+/// Contract: `x.len() == outer·axis·inner`, `values.len() == indices.len() == outer·k·inner`,
+/// `k <= axis`.
+#[allow(clippy::too_many_arguments)]
+pub fn topk(
+    x: &[f32],
+    values: &mut [f32],
+    indices: &mut [i64],
+    outer: usize,
+    axis: usize,
+    inner: usize,
+    k: usize,
+    largest: bool,
+) {
+    contract!(
+        k <= axis
+            && sizes_ok(x.len(), values.len(), outer, axis, inner, k)
+            && indices.len() == values.len()
+    );
+    // Whether (va, ia) ranks strictly before (vb, ib).
+    let before = |va: f32, ia: usize, vb: f32, ib: usize| {
+        let ord = value_cmp(va, vb);
+        let ord = if largest { ord.reverse() } else { ord };
+        ord == Ordering::Less || (ord == Ordering::Equal && ia < ib)
+    };
+    let (Some(xslab), Some(oslab)) = (axis.checked_mul(inner), k.checked_mul(inner)) else {
+        return;
+    };
+    if xslab == 0 || oslab == 0 {
+        return;
+    }
+    let slabs = x
+        .chunks_exact(xslab)
+        .zip(values.chunks_exact_mut(oslab))
+        .zip(indices.chunks_exact_mut(oslab))
+        .take(outer);
+    for ((xs, vs), is) in slabs {
+        for c in 0..inner {
+            let lane = xs.iter().skip(c).step_by(inner).copied().enumerate();
+            let mut prev: Option<(f32, usize)> = None;
+            let outs = vs.iter_mut().skip(c).step_by(inner);
+            for (vo, io) in outs.zip(is.iter_mut().skip(c).step_by(inner)) {
+                let mut best: Option<(f32, usize)> = None;
+                for (a, v) in lane.clone() {
+                    let after_prev = prev.is_none_or(|(pv, pi)| before(pv, pi, v, a));
+                    if after_prev && best.is_none_or(|(bv, bi)| before(v, a, bv, bi)) {
+                        best = Some((v, a));
+                    }
+                }
+                let Some((v, a)) = best else {
+                    break;
+                };
+                *vo = v;
+                *io = a as i64;
+                prev = best;
+            }
+        }
+    }
+}
+
+/// ONNX `CumSum` along `axis`. Inclusive: `out[a] = Σ_{j ≤ a} x[j]`; `exclusive`: `j < a`;
+/// `reverse`: `j ≥ a` / `j > a`. Accumulated in walk order (ascending `a`, or descending when
+/// `reverse`): `out[a] = out[previous] + x[…]`. `out` has `x`'s shape.
+///
+/// Contract: `x.len() == out.len() == outer·axis·inner`.
+#[allow(clippy::too_many_arguments)]
+pub fn cumsum(
+    x: &[f32],
+    out: &mut [f32],
+    outer: usize,
+    axis: usize,
+    inner: usize,
+    exclusive: bool,
+    reverse: bool,
+) {
+    contract!(sizes_ok(x.len(), out.len(), outer, axis, inner, axis));
+    let Some(slab) = axis.checked_mul(inner) else {
+        return;
+    };
+    if slab == 0 {
+        return;
+    }
+    for (xs, os) in x
+        .chunks_exact(slab)
+        .zip(out.chunks_exact_mut(slab))
+        .take(outer)
+    {
+        for step in 0..axis {
+            let a = if reverse { axis - 1 - step } else { step };
+            if step == 0 {
+                let Some(cur) = sub_mut(os, a * inner, inner) else {
+                    return;
+                };
+                if exclusive {
+                    cur.fill(0.0);
+                } else if let Some(xr) = xs.get(a * inner..(a + 1) * inner) {
+                    cur.copy_from_slice(xr);
+                }
+                continue;
+            }
+            let p = if reverse { a + 1 } else { a - 1 };
+            let src = if exclusive { p } else { a };
+            let Some(xr) = xs.get(src * inner..(src + 1) * inner) else {
+                return;
+            };
+            // Borrow the previous and the current output row at once.
+            let Some((lo, hi)) = os.split_at_mut_checked(a.max(p) * inner) else {
+                return;
+            };
+            let (cur, prev) = if reverse {
+                (lo.get_mut(a * inner..), &*hi)
+            } else {
+                (hi.get_mut(..inner), lo.get(p * inner..).unwrap_or_default())
+            };
+            let Some(cur) = cur else {
+                return;
+            };
+            for ((o, &pv), &xv) in cur.iter_mut().zip(prev).zip(xr) {
+                *o = pv + xv;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{Rng, assert_close, ok, violates};
+    use std::vec;
+    use std::vec::Vec;
+
+    const NAN: f32 = f32::NAN;
+
+    #[test]
+    fn sum_and_mean() {
+        let mut rng = Rng::new(30);
+        for &(outer, axis, inner) in &[(1, 1, 1), (2, 3, 4), (3, 12, 1), (1, 5, 7), (2, 0, 3)] {
+            let x = rng.vec(outer * axis * inner);
+            let mut want = vec![0.0f32; outer * inner];
+            for o in 0..outer {
+                for a in 0..axis {
+                    for i in 0..inner {
+                        want[o * inner + i] += x[(o * axis + a) * inner + i];
+                    }
+                }
+            }
+            let mut out = vec![f32::NAN; outer * inner];
+            ok(|| reduce_sum(&x, &mut out, outer, axis, inner));
+            assert_eq!(out, want);
+            let mean: Vec<f32> = want
+                .iter()
+                .map(|s| if axis > 0 { s / axis as f32 } else { 0.0 })
+                .collect();
+            ok(|| reduce_mean(&x, &mut out, outer, axis, inner));
+            assert_eq!(out, mean);
+        }
+    }
+
+    #[test]
+    fn argmax_ties_and_nan_like_onnxruntime() {
+        // Rows and the indices onnxruntime 1.32 returns (first; select_last_index).
+        let rows: [([f32; 5], i64, i64); 7] = [
+            ([2.0, NAN, 7.0, NAN, 1.0], 2, 2),
+            ([3.0, 3.0, 1.0, 3.0, 0.0], 0, 3),
+            ([NAN; 5], 0, 0),
+            ([NAN, 2.0, 7.0, 4.0, 1.0], 0, 0),
+            ([2.0, 4.0, 7.0, 1.0, NAN], 2, 2),
+            ([7.0, NAN, 7.0, 1.0, 1.0], 0, 2),
+            ([NAN, NAN, 1.0, 1.0, NAN], 0, 0),
+        ];
+        let x: Vec<f32> = rows.iter().flat_map(|r| r.0).collect();
+        for (last, pick) in [(false, 1), (true, 2)] {
+            let want: Vec<i64> = rows
+                .iter()
+                .map(|r| if pick == 1 { r.1 } else { r.2 })
+                .collect();
+            let mut out = vec![-1; rows.len()];
+            ok(|| argmax(&x, &mut out, rows.len(), 5, 1, last));
+            assert_eq!(out, want, "select_last_index={last}");
+            // The same along a strided axis (transposed input).
+            let xt: Vec<f32> = (0..5)
+                .flat_map(|a| rows.iter().map(move |r| r.0[a]))
+                .collect();
+            let mut out = vec![-1; rows.len()];
+            ok(|| argmax(&xt, &mut out, 1, 5, rows.len(), last));
+            assert_eq!(out, want, "strided, select_last_index={last}");
+        }
+        let mut out = [0; 2];
+        ok(|| {
+            argmin(
+                &[2.0, NAN, 7.0, NAN, 1.0, 1.0],
+                &mut out[..1],
+                1,
+                6,
+                1,
+                false,
+            )
+        });
+        ok(|| {
+            argmin(
+                &[2.0, NAN, 7.0, NAN, 1.0, 1.0],
+                &mut out[1..],
+                1,
+                6,
+                1,
+                true,
+            )
+        });
+        assert_eq!(out, [4, 5]);
+    }
+
+    /// Sort-based reference: stable sort by the documented order.
+    fn naive_topk(lane: &[f32], k: usize, largest: bool) -> (Vec<f32>, Vec<i64>) {
+        let mut idx: Vec<usize> = (0..lane.len()).collect();
+        idx.sort_by(|&a, &b| {
+            let o = value_cmp(lane[a], lane[b]);
+            if largest { o.reverse() } else { o }
+        });
+        idx.truncate(k);
+        (
+            idx.iter().map(|&i| lane[i]).collect(),
+            idx.iter().map(|&i| i as i64).collect(),
+        )
+    }
+
+    #[test]
+    fn topk_sorted_ties_and_nan() {
+        // onnxruntime 1.32, k = 4.
+        let x = [2.0, NAN, 7.0, NAN, 1.0, 7.0, 3.0, 3.0, 1.0, 3.0, 0.0, 1.0];
+        let mut v = [0.0; 8];
+        let mut i = [0; 8];
+        ok(|| topk(&x, &mut v, &mut i, 2, 6, 1, 4, true));
+        assert_eq!(i, [1, 3, 2, 5, 0, 1, 3, 2]);
+        assert_close(&v, &[NAN, NAN, 7.0, 7.0, 3.0, 3.0, 3.0, 1.0], 0.0);
+        ok(|| topk(&x, &mut v, &mut i, 2, 6, 1, 4, false));
+        assert_eq!(i, [4, 0, 2, 5, 4, 2, 5, 0]);
+        assert_eq!(v, [1.0, 2.0, 7.0, 7.0, 0.0, 1.0, 1.0, 3.0]);
+
+        let mut rng = Rng::new(31);
+        for &(outer, axis, inner, k) in &[(1, 1, 1, 1), (2, 10, 3, 4), (3, 16, 1, 10), (1, 7, 2, 7)]
+        {
+            // Few distinct values, so ties are common.
+            let x: Vec<f32> = (0..outer * axis * inner)
+                .map(|_| rng.below(4) as f32)
+                .collect();
+            for largest in [true, false] {
+                let mut v = vec![0.0; outer * k * inner];
+                let mut ix = vec![0; outer * k * inner];
+                ok(|| topk(&x, &mut v, &mut ix, outer, axis, inner, k, largest));
+                for o in 0..outer {
+                    for c in 0..inner {
+                        let lane: Vec<f32> =
+                            (0..axis).map(|a| x[(o * axis + a) * inner + c]).collect();
+                        let (wv, wi) = naive_topk(&lane, k, largest);
+                        for r in 0..k {
+                            assert_eq!(v[(o * k + r) * inner + c], wv[r]);
+                            assert_eq!(ix[(o * k + r) * inner + c], wi[r]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn cumsum_all_modes() {
+        let x = [1.0, 2.0, 3.0, 4.0];
+        let cases = [
+            (false, false, [1.0, 3.0, 6.0, 10.0]),
+            (true, false, [0.0, 1.0, 3.0, 6.0]),
+            (false, true, [10.0, 9.0, 7.0, 4.0]),
+            (true, true, [9.0, 7.0, 4.0, 0.0]),
+        ];
+        for (exclusive, reverse, want) in cases {
+            let mut out = [f32::NAN; 4];
+            ok(|| cumsum(&x, &mut out, 1, 4, 1, exclusive, reverse));
+            assert_eq!(out, want, "exclusive={exclusive} reverse={reverse}");
+        }
+        let mut rng = Rng::new(32);
+        let (outer, axis, inner) = (2, 5, 3);
+        let x = rng.vec(outer * axis * inner);
+        for exclusive in [false, true] {
+            for reverse in [false, true] {
+                let mut want = vec![0.0f32; x.len()];
+                for o in 0..outer {
+                    for i in 0..inner {
+                        let at = |a: usize| (o * axis + a) * inner + i;
+                        let order: Vec<usize> = if reverse {
+                            (0..axis).rev().collect()
+                        } else {
+                            (0..axis).collect()
+                        };
+                        let mut acc = 0.0f32;
+                        for &a in &order {
+                            if exclusive {
+                                want[at(a)] = acc;
+                                acc += x[at(a)];
+                            } else {
+                                acc += x[at(a)];
+                                want[at(a)] = acc;
+                            }
+                        }
+                    }
+                }
+                let mut out = vec![f32::NAN; x.len()];
+                ok(|| cumsum(&x, &mut out, outer, axis, inner, exclusive, reverse));
+                assert_eq!(out, want, "exclusive={exclusive} reverse={reverse}");
+            }
+        }
+    }
+
+    #[test]
+    fn short_slices_do_not_panic() {
+        let x = [1.0; 12];
+        let mut out = [0.0; 12];
+        let mut idx = [0i64; 12];
+        violates(|| reduce_sum(&x[..5], &mut out[..4], 2, 3, 2));
+        violates(|| reduce_mean(&x, &mut out[..1], 2, 3, 2));
+        violates(|| reduce_sum(&x, &mut out, usize::MAX, usize::MAX, 2));
+        violates(|| argmax(&x[..5], &mut idx[..4], 2, 3, 2, false));
+        violates(|| argmax(&x, &mut idx[..4], 2, 0, 2, true));
+        violates(|| argmin(&x, &mut idx, usize::MAX, 2, usize::MAX, true));
+        violates(|| topk(&x[..3], &mut out[..4], &mut idx[..4], 2, 3, 1, 2, true));
+        violates(|| topk(&x[..4], &mut out[..6], &mut idx[..6], 1, 4, 1, 6, true));
+        violates(|| topk(&x, &mut out[..4], &mut idx[..1], 2, 6, 1, 2, false));
+        violates(|| topk(&x, &mut out, &mut idx, usize::MAX, 6, 1, usize::MAX, false));
+        for (e, r) in [(false, false), (true, false), (false, true), (true, true)] {
+            violates(|| cumsum(&x[..5], &mut out, 2, 3, 2, e, r));
+            violates(|| cumsum(&x, &mut out[..5], 2, 3, 2, e, r));
+            violates(|| cumsum(&x, &mut out, 1, usize::MAX, 2, e, r));
+        }
+    }
+}
