@@ -7,7 +7,8 @@
 //! file per op family), one per line as `case: reason` (both variants) or
 //! `case@constant: reason`. The test fails on any failure that
 //! is not listed, and on any listed case that passes (the manifest must stay true).
-//! `BLIND_NODE_FILTER=substring` runs a subset while developing an op.
+//! `BLIND_NODE_FILTER=substring` runs a subset while developing an op; `BLIND_NODE_REPORT=1`
+//! prints every listed case's reason next to its actual error.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -15,7 +16,7 @@ use std::path::{Path, PathBuf};
 use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::interp::Interpreter;
 use blind_compiler::ir::Tensor;
-use blind_compiler::onnx::{self, Source};
+use blind_compiler::onnx;
 use blind_compiler::passes;
 use blind_compiler::testset::{self, Tolerance};
 
@@ -113,6 +114,8 @@ fn run_case(dir: &Path, constant: bool) -> Result<(), String> {
 fn onnx_node_tests() {
     let dir = root().join("tests/onnx-node");
     let filter = std::env::var("BLIND_NODE_FILTER").unwrap_or_default();
+    // BLIND_NODE_REPORT=1 prints each listed case's reason next to its actual error.
+    let report = std::env::var_os("BLIND_NODE_REPORT").is_some();
     let listed = manifest();
     let mut cases: Vec<PathBuf> = std::fs::read_dir(&dir)
         .expect("tests/onnx-node")
@@ -136,18 +139,19 @@ fn onnx_node_tests() {
             continue;
         }
         for constant in [false, true] {
-            let key = if constant {
-                format!("{name}@constant")
-            } else {
-                name.clone()
-            };
+            let key = format!("{name}@{}", if constant { "constant" } else { "input" });
             let reason = listed.get(&key).or_else(|| listed.get(&name));
             let result = std::panic::catch_unwind(|| run_case(case, constant))
                 .unwrap_or_else(|_| Err("PANICKED".to_string()));
             match (result, reason) {
                 (Ok(()), None) => passed += 1,
                 (Ok(()), Some(_)) => stale.push(key),
-                (Err(_), Some(_)) => skipped += 1,
+                (Err(e), Some(why)) => {
+                    skipped += 1;
+                    if report {
+                        println!("LISTED {key}: {why}\n    actual: {e}");
+                    }
+                }
                 (Err(e), None) => failures.push(format!("{key}: {e}")),
             }
         }

@@ -12,9 +12,9 @@ use crate::ops::{Attr, Attrs, Op, ParseCtx};
 
 /// The oldest and newest opset of the default domain the importer accepts.
 pub const MIN_OPSET: i64 = 7;
-pub const MAX_OPSET: i64 = 23;
+pub const MAX_OPSET: i64 = 28;
 /// The newest ONNX IR version the importer accepts.
-pub const MAX_IR_VERSION: i64 = 12;
+pub const MAX_IR_VERSION: i64 = 14;
 
 /// Import options.
 #[derive(Clone, Debug, Default)]

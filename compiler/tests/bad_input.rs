@@ -204,7 +204,7 @@ fn unknown_opsets_and_ir_versions() {
     m.opset_import[0].version = Some(99);
     assert_eq!(
         error_of(&m),
-        "m.onnx: opset 99 of the default domain is not supported (supported: 7 to 23)"
+        "m.onnx: opset 99 of the default domain is not supported (supported: 7 to 28)"
     );
     let mut m = model(good_nodes());
     m.opset_import.clear();
@@ -216,7 +216,7 @@ fn unknown_opsets_and_ir_versions() {
     m.ir_version = Some(77);
     assert_eq!(
         error_of(&m),
-        "m.onnx: IR version 77 is newer than the newest supported (12)"
+        "m.onnx: IR version 77 is newer than the newest supported (14)"
     );
 }
 

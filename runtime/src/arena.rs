@@ -79,42 +79,33 @@ pub fn split<'a, T, const M: usize, const N: usize>(
                 .all(|&r| valid_in(r) || (r.1 == 0 && r.0 <= pool_len))
     );
 
-    // Taken outputs sorted by offset.
-    let mut order = [0usize; M];
-    let mut count = 0;
-    for (i, _) in taken.iter().enumerate().filter(|(_, t)| **t) {
-        if let Some(o) = order.get_mut(count) {
-            *o = i;
-            count += 1;
-        }
-    }
-    let order = order.get_mut(..count).unwrap_or_default();
-    order.sort_unstable_by_key(|&i| outs.get(i).map_or(0, |r| r.0));
-
     let mut out_views: [&'a mut [T]; M] = core::array::from_fn(|_| Default::default());
     let mut in_views: [&'a [T]; N] = core::array::from_fn(|_| &[][..]);
 
     // Walk the pool, cutting each output out; every input lies inside one gap between outputs.
     let mut rest: &'a mut [T] = pool;
     let mut cursor = 0usize;
-    for &i in order.iter() {
-        let Some(&(off, len)) = outs.get(i) else {
-            continue;
+    // Taken outputs in ascending offset (they are disjoint and non-empty, so offsets differ):
+    // each round picks the lowest taken offset at or after the cursor. O(M²), M is tiny.
+    for _ in 0..M {
+        let next = outs
+            .iter()
+            .zip(&taken)
+            .enumerate()
+            .filter(|&(_, (r, &t))| t && r.0 >= cursor)
+            .min_by_key(|&(_, (r, _))| r.0);
+        let Some((i, &(off, len))) = next.map(|(i, (r, _))| (i, r)) else {
+            break;
         };
+        // Cannot fail for taken outputs (in range, disjoint, visited in offset order).
         let Some(gap_len) = off.checked_sub(cursor) else {
-            continue;
+            break;
         };
-        if gap_len
-            .checked_add(len)
-            .is_none_or(|need| need > rest.len())
-        {
-            continue;
-        }
         let Some((gap, tail)) = core::mem::take(&mut rest).split_at_mut_checked(gap_len) else {
-            continue;
+            break;
         };
         let Some((region, tail)) = tail.split_at_mut_checked(len) else {
-            continue;
+            break;
         };
         fill_inputs(gap, cursor, &ins, &valid_in, &mut in_views);
         if let Some(v) = out_views.get_mut(i) {

@@ -81,11 +81,11 @@ impl Mask<'_> {
     /// An element outside the mask slice (a broken contract) excludes the key.
     #[inline]
     fn bias(&self, b: usize, h: usize, i: usize, j: usize) -> Option<f32> {
-        let off = |s: &[usize; 4]| {
-            b.wrapping_mul(s[0])
-                .wrapping_add(h.wrapping_mul(s[1]))
-                .wrapping_add(i.wrapping_mul(s[2]))
-                .wrapping_add(j.wrapping_mul(s[3]))
+        let off = |&[sb, sh, si, sj]: &[usize; 4]| {
+            b.wrapping_mul(sb)
+                .wrapping_add(h.wrapping_mul(sh))
+                .wrapping_add(i.wrapping_mul(si))
+                .wrapping_add(j.wrapping_mul(sj))
         };
         match self {
             Mask::None => Some(0.0),
@@ -160,7 +160,7 @@ pub fn attention(
     let group = d.q_heads.checked_div(d.kv_heads).unwrap_or(0);
     contract!(
         group > 0
-            && d.q_heads % d.kv_heads == 0
+            && d.q_heads.is_multiple_of(d.kv_heads)
             && layout_fits(q.len(), ql, [d.batch, d.q_heads, d.q_len, d.head_dim])
             && layout_fits(k.len(), kl, [d.batch, d.kv_heads, d.kv_len, d.head_dim])
             && layout_fits(v.len(), vl, [d.batch, d.kv_heads, d.kv_len, d.v_head_dim])
@@ -248,6 +248,8 @@ mod tests {
     use std::vec;
     use std::vec::Vec;
 
+    type BiasFn<'a> = dyn Fn(usize, usize, usize, usize) -> f64 + 'a;
+
     /// Straightforward f64 reference over contiguous [B, H, L, d] tensors, following the ONNX
     /// reference (`op_attention.py`): bias = mask (+ causal), softcap before the bias, rows whose
     /// bias is all −inf give 0.
@@ -257,7 +259,7 @@ mod tests {
         k: &[f32],
         v: &[f32],
         d: AttnDims,
-        bias: &dyn Fn(usize, usize, usize, usize) -> f64,
+        bias: &BiasFn,
         scale: f32,
         causal: Option<usize>,
         softcap: f32,
@@ -330,6 +332,7 @@ mod tests {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn run4(
         q: &[f32],
         k: &[f32],
@@ -480,7 +483,7 @@ mod tests {
                     f64::NEG_INFINITY
                 }
             };
-            let masks: [(Mask, &dyn Fn(usize, usize, usize, usize) -> f64); 3] = [
+            let masks: [(Mask, &BiasFn); 3] = [
                 (Mask::None, &none),
                 (Mask::Additive(&add, add_s), &addf),
                 (Mask::Keep(&keep, keep_s), &keepf),

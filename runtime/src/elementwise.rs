@@ -667,7 +667,10 @@ mod tests {
 
     /// A random broadcast case: output shape, and for each operand its own shape (1 where it
     /// broadcasts) with the resulting strides.
-    fn bcast_case(rng: &mut Rng, rank: usize) -> (Vec<usize>, [(Vec<usize>, Vec<usize>); 3]) {
+    /// An operand's own shape and its strides into the output shape.
+    type Operand = (Vec<usize>, Vec<usize>);
+
+    fn bcast_case(rng: &mut Rng, rank: usize) -> (Vec<usize>, [Operand; 3]) {
         let shape: Vec<usize> = (0..rank).map(|_| 1 + rng.below(4) as usize).collect();
         let operand = |rng: &mut Rng| {
             let own: Vec<usize> = shape
@@ -868,10 +871,10 @@ mod tests {
         assert!(UnOp::Relu.apply(f32::NAN).is_nan());
         close(UnOp::Sin.apply(1.0), 0.841_470_96);
         close(UnOp::Cos.apply(1.0), 0.540_302_3);
-        close(UnOp::Gelu.apply(1.0), 0.841_344_75);
+        close(UnOp::Gelu.apply(1.0), 0.841_344_8);
         close(UnOp::Gelu.apply(-1.0), -0.158_655_26);
         close(UnOp::GeluTanh.apply(1.0), 0.841_192);
-        close(UnOp::GeluTanh.apply(-0.5), -0.154_285_99);
+        close(UnOp::GeluTanh.apply(-0.5), -0.154_286);
         close(UnOp::Abs.apply(-3.0), 3.0);
         close(UnOp::Reciprocal.apply(4.0), 0.25);
         assert!(UnOp::Sqrt.apply(-1.0).is_nan());

@@ -88,6 +88,7 @@ pub fn broadcast_shapes(shapes: &[&[usize]]) -> OpResult<Vec<usize>> {
             }
         }
     }
+    crate::ir::numel(&out)?;
     Ok(out)
 }
 
