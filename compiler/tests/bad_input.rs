@@ -411,3 +411,23 @@ fn external_data_stays_inside_the_model_folder() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn out_of_range_constant_indices() {
+    let mut m = model(vec![node("Gather", "lookup", &["w", "idx"], &["y"])]);
+    let g = m.graph.as_mut().unwrap();
+    g.input.clear();
+    g.output[0] = value_info("y", 1, &[Some(1)]);
+    g.input.push(value_info("x", 1, &[Some(2), Some(3)]));
+    g.initializer.push(TensorProto {
+        name: Some("idx".into()),
+        dims: vec![1],
+        data_type: Some(7),
+        int64_data: vec![7],
+        ..Default::default()
+    });
+    assert_eq!(
+        error_of(&m),
+        "m.onnx: node 'lookup' (Gather): index 7 is out of range for axis 0 of size 3 (valid: -3 to 2)"
+    );
+}

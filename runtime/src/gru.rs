@@ -139,8 +139,10 @@ fn cell(
     let Some(rh) = rest.get_mut(..hidden) else {
         return;
     };
-    let (Some(r_zr), Some(r_h)) = (sub(r, 0, h2 * hidden), sub(r, h2 * hidden, hidden * hidden))
-    else {
+    let (Some(zr_len), Some(h_len)) = (h2.checked_mul(hidden), hidden.checked_mul(hidden)) else {
+        return;
+    };
+    let (Some(r_zr), Some(r_h)) = (sub(r, 0, zr_len), sub(r, zr_len, h_len)) else {
         return;
     };
     let bias = |i: usize| b.and_then(|b| b.get(i)).copied().unwrap_or(0.0);

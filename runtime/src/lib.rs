@@ -20,13 +20,14 @@
 //! | [`norm`] | [`norm::layer_norm`], [`norm::layer_norm_stats`], [`norm::softmax`], [`norm::softmax_inplace`] |
 //! | [`reduce`] | [`reduce::reduce_sum`], [`reduce::reduce_mean`], [`reduce::argmax`], [`reduce::topk`], [`reduce::cumsum`] |
 //! | [`index`] | data movement: [`index::copy`], [`index::gather`], [`index::concat`], [`index::transpose`], [`index::slice`], [`index::broadcast`] |
-//! | [`attention`] | fused scaled-dot-product [`attention::attention`] with masks, causal masking, grouped-query heads and softcap |
-//! | [`gru`] | ONNX GRU: [`gru::gru`] (one direction, a whole sequence) and [`gru::gru_cell`] (one step) |
+//! | [`attention`](mod@attention) | fused scaled-dot-product [`attention::attention`] with masks, causal masking, grouped-query heads and softcap |
+//! | [`gru`](mod@gru) | ONNX GRU: [`gru::gru`] (one direction, a whole sequence) and [`gru::gru_cell`] (one step) |
 //!
 //! Most kernels that take a shape view their operands as `[outer, axis, inner]` (the compiler
 //! merges neighbouring axes into this form) or take an explicit shape of rank at most
 //! [`MAX_RANK`] with per-operand element strides, where stride 0 broadcasts that axis.
 #![no_std]
+#![deny(missing_docs)]
 
 #[cfg(test)]
 extern crate std;

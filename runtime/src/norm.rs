@@ -83,7 +83,7 @@ pub fn layer_norm_stats(
 /// `exp` by `libm::expf`.
 ///
 /// NaN and infinities behave as in onnxruntime: a slice containing NaN, or one whose elements are
-/// all −inf, becomes all NaN (use [`crate::attention`] for masked rows that should give 0).
+/// all −inf, becomes all NaN (use [`crate::attention()`] for masked rows that should give 0).
 ///
 /// Contract: `x.len() == out.len() == outer·axis·inner`.
 pub fn softmax(x: &[f32], out: &mut [f32], outer: usize, axis: usize, inner: usize) {

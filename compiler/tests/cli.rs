@@ -1,0 +1,90 @@
+//! The `blindc` command line: `check` on every shipped model and fixture, exit codes, and the
+//! shape of `inspect`'s report.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn blindc(args: &[&str]) -> (i32, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_blindc"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.code().unwrap_or(-1), text)
+}
+
+const MODELS: &[&str] = &[
+    "models/blind/encoder.onnx",
+    "models/blind/ar_head.onnx",
+    "models/blind/flow_head.onnx",
+    "models/fixtures/legacy17/encoder.onnx",
+    "models/fixtures/legacy17/ar_head.onnx",
+    "models/fixtures/legacy17/flow_head.onnx",
+    "models/fixtures/legacy17/ar_head_nngru.onnx",
+    "models/fixtures/dynamo23/encoder.onnx",
+    "models/fixtures/dynamo23/flow_head.onnx",
+];
+
+#[test]
+fn check_passes_on_every_golden_set() {
+    for m in MODELS {
+        let (code, text) = blindc(&["check", m]);
+        assert_eq!(code, 0, "{m}: {text}");
+        assert!(text.contains("all 4 test set(s) match"), "{m}: {text}");
+    }
+}
+
+#[test]
+fn check_fails_with_exit_1_outside_the_tolerance() {
+    // A tolerance no f32 computation can meet on these inputs.
+    let (code, text) = blindc(&[
+        "check",
+        "models/blind/flow_head.onnx",
+        "--atol",
+        "0",
+        "--rtol",
+        "0",
+        "--f64",
+    ]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("MISMATCH"), "{text}");
+}
+
+#[test]
+fn usage_errors_exit_2_and_bad_models_exit_1() {
+    let (code, text) = blindc(&["check"]);
+    assert_eq!(code, 2, "{text}");
+    let (code, text) = blindc(&["inspect", "models/blind/encoder.onnx", "--input-shape", "speed"]);
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("expected NAME=D1,D2"), "{text}");
+    let (code, text) = blindc(&["inspect", "README.md"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("README.md: not a valid ONNX model"), "{text}");
+}
+
+#[test]
+fn inspect_reports_folding_parameters_flops_and_metadata() {
+    let (code, text) = blindc(&["inspect", "models/fixtures/legacy17/encoder.onnx"]);
+    assert_eq!(code, 0, "{text}");
+    for want in [
+        "IR 8, opset 17",
+        "inputs      speed f32[1,12], curvature f32[1,12], indicator i64[1,12], vehicle_type i64[1]",
+        "outputs     tokens f32[1,37,64]",
+        "387 as exported",
+        "Constant                  108        0",
+        "Shape                       8        0",
+        "FLOPs       16.",
+        "blind.graph = encoder",
+    ] {
+        assert!(text.contains(want), "missing '{want}' in:\n{text}");
+    }
+}
