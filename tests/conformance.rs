@@ -81,9 +81,11 @@ fn run_case(dir: &Path, constant: bool) -> Result<(), String> {
             for (n, t) in names.iter().zip(&values) {
                 gp.initializer.push(onnx::tensor_to_proto(n, t));
             }
-            gp.input.retain(|v| !names.contains(v.name.as_ref().unwrap_or(&String::new())));
+            gp.input
+                .retain(|v| !names.contains(v.name.as_ref().unwrap_or(&String::new())));
         }
-        let mut g = import::import(&m, &source, &ImportOptions::default()).map_err(|e| e.to_string())?;
+        let mut g =
+            import::import(&m, &source, &ImportOptions::default()).map_err(|e| e.to_string())?;
         passes::simplify(&mut g).map_err(|e| e.to_string())?;
         let inputs: Vec<Tensor> = if constant {
             Vec::new()
@@ -124,10 +126,17 @@ fn onnx_node_tests() {
         .filter(|p| p.join("model.onnx").exists())
         .collect();
     cases.sort();
-    assert!(cases.len() > 500, "expected the node tests under {}", dir.display());
+    assert!(
+        cases.len() > 500,
+        "expected the node tests under {}",
+        dir.display()
+    );
     for k in listed.keys() {
         let case = k.split('@').next().unwrap_or(k);
-        assert!(dir.join(case).is_dir(), "manifest lists '{k}', which is not a node test");
+        assert!(
+            dir.join(case).is_dir(),
+            "manifest lists '{k}', which is not a node test"
+        );
     }
     let mut passed = 0;
     let mut skipped = 0;

@@ -94,7 +94,11 @@ fn legacy_shape_subgraphs_fold_away() {
             })
             .collect();
         assert!(left.is_empty(), "{rel}: still has {left:?} after folding");
-        let consts = raw.op_histogram().iter().find(|(op, _)| *op == "Constant").map_or(0, |c| c.1);
+        let consts = raw
+            .op_histogram()
+            .iter()
+            .find(|(op, _)| *op == "Constant")
+            .map_or(0, |c| c.1);
         assert!(
             g.nodes.len() <= raw.nodes.len() - consts,
             "{rel}: {} nodes before, {} after",

@@ -14,9 +14,7 @@ pub fn generate() -> Result<String, Box<dyn std::error::Error>> {
     let proto_dir = crate_dir().join("proto");
     let fds = protox::compile(["onnx.proto"], [&proto_dir])?;
     let out = tempdir()?;
-    prost_build::Config::new()
-        .out_dir(&out)
-        .compile_fds(fds)?;
+    prost_build::Config::new().out_dir(&out).compile_fds(fds)?;
     let text = std::fs::read_to_string(out.join("onnx.rs"))?;
     std::fs::remove_dir_all(&out)?;
     Ok(format!(

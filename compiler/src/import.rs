@@ -145,15 +145,16 @@ pub fn import(model: &ModelProto, source: &Source, opts: &ImportOptions) -> Resu
     }
     for vi in &gp.input {
         let name = vi.name.clone().unwrap_or_default();
-        if by_name.contains_key(&name) && defined_by.get(&name).map(String::as_str) == Some("an initializer") {
+        if by_name.contains_key(&name)
+            && defined_by.get(&name).map(String::as_str) == Some("an initializer")
+        {
             continue;
         }
         if defined_by.contains_key(&name) {
             return Err(model_err(format!("graph input '{name}' is listed twice")));
         }
-        let ty = input_type(vi, pinned.remove(name.as_str())).map_err(|msg| {
-            model_err(format!("graph input '{name}': {msg}"))
-        })?;
+        let ty = input_type(vi, pinned.remove(name.as_str()))
+            .map_err(|msg| model_err(format!("graph input '{name}': {msg}")))?;
         let id = g.add_value(name.clone(), Some(ty));
         g.inputs.push(id);
         by_name.insert(name.clone(), id);
@@ -312,7 +313,11 @@ fn input_type(
     use proto::type_proto::Value as Ty;
     let tt = match vi.r#type.as_ref().and_then(|t| t.value.as_ref()) {
         Some(Ty::TensorType(t)) => t,
-        Some(_) => return Err("only tensor inputs are supported (not sequences, maps or optionals)".into()),
+        Some(_) => {
+            return Err(
+                "only tensor inputs are supported (not sequences, maps or optionals)".into(),
+            );
+        }
         None => return Err("no type".into()),
     };
     let code = tt.elem_type.unwrap_or(0);
@@ -322,7 +327,9 @@ fn input_type(
         None => {
             return match pinned {
                 Some(p) => Ok(TensorType::new(dtype, p.clone())?),
-                None => Err("the shape is unknown; give it with --input-shape NAME=D1,D2,...".into()),
+                None => {
+                    Err("the shape is unknown; give it with --input-shape NAME=D1,D2,...".into())
+                }
             };
         }
         Some(s) => s
@@ -350,17 +357,17 @@ fn input_type(
             ));
         }
         for (i, (&want, have)) in p.iter().zip(&dims).enumerate() {
-            if let Some(h) = have {
-                if *h != want as i64 {
-                    return Err(format!(
-                        "--input-shape gives {} for {} but the model fixes it to {h}",
-                        want,
-                        dim_label(i)
-                    ));
-                }
+            if let Some(h) = have
+                && *h != want as i64
+            {
+                return Err(format!(
+                    "--input-shape gives {} for {} but the model fixes it to {h}",
+                    want,
+                    dim_label(i)
+                ));
             }
         }
-        return Ok(TensorType::new(dtype, p.clone())?);
+        return TensorType::new(dtype, p.clone());
     }
     let mut shape = Vec::with_capacity(dims.len());
     for (i, d) in dims.iter().enumerate() {

@@ -130,7 +130,11 @@ pub fn inputs_for(g: &Graph, set: &TestSet) -> Result<Vec<Tensor>> {
 
 /// Expected graph outputs of `g` from a test set.
 pub fn outputs_for(g: &Graph, set: &TestSet) -> Result<Vec<Tensor>> {
-    let names: Vec<String> = g.outputs.iter().map(|&i| g.values[i].name.clone()).collect();
+    let names: Vec<String> = g
+        .outputs
+        .iter()
+        .map(|&i| g.values[i].name.clone())
+        .collect();
     match_by_name_or_position("output", &names, &set.outputs, &set.dir)
 }
 
@@ -233,6 +237,9 @@ mod tests {
         assert_eq!(compare(&e, &a, Tolerance::default()).mismatches, 1);
         let a = Tensor::from_vec(vec![1, 2], vec![3i64, 4]).unwrap();
         let c = compare(&e, &a, Tolerance::default());
-        assert_eq!(c.type_error.as_deref(), Some("expected i64[2], got i64[1,2]"));
+        assert_eq!(
+            c.type_error.as_deref(),
+            Some("expected i64[2], got i64[1,2]")
+        );
     }
 }

@@ -18,21 +18,23 @@ fn value_info(name: &str, elem: i32, dims: &[Option<i64>]) -> ValueInfoProto {
     ValueInfoProto {
         name: Some(name.into()),
         r#type: Some(TypeProto {
-            value: Some(proto::type_proto::Value::TensorType(proto::type_proto::Tensor {
-                elem_type: Some(elem),
-                shape: Some(TensorShapeProto {
-                    dim: dims
-                        .iter()
-                        .map(|d| Dimension {
-                            value: Some(match d {
-                                Some(v) => D::DimValue(*v),
-                                None => D::DimParam("batch".into()),
-                            }),
-                            ..Default::default()
-                        })
-                        .collect(),
-                }),
-            })),
+            value: Some(proto::type_proto::Value::TensorType(
+                proto::type_proto::Tensor {
+                    elem_type: Some(elem),
+                    shape: Some(TensorShapeProto {
+                        dim: dims
+                            .iter()
+                            .map(|d| Dimension {
+                                value: Some(match d {
+                                    Some(v) => D::DimValue(*v),
+                                    None => D::DimParam("batch".into()),
+                                }),
+                                ..Default::default()
+                            })
+                            .collect(),
+                    }),
+                },
+            )),
             ..Default::default()
         }),
         ..Default::default()
@@ -132,7 +134,10 @@ fn random_bytes_and_empty_files() {
         "{e}"
     );
     let e = onnx_mod::decode_model(b"", "m.onnx").unwrap_err();
-    assert_eq!(e.to_string(), "m.onnx: not a valid ONNX model: the file is empty");
+    assert_eq!(
+        e.to_string(),
+        "m.onnx: not a valid ONNX model: the file is empty"
+    );
 }
 
 #[test]
@@ -143,7 +148,8 @@ fn missing_file() {
     )
     .unwrap_err();
     assert!(
-        e.to_string().starts_with("no/such/model.onnx: cannot read:"),
+        e.to_string()
+            .starts_with("no/such/model.onnx: cannot read:"),
         "{e}"
     );
 }
@@ -279,9 +285,7 @@ fn negative_and_absurd_dims() {
         "m.onnx: graph input 'x': dimension 1 is negative (-3)"
     );
     // Reshape to an absurd constant shape.
-    let mut m = model(vec![
-        node("Reshape", "reshape", &["x", "shape"], &["y"]),
-    ]);
+    let mut m = model(vec![node("Reshape", "reshape", &["x", "shape"], &["y"])]);
     let g = m.graph.as_mut().unwrap();
     g.initializer.push(TensorProto {
         name: Some("shape".into()),

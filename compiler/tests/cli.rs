@@ -63,7 +63,12 @@ fn check_fails_with_exit_1_outside_the_tolerance() {
 fn usage_errors_exit_2_and_bad_models_exit_1() {
     let (code, text) = blindc(&["check"]);
     assert_eq!(code, 2, "{text}");
-    let (code, text) = blindc(&["inspect", "models/blind/encoder.onnx", "--input-shape", "speed"]);
+    let (code, text) = blindc(&[
+        "inspect",
+        "models/blind/encoder.onnx",
+        "--input-shape",
+        "speed",
+    ]);
     assert_eq!(code, 2, "{text}");
     assert!(text.contains("expected NAME=D1,D2"), "{text}");
     let (code, text) = blindc(&["inspect", "README.md"]);

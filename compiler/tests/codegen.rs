@@ -81,7 +81,8 @@ fn chain() -> Graph {
         }),
         ..Default::default()
     };
-    let mut g = import::import(&m, &Source::bytes("chain.onnx"), &ImportOptions::default()).unwrap();
+    let mut g =
+        import::import(&m, &Source::bytes("chain.onnx"), &ImportOptions::default()).unwrap();
     passes::simplify(&mut g).unwrap();
     g
 }

@@ -43,8 +43,11 @@ fn mutation() -> impl Strategy<Value = Mutation> {
         (any::<usize>(), proptest::collection::vec(any::<u8>(), 1..8))
             .prop_map(|(at, bytes)| Mutation::Overwrite { at, bytes }),
         any::<usize>().prop_map(|at| Mutation::Truncate { at }),
-        (any::<usize>(), 1usize..64, any::<usize>())
-            .prop_map(|(from, len, to)| Mutation::Splice { from, len, to }),
+        (any::<usize>(), 1usize..64, any::<usize>()).prop_map(|(from, len, to)| Mutation::Splice {
+            from,
+            len,
+            to
+        }),
     ]
 }
 
@@ -80,8 +83,11 @@ fn exercise(bytes: &[u8]) {
     let Ok(model) = onnx::decode_model(bytes, "mutated.onnx") else {
         return;
     };
-    let Ok(mut g) = import::import(&model, &Source::bytes("mutated.onnx"), &ImportOptions::default())
-    else {
+    let Ok(mut g) = import::import(
+        &model,
+        &Source::bytes("mutated.onnx"),
+        &ImportOptions::default(),
+    ) else {
         return;
     };
     if passes::simplify(&mut g).is_err() {

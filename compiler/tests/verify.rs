@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use blind_compiler::onnx;
 use blind_compiler::ir::Data;
+use blind_compiler::onnx;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -33,7 +33,10 @@ fn verify_passes_on_goldens_and_fails_on_a_wrong_one() {
     let model = "tests/onnx-node/test_gemm_default_matrix_bias/model.onnx";
     let (code, text) = blindc(&["verify", model], &work);
     assert_eq!(code, 0, "{text}");
-    assert!(text.contains("generated code matches on all 1 test set(s)"), "{text}");
+    assert!(
+        text.contains("generated code matches on all 1 test set(s)"),
+        "{text}"
+    );
 
     // The same set with one expected value off by 1.0.
     let wrong = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("wrong-golden");
@@ -55,10 +58,7 @@ fn verify_passes_on_goldens_and_fails_on_a_wrong_one() {
         onnx::tensor_to_proto(&name, &t).encode_to_vec(),
     )
     .unwrap();
-    let (code, text) = blindc(
-        &["verify", model, "--data", wrong.to_str().unwrap()],
-        &work,
-    );
+    let (code, text) = blindc(&["verify", model, "--data", wrong.to_str().unwrap()], &work);
     assert_eq!(code, 1, "{text}");
     assert!(text.contains("MISMATCH"), "{text}");
     assert!(text.contains("1 of 12 outside"), "{text}");

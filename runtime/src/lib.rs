@@ -18,7 +18,7 @@
 //! | [`elementwise`] | broadcasting binary ops ([`elementwise::BinOp`]), unary ops ([`elementwise::UnOp`]), comparisons, `Where`, `Not`, `i64` arithmetic, casts ([`elementwise::CastFrom`]) |
 //! | [`linalg`] | [`linalg::gemm`], batched [`linalg::matmul`] and [`linalg::matmul_bt`] |
 //! | [`norm`] | [`norm::layer_norm`], [`norm::layer_norm_stats`], [`norm::softmax`], [`norm::softmax_inplace`] |
-//! | [`reduce`] | [`reduce::reduce_sum`], [`reduce::reduce_mean`], [`reduce::argmax`], [`reduce::topk`], [`reduce::cumsum`] |
+//! | [`reduce`] | [`reduce::reduce_sum`], [`reduce::reduce_mean`], [`reduce::argmax`], [`reduce::argmin`], [`reduce::topk`], [`reduce::cumsum`] |
 //! | [`index`] | data movement: [`index::copy`], [`index::gather`], [`index::concat`], [`index::transpose`], [`index::slice`], [`index::broadcast`] |
 //! | [`attention`](mod@attention) | fused scaled-dot-product [`attention::attention`] with masks, causal masking, grouped-query heads and softcap |
 //! | [`gru`](mod@gru) | ONNX GRU: [`gru::gru`] (one direction, a whole sequence) and [`gru::gru_cell`] (one step) |

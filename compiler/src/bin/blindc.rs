@@ -7,11 +7,11 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 
+use blind_compiler::builder;
 use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::interp::Interpreter;
 use blind_compiler::ir::Graph;
 use blind_compiler::passes;
-use blind_compiler::builder;
 use blind_compiler::testset::{self, Comparison, Tolerance};
 use blind_compiler::verify::{self, Bench, Subject};
 
@@ -201,7 +201,11 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
             "  format      IR {}, opset {}, producer {}",
             g.ir_version,
             g.opset,
-            if g.producer.is_empty() { "?" } else { &g.producer }
+            if g.producer.is_empty() {
+                "?"
+            } else {
+                &g.producer
+            }
         );
         let io = |ids: &[usize]| -> String {
             ids.iter()
@@ -236,7 +240,10 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
         let mut ops: Vec<&str> = before.keys().chain(after.keys()).copied().collect();
         ops.sort();
         ops.dedup();
-        println!("  ops         {:<20} {:>8} {:>8}", "op", "exported", "folded");
+        println!(
+            "  ops         {:<20} {:>8} {:>8}",
+            "op", "exported", "folded"
+        );
         for op in ops {
             println!(
                 "              {:<20} {:>8} {:>8}",
@@ -394,14 +401,20 @@ fn verify(
         }
         names.push(module.clone());
         let (_, graph) = load(m, opts)?;
-        let generated = blind_compiler::codegen::generate(&graph, &blind_compiler::codegen::Options::new(&module))?;
+        let generated = blind_compiler::codegen::generate(
+            &graph,
+            &blind_compiler::codegen::Options::new(&module),
+        )?;
         let sets = if data.is_empty() {
             testset::default_dirs(m)
         } else {
             data.to_vec()
         };
         if sets.is_empty() {
-            bail!("{}: no test sets found; give them with --data DIR...", m.display());
+            bail!(
+                "{}: no test sets found; give them with --data DIR...",
+                m.display()
+            );
         }
         subjects.push(Subject {
             module,
@@ -410,13 +423,24 @@ fn verify(
             sets,
         });
     }
-    let results = verify::verify(&subjects, &bench, tol, |step| eprintln!("blindc verify: {step}"))?;
+    let results = verify::verify(&subjects, &bench, tol, |step| {
+        eprintln!("blindc verify: {step}")
+    })?;
     let mut all_ok = true;
     let mut current = String::new();
     for r in &results {
         if r.module != current {
-            let m = subjects.iter().position(|s| s.module == r.module).unwrap_or(0);
-            println!("{} (module {}, atol {:e}, rtol {:e})", models[m].display(), r.module, tol.atol, tol.rtol);
+            let m = subjects
+                .iter()
+                .position(|s| s.module == r.module)
+                .unwrap_or(0);
+            println!(
+                "{} (module {}, atol {:e}, rtol {:e})",
+                models[m].display(),
+                r.module,
+                tol.atol,
+                tol.rtol
+            );
             current = r.module.clone();
         }
         println!("  {}", r.dir.display());
@@ -428,7 +452,10 @@ fn verify(
     println!(
         "{}",
         if all_ok {
-            format!("generated code matches on all {} test set(s)", results.len())
+            format!(
+                "generated code matches on all {} test set(s)",
+                results.len()
+            )
         } else {
             "MISMATCH: some outputs of the generated code are outside the tolerance".to_string()
         }

@@ -103,7 +103,9 @@ pub trait Lower {
 
     /// The kernel call.
     fn lower(&self, _cx: &mut LowerCx) -> OpResult<TokenStream> {
-        Err(OpError::new("this op has no lowering to generated code yet"))
+        Err(OpError::new(
+            "this op has no lowering to generated code yet",
+        ))
     }
 }
 
@@ -341,10 +343,10 @@ impl<'a> LowerCx<'a> {
         // Pools with mutable regions are split once for all of this node's regions in them.
         let mut pools: Vec<DType> = Vec::new();
         for b in &self.bindings {
-            if let Src::Arena(r) = b.src {
-                if !pools.contains(&r.dtype) {
-                    pools.push(r.dtype);
-                }
+            if let Src::Arena(r) = b.src
+                && !pools.contains(&r.dtype)
+            {
+                pools.push(r.dtype);
             }
         }
         pools.sort();
@@ -452,10 +454,11 @@ pub fn elementwise_rule(n: &NodeView) -> Rule {
         return Rule::Kernel;
     };
     for (i, f) in n.inputs.iter().enumerate() {
-        if let Some(f) = f {
-            if f.value.is_none() && f.ty == out {
-                return Rule::InPlace(i);
-            }
+        if let Some(f) = f
+            && f.value.is_none()
+            && f.ty == out
+        {
+            return Rule::InPlace(i);
         }
     }
     Rule::Kernel
@@ -512,4 +515,63 @@ pub fn lower_unary(cx: &mut LowerCx, op: TokenStream) -> OpResult<TokenStream> {
         let o = cx.output(0)?;
         Ok(quote!(rt::elementwise::unary(#op, #x, #o)))
     }
+}
+
+/// Ops that only reinterpret the shape: no code when the output can share the input's
+/// storage, a copy otherwise.
+pub fn lower_alias(cx: &mut LowerCx) -> OpResult<TokenStream> {
+    let x = cx.input(0)?;
+    let o = cx.output(0)?;
+    Ok(quote!(rt::index::copy(#x, #o)))
+}
+
+pub fn lower_compare(cx: &mut LowerCx, op: TokenStream) -> OpResult<TokenStream> {
+    let out = cx.view.out_ty(0)?.clone();
+    let sa = usizes(&broadcast_strides(&cx.view.in_ty(0)?.shape, &out.shape));
+    let sb = usizes(&broadcast_strides(&cx.view.in_ty(1)?.shape, &out.shape));
+    let shape = usizes(&out.shape);
+    let a = cx.input(0)?;
+    let b = cx.input(1)?;
+    let o = cx.output(0)?;
+    Ok(quote!(rt::elementwise::compare(rt::elementwise::CmpOp::#op, #a, #sa, #b, #sb, #o, #shape)))
+}
+
+/// `[outer, axis, inner]` view of `shape` around `axis`.
+pub fn around(shape: &[usize], axis: usize) -> (usize, usize, usize) {
+    let outer = shape[..axis].iter().product();
+    let len = shape.get(axis).copied().unwrap_or(1);
+    let inner = shape.get(axis + 1..).map_or(1, |s| s.iter().product());
+    (outer, len, inner)
+}
+
+/// A constant broadcast to `shape` (e.g. a LayerNorm scale of shape [1] over [64]).
+pub fn expanded(t: &Tensor, shape: &[usize]) -> OpResult<Tensor> {
+    if t.shape() == shape {
+        return Ok(t.clone());
+    }
+    let idx = crate::ops::common::broadcast_index(t.shape(), shape);
+    let v = t.view::<f32>()?;
+    let data: Vec<f32> = idx
+        .iter()
+        .map(|&i| v.get(i).copied().unwrap_or(0.0))
+        .collect();
+    Ok(Tensor::from_vec(shape.to_vec(), data)?)
+}
+
+/// `t` (2-D) transposed.
+pub fn transposed(t: &Tensor) -> OpResult<Tensor> {
+    let (r, c) = (t.shape()[0], t.shape()[1]);
+    let v = t.view::<f32>()?;
+    let mut out = vec![0.0f32; r * c];
+    for i in 0..r {
+        for j in 0..c {
+            out[j * r + i] = v[i * c + j];
+        }
+    }
+    Ok(Tensor::from_vec(vec![c, r], out)?)
+}
+
+pub fn scaled(t: &Tensor, s: f32) -> OpResult<Tensor> {
+    let v: Vec<f32> = t.view::<f32>()?.iter().map(|x| x * s).collect();
+    Ok(Tensor::from_vec(t.shape().to_vec(), v)?)
 }

@@ -82,10 +82,28 @@ const COMMENT_MACRO: &str = "__blind_comment";
 fn comment(text: &str) -> TokenStream {
     let clean: String = text
         .chars()
-        .map(|c| if c == '"' || c == '\\' || c.is_control() { '\'' } else { c })
+        .map(|c| {
+            if c == '"' || c == '\\' || c.is_control() {
+                '\''
+            } else {
+                c
+            }
+        })
         .collect();
     let m = format_ident!("{}", COMMENT_MACRO);
-    quote!(#m!(#clean);)
+    // Short lines, so that the formatter keeps each marker on one line.
+    let mut lines: Vec<String> = Vec::new();
+    for word in clean.split(' ') {
+        match lines.last_mut() {
+            Some(l) if l.len() + word.len() < 60 => {
+                l.push(' ');
+                l.push_str(word);
+            }
+            _ => lines.push(word.to_string()),
+        }
+    }
+    let marks = lines.iter().map(|l| quote!(#m!(#l);));
+    quote!(#(#marks)*)
 }
 
 fn ty_text(t: &TensorType) -> String {
@@ -228,13 +246,19 @@ fn header(g: &Graph, opts: &Options) -> String {
     )
 }
 
-/// Turns `__blind_comment!("text");` lines into `// text`, and separates top-level items by a
-/// blank line.
+/// Turns `__blind_comment!("text");` markers (on one line, or split over three by the
+/// formatter) into `// text`, and separates top-level items by a blank line.
 fn rewrite_comments(src: &str) -> String {
-    let prefix = format!("{COMMENT_MACRO}!(\"");
+    let one_line = format!("{COMMENT_MACRO}!(\"");
+    let open = format!("{COMMENT_MACRO}!(");
+    let lines: Vec<&str> = src.lines().collect();
     let mut out = String::with_capacity(src.len());
     let mut prev = "";
-    for line in src.lines() {
+    let mut i = 0;
+    while i < lines.len() {
+        let line = lines[i];
+        let trimmed = line.trim_start();
+        let indent = &line[..line.len() - trimmed.len()];
         let item_start = !line.starts_with(' ')
             && !line.starts_with('}')
             && !line.is_empty()
@@ -244,19 +268,31 @@ fn rewrite_comments(src: &str) -> String {
             out.push('\n');
         }
         prev = line;
-        let trimmed = line.trim_start();
-        if let Some(rest) = trimmed.strip_prefix(&prefix) {
-            if let Some(text) = rest.strip_suffix("\");") {
-                let indent = &line[..line.len() - trimmed.len()];
+        let text = if let Some(t) = trimmed
+            .strip_prefix(&one_line)
+            .and_then(|r| r.strip_suffix("\");"))
+        {
+            Some(t.to_string())
+        } else if trimmed == open && i + 2 < lines.len() && lines[i + 2].trim() == ");" {
+            let t = lines[i + 1].trim();
+            let t = t.strip_prefix('"').and_then(|t| t.strip_suffix('"'));
+            t.map(|t| {
+                i += 2;
+                t.to_string()
+            })
+        } else {
+            None
+        };
+        match text {
+            Some(t) => {
                 out.push_str(indent);
                 out.push_str("// ");
-                out.push_str(text);
-                out.push('\n');
-                continue;
+                out.push_str(&t);
             }
+            None => out.push_str(line),
         }
-        out.push_str(line);
         out.push('\n');
+        i += 1;
     }
     out
 }
@@ -485,8 +521,16 @@ fn run_fns(stmts: &[(TokenStream, Flags)], tail: &[TokenStream], per_fn: usize) 
         } else {
             quote!(arena)
         };
-        let in_arg = if uses_in { quote!(inputs) } else { quote!(_inputs) };
-        let out_arg = if uses_out { quote!(outputs) } else { quote!(_outputs) };
+        let in_arg = if uses_in {
+            quote!(inputs)
+        } else {
+            quote!(_inputs)
+        };
+        let out_arg = if uses_out {
+            quote!(outputs)
+        } else {
+            quote!(_outputs)
+        };
         let destructure = if pools.is_empty() {
             quote!()
         } else {
@@ -518,8 +562,16 @@ fn run_fns(stmts: &[(TokenStream, Flags)], tail: &[TokenStream], per_fn: usize) 
     let (arena_p, in_p, out_p) = if calls.is_empty() {
         (
             quote!(_arena),
-            if tail_uses_inputs { quote!(inputs) } else { quote!(_inputs) },
-            if tail.is_empty() { quote!(_outputs) } else { quote!(outputs) },
+            if tail_uses_inputs {
+                quote!(inputs)
+            } else {
+                quote!(_inputs)
+            },
+            if tail.is_empty() {
+                quote!(_outputs)
+            } else {
+                quote!(outputs)
+            },
         )
     } else {
         (quote!(arena), quote!(inputs), quote!(outputs))

@@ -270,7 +270,13 @@ pub fn plan(g: &Graph) -> Plan {
 
     // Greedy placement, largest first; ties by first use, then by insertion order.
     let mut order: Vec<usize> = (0..items.len()).collect();
-    order.sort_by_key(|&i| (std::cmp::Reverse(items[i].1.len * items[i].1.dtype.size()), items[i].1.start, i));
+    order.sort_by_key(|&i| {
+        (
+            std::cmp::Reverse(items[i].1.len * items[i].1.dtype.size()),
+            items[i].1.start,
+            i,
+        )
+    });
     let mut offsets = vec![0usize; items.len()];
     let mut placed: Vec<usize> = Vec::new();
     let mut pools: BTreeMap<DType, usize> = BTreeMap::new();

@@ -216,7 +216,9 @@ impl Data {
 }
 
 /// A Rust element type that a [`Data`] variant stores.
-pub trait Elem: Copy + Default + PartialEq + PartialOrd + fmt::Debug + Send + Sync + 'static {
+pub trait Elem:
+    Copy + Default + PartialEq + PartialOrd + fmt::Debug + Send + Sync + 'static
+{
     const DTYPE: DType;
     fn slice(data: &Data) -> Option<&[Self]>;
     fn wrap(values: Vec<Self>) -> Data;
@@ -261,11 +263,13 @@ macro_rules! elem {
     };
 }
 
-elem!(f32, F32, |v| v as f32, |v| v as f32, |v| v as f64, |v| v as i64);
+elem!(f32, F32, |v| v as f32, |v| v as f32, |v| v as f64, |v| v
+    as i64);
 elem!(f64, F64, |v| v, |v| v as f64, |v| v, |v| v as i64);
 elem!(i8, I8, |v| v as i8, |v| v as i8, |v| v as f64, |v| v as i64);
 elem!(u8, U8, |v| v as u8, |v| v as u8, |v| v as f64, |v| v as i64);
-elem!(i32, I32, |v| v as i32, |v| v as i32, |v| v as f64, |v| v as i64);
+elem!(i32, I32, |v| v as i32, |v| v as i32, |v| v as f64, |v| v
+    as i64);
 elem!(i64, I64, |v| v as i64, |v| v, |v| v as f64, |v| v);
 elem!(
     bool,

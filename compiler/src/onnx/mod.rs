@@ -179,7 +179,7 @@ fn from_le_bytes(dtype: DType, raw: &[u8]) -> Result<Data, String> {
             })
             .collect()
     }
-    if raw.len() % dtype.size() != 0 {
+    if !raw.len().is_multiple_of(dtype.size()) {
         return Err(format!(
             "{} data bytes is not a whole number of {dtype} elements",
             raw.len()

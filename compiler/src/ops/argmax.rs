@@ -133,3 +133,28 @@ mod tests {
         );
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, lit, around};
+    use crate::ir::{DType};
+    use crate::ops::{OpError, OpResult};
+    use crate::ops::common::norm_axis;
+    impl Lower for super::ArgMax {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let ty = cx.view.in_ty(0)?.clone();
+            if ty.dtype != DType::F32 {
+                return Err(OpError::new("only f32 inputs are lowered"));
+            }
+            let axis = norm_axis(self.axis, ty.rank())?;
+            let (o, a, i) = around(&ty.shape, axis);
+            let (o, a, i) = (lit(o), lit(a), lit(i));
+            let last = self.select_last_index;
+            let x = cx.input(0)?;
+            let out = cx.output(0)?;
+            Ok(quote!(rt::reduce::argmax(#x, #out, #o, #a, #i, #last)))
+        }
+    }
+}

@@ -723,3 +723,120 @@ mod tests {
         assert_eq!(out[0].view::<f32>().unwrap(), &[0.0, 5.0]);
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, broadcast_strides, f32_lit, lit};
+    use crate::ir::{DType, TensorType};
+    use crate::ops::{OpError, OpResult};
+    /// Layout of a Q/K/V/output operand: 4-D `[B, heads, len, dim]` or 3-D `[B, len, heads·dim]`.
+    fn attn_layout(t: &TensorType, heads: usize) -> OpResult<(TokenStream, usize, usize, usize)> {
+        match t.shape.as_slice() {
+            [b, h, l, d] => {
+                let (hl, ll, dl) = (lit(*h), lit(*l), lit(*d));
+                Ok((quote!(rt::attention::Layout::bhld(#hl, #ll, #dl)), *b, *l, *d))
+            }
+            [b, l, hd] if heads > 0 && hd % heads == 0 => {
+                let d = hd / heads;
+                let (hl, ll, dl) = (lit(heads), lit(*l), lit(d));
+                Ok((quote!(rt::attention::Layout::blhd(#hl, #ll, #dl)), *b, *l, d))
+            }
+            _ => Err(OpError::new(format!("unsupported operand shape {t}"))),
+        }
+    }
+
+    impl Lower for super::Attention {
+        fn scratch(&self, n: &NodeView) -> Vec<(DType, usize)> {
+            let kv_len = n
+                .inputs
+                .get(1)
+                .copied()
+                .flatten()
+                .map_or(0, |f| f.ty.shape[f.ty.rank().saturating_sub(2)]);
+            let kv_len = match n.inputs.get(1).copied().flatten().map(|f| f.ty.rank()) {
+                Some(3) => n.inputs[1].map_or(0, |f| f.ty.shape[1]),
+                _ => kv_len,
+            };
+            vec![(DType::F32, kv_len)]
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            for i in 4..cx.view.inputs.len() {
+                if cx.view.has_input(i) {
+                    return Err(OpError::new("past key/value and nonpad_kv_seqlen are not lowered"));
+                }
+            }
+            for j in 1..cx.view.outputs.len() {
+                if cx.view.has_output(j) {
+                    return Err(OpError::new("only output 0 is lowered"));
+                }
+            }
+            if self.left_window_size >= 0 || self.right_window_size >= 0 {
+                return Err(OpError::new("sliding windows are not lowered"));
+            }
+            if matches!(self.softmax_precision, Some(d) if d != DType::F32) {
+                return Err(OpError::new("only an f32 softmax is lowered"));
+            }
+            let q = cx.view.in_ty(0)?.clone();
+            let k = cx.view.in_ty(1)?.clone();
+            let v = cx.view.in_ty(2)?.clone();
+            let out = cx.view.out_ty(0)?.clone();
+            if q.dtype != DType::F32 {
+                return Err(OpError::new("only f32 operands are lowered"));
+            }
+            let (qh, kvh) = if q.rank() == 4 {
+                (q.shape[1], k.shape[1])
+            } else {
+                (self.q_num_heads.unwrap_or(0), self.kv_num_heads.unwrap_or(0))
+            };
+            let (ql, batch, q_len, head_dim) = attn_layout(&q, qh)?;
+            let (kl, _, kv_len, _) = attn_layout(&k, kvh)?;
+            let (vl, _, _, v_dim) = attn_layout(&v, kvh)?;
+            let (ol, _, _, _) = attn_layout(&out, qh)?;
+            let mask = if cx.view.has_input(3) {
+                let m = cx.view.in_ty(3)?.clone();
+                if m.shape.last() != Some(&kv_len) {
+                    return Err(OpError::new("a mask shorter than the key length is not lowered"));
+                }
+                let st = broadcast_strides(&m.shape, &[batch, qh, q_len, kv_len]);
+                let st: Vec<TokenStream> = st.iter().map(|&x| lit(x)).collect();
+                let x = cx.input(3)?;
+                match m.dtype {
+                    DType::Bool => quote!(rt::attention::Mask::Keep(#x, [#(#st),*])),
+                    DType::F32 => quote!(rt::attention::Mask::Additive(#x, [#(#st),*])),
+                    d => return Err(OpError::new(format!("a {d} mask is not lowered"))),
+                }
+            } else {
+                quote!(rt::attention::Mask::None)
+            };
+            let scale = f32_lit(self.scale.unwrap_or(1.0 / (head_dim as f32).sqrt()));
+            let softcap = f32_lit(self.softcap);
+            let causal = if self.is_causal { quote!(Some(0)) } else { quote!(None) };
+            let dims = {
+                let (b, qh, kvh, lq, lk, d, dv) = (
+                    lit(batch),
+                    lit(qh),
+                    lit(kvh),
+                    lit(q_len),
+                    lit(kv_len),
+                    lit(head_dim),
+                    lit(v_dim),
+                );
+                quote!(rt::attention::AttnDims {
+                    batch: #b, q_heads: #qh, kv_heads: #kvh, q_len: #lq, kv_len: #lk,
+                    head_dim: #d, v_head_dim: #dv,
+                })
+            };
+            let qi = cx.input(0)?;
+            let ki = cx.input(1)?;
+            let vi = cx.input(2)?;
+            let o = cx.output(0)?;
+            let s = cx.scratch(0)?;
+            Ok(quote!(rt::attention::attention(
+                #qi, #ql, #ki, #kl, #vi, #vl, #o, #ol, #mask, #s, #dims, #scale, #causal, #softcap
+            )))
+        }
+    }
+}

@@ -135,3 +135,18 @@ mod tests {
         assert!(v[0] == f32::INFINITY && v[1] == 0.0 && v[1].is_sign_negative());
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx};
+    use crate::ops::{OpResult};
+    impl Lower for super::Cast {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let x = cx.input(0)?;
+            let o = cx.output(0)?;
+            Ok(quote!(rt::elementwise::cast(#x, #o)))
+        }
+    }
+}

@@ -71,7 +71,8 @@ pub fn broadcast_shapes(shapes: &[&[usize]]) -> OpResult<Vec<usize>> {
             if *o == 1 {
                 *o = d;
             } else if d != 1 && d != *o {
-                let list: Vec<String> = shapes.iter().map(|s| ShapeDisplay(s).to_string()).collect();
+                let list: Vec<String> =
+                    shapes.iter().map(|s| ShapeDisplay(s).to_string()).collect();
                 return Err(OpError::new(format!(
                     "shapes {} cannot be broadcast together",
                     list.join(" and ")
@@ -143,7 +144,10 @@ pub fn binary_map<A: Elem, O: Elem>(
 }
 
 /// Output type of a broadcasting binary op whose operands must share one dtype.
-pub fn infer_binary(inputs: &[Option<Fact>], out_dtype: Option<DType>) -> OpResult<Vec<TensorType>> {
+pub fn infer_binary(
+    inputs: &[Option<Fact>],
+    out_dtype: Option<DType>,
+) -> OpResult<Vec<TensorType>> {
     let a = fact(inputs, 0, "A")?;
     let b = fact(inputs, 1, "B")?;
     if a.ty.dtype != b.ty.dtype {
@@ -153,7 +157,10 @@ pub fn infer_binary(inputs: &[Option<Fact>], out_dtype: Option<DType>) -> OpResu
         )));
     }
     let shape = broadcast_shapes(&[&a.ty.shape, &b.ty.shape])?;
-    Ok(vec![TensorType::new(out_dtype.unwrap_or(a.ty.dtype), shape)?])
+    Ok(vec![TensorType::new(
+        out_dtype.unwrap_or(a.ty.dtype),
+        shape,
+    )?])
 }
 
 /// Output type of a unary op: the input's type, after checking the dtype is one of `allowed`.
@@ -357,7 +364,10 @@ mod tests {
 
     #[test]
     fn broadcast_shapes_follow_numpy() {
-        assert_eq!(broadcast_shapes(&[&[2, 1, 3], &[4, 1]]).unwrap(), vec![2, 4, 3]);
+        assert_eq!(
+            broadcast_shapes(&[&[2, 1, 3], &[4, 1]]).unwrap(),
+            vec![2, 4, 3]
+        );
         assert_eq!(broadcast_shapes(&[&[], &[5]]).unwrap(), vec![5]);
         let err = broadcast_shapes(&[&[2, 3], &[4]]).unwrap_err();
         assert_eq!(err.0, "shapes [2,3] and [4] cannot be broadcast together");

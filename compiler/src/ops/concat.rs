@@ -116,3 +116,34 @@ mod tests {
         assert!(err.0.contains("input 1 is i32[2,2]"), "{err}");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, lit, usizes};
+    use crate::ops::{OpResult};
+    use crate::ops::common::norm_axis;
+    impl Lower for super::Concat {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let out = cx.view.out_ty(0)?.clone();
+            let axis = norm_axis(self.axis, out.rank())?;
+            let outer: usize = out.shape[..axis].iter().product();
+            let mut parts = Vec::new();
+            let mut widths = Vec::new();
+            for i in 0..cx.view.inputs.len() {
+                let t = cx.view.in_ty(i)?.clone();
+                let w: usize = t.shape[axis..].iter().product();
+                if w == 0 {
+                    continue;
+                }
+                widths.push(w);
+                parts.push(cx.input(i)?);
+            }
+            let widths = usizes(&widths);
+            let outer = lit(outer);
+            let o = cx.output(0)?;
+            Ok(quote!(rt::index::concat(&[#(#parts),*], #widths, #outer, #o)))
+        }
+    }
+}

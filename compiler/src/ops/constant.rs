@@ -56,3 +56,6 @@ impl Operator for Constant {
         Ok(vec![self.value.clone()])
     }
 }
+
+/// Always folded: every input is known at compile time once shapes are static.
+impl crate::codegen::Lower for Constant {}

@@ -68,6 +68,9 @@ impl Operator for ConstantOfShape {
     }
 }
 
+/// Always folded: every input is known at compile time once shapes are static.
+impl crate::codegen::Lower for ConstantOfShape {}
+
 #[cfg(test)]
 mod tests {
     use super::*;

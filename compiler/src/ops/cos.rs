@@ -27,3 +27,20 @@ impl Operator for Cos {
         outputs.first().map_or(0, numel_u64)
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_unary};
+    use crate::ops::{OpResult};
+    impl Lower for super::Cos {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_unary(cx, quote!(Cos))
+        }
+    }
+}

@@ -135,3 +135,33 @@ mod tests {
         );
     }
 }
+
+/// Lowering: the axis must be a constant.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+
+    use crate::codegen::lower::{Lower, LowerCx, around, lit};
+    use crate::ir::DType;
+    use crate::ops::{OpError, OpResult};
+
+    impl Lower for super::CumSum {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let x = cx.view.in_ty(0)?.clone();
+            if x.dtype != DType::F32 {
+                return Err(OpError::new("only f32 inputs are lowered"));
+            }
+            let axis = cx
+                .view
+                .const_input(1)
+                .ok_or_else(|| OpError::new("input 'axis' must be a constant"))?;
+            let axis = super::axis_of(axis, x.rank())?;
+            let (o, a, i) = around(&x.shape, axis);
+            let (o, a, i) = (lit(o), lit(a), lit(i));
+            let (ex, rev) = (self.exclusive, self.reverse);
+            let xi = cx.input(0)?;
+            let out = cx.output(0)?;
+            Ok(quote!(rt::reduce::cumsum(#xi, #out, #o, #a, #i, #ex, #rev)))
+        }
+    }
+}

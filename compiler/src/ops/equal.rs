@@ -69,3 +69,16 @@ mod tests {
         assert_eq!(ty[0], TensorType::new(DType::Bool, vec![2]).unwrap());
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, lower_compare};
+    use crate::ops::{OpResult};
+    impl Lower for super::Equal {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_compare(cx, quote!(Equal))
+        }
+    }
+}

@@ -57,3 +57,20 @@ mod tests {
         assert_eq!(err.0, "input 'X' has type i32; supported: f32, f64");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_unary};
+    use crate::ops::{OpResult};
+    impl Lower for super::Erf {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_unary(cx, quote!(Erf))
+        }
+    }
+}

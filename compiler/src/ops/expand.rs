@@ -89,3 +89,21 @@ mod tests {
         assert_eq!(out[0].view::<i8>().unwrap(), &[1, 1, 1, 2, 2, 2]);
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, broadcast_strides, usizes};
+    use crate::ops::{OpResult};
+    impl Lower for super::Expand {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let out = cx.view.out_ty(0)?.clone();
+            let sx = usizes(&broadcast_strides(&cx.view.in_ty(0)?.shape, &out.shape));
+            let shape = usizes(&out.shape);
+            let x = cx.input(0)?;
+            let o = cx.output(0)?;
+            Ok(quote!(rt::index::broadcast(#x, #sx, #o, #shape)))
+        }
+    }
+}

@@ -142,3 +142,29 @@ mod tests {
         );
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, lit, around};
+    use crate::ir::{DType};
+    use crate::ops::{OpError, OpResult};
+    use crate::ops::common::norm_axis;
+    impl Lower for super::Gather {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let ty = cx.view.in_ty(0)?.clone();
+            let idx = cx.view.in_ty(1)?.clone();
+            if idx.dtype != DType::I64 {
+                return Err(OpError::new("only i64 indices are lowered"));
+            }
+            let axis = norm_axis(self.axis, ty.rank())?;
+            let (o, a, i) = around(&ty.shape, axis);
+            let (o, a, i) = (lit(o), lit(a), lit(i));
+            let data = cx.input(0)?;
+            let ind = cx.input(1)?;
+            let out = cx.output(0)?;
+            Ok(quote!(rt::index::gather(#data, #ind, #out, #o, #a, #i)))
+        }
+    }
+}

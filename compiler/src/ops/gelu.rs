@@ -113,3 +113,23 @@ mod tests {
         assert!((gelu_f32(-3.0) - -0.004_049_7).abs() < 1e-6);
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_unary};
+    use crate::ops::{OpResult};
+    impl Lower for super::Gelu {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            match self.approximate {
+                super::Approximate::None => lower_unary(cx, quote!(Gelu)),
+                super::Approximate::Tanh => lower_unary(cx, quote!(GeluTanh)),
+            }
+        }
+    }
+}

@@ -261,3 +261,97 @@ mod tests {
         assert_eq!(y[0].view::<i64>().unwrap(), &[13]);
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, broadcast_strides, lit, usizes, expanded, transposed, scaled};
+    use crate::ir::{DType, TensorType};
+    use crate::ops::{OpError, OpResult};
+    impl Lower for super::Gemm {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let a = cx.view.in_ty(0)?.clone();
+            let out: TensorType = cx.view.out_ty(0)?.clone();
+            if a.dtype != DType::F32 {
+                return Err(OpError::new("only f32 operands are lowered"));
+            }
+            if self.trans_a {
+                return Err(OpError::new("transA=1 with a run-time A is not lowered"));
+            }
+            let (m, n) = (out.shape[0], out.shape[1]);
+            let k = a.shape[1];
+            let (ml, kl, nl) = (lit(m), lit(k), lit(n));
+            // beta·C: folded into the GEMM's bias when it is a constant row, else added after.
+            let c_const = cx.view.const_input(2).cloned();
+            let c_row = match &c_const {
+                Some(c) if c.numel() == n || c.numel() == 1 => {
+                    let row = expanded(&c.clone().reshaped(vec![c.numel()])?, &[n])?;
+                    Some(if self.beta != 1.0 { scaled(&row, self.beta)? } else { row })
+                }
+                _ => None,
+            };
+            let x = cx.input(0)?;
+            let product = match cx.view.const_input(1) {
+                Some(b) => {
+                    // The weight is packed [k][n] with alpha folded in.
+                    let mut bp = if self.trans_b { transposed(b)? } else { b.clone() };
+                    if self.alpha != 1.0 {
+                        bp = scaled(&bp, self.alpha)?;
+                    }
+                    let w = cx.weight(&bp);
+                    let bias = match &c_row {
+                        Some(t) => {
+                            let b = cx.weight(t);
+                            quote!(Some(#b))
+                        }
+                        None => quote!(None),
+                    };
+                    let o = cx.output(0)?;
+                    quote!(rt::linalg::gemm(#x, #w, #bias, #o, #ml, #kl, #nl))
+                }
+                None => {
+                    if self.alpha != 1.0 {
+                        return Err(OpError::new("alpha != 1 with a run-time B is not lowered"));
+                    }
+                    let y = cx.input(1)?;
+                    let o = cx.output(0)?;
+                    let mm = if self.trans_b {
+                        quote!(rt::linalg::matmul_bt(#x, &[], #y, &[], #o, &[], #ml, #kl, #nl))
+                    } else {
+                        quote!(rt::linalg::matmul(#x, &[], #y, &[], #o, &[], #ml, #kl, #nl))
+                    };
+                    if let Some(row) = &c_row {
+                        let w = cx.weight(row);
+                        let sh = usizes(&[m, n]);
+                        return Ok(quote!({
+                            #mm;
+                            rt::elementwise::binary_inplace(rt::elementwise::BinOp::Add, #o, #w, &[0, 1], #sh, true)
+                        }));
+                    }
+                    mm
+                }
+            };
+            if !cx.view.has_input(2) || (c_row.is_some() && cx.view.const_input(1).is_some()) {
+                return Ok(product);
+            }
+            // A full [m,n] (or run-time) C, added after the product.
+            let c_ty = cx.view.in_ty(2)?.clone();
+            let c = match c_const {
+                Some(c) => {
+                    let t = if self.beta != 1.0 { scaled(&c, self.beta)? } else { c };
+                    cx.weight(&t)
+                }
+                None if self.beta == 1.0 => cx.input(2)?,
+                None => return Err(OpError::new("beta != 1 with a run-time C is not lowered")),
+            };
+            let o = cx.output(0)?;
+            let sc = usizes(&broadcast_strides(&c_ty.shape, &[m, n]));
+            let sh = usizes(&[m, n]);
+            Ok(quote!({
+                #product;
+                rt::elementwise::binary_inplace(rt::elementwise::BinOp::Add, #o, #c, #sc, #sh, true)
+            }))
+        }
+    }
+}

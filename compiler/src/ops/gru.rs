@@ -545,3 +545,125 @@ mod tests {
         assert!(op.eval(&ins, &EvalCtx::default()).is_err());
     }
 }
+
+/// Lowering: one `rt::gru::gru` call per direction (layout 0, default activations, no
+/// `sequence_lens`); W, R and B are read from the weight blob per direction.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+
+    use super::{Activation, Direction};
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, f32_lit, lit};
+    use crate::ir::{DType, Tensor};
+    use crate::ops::{OpError, OpResult};
+
+    fn dims(n: &NodeView) -> OpResult<blind_runtime::gru::GruDims> {
+        let x = n.in_ty(0)?;
+        let r = n.in_ty(2)?;
+        Ok(blind_runtime::gru::GruDims {
+            seq: x.shape[0],
+            batch: x.shape[1],
+            input: x.shape[2],
+            hidden: r.shape[2],
+        })
+    }
+
+    /// Direction `d` of a `[dirs, ...]` constant.
+    fn direction(t: &Tensor, d: usize) -> OpResult<Tensor> {
+        let per = t.numel() / t.shape()[0].max(1);
+        let v = t.view::<f32>()?;
+        let part = v.get(d * per..(d + 1) * per).unwrap_or(&[]).to_vec();
+        Ok(Tensor::from_vec(t.shape()[1..].to_vec(), part)?)
+    }
+
+    impl Lower for super::GRU {
+        fn scratch(&self, n: &NodeView) -> Vec<(DType, usize)> {
+            match dims(n) {
+                Ok(d) => vec![(DType::F32, blind_runtime::gru::gru_scratch_len(&d))],
+                Err(_) => Vec::new(),
+            }
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            if self.batch_major {
+                return Err(OpError::new("layout=1 is not lowered"));
+            }
+            if cx.view.has_input(4) {
+                return Err(OpError::new("'sequence_lens' is not lowered"));
+            }
+            if self
+                .activations
+                .iter()
+                .any(|a| *a != (Activation::Sigmoid, Activation::Tanh))
+            {
+                return Err(OpError::new("only the default activations are lowered"));
+            }
+            if cx.view.in_ty(0)?.dtype != DType::F32 {
+                return Err(OpError::new("only f32 operands are lowered"));
+            }
+            let d = dims(&cx.view)?;
+            let nd = if self.direction == Direction::Bidirectional { 2 } else { 1 };
+            let bh = d.batch * d.hidden;
+            let xi = cx.input(0)?;
+            let s = cx.scratch(0)?;
+            let consts: Vec<Option<Tensor>> =
+                (1..=3).map(|i| cx.view.const_input(i).cloned()).collect();
+            let mut calls = Vec::new();
+            for dir in 0..nd {
+                let w = consts[0]
+                    .as_ref()
+                    .ok_or_else(|| OpError::new("a run-time W is not lowered"))?;
+                let r = consts[1]
+                    .as_ref()
+                    .ok_or_else(|| OpError::new("a run-time R is not lowered"))?;
+                let wd = cx.weight(&direction(w, dir)?);
+                let rd = cx.weight(&direction(r, dir)?);
+                let bd = match (&consts[2], cx.view.has_input(3)) {
+                    (Some(b), _) => {
+                        let b = cx.weight(&direction(b, dir)?);
+                        quote!(Some(#b))
+                    }
+                    (None, false) => quote!(None),
+                    (None, true) => return Err(OpError::new("a run-time B is not lowered")),
+                };
+                let (off, total_y) = (lit(dir * bh), lit(d.seq * nd * bh - dir * bh));
+                let (bhl, stride) = (lit(bh), lit(nd * bh));
+                let h0d = if cx.view.has_input(5) {
+                    let h = cx.input(5)?;
+                    quote!(Some(rt::arena::view(#h, #off, #bhl)))
+                } else {
+                    quote!(None)
+                };
+                let yd = if cx.view.has_output(0) {
+                    let o = cx.output(0)?;
+                    quote!(Some(rt::arena::view_mut(#o, #off, #total_y)))
+                } else {
+                    quote!(None)
+                };
+                let yhd = if cx.view.has_output(1) {
+                    let o = cx.output(1)?;
+                    quote!(Some(rt::arena::view_mut(#o, #off, #bhl)))
+                } else {
+                    quote!(None)
+                };
+                let reverse = self.direction == Direction::Reverse || dir == 1;
+                let lbr = self.linear_before_reset;
+                let clip = match self.clip {
+                    Some(c) => {
+                        let c = f32_lit(c);
+                        quote!(Some(#c))
+                    }
+                    None => quote!(None),
+                };
+                let (seq, batch, input, hidden) =
+                    (lit(d.seq), lit(d.batch), lit(d.input), lit(d.hidden));
+                calls.push(quote!(rt::gru::gru(
+                    #xi, #wd, #rd, #bd, #h0d, #yd, #stride, #yhd, #s,
+                    rt::gru::GruDims { seq: #seq, batch: #batch, input: #input, hidden: #hidden },
+                    #reverse, #lbr, #clip
+                );));
+            }
+            Ok(quote!({ #(#calls)* }))
+        }
+    }
+}

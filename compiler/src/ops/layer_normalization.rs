@@ -219,3 +219,54 @@ mod tests {
         );
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, f32_lit, lit, expanded};
+    use crate::ir::{DType};
+    use crate::ops::{OpError, OpResult};
+    use crate::ops::common::norm_axis;
+    impl Lower for super::LayerNormalization {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let ty = cx.view.in_ty(0)?.clone();
+            if ty.dtype != DType::F32 {
+                return Err(OpError::new("only f32 inputs are lowered"));
+            }
+            if cx.view.has_output(1) || cx.view.has_output(2) {
+                return Err(OpError::new("the Mean and InvStdDev outputs are not lowered"));
+            }
+            let axis = norm_axis(self.axis, ty.rank())?;
+            let rows: usize = ty.shape[..axis].iter().product();
+            let cols: usize = ty.shape[axis..].iter().product();
+            let trailing = ty.shape[axis..].to_vec();
+            let operand = |cx: &mut LowerCx, i: usize| -> OpResult<TokenStream> {
+                if !cx.view.has_input(i) {
+                    return Ok(quote!(None));
+                }
+                match cx.view.const_input(i) {
+                    Some(t) => {
+                        let t = expanded(t, &trailing)?;
+                        let w = cx.weight(&t);
+                        Ok(quote!(Some(#w)))
+                    }
+                    None if cx.view.in_ty(i)?.numel() == cols => {
+                        let x = cx.input(i)?;
+                        Ok(quote!(Some(#x)))
+                    }
+                    None => Err(OpError::new(format!(
+                        "input {i} must be a constant or have the normalised shape"
+                    ))),
+                }
+            };
+            let scale = operand(cx, 1)?;
+            let bias = operand(cx, 2)?;
+            let x = cx.input(0)?;
+            let o = cx.output(0)?;
+            let (rows, cols) = (lit(rows), lit(cols));
+            let eps = f32_lit(self.epsilon);
+            Ok(quote!(rt::norm::layer_norm(#x, #scale, #bias, #o, #rows, #cols, #eps)))
+        }
+    }
+}

@@ -56,3 +56,16 @@ mod tests {
         assert!(err.0.starts_with("input 'A' has type bool"), "{err}");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, lower_compare};
+    use crate::ops::{OpResult};
+    impl Lower for super::Less {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_compare(cx, quote!(Less))
+        }
+    }
+}

@@ -337,3 +337,54 @@ mod tests {
         assert!(run(a.clone(), a).is_err());
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, lit, usizes};
+    use crate::ir::{DType};
+    use crate::ops::{OpError, OpResult};
+    /// The numpy matmul batch layout: operand batch strides over the broadcast batch shape.
+    fn batch_strides(shape: &[usize], batch: &[usize]) -> Vec<usize> {
+        let r = shape.len();
+        let own = if r >= 2 { &shape[..r - 2] } else { &[][..] };
+        let mat: usize = if r >= 2 { shape[r - 2] * shape[r - 1] } else { shape.iter().product() };
+        let s: Vec<usize> = crate::ir::strides(own).iter().map(|x| x * mat).collect();
+        let off = batch.len().saturating_sub(own.len());
+        (0..batch.len())
+            .map(|a| if a < off || own[a - off] == 1 { 0 } else { s[a - off] })
+            .collect()
+    }
+
+    impl Lower for super::MatMul {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let a = cx.view.in_ty(0)?.clone();
+            let b = cx.view.in_ty(1)?.clone();
+            let out = cx.view.out_ty(0)?.clone();
+            if a.dtype != DType::F32 || a.rank() < 2 || b.rank() < 2 {
+                return Err(OpError::new("only f32 operands of rank >= 2 are lowered"));
+            }
+            let (m, k) = (a.shape[a.rank() - 2], a.shape[a.rank() - 1]);
+            let n = b.shape[b.rank() - 1];
+            if b.rank() == 2 {
+                // A constant or shared right operand: one GEMM over all rows of A.
+                let rows = lit(a.numel() / k.max(1));
+                let (k, n) = (lit(k), lit(n));
+                let x = cx.input(0)?;
+                let w = cx.input(1)?;
+                let o = cx.output(0)?;
+                return Ok(quote!(rt::linalg::gemm(#x, #w, None, #o, #rows, #k, #n)));
+            }
+            let batch = out.shape[..out.rank() - 2].to_vec();
+            let sa = usizes(&batch_strides(&a.shape, &batch));
+            let sb = usizes(&batch_strides(&b.shape, &batch));
+            let bs = usizes(&batch);
+            let (m, k, n) = (lit(m), lit(k), lit(n));
+            let x = cx.input(0)?;
+            let y = cx.input(1)?;
+            let o = cx.output(0)?;
+            Ok(quote!(rt::linalg::matmul(#x, #sa, #y, #sb, #o, #bs, #m, #k, #n)))
+        }
+    }
+}

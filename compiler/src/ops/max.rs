@@ -152,3 +152,23 @@ mod tests {
         );
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_binary};
+    use crate::ops::{OpError, OpResult};
+    impl Lower for super::Max {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            if cx.view.inputs.len() != 2 {
+                return Err(OpError::new("only the two-operand form is lowered"));
+            }
+            lower_binary(cx, quote!(Max))
+        }
+    }
+}

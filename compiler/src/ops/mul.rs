@@ -53,3 +53,20 @@ mod tests {
         assert!(err.0.contains("expected a i8 tensor, found i64"), "{err}");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_binary};
+    use crate::ops::{OpResult};
+    impl Lower for super::Mul {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_binary(cx, quote!(Mul))
+        }
+    }
+}

@@ -48,3 +48,18 @@ mod tests {
         assert_eq!(err.0, "input 'X' has type i32; supported: bool");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx};
+    use crate::ops::{OpResult};
+    impl Lower for super::Not {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let x = cx.input(0)?;
+            let o = cx.output(0)?;
+            Ok(quote!(rt::elementwise::not(#x, #o)))
+        }
+    }
+}

@@ -194,3 +194,24 @@ mod tests {
         assert!(err.0.starts_with("input 'Y' has type bool"), "{err}");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_binary};
+    use crate::ir::{DType};
+    use crate::ops::{OpError, OpResult};
+    impl Lower for super::Pow {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            if cx.view.in_ty(0)?.dtype != DType::F32 || cx.view.in_ty(1)?.dtype != DType::F32 {
+                return Err(OpError::new("only f32 base and exponent are lowered"));
+            }
+            lower_binary(cx, quote!(Pow))
+        }
+    }
+}

@@ -124,6 +124,9 @@ impl Operator for Range {
     }
 }
 
+/// Always folded: every input is known at compile time once shapes are static.
+impl crate::codegen::Lower for Range {}
+
 #[cfg(test)]
 mod tests {
     use super::*;

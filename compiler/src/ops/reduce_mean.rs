@@ -65,3 +65,18 @@ mod tests {
         assert_eq!(ReduceMean::parse(&ctx).unwrap().0.axes_attr, None);
     }
 }
+
+/// Lowering: see `reduce_sum.rs`.
+mod lower {
+    use proc_macro2::TokenStream;
+
+    use crate::codegen::lower::{Lower, LowerCx, ident};
+    use crate::ops::OpResult;
+    use crate::ops::reduce_sum::lower::lower_reduce;
+
+    impl Lower for super::ReduceMean {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_reduce(&self.0, cx, ident("reduce_mean"))
+        }
+    }
+}

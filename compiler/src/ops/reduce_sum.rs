@@ -311,3 +311,53 @@ mod tests {
         assert_eq!(wide[0].view::<f32>().unwrap(), &[1.0e8 + 1000.0]);
     }
 }
+
+/// Lowering of the sum-like reductions: the reduced axes must be adjacent, so that the input is
+/// an `[outer, reduced, inner]` view.
+pub(crate) mod lower {
+    use proc_macro2::{Ident, TokenStream};
+    use quote::quote;
+
+    use crate::codegen::lower::{Lower, LowerCx, lit};
+    use crate::ir::DType;
+    use crate::ops::{OpError, OpResult};
+
+    pub(crate) fn lower_reduce(
+        r: &super::Reduce,
+        cx: &mut LowerCx,
+        kernel: Ident,
+    ) -> OpResult<TokenStream> {
+        let x = cx.view.in_ty(0)?.clone();
+        if x.dtype != DType::F32 {
+            return Err(OpError::new("only f32 inputs are lowered"));
+        }
+        let axes = match cx.view.const_input(1) {
+            Some(t) => Some(t.to_i64_vec()?),
+            None if cx.view.has_input(1) && cx.view.in_ty(1)?.numel() == 0 => Some(Vec::new()),
+            None if cx.view.has_input(1) => return Err(OpError::new("'axes' must be a constant")),
+            None => None,
+        };
+        let (mask, _) = r.plan(&x.shape, axes.as_deref())?;
+        let xi = cx.input(0)?;
+        let o = cx.output(0)?;
+        let Some(mask) = mask else {
+            return Ok(quote!(rt::index::copy(#xi, #o)));
+        };
+        let first = mask.iter().position(|&m| m).unwrap_or(0);
+        let last = mask.iter().rposition(|&m| m).unwrap_or(0);
+        if mask[first..=last].iter().any(|&m| !m) {
+            return Err(OpError::new("reducing non-adjacent axes is not lowered"));
+        }
+        let outer: usize = x.shape[..first].iter().product();
+        let red: usize = x.shape[first..=last].iter().product();
+        let inner: usize = x.shape[last + 1..].iter().product();
+        let (outer, red, inner) = (lit(outer), lit(red), lit(inner));
+        Ok(quote!(rt::reduce::#kernel(#xi, #o, #outer, #red, #inner)))
+    }
+
+    impl Lower for super::ReduceSum {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_reduce(&self.0, cx, crate::codegen::lower::ident("reduce_sum"))
+        }
+    }
+}

@@ -90,3 +90,18 @@ mod tests {
         assert!(r.target(&[2, 3], &[4, 2]).is_err());
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, lower_alias};
+    use crate::ops::{OpResult};
+    impl Lower for super::Reshape {
+        fn rule(&self, _n: &NodeView) -> Rule {
+            Rule::Alias
+        }
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_alias(cx)
+        }
+    }
+}

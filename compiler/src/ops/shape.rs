@@ -54,6 +54,9 @@ impl Operator for Shape {
     }
 }
 
+/// Always folded: every input is known at compile time once shapes are static.
+impl crate::codegen::Lower for Shape {}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -57,3 +57,20 @@ mod tests {
         assert!(v[3].is_nan());
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_unary};
+    use crate::ops::{OpResult};
+    impl Lower for super::Sigmoid {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_unary(cx, quote!(Sigmoid))
+        }
+    }
+}

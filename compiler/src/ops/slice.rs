@@ -276,3 +276,41 @@ mod tests {
         assert_eq!(Slice::parse(&ctx).unwrap(), Slice::Inputs);
     }
 }
+
+/// Lowering: a strided copy with the windows resolved at compile time.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+
+    use super::NAMES;
+    use crate::codegen::lower::{Lower, LowerCx, usizes};
+    use crate::ops::{OpError, OpResult};
+
+    impl Lower for super::Slice {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let x = cx.view.in_ty(0)?.clone();
+            let mut vals: [Option<Vec<i64>>; 4] = Default::default();
+            if let super::Slice::Inputs = self {
+                for (k, v) in vals.iter_mut().enumerate() {
+                    if cx.view.has_input(k + 1) {
+                        let t = cx.view.const_input(k + 1).ok_or_else(|| {
+                            OpError::new(format!("input '{}' must be a constant", NAMES[k]))
+                        })?;
+                        *v = Some(t.to_i64_vec()?);
+                    }
+                }
+            }
+            let w = self.plan(&x.shape, vals)?;
+            let starts: Vec<usize> = w.iter().map(|w| w.start.max(0) as usize).collect();
+            let steps = w.iter().map(|w| {
+                let s = proc_macro2::Literal::i64_unsuffixed(w.step);
+                quote!(#s)
+            });
+            let out: Vec<usize> = w.iter().map(|w| w.len).collect();
+            let (shape, st, os) = (usizes(&x.shape), usizes(&starts), usizes(&out));
+            let xi = cx.input(0)?;
+            let o = cx.output(0)?;
+            Ok(quote!(rt::index::slice(#xi, #shape, #st, &[#(#steps),*], #os, #o)))
+        }
+    }
+}

@@ -136,3 +136,41 @@ mod tests {
         assert_eq!(run(13, &big), vec![0.5, 0.5]);
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, lit, around};
+    use crate::ir::{DType};
+    use crate::ops::{OpError, OpResult};
+    use crate::ops::common::norm_axis;
+    impl Lower for super::Softmax {
+        fn rule(&self, _n: &NodeView) -> Rule {
+            Rule::InPlace(0)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let ty = cx.view.in_ty(0)?.clone();
+            if ty.dtype != DType::F32 {
+                return Err(OpError::new("only f32 inputs are lowered"));
+            }
+            let axis = norm_axis(self.axis, ty.rank())?;
+            let (o, a, i) = if self.flatten {
+                let outer: usize = ty.shape[..axis].iter().product();
+                (outer, ty.numel() / outer.max(1), 1)
+            } else {
+                around(&ty.shape, axis)
+            };
+            let (o, a, i) = (lit(o), lit(a), lit(i));
+            if cx.inplace() == Some(0) {
+                let out = cx.output(0)?;
+                Ok(quote!(rt::norm::softmax_inplace(#out, #o, #a, #i)))
+            } else {
+                let x = cx.input(0)?;
+                let out = cx.output(0)?;
+                Ok(quote!(rt::norm::softmax(#x, #out, #o, #a, #i)))
+            }
+        }
+    }
+}

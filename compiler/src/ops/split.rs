@@ -226,3 +226,41 @@ mod tests {
         assert!(err.0.contains("sums to 4"), "{err}");
     }
 }
+
+/// Lowering: one strided copy per output.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+
+    use crate::codegen::lower::{Lower, LowerCx, usizes};
+    use crate::ops::OpResult;
+
+    impl Lower for super::Split {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let x = cx.view.in_ty(0)?.clone();
+            let split = cx.view.const_input(1).map(|t| t.to_i64_vec()).transpose()?;
+            let (axis, sizes) = self.sizes(&x.shape, split.as_deref())?;
+            let shape = usizes(&x.shape);
+            let steps = {
+                let ones = x.shape.iter().map(|_| quote!(1));
+                quote!(&[#(#ones),*])
+            };
+            let xi = cx.input(0)?;
+            let mut calls = Vec::new();
+            let mut start = 0;
+            for (j, &len) in sizes.iter().enumerate() {
+                if cx.view.has_output(j) {
+                    let mut starts = vec![0; x.rank()];
+                    starts[axis] = start;
+                    let mut out_shape = x.shape.clone();
+                    out_shape[axis] = len;
+                    let (st, os) = (usizes(&starts), usizes(&out_shape));
+                    let o = cx.output(j)?;
+                    calls.push(quote!(rt::index::slice(#xi, #shape, #st, #steps, #os, #o);));
+                }
+                start += len;
+            }
+            Ok(quote!({ #(#calls)* }))
+        }
+    }
+}

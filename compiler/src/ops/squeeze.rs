@@ -87,3 +87,18 @@ mod tests {
         );
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, lower_alias};
+    use crate::ops::{OpResult};
+    impl Lower for super::Squeeze {
+        fn rule(&self, _n: &NodeView) -> Rule {
+            Rule::Alias
+        }
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_alias(cx)
+        }
+    }
+}

@@ -55,3 +55,20 @@ mod tests {
         assert!(err.0.starts_with("input 'A' has type bool"), "{err}");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, elementwise_rule, lower_binary};
+    use crate::ops::{OpResult};
+    impl Lower for super::Sub {
+        fn rule(&self, n: &NodeView) -> Rule {
+            elementwise_rule(n)
+        }
+
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_binary(cx, quote!(Sub))
+        }
+    }
+}

@@ -193,3 +193,31 @@ mod tests {
         assert_eq!(out[1].view::<i64>().unwrap(), &[1, 3]);
     }
 }
+
+/// Lowering: values and indices in one selection kernel (always sorted).
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+
+    use crate::codegen::lower::{Lower, LowerCx, around, lit};
+    use crate::ir::DType;
+    use crate::ops::{OpError, OpResult};
+
+    impl Lower for super::TopK {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let x = cx.view.in_ty(0)?.clone();
+            if x.dtype != DType::F32 {
+                return Err(OpError::new("only f32 inputs are lowered"));
+            }
+            let k_in = cx.view.const_input(1).map(|t| t.to_i64_vec()).transpose()?;
+            let (axis, k, _) = self.plan(&x.shape, k_in.as_deref())?;
+            let (o, a, i) = around(&x.shape, axis);
+            let (o, a, i, k) = (lit(o), lit(a), lit(i), lit(k));
+            let largest = self.largest;
+            let xi = cx.input(0)?;
+            let values = cx.output(0)?;
+            let indices = cx.output(1)?;
+            Ok(quote!(rt::reduce::topk(#xi, #values, #indices, #o, #a, #i, #k, #largest)))
+        }
+    }
+}

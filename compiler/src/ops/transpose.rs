@@ -90,3 +90,29 @@ mod tests {
         }
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, usizes};
+    use crate::ops::{OpResult};
+    use crate::ops::common::norm_axis;
+    impl Lower for super::Transpose {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let ty = cx.view.in_ty(0)?.clone();
+            let perm: Vec<usize> = match &self.perm {
+                Some(p) => p
+                    .iter()
+                    .map(|&a| norm_axis(a, ty.rank()))
+                    .collect::<OpResult<_>>()?,
+                None => (0..ty.rank()).rev().collect(),
+            };
+            let shape = usizes(&ty.shape);
+            let perm = usizes(&perm);
+            let x = cx.input(0)?;
+            let o = cx.output(0)?;
+            Ok(quote!(rt::index::transpose(#x, #shape, #perm, #o)))
+        }
+    }
+}

@@ -142,3 +142,18 @@ mod tests {
         assert!(err.0.contains("'axes'"), "{err}");
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, lower_alias};
+    use crate::ops::{OpResult};
+    impl Lower for super::Unsqueeze {
+        fn rule(&self, _n: &NodeView) -> Rule {
+            Rule::Alias
+        }
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            lower_alias(cx)
+        }
+    }
+}

@@ -200,3 +200,26 @@ mod tests {
         assert_eq!(out.view::<i32>().unwrap(), &[3, 5, 4, 5]);
     }
 }
+
+/// Lowering to a `blind-runtime` call.
+mod lower {
+    use proc_macro2::TokenStream;
+    use quote::quote;
+    use crate::codegen::lower::{Lower, LowerCx, broadcast_strides, usizes};
+    use crate::ops::{OpResult};
+    impl Lower for super::Where {
+        fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
+            let out = cx.view.out_ty(0)?.clone();
+            let st = |cx: &LowerCx, i: usize| -> OpResult<TokenStream> {
+                Ok(usizes(&broadcast_strides(&cx.view.in_ty(i)?.shape, &out.shape)))
+            };
+            let (sc, sx, sy) = (st(cx, 0)?, st(cx, 1)?, st(cx, 2)?);
+            let shape = usizes(&out.shape);
+            let c = cx.input(0)?;
+            let x = cx.input(1)?;
+            let y = cx.input(2)?;
+            let o = cx.output(0)?;
+            Ok(quote!(rt::elementwise::select(#c, #sc, #x, #sx, #y, #sy, #o, #shape)))
+        }
+    }
+}
