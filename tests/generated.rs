@@ -1,0 +1,146 @@
+//! The generated code of the shipped models (compiled by this package's `build.rs`) against
+//! the onnxruntime golden outputs: f32 within atol 1e-5 + rtol 1e-4, integers exactly. Running
+//! twice gives bit-identical outputs.
+
+use std::path::PathBuf;
+
+use blind::models::{ar_head, encoder, flow_head};
+use blind_compiler::ir::Tensor;
+use blind_compiler::testset::{self, TestSet, Tolerance};
+
+fn sets(model: &str) -> Vec<TestSet> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let dirs = testset::default_dirs(&root.join(format!("models/blind/{model}.onnx")));
+    assert!(dirs.len() >= 3, "{model}: golden sets");
+    dirs.iter().map(|d| testset::load(d).unwrap()).collect()
+}
+
+fn input<'a>(set: &'a TestSet, name: &str) -> &'a Tensor {
+    &set.inputs.iter().find(|(n, _)| n == name).unwrap().1
+}
+
+fn output<'a>(set: &'a TestSet, name: &str) -> &'a Tensor {
+    &set.outputs.iter().find(|(n, _)| n == name).unwrap().1
+}
+
+fn check(what: &str, set: &TestSet, got: Tensor, want: &Tensor) {
+    let c = testset::compare(want, &got, Tolerance::default());
+    assert!(c.ok(), "{what} on {}: {c:?}", set.dir.display());
+}
+
+fn f32s(shape: &[usize], v: &[f32]) -> Tensor {
+    Tensor::from_vec(shape.to_vec(), v.to_vec()).unwrap()
+}
+
+fn i64s(shape: &[usize], v: &[i64]) -> Tensor {
+    Tensor::from_vec(shape.to_vec(), v.to_vec()).unwrap()
+}
+
+fn run_encoder(set: &TestSet) -> Box<encoder::Outputs> {
+    let mut inputs = Box::new(encoder::Inputs::zeroed());
+    inputs
+        .speed
+        .copy_from_slice(input(set, "speed").view::<f32>().unwrap());
+    inputs
+        .curvature
+        .copy_from_slice(input(set, "curvature").view::<f32>().unwrap());
+    inputs
+        .indicator
+        .copy_from_slice(input(set, "indicator").view::<i64>().unwrap());
+    inputs
+        .vehicle_type
+        .copy_from_slice(input(set, "vehicle_type").view::<i64>().unwrap());
+    let mut arena = Box::new(encoder::Arena::new());
+    let mut out = Box::new(encoder::Outputs::zeroed());
+    encoder::run(&mut arena, &inputs, &mut out);
+    out
+}
+
+#[test]
+fn encoder_matches_onnxruntime() {
+    for set in sets("encoder") {
+        let out = run_encoder(&set);
+        check(
+            "tokens",
+            &set,
+            f32s(&encoder::TOKENS_SHAPE, &out.tokens),
+            output(&set, "tokens"),
+        );
+        let again = run_encoder(&set);
+        assert!(
+            out.tokens
+                .iter()
+                .zip(&again.tokens)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
+    }
+}
+
+#[test]
+fn ar_head_matches_onnxruntime() {
+    for set in sets("ar_head") {
+        let mut inputs = Box::new(ar_head::Inputs::zeroed());
+        inputs
+            .tokens
+            .copy_from_slice(input(&set, "tokens").view::<f32>().unwrap());
+        let mut arena = Box::new(ar_head::Arena::new());
+        let mut out = Box::new(ar_head::Outputs::zeroed());
+        ar_head::run(&mut arena, &inputs, &mut out);
+        check(
+            "mode_prob",
+            &set,
+            f32s(&ar_head::MODE_PROB_SHAPE, &out.mode_prob),
+            output(&set, "mode_prob"),
+        );
+        check(
+            "speed_bin",
+            &set,
+            i64s(&ar_head::SPEED_BIN_SHAPE, &out.speed_bin),
+            output(&set, "speed_bin"),
+        );
+        check(
+            "curvature_bin",
+            &set,
+            i64s(&ar_head::CURVATURE_BIN_SHAPE, &out.curvature_bin),
+            output(&set, "curvature_bin"),
+        );
+        let mut again = Box::new(ar_head::Outputs::zeroed());
+        ar_head::run(&mut arena, &inputs, &mut again);
+        assert_eq!(out, again);
+    }
+}
+
+#[test]
+fn flow_head_matches_onnxruntime() {
+    for set in sets("flow_head") {
+        let mut inputs = Box::new(flow_head::Inputs::zeroed());
+        inputs
+            .tokens
+            .copy_from_slice(input(&set, "tokens").view::<f32>().unwrap());
+        inputs
+            .x_t
+            .copy_from_slice(input(&set, "x_t").view::<f32>().unwrap());
+        inputs
+            .t
+            .copy_from_slice(input(&set, "t").view::<f32>().unwrap());
+        let mut arena = Box::new(flow_head::Arena::new());
+        let mut out = Box::new(flow_head::Outputs::zeroed());
+        flow_head::run(&mut arena, &inputs, &mut out);
+        check(
+            "velocity",
+            &set,
+            f32s(&flow_head::VELOCITY_SHAPE, &out.velocity),
+            output(&set, "velocity"),
+        );
+    }
+}
+
+#[test]
+fn metadata_travels_as_typed_consts() {
+    assert_eq!(ar_head::meta::SPEED_BIN_CENTERS.len(), 64);
+    assert_eq!(ar_head::meta::CURVATURE_BIN_CENTERS.len(), 256);
+    assert_eq!(ar_head::meta::K, 10);
+    assert_eq!(flow_head::meta::EULER_STEPS, 10);
+    assert_eq!(flow_head::meta::TRAJ_SCALE, [40.0, 5.0]);
+    assert!((ar_head::meta::SPEED_BIN_CENTERS[0] - 0.3125).abs() < 1e-6);
+}
