@@ -63,3 +63,26 @@ fn verify_passes_on_goldens_and_fails_on_a_wrong_one() {
     assert!(text.contains("MISMATCH"), "{text}");
     assert!(text.contains("1 of 12 outside"), "{text}");
 }
+
+/// The generated code of every exporter fixture against its onnxruntime goldens (the shipped
+/// models are checked the same way by the root package's `tests/generated.rs`).
+#[test]
+fn generated_code_of_every_fixture_matches_onnxruntime() {
+    let work = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("verify-fixtures");
+    let models = [
+        "models/fixtures/legacy17/encoder.onnx",
+        "models/fixtures/legacy17/ar_head.onnx",
+        "models/fixtures/legacy17/flow_head.onnx",
+        "models/fixtures/legacy17/ar_head_nngru.onnx",
+        "models/fixtures/dynamo23/encoder.onnx",
+        "models/fixtures/dynamo23/flow_head.onnx",
+    ];
+    let mut args = vec!["verify"];
+    args.extend(models);
+    let (code, text) = blindc(&args, &work);
+    assert_eq!(code, 0, "{text}");
+    assert!(
+        text.contains("generated code matches on all 24 test set(s)"),
+        "{text}"
+    );
+}

@@ -259,11 +259,13 @@ fn rewrite_comments(src: &str) -> String {
         let line = lines[i];
         let trimmed = line.trim_start();
         let indent = &line[..line.len() - trimmed.len()];
+        let after_comment = prev.starts_with(COMMENT_MACRO) || prev.starts_with("//");
         let item_start = !line.starts_with(' ')
             && !line.starts_with('}')
             && !line.is_empty()
             && (prev.starts_with('}') || prev.ends_with(';'))
-            && !prev.starts_with(' ');
+            && !prev.starts_with(' ')
+            && !after_comment;
         if item_start {
             out.push('\n');
         }

@@ -268,41 +268,47 @@ pub fn plan(g: &Graph) -> Plan {
         .max()
         .unwrap_or(0);
 
-    // Greedy placement, largest first; ties by first use, then by insertion order.
-    let mut order: Vec<usize> = (0..items.len()).collect();
-    order.sort_by_key(|&i| {
-        (
-            std::cmp::Reverse(items[i].1.len * items[i].1.dtype.size()),
-            items[i].1.start,
-            i,
-        )
-    });
-    let mut offsets = vec![0usize; items.len()];
-    let mut placed: Vec<usize> = Vec::new();
-    let mut pools: BTreeMap<DType, usize> = BTreeMap::new();
-    for i in order {
-        let gi = &items[i].1;
-        let a = align_elems(gi.dtype);
-        let size = round_up(gi.len.max(1), a);
-        let mut busy: Vec<(usize, usize)> = placed
-            .iter()
-            .map(|&p| (p, &items[p].1))
-            .filter(|(_, o)| o.dtype == gi.dtype && o.start <= gi.end && gi.start <= o.end)
-            .map(|(p, o)| (offsets[p], round_up(o.len.max(1), align_elems(o.dtype))))
-            .collect();
-        busy.sort();
-        let mut off = 0;
-        for (bo, bl) in busy {
-            if off + size <= bo {
-                break;
+    // Greedy placement under a few orderings (largest first, longest-lived first, ...), each
+    // with first-fit and best-fit gaps; the smallest arena wins. Ties keep the earlier
+    // strategy, so the result is deterministic.
+    let spans: Vec<Span> = items
+        .iter()
+        .map(|(_, gr)| Span {
+            dtype: gr.dtype,
+            size: round_up(gr.len.max(1), align_elems(gr.dtype)),
+            start: gr.start,
+            end: gr.end,
+        })
+        .collect();
+    let mut best: Option<(usize, Vec<usize>, bool)> = None;
+    for key in [Order::Size, Order::Life, Order::Area, Order::Start] {
+        for best_fit in [false, true] {
+            let order = ordered(&spans, key);
+            let bytes = arena_bytes(&place(&spans, &order, best_fit).1);
+            if best.as_ref().is_none_or(|b| bytes < b.0) {
+                best = Some((bytes, order, best_fit));
             }
-            off = off.max(bo + bl);
         }
-        offsets[i] = off;
-        placed.push(i);
-        let p = pools.entry(gi.dtype).or_insert(0);
-        *p = (*p).max(off + size);
     }
+    // Then a deterministic local search: swap two groups in the order, keep what does not grow
+    // the arena.
+    let (mut bytes, mut order, best_fit) = best.unwrap_or_default();
+    let mut rng = 0x9E37_79B9_7F4A_7C15u64;
+    let n = order.len();
+    for _ in 0..if n > 1 { SEARCH_STEPS } else { 0 } {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        let (a, b) = ((rng % n as u64) as usize, ((rng >> 32) % n as u64) as usize);
+        order.swap(a, b);
+        let candidate = arena_bytes(&place(&spans, &order, best_fit).1);
+        if candidate <= bytes {
+            bytes = candidate;
+        } else {
+            order.swap(a, b);
+        }
+    }
+    let (offsets, pools) = place(&spans, &order, best_fit);
 
     for (i, (_, gr)) in items.iter().enumerate() {
         for &m in &gr.members {
@@ -347,4 +353,84 @@ pub fn plan(g: &Graph) -> Plan {
             naive_bytes,
         },
     }
+}
+
+/// A group to place: pool, padded size in elements, first and last node.
+struct Span {
+    dtype: DType,
+    size: usize,
+    start: usize,
+    end: usize,
+}
+
+#[derive(Clone, Copy)]
+enum Order {
+    Size,
+    Life,
+    Area,
+    Start,
+}
+
+/// Steps of the local search over placement orders.
+const SEARCH_STEPS: usize = 2000;
+
+fn arena_bytes(pools: &BTreeMap<DType, usize>) -> usize {
+    pools.iter().map(|(d, n)| n * d.size()).sum()
+}
+
+/// The spans' indices sorted by `key`.
+fn ordered(spans: &[Span], key: Order) -> Vec<usize> {
+    let bytes = |s: &Span| s.size * s.dtype.size();
+    let life = |s: &Span| s.end - s.start + 1;
+    let mut order: Vec<usize> = (0..spans.len()).collect();
+    order.sort_by_key(|&i| {
+        let s = &spans[i];
+        let k = match key {
+            Order::Size => (std::cmp::Reverse(bytes(s)), s.start),
+            Order::Life => (std::cmp::Reverse(life(s)), std::cmp::Reverse(bytes(s)).0),
+            Order::Area => (std::cmp::Reverse(bytes(s) * life(s)), s.start),
+            Order::Start => (std::cmp::Reverse(0), s.start),
+        };
+        (k, i)
+    });
+    order
+}
+
+/// Places the spans in `order`, each at an offset of its pool where no span alive at the same
+/// time overlaps it: the lowest such offset, or with `best_fit` the tightest gap.
+fn place(spans: &[Span], order: &[usize], best_fit: bool) -> (Vec<usize>, BTreeMap<DType, usize>) {
+    let mut offsets = vec![0usize; spans.len()];
+    let mut placed: Vec<usize> = Vec::new();
+    let mut pools: BTreeMap<DType, usize> = BTreeMap::new();
+    for &i in order {
+        let s = &spans[i];
+        let mut busy: Vec<(usize, usize)> = placed
+            .iter()
+            .map(|&p| (p, &spans[p]))
+            .filter(|(_, o)| o.dtype == s.dtype && o.start <= s.end && s.start <= o.end)
+            .map(|(p, o)| (offsets[p], o.size))
+            .collect();
+        busy.sort();
+        // Gaps between busy regions (the last one unbounded).
+        let mut gaps: Vec<(usize, usize)> = Vec::new();
+        let mut at = 0;
+        for (bo, bl) in busy {
+            if bo > at {
+                gaps.push((at, bo - at));
+            }
+            at = at.max(bo + bl);
+        }
+        gaps.push((at, usize::MAX));
+        let fits = gaps.iter().filter(|g| g.1 >= s.size);
+        let off = if best_fit {
+            fits.min_by_key(|g| (g.1, g.0)).map_or(at, |g| g.0)
+        } else {
+            fits.map(|g| g.0).next().unwrap_or(at)
+        };
+        offsets[i] = off;
+        placed.push(i);
+        let p = pools.entry(s.dtype).or_insert(0);
+        *p = (*p).max(off + s.size);
+    }
+    (offsets, pools)
 }
