@@ -3,9 +3,9 @@
 //! inputs turned into initializers (the "constant" variant), so that every op is also exercised
 //! by constant folding.
 //!
-//! Cases we do not support are listed in the manifest `tests/onnx-node-manifest/*.txt` (one
-//! file per op family), one per line as `case: reason` (both variants) or
-//! `case@constant: reason`. The test fails on any failure that
+//! Cases we do not support are listed in the manifest `tests/onnx-node-manifest.txt`, one per
+//! line as `case: reason` (both variants), `case@input: reason` (as given only) or
+//! `case@constant: reason` (inputs as initializers only). The test fails on any failure that
 //! is not listed, and on any listed case that passes (the manifest must stay true).
 //! `BLIND_NODE_FILTER=substring` runs a subset while developing an op; `BLIND_NODE_REPORT=1`
 //! prints every listed case's reason next to its actual error.
@@ -31,28 +31,19 @@ fn root() -> PathBuf {
 }
 
 fn manifest() -> BTreeMap<String, String> {
-    let dir = root().join("tests/onnx-node-manifest");
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .expect("tests/onnx-node-manifest")
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "txt"))
-        .collect();
-    files.sort();
+    let path = root().join("tests/onnx-node-manifest.txt");
+    let text = std::fs::read_to_string(&path).expect("tests/onnx-node-manifest.txt");
     let mut out = BTreeMap::new();
-    for f in files {
-        let text = std::fs::read_to_string(&f).unwrap();
-        for l in text.lines().map(str::trim) {
-            if l.is_empty() || l.starts_with('#') {
-                continue;
-            }
-            let (k, why) = l
-                .split_once(':')
-                .unwrap_or_else(|| panic!("{}: '{l}' is not 'case: reason'", f.display()));
-            assert!(!why.trim().is_empty(), "manifest entry '{k}' has no reason");
-            let prev = out.insert(k.trim().to_string(), why.trim().to_string());
-            assert!(prev.is_none(), "manifest lists '{k}' twice");
+    for l in text.lines().map(str::trim) {
+        if l.is_empty() || l.starts_with('#') {
+            continue;
         }
+        let (k, why) = l
+            .split_once(':')
+            .unwrap_or_else(|| panic!("{}: '{l}' is not 'case: reason'", path.display()));
+        assert!(!why.trim().is_empty(), "manifest entry '{k}' has no reason");
+        let prev = out.insert(k.trim().to_string(), why.trim().to_string());
+        assert!(prev.is_none(), "manifest lists '{k}' twice");
     }
     out
 }
@@ -174,7 +165,7 @@ fn onnx_node_tests() {
         println!("FAIL {f}");
     }
     for s in &stale {
-        println!("STALE {s} passes: remove it from tests/onnx-node-manifest/");
+        println!("STALE {s} passes: remove it from tests/onnx-node-manifest.txt");
     }
     assert!(
         failures.is_empty() && stale.is_empty(),
