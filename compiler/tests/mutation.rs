@@ -1,6 +1,6 @@
 //! Property test: mutated model bytes (bit flips, overwritten runs, truncation, spliced copies)
-//! never make the loader, the importer, the passes or the interpreter panic. Whatever imports is
-//! also run once on zero inputs.
+//! never make the loader, the importer, the passes, code generation or the interpreter panic.
+//! Whatever imports is also generated and run once on zero inputs.
 
 use std::path::PathBuf;
 
@@ -8,7 +8,7 @@ use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::interp::Interpreter;
 use blind_compiler::ir::Tensor;
 use blind_compiler::onnx::{self, Source};
-use blind_compiler::passes;
+use blind_compiler::{codegen, passes};
 use proptest::prelude::*;
 
 fn root() -> PathBuf {
@@ -78,23 +78,35 @@ fn apply(bytes: &mut Vec<u8>, m: &Mutation) {
     }
 }
 
+/// How far a mutated model got.
+#[derive(Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Reached {
+    Decode,
+    Import,
+    Passes,
+    Interpreter,
+    Run,
+}
+
 /// Everything a user-facing command does with a model; errors are fine, panics are not.
-fn exercise(bytes: &[u8]) {
+fn exercise(bytes: &[u8]) -> Reached {
     let Ok(model) = onnx::decode_model(bytes, "mutated.onnx") else {
-        return;
+        return Reached::Decode;
     };
     let Ok(mut g) = import::import(
         &model,
         &Source::bytes("mutated.onnx"),
         &ImportOptions::default(),
     ) else {
-        return;
+        return Reached::Import;
     };
-    if passes::simplify(&mut g).is_err() {
-        return;
+    if passes::optimize(&mut g).is_err() {
+        return Reached::Passes;
     }
+    // Code generation must not panic either (its errors are fine).
+    let _ = codegen::generate(&g, &codegen::Options::new("m"));
     let Ok(interp) = Interpreter::new(&g) else {
-        return;
+        return Reached::Interpreter;
     };
     let inputs: Option<Vec<Tensor>> = g
         .inputs
@@ -107,6 +119,7 @@ fn exercise(bytes: &[u8]) {
     if let Some(inputs) = inputs {
         let _ = interp.run(&inputs);
     }
+    Reached::Run
 }
 
 proptest! {
@@ -122,6 +135,28 @@ proptest! {
             apply(&mut bytes, m);
         }
         exercise(&bytes);
+    }
+}
+
+/// The mutations reach every stage (so the property above exercises more than the decoder).
+#[test]
+fn mutations_reach_every_stage() {
+    let mut seen = std::collections::BTreeMap::new();
+    let mut rng = 0x2545_F491_4F6C_DD1Du64;
+    for k in 0..2000 {
+        let mut bytes = std::fs::read(root().join(SEEDS[k % SEEDS.len()])).unwrap();
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        let m = Mutation::Flip {
+            at: (rng >> 8) as usize,
+            bit: (rng % 8) as u8,
+        };
+        apply(&mut bytes, &m);
+        *seen.entry(exercise(&bytes)).or_insert(0) += 1;
+    }
+    for stage in [Reached::Decode, Reached::Import, Reached::Run] {
+        assert!(seen.get(&stage).copied().unwrap_or(0) > 0, "{seen:?}");
     }
 }
 

@@ -8,6 +8,7 @@
 //!
 //! [`simplify`] runs them in that order; after it, every value has a static type, the nodes are
 //! in execution order, and every node that could be computed at compile time is gone.
+//! [`optimize`] then applies the fusion rewrites of [`fuse`].
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -16,7 +17,15 @@ use crate::error::{Error, NodeProblem, Result};
 use crate::ir::Graph;
 use crate::ops::{Fact, Op, Operator};
 
-/// Runs all passes of this module.
+pub mod fuse;
+
+/// [`simplify`], then every fusion rewrite: what code generation compiles.
+pub fn optimize(g: &mut Graph) -> Result<Vec<(&'static str, usize)>> {
+    simplify(g)?;
+    fuse::fuse(g)
+}
+
+/// Runs the simplifying passes of this module.
 pub fn simplify(g: &mut Graph) -> Result<()> {
     infer_and_fold(g)?;
     remove_identities(g);

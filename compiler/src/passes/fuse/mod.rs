@@ -1,0 +1,77 @@
+//! Fusion rewrites: each is a small, named pass that recognises a pattern of nodes and replaces
+//! it by fewer, larger ops that one kernel runs. A rewrite only appends new nodes and reroutes
+//! the readers of the pattern's output; [`crate::passes::simplify`] afterwards sorts, types the
+//! new values and drops what became dead.
+//!
+//! | rewrite | pattern → result |
+//! |---|---|
+//!
+//! Each rewrite is tested equal to the unfused graph by the reference interpreter.
+
+use crate::error::Result;
+use crate::ir::{Graph, Node, ValueId};
+use crate::ops::Op;
+
+/// A named rewrite; `run` returns how many sites it rewrote.
+pub struct Rewrite {
+    pub name: &'static str,
+    pub run: fn(&mut Graph) -> Result<usize>,
+}
+
+/// All rewrites, in the order [`fuse`] applies them.
+pub const REWRITES: &[Rewrite] = &[];
+
+/// Applies every rewrite once, in order, re-simplifying after each that changed the graph.
+/// Returns (name, sites) per rewrite.
+pub fn fuse(g: &mut Graph) -> Result<Vec<(&'static str, usize)>> {
+    let mut report = Vec::new();
+    for r in REWRITES {
+        let n = (r.run)(g)?;
+        if n > 0 {
+            super::simplify(g)?;
+        }
+        report.push((r.name, n));
+    }
+    Ok(report)
+}
+
+/// Helpers for writing rewrites.
+impl Graph {
+    /// Appends a node whose outputs are new, untyped values named `<name>:<k>`; returns their ids.
+    pub fn push_node(
+        &mut self,
+        name: &str,
+        op: Op,
+        inputs: Vec<Option<ValueId>>,
+        n_outputs: usize,
+    ) -> Vec<ValueId> {
+        let outs: Vec<ValueId> = (0..n_outputs)
+            .map(|k| self.add_value(format!("{name}:{k}"), None))
+            .collect();
+        self.nodes.push(Node {
+            name: name.to_string(),
+            op,
+            inputs,
+            outputs: outs.iter().map(|&o| Some(o)).collect(),
+        });
+        outs
+    }
+
+    /// Makes every reader of `old` (nodes and graph outputs) read `new` instead. A graph output
+    /// keeps its name: `new` takes it over.
+    pub fn replace_uses(&mut self, old: ValueId, new: ValueId) {
+        for n in &mut self.nodes {
+            for i in n.inputs.iter_mut().flatten() {
+                if *i == old {
+                    *i = new;
+                }
+            }
+        }
+        if let Some(pos) = self.outputs.iter().position(|&o| o == old) {
+            self.outputs[pos] = new;
+            let name = std::mem::take(&mut self.values[old].name);
+            self.values[old].name = format!("{name}:replaced");
+            self.values[new].name = name;
+        }
+    }
+}
