@@ -129,7 +129,7 @@ pub fn default_module_name(path: &Path) -> String {
 /// Imports, simplifies and generates one model.
 pub fn compile(path: &Path, module: &str, opts: &ImportOptions) -> Result<Generated> {
     let mut g = import::load(path, opts)?;
-    passes::simplify(&mut g)?;
+    passes::optimize(&mut g)?;
     codegen::generate(&g, &Options::new(module))
 }
 

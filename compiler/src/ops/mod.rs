@@ -107,20 +107,27 @@ pub trait Operator {
 }
 
 macro_rules! registry {
-    ($($variant:ident => $module:ident,)*) => {
+    (
+        onnx: { $($variant:ident => $module:ident,)* }
+        internal: { $($ivariant:ident => $imodule:ident,)* }
+    ) => {
         $(pub mod $module;)*
+        $(pub mod $imodule;)*
 
-        /// Every op the IR knows, as a typed struct with its attributes.
+        /// Every op the IR knows, as a typed struct with its attributes: the ONNX ops the
+        /// importer accepts, then the compiler's own fused ops (which only rewrites create).
         #[derive(Clone, Debug)]
         pub enum Op {
             $($variant($module::$variant),)*
+            $($ivariant($imodule::$ivariant),)*
         }
 
         impl Op {
-            /// The ONNX op type.
+            /// The ONNX op type (or the fused op's name).
             pub fn op_type(&self) -> &'static str {
                 match self {
                     $(Op::$variant(_) => stringify!($variant),)*
+                    $(Op::$ivariant(_) => stringify!($ivariant),)*
                 }
             }
 
@@ -128,6 +135,7 @@ macro_rules! registry {
             pub fn operator(&self) -> &dyn Operator {
                 match self {
                     $(Op::$variant(o) => o,)*
+                    $(Op::$ivariant(o) => o,)*
                 }
             }
 
@@ -135,6 +143,7 @@ macro_rules! registry {
             pub fn lowering(&self) -> &dyn crate::codegen::Lower {
                 match self {
                     $(Op::$variant(o) => o,)*
+                    $(Op::$ivariant(o) => o,)*
                 }
             }
 
@@ -153,6 +162,7 @@ macro_rules! registry {
 }
 
 registry! {
+    onnx: {
     Add => add,
     ArgMax => argmax,
     Attention => attention,
@@ -202,6 +212,10 @@ registry! {
     Transpose => transpose,
     Unsqueeze => unsqueeze,
     Where => where_op,
+    }
+    internal: {
+    Linear => linear,
+    }
 }
 
 impl Operator for Op {

@@ -5,8 +5,11 @@
 //!
 //! | rewrite | pattern → result |
 //! |---|---|
+//! | [`linear`] | MatMul/Gemm with a constant weight (+ bias Add, + activation, + residual Add) → `Linear` |
 //!
 //! Each rewrite is tested equal to the unfused graph by the reference interpreter.
+
+pub mod linear;
 
 use crate::error::Result;
 use crate::ir::{Graph, Node, ValueId};
@@ -19,7 +22,10 @@ pub struct Rewrite {
 }
 
 /// All rewrites, in the order [`fuse`] applies them.
-pub const REWRITES: &[Rewrite] = &[];
+pub const REWRITES: &[Rewrite] = &[Rewrite {
+    name: "linear",
+    run: linear::run,
+}];
 
 /// Applies every rewrite once, in order, re-simplifying after each that changed the graph.
 /// Returns (name, sites) per rewrite.
@@ -73,5 +79,14 @@ impl Graph {
             self.values[old].name = format!("{name}:replaced");
             self.values[new].name = name;
         }
+    }
+}
+
+impl Graph {
+    /// Adds a constant value.
+    pub fn add_const(&mut self, name: &str, t: crate::ir::Tensor) -> ValueId {
+        let id = self.add_value(name.to_string(), Some(t.ty()));
+        self.values[id].konst = Some(std::sync::Arc::new(t));
+        id
     }
 }
