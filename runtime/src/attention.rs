@@ -1,8 +1,9 @@
 //! Fused scaled-dot-product attention (ONNX `Attention`, or the MatMul–Softmax–MatMul pattern
-//! the compiler fuses), one query row at a time with a `kv_len` scratch row.
+//! the compiler fuses): per head, `Q·Kᵀ` and `P·V` as register-blocked products over a group of
+//! query rows held in the scratch, the masked softmax row by row in between.
 
-use crate::linalg::dot;
-use crate::strided::{sub, sub_mut};
+use crate::gemm::{BSrc, Strided, gemm_strided};
+use crate::strided::sub_mut;
 
 /// Sizes of one attention call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -111,9 +112,13 @@ impl Mask<'_> {
     }
 }
 
-/// Scratch elements [`attention`] needs: one row of scores, `kv_len`.
+/// Scratch elements for [`attention`] at full speed: the scores of every query row of one head,
+/// `q_len·kv_len`. Less works too, down to one row (`kv_len`): the rows of a head are then
+/// processed `⌊scratch / kv_len⌋` at a time, with identical results (but the keys are
+/// re-packed for every group of rows).
 pub const fn attention_scratch_len(dims: &AttnDims) -> usize {
-    dims.kv_len
+    let rows = if dims.q_len == 0 { 1 } else { dims.q_len };
+    dims.kv_len.saturating_mul(rows)
 }
 
 /// Scaled-dot-product attention with optional mask, causal masking, grouped-query heads and
@@ -134,7 +139,11 @@ pub const fn attention_scratch_len(dims: &AttnDims) -> usize {
 /// A row where every key is excluded, or whose largest score is −inf, is written as zeros (as the
 /// ONNX reference and onnxruntime: no NaN). A NaN score makes its row NaN.
 ///
-/// `scores` is scratch of at least [`attention_scratch_len`] = `kv_len` elements.
+/// Steps 1 and 4 run on the register-blocked engine of [`crate::gemm`] (`Q·Kᵀ` and `P·V` for a
+/// group of query rows at a time, same order of operations per element), step 2–3 row by row.
+///
+/// `scores` is scratch of at least `kv_len` elements; [`attention_scratch_len`] =
+/// `q_len·kv_len` lets a head's rows run in one group (fastest).
 ///
 /// Contract: `kv_heads > 0` and `q_heads % kv_heads == 0`; every row the layouts address for
 /// `dims` lies inside its slice (`q`, `k`: `head_dim` wide; `v`, `out`: `v_head_dim` wide); the
@@ -171,62 +180,180 @@ pub fn attention(
     if group == 0 {
         return;
     }
-    let Some(scores) = scores.get_mut(..d.kv_len) else {
-        return;
+    let rows_per_pass = match scores.len().checked_div(d.kv_len) {
+        Some(r) => r.min(d.q_len),
+        None => d.q_len, // kv_len == 0: no scores to hold
     };
+    if rows_per_pass == 0 {
+        return;
+    }
     for b in 0..d.batch {
         for h in 0..d.q_heads {
             let kvh = h / group;
-            for i in 0..d.q_len {
-                let (Some(qrow), Some(orow)) = (
-                    sub(q, ql.at(b, h, i), d.head_dim),
-                    sub_mut(out, ol.at(b, h, i), d.v_head_dim),
-                ) else {
-                    return;
+            let (Some(kh), Some(vh)) = (k.get(kl.at(b, kvh, 0)..), v.get(vl.at(b, kvh, 0)..))
+            else {
+                return;
+            };
+            let mut i0 = 0;
+            while i0 < d.q_len {
+                let nr = rows_per_pass.min(d.q_len - i0);
+                let head = Head {
+                    b,
+                    h,
+                    kh,
+                    vh,
+                    kl,
+                    vl,
                 };
-                let mut any_allowed = false;
-                let mut max = f32::NEG_INFINITY;
-                for (j, s) in scores.iter_mut().enumerate() {
-                    let Some(krow) = sub(k, kl.at(b, kvh, j), d.head_dim) else {
-                        return;
-                    };
-                    let mut x = scale * dot(qrow, krow);
-                    if softcap > 0.0 {
-                        x = softcap * libm::tanhf(x / softcap);
-                    }
-                    let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
-                    *s = match mask.bias(b, h, i, j) {
-                        Some(bias) if allowed_by_causal => {
-                            any_allowed = true;
-                            x + bias
-                        }
-                        _ => f32::NEG_INFINITY,
-                    };
-                    if *s > max || s.is_nan() {
-                        max = *s;
-                    }
+                if !rows_pass(
+                    &head,
+                    q,
+                    ql,
+                    out,
+                    ol,
+                    &mask,
+                    scores,
+                    &d,
+                    [i0, nr],
+                    scale,
+                    causal,
+                    softcap,
+                ) {
+                    return;
                 }
-                orow.fill(0.0);
-                if !any_allowed || max == f32::NEG_INFINITY {
-                    continue;
-                }
-                let mut sum = 0.0f32;
-                for s in scores.iter_mut() {
-                    *s = libm::expf(*s - max);
-                    sum += *s;
-                }
-                for (j, &e) in scores.iter().enumerate() {
-                    let Some(vrow) = sub(v, vl.at(b, kvh, j), d.v_head_dim) else {
-                        return;
-                    };
-                    let p = e / sum;
-                    for (o, &vv) in orow.iter_mut().zip(vrow) {
-                        *o += p * vv;
-                    }
-                }
+                i0 += nr;
             }
         }
     }
+}
+
+/// The key and value rows of one (batch, head).
+struct Head<'a> {
+    b: usize,
+    h: usize,
+    kh: &'a [f32],
+    vh: &'a [f32],
+    kl: Layout,
+    vl: Layout,
+}
+
+/// Query rows `i0..i0 + nr` of one head; `false` when an operand is too short.
+#[allow(clippy::too_many_arguments)]
+fn rows_pass(
+    hd: &Head,
+    q: &[f32],
+    ql: Layout,
+    out: &mut [f32],
+    ol: Layout,
+    mask: &Mask,
+    scores: &mut [f32],
+    d: &AttnDims,
+    [i0, nr]: [usize; 2],
+    scale: f32,
+    causal: Option<usize>,
+    softcap: f32,
+) -> bool {
+    let (b, h) = (hd.b, hd.h);
+    let Some(o) = out.get_mut(ol.at(b, h, i0)..) else {
+        return false;
+    };
+    let Some(s) = scores.get_mut(..nr.saturating_mul(d.kv_len)) else {
+        return false;
+    };
+    if d.kv_len == 0 {
+        for r in 0..nr {
+            if let Some(row) = sub_mut(o, r.wrapping_mul(ol.row), d.v_head_dim) {
+                row.fill(0.0);
+            }
+        }
+        return true;
+    }
+    let Some(qa) = q.get(ql.at(b, h, i0)..) else {
+        return false;
+    };
+    // 1. Raw dot products q·kᵀ for the group.
+    gemm_strided(
+        &Strided {
+            a: qa,
+            lda: ql.row,
+            b: BSrc::Cols(hd.kh, hd.kl.row),
+            bias: None,
+            m: nr,
+            k: d.head_dim,
+            n: d.kv_len,
+            ldo: d.kv_len,
+        },
+        s,
+    );
+    // 2–3. Scale, softcap, mask and softmax each row into probabilities; a row with no key
+    // left becomes all zeros (a real row of probabilities always has an element > 0).
+    let plain = matches!(mask, Mask::None) && causal.is_none();
+    for (r, row) in s.chunks_exact_mut(d.kv_len).enumerate() {
+        let i = i0 + r;
+        let mut any_allowed = plain;
+        if softcap > 0.0 {
+            for sj in row.iter_mut() {
+                *sj = softcap * libm::tanhf((scale * *sj) / softcap);
+            }
+        } else {
+            for sj in row.iter_mut() {
+                *sj *= scale;
+            }
+        }
+        if plain {
+            // No mask: ONNX adds a zero bias (which turns −0 into +0).
+            for sj in row.iter_mut() {
+                *sj += 0.0;
+            }
+        } else {
+            for (j, sj) in row.iter_mut().enumerate() {
+                let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
+                *sj = match mask.bias(b, h, i, j) {
+                    Some(bias) if allowed_by_causal => {
+                        any_allowed = true;
+                        *sj + bias
+                    }
+                    _ => f32::NEG_INFINITY,
+                };
+            }
+        }
+        let max = row.iter().fold(
+            f32::NEG_INFINITY,
+            |m, &v| {
+                if v > m || v.is_nan() { v } else { m }
+            },
+        );
+        if !any_allowed || max == f32::NEG_INFINITY {
+            row.fill(0.0);
+            continue;
+        }
+        let sum = crate::math::exp_sub_sum(row, max);
+        for sj in row.iter_mut() {
+            *sj /= sum;
+        }
+    }
+    // 4. out = p·v for the group.
+    gemm_strided(
+        &Strided {
+            a: s,
+            lda: d.kv_len,
+            b: BSrc::Rows(hd.vh, hd.vl.row),
+            bias: None,
+            m: nr,
+            k: d.kv_len,
+            n: d.v_head_dim,
+            ldo: ol.row,
+        },
+        o,
+    );
+    for (r, row) in s.chunks_exact(d.kv_len).enumerate() {
+        if row.iter().all(|&p| p == 0.0) {
+            if let Some(orow) = sub_mut(o, r.wrapping_mul(ol.row), d.v_head_dim) {
+                orow.fill(0.0);
+            }
+        }
+    }
+    true
 }
 
 /// Whether every row of a `[n0, n1, n2]` × `width` tensor addressed by `l` lies inside `len`.
@@ -244,6 +371,7 @@ fn layout_fits(len: usize, l: Layout, [n0, n1, n2, width]: [usize; 4]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::strided::sub;
     use crate::test_support::{Rng, assert_close, ok, violates};
     use std::vec;
     use std::vec::Vec;
@@ -366,6 +494,139 @@ mod tests {
         out
     }
 
+    /// The previous kernel (one query row at a time, scalar dot products), kept as the
+    /// bit-exact reference of the order of operations.
+    #[allow(clippy::too_many_arguments)]
+    fn row_at_a_time(
+        q: &[f32],
+        ql: Layout,
+        k: &[f32],
+        kl: Layout,
+        v: &[f32],
+        vl: Layout,
+        out: &mut [f32],
+        ol: Layout,
+        mask: Mask,
+        scores: &mut [f32],
+        dims: AttnDims,
+        scale: f32,
+        causal: Option<usize>,
+        softcap: f32,
+    ) {
+        let d = dims;
+        let group = d.q_heads.checked_div(d.kv_heads).unwrap_or(0);
+        let _ = (group > 0
+            && d.q_heads.is_multiple_of(d.kv_heads)
+            && layout_fits(q.len(), ql, [d.batch, d.q_heads, d.q_len, d.head_dim])
+            && layout_fits(k.len(), kl, [d.batch, d.kv_heads, d.kv_len, d.head_dim])
+            && layout_fits(v.len(), vl, [d.batch, d.kv_heads, d.kv_len, d.v_head_dim])
+            && layout_fits(out.len(), ol, [d.batch, d.q_heads, d.q_len, d.v_head_dim])
+            && mask.fits(&d)
+            && scores.len() >= d.kv_len,);
+        if group == 0 {
+            return;
+        }
+        let Some(scores) = scores.get_mut(..d.kv_len) else {
+            return;
+        };
+        for b in 0..d.batch {
+            for h in 0..d.q_heads {
+                let kvh = h / group;
+                for i in 0..d.q_len {
+                    let (Some(qrow), Some(orow)) = (
+                        sub(q, ql.at(b, h, i), d.head_dim),
+                        sub_mut(out, ol.at(b, h, i), d.v_head_dim),
+                    ) else {
+                        return;
+                    };
+                    let mut any_allowed = false;
+                    let mut max = f32::NEG_INFINITY;
+                    for (j, s) in scores.iter_mut().enumerate() {
+                        let Some(krow) = sub(k, kl.at(b, kvh, j), d.head_dim) else {
+                            return;
+                        };
+                        let mut x =
+                            scale * qrow.iter().zip(krow).fold(0.0, |s, (&a, &b)| s + a * b);
+                        if softcap > 0.0 {
+                            x = softcap * libm::tanhf(x / softcap);
+                        }
+                        let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
+                        *s = match mask.bias(b, h, i, j) {
+                            Some(bias) if allowed_by_causal => {
+                                any_allowed = true;
+                                x + bias
+                            }
+                            _ => f32::NEG_INFINITY,
+                        };
+                        if *s > max || s.is_nan() {
+                            max = *s;
+                        }
+                    }
+                    orow.fill(0.0);
+                    if !any_allowed || max == f32::NEG_INFINITY {
+                        continue;
+                    }
+                    let mut sum = 0.0f32;
+                    for s in scores.iter_mut() {
+                        *s = libm::expf(*s - max);
+                        sum += *s;
+                    }
+                    for (j, &e) in scores.iter().enumerate() {
+                        let Some(vrow) = sub(v, vl.at(b, kvh, j), d.v_head_dim) else {
+                            return;
+                        };
+                        let p = e / sum;
+                        for (o, &vv) in orow.iter_mut().zip(vrow) {
+                            *o += p * vv;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// [`attention`] on contiguous [B, H, L, d] operands with `scratch` elements of scratch.
+    #[allow(clippy::too_many_arguments)]
+    fn run_scratch(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        d: AttnDims,
+        mask: Mask,
+        scale: f32,
+        causal: Option<usize>,
+        softcap: f32,
+        scratch: usize,
+        old: bool,
+    ) -> Vec<f32> {
+        let mut out = vec![f32::NAN; d.batch * d.q_heads * d.q_len * d.v_head_dim];
+        let mut scores = vec![0.0; scratch];
+        let f = if old { row_at_a_time } else { attention };
+        ok(|| {
+            f(
+                q,
+                Layout::bhld(d.q_heads, d.q_len, d.head_dim),
+                k,
+                Layout::bhld(d.kv_heads, d.kv_len, d.head_dim),
+                v,
+                Layout::bhld(d.kv_heads, d.kv_len, d.v_head_dim),
+                &mut out,
+                Layout::bhld(d.q_heads, d.q_len, d.v_head_dim),
+                mask,
+                &mut scores,
+                d,
+                scale,
+                causal,
+                softcap,
+            )
+        });
+        out
+    }
+
+    fn bits(x: &[f32]) -> Vec<u32> {
+        x.iter().map(|v| v.to_bits()).collect()
+    }
+
     #[test]
     fn matches_onnxruntime_golden() {
         // onnxruntime 1.32, Attention-23, Q [1,2,3,4], K [1,1,5,4], V [1,1,5,2] (GQA 2:1),
@@ -450,6 +711,9 @@ mod tests {
             dims(2, 4, 2, 3, 7, 8, 5),
             dims(2, 6, 1, 5, 4, 3, 6),
             dims(1, 2, 2, 10, 37, 16, 16),
+            dims(1, 2, 1, 37, 37, 16, 16),
+            dims(2, 1, 1, 10, 300, 20, 17),
+            dims(1, 2, 2, 3, 0, 4, 4),
         ];
         for d in cases {
             let q: Vec<f32> = rng.vec(d.batch * d.q_heads * d.q_len * d.head_dim);
@@ -499,6 +763,20 @@ mod tests {
                         let got = run4(&q, &k, &v, d, mask, scale, causal, softcap);
                         let want = naive(&q, &k, &v, d, f, scale, causal, softcap);
                         assert_close(&got, &want, 2e-5);
+                        // Bit-identical to the row-at-a-time kernel, whatever the scratch.
+                        let args = (&q[..], &k[..], &v[..], d, mask, scale, causal, softcap);
+                        let one = d.kv_len.max(1);
+                        let old = run_scratch(
+                            args.0, args.1, args.2, d, mask, scale, causal, softcap, one, true,
+                        );
+                        assert_eq!(bits(&got), bits(&old));
+                        for scratch in [one, 2 * one + 1, 3 * one] {
+                            let o = run_scratch(
+                                args.0, args.1, args.2, d, mask, scale, causal, softcap, scratch,
+                                false,
+                            );
+                            assert_eq!(bits(&o), bits(&old), "scratch {scratch}");
+                        }
                     }
                 }
             }

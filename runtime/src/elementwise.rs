@@ -335,7 +335,7 @@ pub enum UnOp {
     Neg,
     /// `libm::sqrtf` (correctly rounded; NaN for negative x).
     Sqrt,
-    /// `libm::expf`.
+    /// `libm::expf` (computed by the bit-identical, vectorisable [`crate::math::expf`]).
     Exp,
     /// `libm::erff`.
     Erf,
@@ -360,14 +360,14 @@ pub enum UnOp {
     Reciprocal,
 }
 
+/// `1 / (1 + exp(-x))` for `x ≥ 0`, else `e / (1 + e)` with `e = exp(x)`; branch-free (with
+/// [`crate::math::expf`], bit-identical to `libm::expf`) so slices vectorise.
 #[inline]
 fn sigmoid(x: f32) -> f32 {
-    if x >= 0.0 {
-        1.0 / (1.0 + libm::expf(-x))
-    } else {
-        let e = libm::expf(x);
-        e / (1.0 + e)
-    }
+    let pos = x >= 0.0;
+    let e = crate::math::expf(if pos { -x } else { x });
+    let num = if pos { 1.0 } else { e };
+    num / (1.0 + e)
 }
 
 #[inline]
@@ -399,7 +399,7 @@ macro_rules! per_unop {
                 $body
             }
             UnOp::Exp => {
-                let $f = libm::expf;
+                let $f = crate::math::expf;
                 $body
             }
             UnOp::Erf => {

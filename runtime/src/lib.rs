@@ -5,7 +5,9 @@
 //! - `#![no_std]`, no `alloc`, no threads, no recursion; the only dependency is `libm` (software
 //!   float functions), so transcendental results are the same on every target.
 //! - Deterministic: every reduction sums in a fixed order (ascending index unless a kernel's docs
-//!   say otherwise), independent of the data. No fused multiply-add is introduced.
+//!   say otherwise), independent of the data and of the target's SIMD features (vectorised
+//!   kernels compute several independent sums side by side, never split one). No fused
+//!   multiply-add is introduced, so results are bit-identical on every target.
 //! - Panic-free: no out-of-bounds indexing, no unwrap, no integer overflow, no integer division by
 //!   zero. Each kernel documents its size contract; the generated code proves it at compile time
 //!   and debug builds check it with `debug_assert!`. A caller that breaks a contract gets garbage
@@ -16,7 +18,9 @@
 //! |---|---|
 //! | [`arena`] | disjoint views of the one scratch pool: [`arena::view`], [`arena::view_mut`], [`arena::split`] |
 //! | [`elementwise`] | broadcasting binary ops ([`elementwise::BinOp`]), unary ops ([`elementwise::UnOp`]), comparisons, `Where`, `Not`, `i64` arithmetic, casts ([`elementwise::CastFrom`]) |
+//! | [`gemm`] | packed GEMM with a fused epilogue: [`gemm::pack_b`], [`gemm::gemm_packed`] ([`gemm::Epilogue`], [`gemm::Act`]) |
 //! | [`linalg`] | [`linalg::gemm`], batched [`linalg::matmul`] and [`linalg::matmul_bt`] |
+//! | [`math`] | [`math::expf`]: branch-free (vectorisable) `expf`, bit-identical to `libm::expf` |
 //! | [`norm`] | [`norm::layer_norm`], [`norm::layer_norm_stats`], [`norm::softmax`], [`norm::softmax_inplace`] |
 //! | [`reduce`] | [`reduce::reduce_sum`], [`reduce::reduce_mean`], [`reduce::argmax`], [`reduce::argmin`], [`reduce::topk`], [`reduce::cumsum`] |
 //! | [`index`] | data movement: [`index::copy`], [`index::gather`], [`index::concat`], [`index::transpose`], [`index::slice`], [`index::broadcast`] |
@@ -59,9 +63,11 @@ mod strided;
 pub mod arena;
 pub mod attention;
 pub mod elementwise;
+pub mod gemm;
 pub mod gru;
 pub mod index;
 pub mod linalg;
+pub mod math;
 pub mod norm;
 pub mod reduce;
 
@@ -75,4 +81,5 @@ pub const MAX_RANK: usize = strided::MAX_RANK;
 pub use arena::{split, view, view_mut};
 pub use attention::{AttnDims, Layout, Mask, attention};
 pub use elementwise::{BinOp, CastFrom, CmpOp, UnOp};
+pub use gemm::{Act, Epilogue, gemm_packed, pack_b, pack_bt, packed_len};
 pub use gru::{GruDims, gru, gru_cell};

@@ -2,9 +2,12 @@
 //!
 //! All matrices are row-major `f32`. Each output element is `Σ_k a[i][k]·b[k][j]` accumulated
 //! from 0 in ascending `k` with separate multiply and add (no FMA), then `+ bias[j]` where there
-//! is a bias, i.e. the same order as an unfused `MatMul` followed by `Add`.
+//! is a bias, i.e. the same order as an unfused `MatMul` followed by `Add`. They run on the
+//! register-blocked engine of [`crate::gemm`] (`B` panels packed on the stack per call); for
+//! constant weights prefer [`crate::gemm::gemm_packed`], which packs once at compile time.
 
-use crate::strided::{self, lane, numel, sub, ustride};
+use crate::gemm::{BSrc, Strided, gemm_strided};
+use crate::strided::{self, lane, numel, ustride};
 
 /// The largest batch rank [`matmul`] and [`matmul_bt`] accept.
 pub const MAX_BATCH_RANK: usize = 6;
@@ -31,7 +34,8 @@ pub fn gemm(
     gemm_core(a, b, bias, out, m, k, n);
 }
 
-/// Body of [`gemm`]; stops early when a slice is shorter than its contract.
+/// Body of [`gemm`]: the register-blocked engine of [`crate::gemm`] (same order of operations
+/// as the naive loops). Stops early when a slice is shorter than its contract.
 fn gemm_core(
     a: &[f32],
     b: &[f32],
@@ -41,48 +45,33 @@ fn gemm_core(
     k: usize,
     n: usize,
 ) {
-    if n == 0 {
-        return;
-    }
-    let b_rows = b.chunks_exact(n).take(k);
-    for (i, orow) in out.chunks_exact_mut(n).take(m).enumerate() {
-        orow.fill(0.0);
-        if k > 0 {
-            let Some(arow) = i.checked_mul(k).and_then(|start| sub(a, start, k)) else {
-                return;
-            };
-            for (&av, brow) in arow.iter().zip(b_rows.clone()) {
-                for (o, &bv) in orow.iter_mut().zip(brow) {
-                    *o += av * bv;
-                }
-            }
-        }
-        if let Some(c) = bias {
-            for (o, &cv) in orow.iter_mut().zip(c) {
-                *o += cv;
-            }
-        }
-    }
+    let s = Strided {
+        a,
+        lda: k,
+        b: BSrc::Rows(b, n),
+        bias,
+        m,
+        k,
+        n,
+        ldo: n,
+    };
+    gemm_strided(&s, out);
 }
 
-/// `out[m×n] = a[m×k] · b[n×k]ᵀ`, i.e. `out[i][j] = Σ_k a[i][k]·b[j][k]`: each element is a dot
-/// product of two contiguous rows. Stops early when a slice is shorter than its contract.
+/// `out[m×n] = a[m×k] · b[n×k]ᵀ`, i.e. `out[i][j] = Σ_k a[i][k]·b[j][k]` (ascending `k`, as a
+/// dot product of two contiguous rows). Stops early when a slice is shorter than its contract.
 fn gemm_bt_core(a: &[f32], b: &[f32], out: &mut [f32], m: usize, k: usize, n: usize) {
-    if n == 0 {
-        return;
-    }
-    for (i, orow) in out.chunks_exact_mut(n).take(m).enumerate() {
-        if k == 0 {
-            orow.fill(0.0);
-            continue;
-        }
-        let Some(arow) = i.checked_mul(k).and_then(|start| sub(a, start, k)) else {
-            return;
-        };
-        for (o, brow) in orow.iter_mut().zip(b.chunks_exact(k)) {
-            *o = dot(arow, brow);
-        }
-    }
+    let s = Strided {
+        a,
+        lda: k,
+        b: BSrc::Cols(b, k),
+        bias: None,
+        m,
+        k,
+        n,
+        ldo: n,
+    };
+    gemm_strided(&s, out);
 }
 
 /// `Σ x[i]·y[i]` in ascending `i`.

@@ -128,9 +128,17 @@ fn softmax_lane(x: &mut [f32], stride: usize) {
                 if v > m || v.is_nan() { v } else { m }
             },
         );
+    if stride == 1 {
+        // Contiguous (softmax over the last axis): vectorised exp and division.
+        let sum = crate::math::exp_sub_sum(x, max);
+        for v in x.iter_mut() {
+            *v /= sum;
+        }
+        return;
+    }
     let mut sum = 0.0f32;
     for v in x.iter_mut().step_by(stride) {
-        *v = libm::expf(*v - max);
+        *v = crate::math::expf(*v - max);
         sum += *v;
     }
     for v in x.iter_mut().step_by(stride) {

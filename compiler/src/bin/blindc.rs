@@ -30,8 +30,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Show a model: opset, inputs and outputs, op histogram before and after folding,
-    /// parameters, FLOPs and metadata.
+    /// Show a model: opset, inputs and outputs, op histogram as exported, after folding and
+    /// after fusion, the sites of each fusion rewrite, parameters, FLOPs and metadata.
     Inspect {
         /// ONNX model files.
         #[arg(required = true)]
@@ -56,6 +56,10 @@ enum Cmd {
         /// Accumulate sums in f64 instead of f32.
         #[arg(long)]
         f64: bool,
+        /// Run the optimized (fused) graph, the one code generation compiles, instead of the
+        /// simplified one.
+        #[arg(long)]
+        fused: bool,
         #[command(flatten)]
         shapes: ShapeArgs,
     },
@@ -144,8 +148,9 @@ fn main() -> ExitCode {
             data,
             tol,
             f64,
+            fused,
             shapes,
-        } => check(&model, &data, tol.get(), f64, &shapes.options()),
+        } => check(&model, &data, tol.get(), f64, fused, &shapes.options()),
         Cmd::Compile {
             model,
             out,
@@ -182,12 +187,35 @@ fn main() -> ExitCode {
     }
 }
 
-/// Imports and simplifies a model; returns the op histogram before simplification as well.
-fn load(path: &Path, opts: &ImportOptions) -> Result<(Graph, Graph)> {
+/// A model as imported, simplified and (when asked) optimized.
+struct Loaded {
+    raw: Graph,
+    folded: Graph,
+    /// The optimized graph and the sites of each rewrite.
+    fused: Option<(Graph, Vec<(&'static str, usize)>)>,
+}
+
+/// Imports and simplifies a model; with `fuse`, also optimizes it (what code generation
+/// compiles).
+fn load(path: &Path, opts: &ImportOptions, fuse: bool) -> Result<Loaded> {
     let raw = import::load(path, opts)?;
-    let mut g = raw.clone();
-    passes::simplify(&mut g)?;
-    Ok((raw, g))
+    let mut folded = raw.clone();
+    passes::simplify(&mut folded)?;
+    let fused = if fuse {
+        let mut g = raw.clone();
+        let report = passes::optimize(&mut g)?;
+        Some((g, report))
+    } else {
+        None
+    };
+    Ok(Loaded { raw, folded, fused })
+}
+
+/// The optimized graph of a model.
+fn load_optimized(path: &Path, opts: &ImportOptions) -> Result<Graph> {
+    let mut g = import::load(path, opts)?;
+    passes::optimize(&mut g)?;
+    Ok(g)
 }
 
 fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
@@ -195,7 +223,12 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
         if i > 0 {
             println!();
         }
-        let (raw, g) = load(path, opts)?;
+        let Loaded {
+            raw,
+            folded: g,
+            fused,
+        } = load(path, opts, true)?;
+        let (fg, rewrites) = fused.unwrap_or_else(|| (g.clone(), Vec::new()));
         println!("{}", path.display());
         println!(
             "  format      IR {}, opset {}, producer {}",
@@ -219,9 +252,10 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
         println!("  inputs      {}", io(&g.inputs));
         println!("  outputs     {}", io(&g.outputs));
         println!(
-            "  nodes       {} as exported, {} after folding",
+            "  nodes       {} as exported, {} after folding, {} after fusion",
             raw.nodes.len(),
-            g.nodes.len()
+            g.nodes.len(),
+            fg.nodes.len()
         );
         let params = g.parameter_count();
         let param_bytes: usize = g
@@ -234,22 +268,41 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
             "  parameters  {params} ({:.1} KiB of constants)",
             param_bytes as f64 / 1024.0
         );
-        println!("  FLOPs       {}", human(passes::flops(&g)));
+        println!(
+            "  FLOPs       {} (after fusion {})",
+            human(passes::flops(&g)),
+            human(passes::flops(&fg))
+        );
+        for (k, (name, sites)) in rewrites.iter().enumerate() {
+            let head = if k == 0 {
+                "  rewrites   "
+            } else {
+                "             "
+            };
+            println!("{head} {name:<20} {sites:>8} site(s)");
+        }
         let before: BTreeMap<_, _> = raw.op_histogram().into_iter().collect();
         let after: BTreeMap<_, _> = g.op_histogram().into_iter().collect();
-        let mut ops: Vec<&str> = before.keys().chain(after.keys()).copied().collect();
+        let fused: BTreeMap<_, _> = fg.op_histogram().into_iter().collect();
+        let mut ops: Vec<&str> = before
+            .keys()
+            .chain(after.keys())
+            .chain(fused.keys())
+            .copied()
+            .collect();
         ops.sort();
         ops.dedup();
         println!(
-            "  ops         {:<20} {:>8} {:>8}",
-            "op", "exported", "folded"
+            "  ops         {:<20} {:>8} {:>8} {:>8}",
+            "op", "exported", "folded", "fused"
         );
         for op in ops {
             println!(
-                "              {:<20} {:>8} {:>8}",
+                "              {:<20} {:>8} {:>8} {:>8}",
                 op,
                 before.get(op).copied().unwrap_or(0),
-                after.get(op).copied().unwrap_or(0)
+                after.get(op).copied().unwrap_or(0),
+                fused.get(op).copied().unwrap_or(0)
             );
         }
         if !g.metadata.is_empty() {
@@ -286,9 +339,14 @@ fn check(
     data: &[PathBuf],
     tol: Tolerance,
     f64_acc: bool,
+    fused: bool,
     opts: &ImportOptions,
 ) -> Result<bool> {
-    let (_, g) = load(model, opts)?;
+    let g = if fused {
+        load_optimized(model, opts)?
+    } else {
+        load(model, opts, false)?.folded
+    };
     let dirs = if data.is_empty() {
         let d = testset::default_dirs(model);
         if d.is_empty() {
@@ -304,8 +362,9 @@ fn check(
     let interp = Interpreter::new(&g)?.accumulate_f64(f64_acc);
     let mut all_ok = true;
     println!(
-        "{} (atol {:e}, rtol {:e})",
+        "{}{} (atol {:e}, rtol {:e})",
         model.display(),
+        if fused { " [fused]" } else { "" },
         tol.atol,
         tol.rtol
     );
@@ -400,7 +459,7 @@ fn verify(
             k += 1;
         }
         names.push(module.clone());
-        let (_, graph) = load(m, opts)?;
+        let graph = load_optimized(m, opts)?;
         let generated = blind_compiler::codegen::generate(
             &graph,
             &blind_compiler::codegen::Options::new(&module),

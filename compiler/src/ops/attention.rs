@@ -641,15 +641,28 @@ impl Operator for Attention {
 
     /// The two products (`Q Kᵀ` and `P V`) plus about five operations per score (scale, bias,
     /// softmax).
-    fn flops(&self, _inputs: &[Option<&TensorType>], outputs: &[TensorType]) -> u64 {
-        let (Some(pk), Some(pv), Some(qk)) = (outputs.get(1), outputs.get(2), outputs.get(3))
-        else {
+    /// From the operand shapes: scores = batch · heads · q_len · kv_len (past included), each
+    /// costing 2·d (q·k), 2·dv (p·v) and about 5 for scale, softmax and mask.
+    fn flops(&self, inputs: &[Option<&TensorType>], _outputs: &[TensorType]) -> u64 {
+        let get = |i: usize| inputs.get(i).copied().flatten();
+        let (Some(q), Some(k), Some(v)) = (get(0), get(1), get(2)) else {
             return 0;
         };
-        let (Some(&d), Some(&dv)) = (pk.shape.get(3), pv.shape.get(3)) else {
-            return 0;
+        let (b, hq, lq, d) = match q.shape[..] {
+            [b, h, l, d] => (b, h, l, d),
+            [b, l, hd] => {
+                let h = self.q_num_heads.unwrap_or(1).max(1);
+                (b, h, l, hd / h)
+            }
+            _ => return 0,
         };
-        let scores = qk.numel() as u64;
+        let (lk, dv) = match (&k.shape[..], &v.shape[..]) {
+            ([_, _, lk, _], [_, _, _, dv]) => (*lk, *dv),
+            ([_, lk, _], [_, _, hv]) => (*lk, *hv / self.kv_num_heads.unwrap_or(1).max(1)),
+            _ => return 0,
+        };
+        let past = get(4).and_then(|p| p.shape.get(2).copied()).unwrap_or(0);
+        let scores = (b * hq * lq * (lk + past)) as u64;
         scores.saturating_mul(2 * (d as u64 + dv as u64) + 5)
     }
 }

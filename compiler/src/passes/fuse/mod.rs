@@ -5,11 +5,24 @@
 //!
 //! | rewrite | pattern → result |
 //! |---|---|
+//! | [`layer_norm`] | ReduceMean → Sub → Pow 2 → ReduceMean → Add eps → Sqrt → Div (→ Mul scale → Add bias) → `LayerNormalization` |
+//! | [`gelu`] | x · 0.5 · (1 + Erf(x / √2)), and the tanh form → `Gelu` |
+//! | [`gru_cell`] | GRUCell: Gemm ×2 → Split ×2 → Sigmoid(r), Sigmoid(z), Tanh(n) → blend → `GRU` (seq 1, linear_before_reset) |
+//! | [`attention`] | MatMul(q·c, kᵀ·c) → Softmax → MatMul v (+ head split/merge layouts) → `Attention` |
 //! | [`linear`] | MatMul/Gemm with a constant weight (+ bias Add, + activation, + residual Add) → `Linear` |
+//!
+//! The first four turn exporter decompositions back into ONNX ops; they run before `linear`,
+//! which would otherwise take the GRU cell's `Gemm`s, and which can then absorb a `Gelu` as its
+//! activation. [`pattern`] holds the matching helpers they share.
 //!
 //! Each rewrite is tested equal to the unfused graph by the reference interpreter.
 
+pub mod attention;
+pub mod gelu;
+pub mod gru_cell;
+pub mod layer_norm;
 pub mod linear;
+pub mod pattern;
 
 use crate::error::Result;
 use crate::ir::{Graph, Node, ValueId};
@@ -22,10 +35,28 @@ pub struct Rewrite {
 }
 
 /// All rewrites, in the order [`fuse`] applies them.
-pub const REWRITES: &[Rewrite] = &[Rewrite {
-    name: "linear",
-    run: linear::run,
-}];
+pub const REWRITES: &[Rewrite] = &[
+    Rewrite {
+        name: "layer_norm",
+        run: layer_norm::run,
+    },
+    Rewrite {
+        name: "gelu",
+        run: gelu::run,
+    },
+    Rewrite {
+        name: "gru_cell",
+        run: gru_cell::run,
+    },
+    Rewrite {
+        name: "attention",
+        run: attention::run,
+    },
+    Rewrite {
+        name: "linear",
+        run: linear::run,
+    },
+];
 
 /// Applies every rewrite once, in order, re-simplifying after each that changed the graph.
 /// Returns (name, sites) per rewrite.

@@ -1,0 +1,1228 @@
+//! Register-blocked matrix products: a GEMM on pre-packed `B` with a fused epilogue
+//! ([`gemm_packed`]), and the strided engine behind [`crate::linalg`] and [`crate::attention()`].
+//!
+//! # Numerics (identical on every target)
+//!
+//! Every output element is `Σ_k a[i][k]·b[k][j]`, accumulated from `+0.0` in ascending `k`, each
+//! term a separate `f32` multiply then add (no fused multiply-add, no reassociation). The
+//! epilogue then applies, in this order: `+ bias[j]`, the activation, `+ residual[i][j]`,
+//! `+ out[i][j]` (with `accumulate`) — the order of the unfused `MatMul → Add → act → Add`.
+//! Tiling, vector width and the target's features change only which elements are computed
+//! together, never any element's sequence of operations, so results are bit-identical across
+//! targets, builds and runs, and bit-identical to [`gemm_packed_portable`] (the plain reference
+//! loops, always compiled and tested).
+//!
+//! FMA is not used: stable Rust has no vectorisable fused multiply-add in `core`
+//! (`core::f32::math::mul_add` is unstable; `libm::fmaf` is a scalar software routine), and a
+//! build-dependent FMA would make results differ between targets with and without it.
+//!
+//! # Packed `B`
+//!
+//! [`pack_b`] stores `b [k][n]` as `⌈n / NR⌉` column panels of [`NR`] = 16 columns; panel `p`
+//! holds `b[kk][p·NR + j]` at `p·NR·k + kk·NR + j`, zero where `p·NR + j ≥ n`. The layout does
+//! not depend on target features (the compiler packs on the host, the firmware reads it).
+//!
+//! # The kernel
+//!
+//! An `R × NR` tile of accumulators (`R ≤` [`MR`] rows, chosen from the compile-time target
+//! features) is held in registers over the whole `k` loop, reading one packed row of `B` and `R`
+//! values of `A` (packed on the stack, `[k][R]`) per step; fixed-size arrays let LLVM vectorise
+//! it for whatever SIMD the build enables (SSE2, AVX2, AVX-512, NEON). Rows are split into
+//! balanced tiles of at most [`MR`] rows (37 rows at `MR = 10` run as 10 + 9 + 9 + 9).
+//! `k` is blocked by 256 (`A` packs of `MR·256` floats on the stack: 10 KiB at `MR = 10`).
+
+use crate::elementwise::UnOp;
+use crate::strided::{sub, sub_mut};
+
+/// Columns per packed panel of `B` (part of the packed format; independent of the target).
+pub const NR: usize = 16;
+
+/// Depth of one `k` block (the `A` pack on the stack holds `MR·KC` floats).
+const KC: usize = 256;
+
+/// The `k` block for `k ≤ KC_SMALL`: smaller stack buffers, which are zeroed on every call.
+const KC_SMALL: usize = 64;
+
+/// Largest tile height any path uses (kernels exist for 1..=MAX_MR rows).
+const MAX_MR: usize = 12;
+
+/// Rows per register tile on this target, chosen from the compile-time target features:
+/// 10 with AVX-512 (32 vector registers of 16 lanes: 10 accumulators), 6 with AVX/AVX2 and on
+/// AArch64 NEON (16 ymm: 12 accumulators; 32 q registers: 24), 2 otherwise (SSE2: 8 of 16
+/// xmm registers hold the accumulators).
+pub const MR: usize = if cfg!(target_feature = "avx512f") {
+    10
+} else if cfg!(any(
+    target_feature = "avx2",
+    target_feature = "avx",
+    all(target_arch = "aarch64", target_feature = "neon")
+)) {
+    6
+} else {
+    2
+};
+
+/// Activation fused into a GEMM epilogue (applied after the bias). Each is computed exactly as
+/// the corresponding [`UnOp`] (`Silu` as `x · sigmoid(x)`), so fusing changes no bit.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Act {
+    /// Identity.
+    #[default]
+    None,
+    /// [`UnOp::Relu`].
+    Relu,
+    /// [`UnOp::Gelu`] (exact, erf).
+    Gelu,
+    /// [`UnOp::GeluTanh`].
+    GeluTanh,
+    /// [`UnOp::Sigmoid`].
+    Sigmoid,
+    /// [`UnOp::Tanh`].
+    Tanh,
+    /// `x · sigmoid(x)` (ONNX `Mul(x, Sigmoid(x))`).
+    Silu,
+}
+
+impl Act {
+    /// Applies the activation to every element of `x`.
+    #[inline]
+    pub fn apply_slice(self, x: &mut [f32]) {
+        let op = match self {
+            Act::None => return,
+            Act::Relu => UnOp::Relu,
+            Act::Gelu => UnOp::Gelu,
+            Act::GeluTanh => UnOp::GeluTanh,
+            Act::Sigmoid => UnOp::Sigmoid,
+            Act::Tanh => UnOp::Tanh,
+            Act::Silu => {
+                for v in x.iter_mut() {
+                    *v = *v * UnOp::Sigmoid.apply(*v);
+                }
+                return;
+            }
+        };
+        crate::elementwise::unary_inplace(op, x);
+    }
+}
+
+/// What [`gemm_packed`] does with each dot product before storing it (see the module docs for
+/// the order).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Epilogue<'a> {
+    /// `[n]`, added to every row.
+    pub bias: Option<&'a [f32]>,
+    /// Activation, after the bias.
+    pub act: Act,
+    /// `[m][n]`, added after the activation.
+    pub residual: Option<&'a [f32]>,
+    /// Add the value `out` holds on entry (after `residual`): `out` is an in-place residual.
+    pub accumulate: bool,
+}
+
+impl<'a> Epilogue<'a> {
+    /// No bias, no activation, no residual: a plain product.
+    pub const fn none() -> Self {
+        Epilogue {
+            bias: None,
+            act: Act::None,
+            residual: None,
+            accumulate: false,
+        }
+    }
+
+    /// Only a bias.
+    pub const fn bias(bias: &'a [f32]) -> Self {
+        Epilogue {
+            bias: Some(bias),
+            act: Act::None,
+            residual: None,
+            accumulate: false,
+        }
+    }
+}
+
+/// Elements of `b` `[k][n]` packed for [`gemm_packed`]: `⌈n / NR⌉ · NR · k` (saturating).
+pub const fn packed_len(k: usize, n: usize) -> usize {
+    n.div_ceil(NR).saturating_mul(NR).saturating_mul(k)
+}
+
+/// Packs row-major `b` `[k][n]` into `out` (layout in the module docs; padding is zero).
+///
+/// Contract: `b.len() == k·n`, `out.len() == packed_len(k, n)`. Broken: `out` is partly written.
+pub fn pack_b(b: &[f32], k: usize, n: usize, out: &mut [f32]) {
+    contract!(b.len() == k.saturating_mul(n) && out.len() == packed_len(k, n));
+    pack_with(k, n, out, |kk, j| {
+        kk.checked_mul(n)
+            .and_then(|s| s.checked_add(j))
+            .and_then(|i| b.get(i))
+            .copied()
+    });
+}
+
+/// Packs `b` given transposed, row-major `bt` `[n][k]` (an ONNX `Gemm` with `transB = 1`, or
+/// `GRU` weight rows), into the same layout as [`pack_b`] of its transpose.
+///
+/// Contract: `bt.len() == n·k`, `out.len() == packed_len(k, n)`.
+pub fn pack_bt(bt: &[f32], k: usize, n: usize, out: &mut [f32]) {
+    contract!(bt.len() == k.saturating_mul(n) && out.len() == packed_len(k, n));
+    pack_with(k, n, out, |kk, j| {
+        j.checked_mul(k)
+            .and_then(|s| s.checked_add(kk))
+            .and_then(|i| bt.get(i))
+            .copied()
+    });
+}
+
+/// Fills the panels from `get(kk, j)`; stops at the first element that is missing.
+fn pack_with(k: usize, n: usize, out: &mut [f32], get: impl Fn(usize, usize) -> Option<f32>) {
+    if k == 0 {
+        return;
+    }
+    let Some(panel_len) = NR.checked_mul(k) else {
+        return;
+    };
+    for (p, panel) in out.chunks_exact_mut(panel_len).enumerate() {
+        for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
+            for (jj, o) in row.iter_mut().enumerate() {
+                let j = p.saturating_mul(NR).saturating_add(jj);
+                *o = if j < n {
+                    match get(kk, j) {
+                        Some(v) => v,
+                        None => return,
+                    }
+                } else {
+                    0.0
+                };
+            }
+        }
+    }
+}
+
+/// `out[m][n] = act(a[m][k] · b + bias) (+ residual) (+ out)`, with `b` packed by [`pack_b`] or
+/// [`pack_bt`] (order of operations in the module docs).
+///
+/// Stack use: one `A` pack of `MR·256` floats.
+///
+/// Contract: `a.len() == m·k`, `b_packed.len() == packed_len(k, n)`, `bias.len() == n`,
+/// `residual.len() == m·n`, `out.len() == m·n`. Broken: `out` is partly written.
+pub fn gemm_packed(
+    a: &[f32],
+    m: usize,
+    k: usize,
+    b_packed: &[f32],
+    n: usize,
+    ep: Epilogue,
+    out: &mut [f32],
+) {
+    contract!(packed_ok(a, m, k, b_packed, n, &ep, out));
+    if k <= KC_SMALL {
+        drive_packed::<MR, KC_SMALL>(a, m, k, b_packed, n, &ep, out);
+    } else {
+        drive_packed::<MR, KC>(a, m, k, b_packed, n, &ep, out);
+    }
+}
+
+fn packed_ok(
+    a: &[f32],
+    m: usize,
+    k: usize,
+    bp: &[f32],
+    n: usize,
+    ep: &Epilogue,
+    out: &[f32],
+) -> bool {
+    let mn = m.saturating_mul(n);
+    a.len() == m.saturating_mul(k)
+        && bp.len() == packed_len(k, n)
+        && ep.bias.is_none_or(|b| b.len() == n)
+        && ep.residual.is_none_or(|r| r.len() == mn)
+        && out.len() == mn
+}
+
+/// The reference path of [`gemm_packed`]: plain loops over the packed `B`, one element at a
+/// time, in the documented order. Always compiled; the tests check that [`gemm_packed`] (every
+/// tile height) gives bit-identical results. Same contract.
+pub fn gemm_packed_portable(
+    a: &[f32],
+    m: usize,
+    k: usize,
+    b_packed: &[f32],
+    n: usize,
+    ep: Epilogue,
+    out: &mut [f32],
+) {
+    contract!(packed_ok(a, m, k, b_packed, n, &ep, out));
+    if n == 0 {
+        return;
+    }
+    let Some(panel_len) = NR.checked_mul(k) else {
+        return;
+    };
+    for (i, orow) in out.chunks_exact_mut(n).take(m).enumerate() {
+        let Some(arow) = i.checked_mul(k).and_then(|s| sub(a, s, k)) else {
+            return;
+        };
+        for (j, o) in orow.iter_mut().enumerate() {
+            let (p, jj) = (j / NR, j % NR);
+            let mut s = 0.0f32;
+            for (kk, &av) in arow.iter().enumerate() {
+                let at = p
+                    .checked_mul(panel_len)
+                    .and_then(|x| x.checked_add(kk.checked_mul(NR)?))
+                    .and_then(|x| x.checked_add(jj));
+                let Some(&bv) = at.and_then(|x| b_packed.get(x)) else {
+                    return;
+                };
+                s += av * bv;
+            }
+            let mut v = [s];
+            if let Some(&bv) = ep.bias.and_then(|b| b.get(j)) {
+                v[0] += bv;
+            }
+            ep.act.apply_slice(&mut v);
+            let at = i.checked_mul(n).and_then(|x| x.checked_add(j));
+            if let Some(&r) = ep.residual.zip(at).and_then(|(r, x)| r.get(x)) {
+                v[0] += r;
+            }
+            if ep.accumulate {
+                v[0] += *o;
+            }
+            *o = v[0];
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Micro-kernels.
+
+/// `acc[j] += a · b[j]` for one row of a tile: the only arithmetic of the product.
+#[inline(always)]
+fn madd(acc: &mut [f32; NR], a: f32, b: &[f32; NR]) {
+    for (c, &bv) in acc.iter_mut().zip(b) {
+        *c += a * bv;
+    }
+}
+
+/// An `R × NR` register tile: `acc[r] += Σ_kk a[kk][r] · b[kk]` over `a.len().min(b.len())`
+/// steps in ascending order.
+trait Micro<const R: usize> {
+    fn run(acc: &mut [[f32; NR]; R], a: &[[f32; R]], b: &[[f32; NR]]);
+}
+
+/// The micro-kernels, one per tile height (rows written out so that LLVM keeps every
+/// accumulator in a register rather than vectorising across rows).
+struct Kern;
+
+macro_rules! micro {
+    ($($r:literal: [$($i:literal)*];)*) => {$(
+        impl Micro<$r> for Kern {
+            #[inline(always)]
+            fn run(acc: &mut [[f32; NR]; $r], a: &[[f32; $r]], b: &[[f32; NR]]) {
+                let mut t = *acc;
+                for (av, bv) in a.iter().zip(b) {
+                    $(madd(&mut t[$i], av[$i], bv);)*
+                }
+                *acc = t;
+            }
+        }
+    )*};
+}
+
+micro! {
+    1: [0];
+    2: [0 1];
+    3: [0 1 2];
+    4: [0 1 2 3];
+    5: [0 1 2 3 4];
+    6: [0 1 2 3 4 5];
+    7: [0 1 2 3 4 5 6];
+    8: [0 1 2 3 4 5 6 7];
+    9: [0 1 2 3 4 5 6 7 8];
+    10: [0 1 2 3 4 5 6 7 8 9];
+    11: [0 1 2 3 4 5 6 7 8 9 10];
+    12: [0 1 2 3 4 5 6 7 8 9 10 11];
+}
+
+/// Calls `$f::<R>($args)` for the runtime tile height `$r` (`1 ≤ $r ≤ $mr ≤ MAX_MR`); arms
+/// above the const `$mr` are removed at compile time.
+macro_rules! with_rows {
+    ($r:expr, $mr:expr, $f:ident($($arg:expr),* $(,)?)) => {
+        match $r {
+            1 => $f::<1>($($arg),*),
+            2 if $mr >= 2 => $f::<2>($($arg),*),
+            3 if $mr >= 3 => $f::<3>($($arg),*),
+            4 if $mr >= 4 => $f::<4>($($arg),*),
+            5 if $mr >= 5 => $f::<5>($($arg),*),
+            6 if $mr >= 6 => $f::<6>($($arg),*),
+            7 if $mr >= 7 => $f::<7>($($arg),*),
+            8 if $mr >= 8 => $f::<8>($($arg),*),
+            9 if $mr >= 9 => $f::<9>($($arg),*),
+            10 if $mr >= 10 => $f::<10>($($arg),*),
+            11 if $mr >= 11 => $f::<11>($($arg),*),
+            12 if $mr >= 12 => $f::<12>($($arg),*),
+            _ => {}
+        }
+    };
+}
+
+/// Balanced row tiles: `(first row, rows)` with at most `mr` rows each.
+fn row_tiles(m: usize, mr: usize) -> impl Iterator<Item = (usize, usize)> {
+    let mr = mr.clamp(1, MAX_MR);
+    let tiles = m.div_ceil(mr);
+    let base = m.checked_div(tiles).unwrap_or(0);
+    let extra = m.checked_rem(tiles).unwrap_or(0);
+    (0..tiles).map(move |t| {
+        let first = t.saturating_mul(base).saturating_add(t.min(extra));
+        (first, base + usize::from(t < extra))
+    })
+}
+
+/// Packs `R` rows of `a` (row `r` at `r·lda`), columns `k0..k0 + kc`, into `dst[kk][r]`.
+/// `false` when a row is outside `a`.
+#[inline]
+fn pack_a<const R: usize>(
+    a: &[f32],
+    lda: usize,
+    k0: usize,
+    kc: usize,
+    dst: &mut [[f32; R]],
+) -> bool {
+    let mut rows: [&[f32]; R] = [&[]; R];
+    for (r, row) in rows.iter_mut().enumerate() {
+        let Some(x) = r
+            .checked_mul(lda)
+            .and_then(|s| s.checked_add(k0))
+            .and_then(|s| sub(a, s, kc))
+        else {
+            return false;
+        };
+        *row = x;
+    }
+    // Sixteen columns at a time: contiguous loads from each row, one transposed block out.
+    let (blocks, tail) = dst.as_chunks_mut::<16>();
+    let mut c = 0;
+    for blk in blocks.iter_mut().take(kc / 16) {
+        let mut t = [[0.0f32; 16]; R];
+        for (tr, row) in t.iter_mut().zip(&rows) {
+            if let Some(x) = sub(row, c, 16).and_then(|x| x.first_chunk::<16>()) {
+                *tr = *x;
+            }
+        }
+        for (j, d) in blk.iter_mut().enumerate() {
+            for (dr, tr) in d.iter_mut().zip(&t) {
+                *dr = tr.get(j).copied().unwrap_or(0.0);
+            }
+        }
+        c += 16;
+    }
+    let rest = blocks
+        .get_mut(kc / 16..)
+        .map(|b| b.as_flattened_mut())
+        .unwrap_or_default();
+    for (j, d) in rest
+        .iter_mut()
+        .chain(tail.iter_mut())
+        .enumerate()
+        .take(kc - c)
+    {
+        for (dr, row) in d.iter_mut().zip(&rows) {
+            *dr = row.get(c + j).copied().unwrap_or(0.0);
+        }
+    }
+    true
+}
+
+// ---------------------------------------------------------------------------------------------
+// Packed B.
+
+/// [`gemm_packed`] with tiles of at most `MRX` rows and `k` blocks of `KCX` (the tests run
+/// every height).
+pub(crate) fn drive_packed<const MRX: usize, const KCX: usize>(
+    a: &[f32],
+    m: usize,
+    k: usize,
+    bp: &[f32],
+    n: usize,
+    ep: &Epilogue,
+    out: &mut [f32],
+) {
+    let mut buf = [[0.0f32; MRX]; KCX];
+    let g = PackedGemm {
+        a,
+        lda: k,
+        m,
+        k,
+        panels: bp.as_chunks::<NR>().0,
+        n,
+        ldo: n,
+        ep,
+    };
+    run_packed::<MRX>(&g, out, buf.as_flattened_mut(), KCX);
+}
+
+/// A product on packed panels: `a[i][kk]` at `i·lda + kk`, `out[i][j]` at `i·ldo + j`
+/// (the residual of the epilogue is contiguous, `[m][n]`).
+struct PackedGemm<'a, 'e> {
+    a: &'a [f32],
+    lda: usize,
+    m: usize,
+    k: usize,
+    panels: &'a [[f32; NR]],
+    n: usize,
+    ldo: usize,
+    ep: &'a Epilogue<'e>,
+}
+
+/// Row tiles outside, panels inside; `buf` holds the `A` pack (`MRX·kcb` floats).
+fn run_packed<const MRX: usize>(g: &PackedGemm, out: &mut [f32], buf: &mut [f32], kcb: usize) {
+    if g.n == 0 || g.m == 0 {
+        return;
+    }
+    for (i0, rows) in row_tiles(g.m, MRX) {
+        let (Some(a0), Some(o0)) = (i0.checked_mul(g.lda), i0.checked_mul(g.ldo)) else {
+            return;
+        };
+        let (Some(at), Some(ot)) = (g.a.get(a0..), out.get_mut(o0..)) else {
+            return;
+        };
+        let tile = PackedTile { g, row0: i0, kcb };
+        with_rows!(rows, MRX, tile_packed(&tile, at, ot, buf));
+    }
+}
+
+struct PackedTile<'a, 'b, 'e> {
+    g: &'a PackedGemm<'b, 'e>,
+    row0: usize,
+    /// `k` block (the pack holds `R·kcb` floats or more).
+    kcb: usize,
+}
+
+/// One row tile against every panel: `a` and `out` start at the tile's first row.
+fn tile_packed<const R: usize>(t: &PackedTile, a: &[f32], out: &mut [f32], buf: &mut [f32])
+where
+    Kern: Micro<R>,
+{
+    let g = t.g;
+    let k = g.k;
+    let (apack, _) = buf.as_chunks_mut::<R>();
+    let one_block = k <= t.kcb;
+    if one_block && !pack_a::<R>(a, g.lda, 0, k, apack) {
+        return;
+    }
+    for p in 0..g.n.div_ceil(NR) {
+        let Some(panel) = p.checked_mul(k).and_then(|s| sub(g.panels, s, k)) else {
+            return;
+        };
+        let mut acc = [[0.0f32; NR]; R];
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = t.kcb.min(k - k0);
+            if !one_block && !pack_a::<R>(a, g.lda, k0, kc, apack) {
+                return;
+            }
+            let (Some(ap), Some(bp)) = (apack.get(..kc), sub(panel, k0, kc)) else {
+                return;
+            };
+            Kern::run(&mut acc, ap, bp);
+            k0 += kc;
+        }
+        let dst = Dst {
+            ep: g.ep,
+            row0: t.row0,
+            c0: p.saturating_mul(NR),
+            n: g.n,
+            ldo: g.ldo,
+        };
+        if !store_tile(&acc, &dst, out) {
+            return;
+        }
+    }
+}
+
+/// Where a tile goes: rows `row0..` (global index, for the residual), columns `c0..c0 + NR`
+/// clipped to `n`, `out` starting at row `row0` with row stride `ldo`.
+struct Dst<'a, 'e> {
+    ep: &'a Epilogue<'e>,
+    row0: usize,
+    c0: usize,
+    n: usize,
+    ldo: usize,
+}
+
+/// Writes tile `acc` through the epilogue. `false` when `out` is too short.
+#[inline]
+fn store_tile<const R: usize>(acc: &[[f32; NR]; R], d: &Dst, out: &mut [f32]) -> bool {
+    // A full panel gets its own copy of the body with constant widths (no calls to memcpy).
+    let w = d.n.saturating_sub(d.c0);
+    if w >= NR {
+        store_full(acc, d, out)
+    } else {
+        store_part(acc, d, w, out)
+    }
+}
+
+/// Offset of element `(row, c0)` of a row-major matrix with row stride `ld`.
+#[inline(always)]
+fn at(row: usize, ld: usize, c0: usize) -> Option<usize> {
+    row.checked_mul(ld).and_then(|s| s.checked_add(c0))
+}
+
+/// The epilogue on one row segment `v` (the accumulators), in the documented order; `old` is
+/// what `out` holds (used with `accumulate`).
+#[inline(always)]
+fn epilogue_row<const W: usize>(
+    mut v: [f32; W],
+    w: usize,
+    bias: Option<&[f32]>,
+    ep: &Epilogue,
+    res: Option<&[f32]>,
+    old: &[f32],
+) -> [f32; W] {
+    if let Some(b) = bias {
+        for (x, &y) in v.iter_mut().zip(b) {
+            *x += y;
+        }
+    }
+    if ep.act != Act::None {
+        // The activations are calls on a slice: keep that copy off the plain path.
+        let mut t = v;
+        ep.act.apply_slice(t.get_mut(..w).unwrap_or_default());
+        v = t;
+    }
+    if let Some(r) = res {
+        for (x, &y) in v.iter_mut().zip(r) {
+            *x += y;
+        }
+    }
+    if ep.accumulate {
+        for (x, &y) in v.iter_mut().zip(old) {
+            *x += y;
+        }
+    }
+    v
+}
+
+/// [`store_tile`] for a full panel (every length a constant).
+#[inline(always)]
+fn store_full<const R: usize>(acc: &[[f32; NR]; R], d: &Dst, out: &mut [f32]) -> bool {
+    let ep = d.ep;
+    let bias = ep
+        .bias
+        .and_then(|b| sub(b, d.c0, NR))
+        .and_then(|b| b.first_chunk::<NR>());
+    for (r, accr) in acc.iter().enumerate() {
+        let Some(o) = at(r, d.ldo, d.c0)
+            .and_then(|s| sub_mut(out, s, NR))
+            .and_then(|o| o.first_chunk_mut::<NR>())
+        else {
+            return false;
+        };
+        let res = ep
+            .residual
+            .zip(d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0)))
+            .and_then(|(x, s)| sub(x, s, NR))
+            .and_then(|x| x.first_chunk::<NR>());
+        *o = epilogue_row(
+            *accr,
+            NR,
+            bias.map(|b| &b[..]),
+            ep,
+            res.map(|x| &x[..]),
+            &o[..],
+        );
+    }
+    true
+}
+
+/// [`store_tile`] for the last, partial panel (`w < NR` columns).
+#[inline(never)]
+fn store_part<const R: usize>(acc: &[[f32; NR]; R], d: &Dst, w: usize, out: &mut [f32]) -> bool {
+    let ep = d.ep;
+    let w = w.min(NR);
+    let bias = ep.bias.and_then(|b| sub(b, d.c0, w));
+    for (r, accr) in acc.iter().enumerate() {
+        let Some(o) = at(r, d.ldo, d.c0).and_then(|s| sub_mut(out, s, w)) else {
+            return false;
+        };
+        let res = ep
+            .residual
+            .zip(d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0)))
+            .and_then(|(x, s)| sub(x, s, w));
+        let v = epilogue_row(*accr, w, bias, ep, res, o);
+        for (x, &y) in o.iter_mut().zip(&v) {
+            *x = y;
+        }
+    }
+    true
+}
+
+// ---------------------------------------------------------------------------------------------
+// Unpacked (strided) B, for activations × activations.
+
+/// `B` of a strided product, `[k][n]` logically.
+#[derive(Clone, Copy)]
+pub(crate) enum BSrc<'a> {
+    /// `b[kk][j]` at `kk·ld + j`.
+    Rows(&'a [f32], usize),
+    /// `b[kk][j]` at `j·ld + kk` (`B` stored transposed, e.g. the keys of `q·kᵀ`).
+    Cols(&'a [f32], usize),
+}
+
+/// Operands of [`gemm_strided`]: `out[i][j]` at `i·ldo + j`, `a[i][kk]` at `i·lda + kk`.
+pub(crate) struct Strided<'a> {
+    pub(crate) a: &'a [f32],
+    pub(crate) lda: usize,
+    pub(crate) b: BSrc<'a>,
+    pub(crate) bias: Option<&'a [f32]>,
+    pub(crate) m: usize,
+    pub(crate) k: usize,
+    pub(crate) n: usize,
+    pub(crate) ldo: usize,
+}
+
+/// `out = a · b (+ bias)` with strided operands, in the documented order. Panels of `B` are
+/// packed on the stack (`NR·256` floats) once per `k` block and reused by every row tile;
+/// for `k > 256`, partial sums go through `out` (stored and reloaded as `f32`, which changes no
+/// bit). Stops early when an operand is shorter than the shape says.
+pub(crate) fn gemm_strided(s: &Strided, out: &mut [f32]) {
+    if s.k <= KC_SMALL {
+        drive_strided::<MR, KC_SMALL>(s, out);
+    } else {
+        drive_strided::<MR, KC>(s, out);
+    }
+}
+
+pub(crate) fn drive_strided<const MRX: usize, const KCX: usize>(s: &Strided, out: &mut [f32]) {
+    if s.n == 0 || s.m == 0 {
+        return;
+    }
+    let mut bbuf = [[0.0f32; NR]; KCX];
+    let mut abuf = [[0.0f32; MRX]; KCX];
+    let abuf = abuf.as_flattened_mut();
+    let np = s.n.div_ceil(NR);
+    if s.k.saturating_mul(np) <= KCX {
+        // All of B fits in the stack buffer as panels: pack it once, then run the packed
+        // driver (each row tile's A packed once for every panel).
+        for p in 0..np {
+            let c0 = p * NR;
+            let w = NR.min(s.n - c0);
+            let Some(dst) = bbuf.get_mut(p * s.k..(p + 1) * s.k) else {
+                return;
+            };
+            if !pack_b_block(s.b, 0, c0, w, dst) {
+                return;
+            }
+        }
+        let ep = Epilogue {
+            bias: s.bias,
+            ..Epilogue::none()
+        };
+        let g = PackedGemm {
+            a: s.a,
+            lda: s.lda,
+            m: s.m,
+            k: s.k,
+            panels: &bbuf,
+            n: s.n,
+            ldo: s.ldo,
+            ep: &ep,
+        };
+        run_packed::<MRX>(&g, out, abuf, KCX);
+        return;
+    }
+    for p in 0..np {
+        let c0 = p.saturating_mul(NR);
+        let w = NR.min(s.n.saturating_sub(c0));
+        let mut k0 = 0;
+        loop {
+            let kc = KCX.min(s.k - k0);
+            let Some(bp) = bbuf.get_mut(..kc) else {
+                return;
+            };
+            if !pack_b_block(s.b, k0, c0, w, bp) {
+                return;
+            }
+            let blk = StridedBlock {
+                s,
+                bp,
+                k0,
+                c0,
+                w,
+                first: k0 == 0,
+                last: k0 + kc == s.k,
+            };
+            for (i0, rows) in row_tiles(s.m, MRX) {
+                with_rows!(rows, MRX, tile_strided(&blk, i0, out, abuf));
+            }
+            k0 += kc;
+            if k0 >= s.k {
+                break;
+            }
+        }
+    }
+}
+
+/// Copies `B` rows `k0..k0 + dst.len()`, columns `c0..c0 + w` into `dst` (lanes `w..` keep what
+/// they held: they only feed columns that are never stored). `false` when `B` is too short.
+fn pack_b_block(b: BSrc, k0: usize, c0: usize, w: usize, dst: &mut [[f32; NR]]) -> bool {
+    let kc = dst.len();
+    if kc == 0 {
+        return true;
+    }
+    match b {
+        BSrc::Rows(b, ld) => {
+            for (kk, d) in dst.iter_mut().enumerate() {
+                let Some(row) = k0
+                    .checked_add(kk)
+                    .and_then(|r| r.checked_mul(ld))
+                    .and_then(|s| s.checked_add(c0))
+                    .and_then(|s| sub(b, s, w))
+                else {
+                    return false;
+                };
+                for (x, &v) in d.iter_mut().zip(row) {
+                    *x = v;
+                }
+            }
+        }
+        BSrc::Cols(b, ld) => {
+            for jj in 0..w.min(NR) {
+                let Some(col) = c0
+                    .checked_add(jj)
+                    .and_then(|j| j.checked_mul(ld))
+                    .and_then(|s| s.checked_add(k0))
+                    .and_then(|s| sub(b, s, kc))
+                else {
+                    return false;
+                };
+                for (d, &v) in dst.iter_mut().zip(col) {
+                    if let Some(x) = d.get_mut(jj) {
+                        *x = v;
+                    }
+                }
+            }
+        }
+    }
+    true
+}
+
+struct StridedBlock<'a, 'b> {
+    s: &'a Strided<'b>,
+    bp: &'a [[f32; NR]],
+    k0: usize,
+    c0: usize,
+    w: usize,
+    first: bool,
+    last: bool,
+}
+
+fn tile_strided<const R: usize>(blk: &StridedBlock, i0: usize, out: &mut [f32], buf: &mut [f32])
+where
+    Kern: Micro<R>,
+{
+    let s = blk.s;
+    let (apack, _) = buf.as_chunks_mut::<R>();
+    let kc = blk.bp.len();
+    let Some(ap) = apack.get_mut(..kc) else {
+        return;
+    };
+    let Some(a) = i0.checked_mul(s.lda).and_then(|x| s.a.get(x..)) else {
+        return;
+    };
+    if !pack_a::<R>(a, s.lda, blk.k0, kc, ap) {
+        return;
+    }
+    let mut acc = [[0.0f32; NR]; R];
+    if !blk.first {
+        if blk.w == NR {
+            load_rows(&mut acc, s, i0, blk.c0, NR, out);
+        } else {
+            load_rows(&mut acc, s, i0, blk.c0, blk.w, out);
+        }
+    }
+    Kern::run(&mut acc, ap, blk.bp);
+    let bias = if blk.last { s.bias } else { None };
+    if blk.w == NR {
+        store_strided(&acc, s, bias, i0, blk.c0, NR, out);
+    } else {
+        store_strided(&acc, s, bias, i0, blk.c0, blk.w, out);
+    }
+}
+
+/// Offset of `out[i0 + r][c0]`.
+#[inline(always)]
+fn out_at(s: &Strided, i0: usize, r: usize, c0: usize) -> Option<usize> {
+    i0.checked_add(r)
+        .and_then(|i| i.checked_mul(s.ldo))
+        .and_then(|x| x.checked_add(c0))
+}
+
+/// Reloads the partial sums of a tile (`k` blocks after the first).
+#[inline(always)]
+fn load_rows<const R: usize>(
+    acc: &mut [[f32; NR]; R],
+    s: &Strided,
+    i0: usize,
+    c0: usize,
+    w: usize,
+    out: &[f32],
+) {
+    for (r, accr) in acc.iter_mut().enumerate() {
+        if let Some(o) = out_at(s, i0, r, c0).and_then(|x| sub(out, x, w)) {
+            for (x, &v) in accr.iter_mut().zip(o) {
+                *x = v;
+            }
+        }
+    }
+}
+
+/// Stores a tile, adding the bias (after the last `k` block).
+#[inline(always)]
+fn store_strided<const R: usize>(
+    acc: &[[f32; NR]; R],
+    s: &Strided,
+    bias: Option<&[f32]>,
+    i0: usize,
+    c0: usize,
+    w: usize,
+    out: &mut [f32],
+) {
+    let bias = bias.and_then(|b| sub(b, c0, w));
+    for (r, accr) in acc.iter().enumerate() {
+        let Some(o) = out_at(s, i0, r, c0).and_then(|x| sub_mut(out, x, w)) else {
+            return;
+        };
+        match bias {
+            Some(b) => {
+                for ((x, &v), &y) in o.iter_mut().zip(accr.iter()).zip(b) {
+                    *x = v + y;
+                }
+            }
+            None => {
+                for (x, &v) in o.iter_mut().zip(accr.iter()) {
+                    *x = v;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{Rng, ok, violates};
+    use std::vec;
+    use std::vec::Vec;
+
+    /// Naive `a·b` in the documented order, with the epilogue, from row-major `b`.
+    fn naive(
+        a: &[f32],
+        b: &[f32],
+        m: usize,
+        k: usize,
+        n: usize,
+        ep: &Epilogue,
+        out0: &[f32],
+    ) -> Vec<f32> {
+        let mut out = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0.0f32;
+                for kk in 0..k {
+                    s += a[i * k + kk] * b[kk * n + j];
+                }
+                if let Some(bias) = ep.bias {
+                    s += bias[j];
+                }
+                let mut v = [s];
+                ep.act.apply_slice(&mut v);
+                let mut s = v[0];
+                if let Some(r) = ep.residual {
+                    s += r[i * n + j];
+                }
+                if ep.accumulate {
+                    s += out0[i * n + j];
+                }
+                out[i * n + j] = s;
+            }
+        }
+        out
+    }
+
+    fn bits(x: &[f32]) -> Vec<u32> {
+        x.iter().map(|v| v.to_bits()).collect()
+    }
+
+    const ACTS: [Act; 7] = [
+        Act::None,
+        Act::Relu,
+        Act::Gelu,
+        Act::GeluTanh,
+        Act::Sigmoid,
+        Act::Tanh,
+        Act::Silu,
+    ];
+
+    /// Runs `drive_packed` with every tile height.
+    fn all_heights(
+        a: &[f32],
+        m: usize,
+        k: usize,
+        bp: &[f32],
+        n: usize,
+        ep: &Epilogue,
+        out0: &[f32],
+    ) -> Vec<Vec<f32>> {
+        let mut res = Vec::new();
+        macro_rules! h {
+            ($($h:literal)*) => {$({
+                let mut o = out0.to_vec();
+                drive_packed::<$h, KC>(a, m, k, bp, n, ep, &mut o);
+                res.push(o);
+                let mut o = out0.to_vec();
+                drive_packed::<$h, KC_SMALL>(a, m, k, bp, n, ep, &mut o);
+                res.push(o);
+            })*};
+        }
+        h!(1 2 3 4 5 6 7 8 9 10 11 12);
+        res
+    }
+
+    fn shapes(rng: &mut Rng) -> Vec<(usize, usize, usize)> {
+        let mut v = vec![
+            (1, 1, 1),
+            (1, 7, 1),
+            (5, 1, 3),
+            (1, 64, 256),
+            (37, 64, 192),
+            (10, 256, 64),
+            (13, 300, 17),
+            (3, 0, 5),
+            (4, 520, 33),
+            (25, 33, 16),
+            (11, 2, 47),
+        ];
+        for _ in 0..12 {
+            v.push((
+                1 + rng.below(30) as usize,
+                1 + rng.below(70) as usize,
+                1 + rng.below(70) as usize,
+            ));
+        }
+        v
+    }
+
+    #[test]
+    fn packed_matches_naive_and_portable_bit_for_bit() {
+        let mut rng = Rng::new(70);
+        for (m, k, n) in shapes(&mut rng) {
+            let a = rng.vec(m * k);
+            let b = rng.vec(k * n);
+            let bias = rng.vec(n);
+            let res = rng.vec(m * n);
+            let out0 = rng.vec(m * n);
+            let mut bp = vec![f32::NAN; packed_len(k, n)];
+            ok(|| pack_b(&b, k, n, &mut bp));
+            let mut eps = vec![Epilogue::none(), Epilogue::bias(&bias)];
+            for (t, act) in ACTS.into_iter().enumerate() {
+                eps.push(Epilogue {
+                    bias: (t % 2 == 0).then_some(&bias[..]),
+                    act,
+                    residual: (t % 3 != 1).then_some(&res[..]),
+                    accumulate: t % 2 == 1,
+                });
+            }
+            for ep in &eps {
+                let want = naive(&a, &b, m, k, n, ep, &out0);
+                let mut got = out0.clone();
+                ok(|| gemm_packed(&a, m, k, &bp, n, *ep, &mut got));
+                assert_eq!(bits(&got), bits(&want), "{m}x{k}x{n} {ep:?}");
+                let mut port = out0.clone();
+                ok(|| gemm_packed_portable(&a, m, k, &bp, n, *ep, &mut port));
+                assert_eq!(bits(&port), bits(&want), "portable {m}x{k}x{n}");
+                for (h, o) in all_heights(&a, m, k, &bp, n, ep, &out0).iter().enumerate() {
+                    assert_eq!(bits(o), bits(&port), "height {} {m}x{k}x{n}", h / 2 + 1);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pack_layout_and_bt() {
+        // b [2][3] → one panel: rows of 16 with zero padding.
+        let b = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let mut p = vec![9.0; packed_len(2, 3)];
+        assert_eq!(p.len(), 32);
+        ok(|| pack_b(&b, 2, 3, &mut p));
+        let mut want = vec![0.0; 32];
+        want[..3].copy_from_slice(&[1.0, 2.0, 3.0]);
+        want[16..19].copy_from_slice(&[4.0, 5.0, 6.0]);
+        assert_eq!(p, want);
+        let bt = [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]; // [3][2]
+        let mut q = vec![9.0; 32];
+        ok(|| pack_bt(&bt, 2, 3, &mut q));
+        assert_eq!(q, want);
+        let mut rng = Rng::new(71);
+        for (k, n) in [(5, 33), (1, 1), (17, 16), (3, 40)] {
+            let b = rng.vec(k * n);
+            let mut bt = vec![0.0; k * n];
+            for kk in 0..k {
+                for j in 0..n {
+                    bt[j * k + kk] = b[kk * n + j];
+                }
+            }
+            let mut p1 = vec![0.0; packed_len(k, n)];
+            let mut p2 = vec![1.0; packed_len(k, n)];
+            pack_b(&b, k, n, &mut p1);
+            pack_bt(&bt, k, n, &mut p2);
+            assert_eq!(p1, p2);
+        }
+        assert_eq!(packed_len(0, 5), 0);
+        assert_eq!(packed_len(4, 0), 0);
+        assert_eq!(packed_len(3, 17), 96);
+        assert_eq!(packed_len(usize::MAX, 17), usize::MAX);
+    }
+
+    #[test]
+    fn strided_matches_naive_all_heights() {
+        let mut rng = Rng::new(72);
+        for (m, k, n) in shapes(&mut rng) {
+            // Row strides larger than the width.
+            let (lda, ldb, ldo) = (k + 3, n + 2, n + 5);
+            let a = rng.vec(m * lda);
+            let b = rng.vec(k * ldb);
+            let bias = rng.vec(n);
+            let dense_a: Vec<f32> = (0..m * k).map(|x| a[(x / k) * lda + x % k]).collect();
+            let dense_b: Vec<f32> = (0..k * n).map(|x| b[(x / n) * ldb + x % n]).collect();
+            let want = naive(&dense_a, &dense_b, m, k, n, &Epilogue::bias(&bias), &[]);
+            // The same B stored transposed with its own stride.
+            let ldt = k + 1;
+            let mut bt = vec![0.0; n * ldt];
+            for kk in 0..k {
+                for j in 0..n {
+                    bt[j * ldt + kk] = dense_b[kk * n + j];
+                }
+            }
+            for src in [BSrc::Rows(&b, ldb), BSrc::Cols(&bt, ldt)] {
+                let s = Strided {
+                    a: &a,
+                    lda,
+                    b: src,
+                    bias: Some(&bias),
+                    m,
+                    k,
+                    n,
+                    ldo,
+                };
+                macro_rules! h {
+                    ($($h:literal)*) => {$({
+                        let mut o = vec![f32::NAN; m * ldo];
+                        drive_strided::<$h, KC>(&s, &mut o);
+                        let mut o2 = vec![f32::NAN; m * ldo];
+                        drive_strided::<$h, KC_SMALL>(&s, &mut o2);
+                        assert_eq!(bits(&o), bits(&o2));
+                        let got: Vec<f32> = (0..m * n).map(|x| o[(x / n) * ldo + x % n]).collect();
+                        assert_eq!(bits(&got), bits(&want), "height {} {m}x{k}x{n}", $h);
+                        // Padding between rows is untouched.
+                        for i in 0..m {
+                            assert!(o[i * ldo + n..(i + 1) * ldo].iter().all(|v| v.is_nan()));
+                        }
+                    })*};
+                }
+                h!(1 2 3 4 5 6 7 8 9 10 11 12);
+            }
+        }
+    }
+
+    #[test]
+    fn row_tiles_are_balanced() {
+        let t: Vec<_> = row_tiles(37, 10).collect();
+        assert_eq!(t, [(0, 10), (10, 9), (19, 9), (28, 9)]);
+        let t: Vec<_> = row_tiles(10, 6).collect();
+        assert_eq!(t, [(0, 5), (5, 5)]);
+        assert_eq!(row_tiles(0, 6).count(), 0);
+        for m in 1..60 {
+            for mr in 1..=MAX_MR {
+                let t: Vec<_> = row_tiles(m, mr).collect();
+                assert_eq!(t.iter().map(|x| x.1).sum::<usize>(), m);
+                assert!(t.iter().all(|x| x.1 >= 1 && x.1 <= mr));
+                assert!(t.windows(2).all(|w| w[0].0 + w[0].1 == w[1].0));
+            }
+        }
+        const { assert!(MR >= 1 && MR <= MAX_MR) };
+    }
+
+    #[test]
+    fn special_values_propagate_like_naive() {
+        let (m, k, n) = (3, 4, 18);
+        let mut a = vec![1.0; m * k];
+        a[1] = f32::NAN;
+        a[6] = f32::INFINITY;
+        let mut b = vec![0.5; k * n];
+        b[3] = -0.0;
+        b[20] = f32::NEG_INFINITY;
+        let mut bp = vec![0.0; packed_len(k, n)];
+        pack_b(&b, k, n, &mut bp);
+        let want = naive(&a, &b, m, k, n, &Epilogue::none(), &[]);
+        let mut got = vec![0.0; m * n];
+        ok(|| gemm_packed(&a, m, k, &bp, n, Epilogue::none(), &mut got));
+        assert_eq!(bits(&got), bits(&want));
+    }
+
+    #[test]
+    fn broken_contracts_do_not_panic() {
+        let a = [1.0f32; 64];
+        let mut bp = [0.0f32; 64];
+        let mut out = [0.0f32; 16];
+        violates(|| pack_b(&a[..5], 2, 3, &mut bp[..32]));
+        violates(|| pack_b(&a[..6], 2, 3, &mut bp[..31]));
+        violates(|| pack_bt(&a[..6], 2, 3, &mut bp[..3]));
+        let ep = Epilogue::none();
+        violates(|| gemm_packed(&a[..3], 2, 2, &bp[..32], 3, ep, &mut out[..6]));
+        violates(|| gemm_packed(&a[..4], 2, 2, &bp[..20], 3, ep, &mut out[..6]));
+        violates(|| gemm_packed(&a[..4], 2, 2, &bp[..32], 3, ep, &mut out[..5]));
+        violates(|| {
+            gemm_packed(
+                &a[..4],
+                2,
+                2,
+                &bp[..32],
+                3,
+                Epilogue::bias(&a[..2]),
+                &mut out[..6],
+            )
+        });
+        let res = Epilogue {
+            residual: Some(&a[..2]),
+            ..Epilogue::none()
+        };
+        violates(|| gemm_packed(&a[..4], 2, 2, &bp[..32], 3, res, &mut out[..6]));
+        violates(|| gemm_packed(&a, usize::MAX, 2, &bp, 3, ep, &mut out));
+        violates(|| gemm_packed(&a, 2, usize::MAX, &bp, usize::MAX, ep, &mut out));
+        violates(|| gemm_packed_portable(&a[..3], 2, 2, &bp[..32], 3, ep, &mut out[..6]));
+        violates(|| gemm_packed_portable(&a, 3, usize::MAX, &bp, 5, ep, &mut out));
+        // The strided engine with operands shorter than the shape.
+        let s = Strided {
+            a: &a[..5],
+            lda: 4,
+            b: BSrc::Cols(&a[..3], 4),
+            bias: None,
+            m: 2,
+            k: 4,
+            n: 3,
+            ldo: 3,
+        };
+        gemm_strided(&s, &mut out);
+        let s = Strided {
+            a: &a,
+            lda: usize::MAX,
+            b: BSrc::Rows(&a, usize::MAX),
+            bias: Some(&a[..1]),
+            m: 3,
+            k: 300,
+            n: 40,
+            ldo: usize::MAX,
+        };
+        gemm_strided(&s, &mut out);
+    }
+}

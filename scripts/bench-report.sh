@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The bench report: onnxruntime, then our criterion benches, in one run on this machine, then
+# one table (stdout and target/bench/report.md).
+#
+#   bash scripts/bench-report.sh            # ~1 min once built
+#   bash scripts/bench-report.sh --quick    # arguments after the script go to criterion
+#   BENCH_CPU=1 bash scripts/bench-report.sh   # pin both sides to core 1 (taskset)
+#
+# Without models/python/.venv the onnxruntime column says n/a.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+target="${CARGO_TARGET_DIR:-target}"
+out="$target/bench"
+mkdir -p "$out"
+py=models/python/.venv/bin/python
+pin=()
+if [ -n "${BENCH_CPU:-}" ]; then pin=(taskset -c "$BENCH_CPU"); fi
+
+t0=$(date +%s)
+load0=$(cut -d' ' -f1-3 /proc/loadavg)
+
+echo "== build (before any timing, so the compile does not run beside it)"
+cargo bench --bench models --no-run -q
+
+echo "== onnxruntime"
+rm -f "$out/ort.json"
+if [ -x "$py" ]; then
+    "${pin[@]}" "$py" models/python/bench_ort.py --out "$out/ort.json" ||
+        echo "bench_ort.py failed: onnxruntime column n/a"
+else
+    echo "no $py: onnxruntime column n/a"
+fi
+
+echo "== ours (criterion)"
+# CPU over wall time of the criterion run (one thread): below 1 when others took this core.
+TIMEFORMAT='%R %U %S'
+{ time "${pin[@]}" cargo bench --bench models -q -- "$@" 2>&3; } 3>&2 2>"$out/criterion.time"
+read -r wall user sys <"$out/criterion.time"
+ours_cpu=$(awk -v w="$wall" -v u="$user" -v s="$sys" 'BEGIN { printf "%.3f", (u + s) / w }')
+
+t1=$(date +%s)
+load1=$(cut -d' ' -f1-3 /proc/loadavg)
+cpu=$(sed -n 's/^model name[[:space:]]*: //p' /proc/cpuinfo | head -1)
+# What our code may use: the SIMD features it is compiled for (the peak probe enables its own).
+# shellcheck disable=SC2086
+simd=$(rustc --print cfg ${RUSTFLAGS:-} |
+    sed -n 's/^target_feature="\(sse.*\|avx.*\|fma\|neon\)"$/\1/p' | paste -sd ' ')
+context="$(date -u +%Y-%m-%dT%H:%MZ), ${cpu:-unknown CPU}, $(nproc) cores, $(rustc --version), \
+our code compiled for: ${simd:-no SIMD}; pinned: ${BENCH_CPU:-no}; \
+load average $load0 before, $load1 after; $((t1 - t0)) s for the run."
+
+echo "== report"
+py_report=python3
+[ -x "$py" ] && py_report="$py"
+"$py_report" scripts/bench_report.py --criterion "$target/criterion" --ort "$out/ort.json" \
+    --since "$t0" --out "$out/report.md" --context "$context" --ours-cpu-per-wall "$ours_cpu"
