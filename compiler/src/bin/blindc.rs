@@ -65,12 +65,13 @@ enum Cmd {
     },
     /// Generate the Rust module for a model: `<module>.rs` and `<module>.weights.bin`.
     Compile {
-        /// The ONNX model file.
-        model: PathBuf,
+        /// ONNX model files.
+        #[arg(required = true)]
+        models: Vec<PathBuf>,
         /// Output folder.
         #[arg(short, long)]
         out: PathBuf,
-        /// Module name (default: the model's file stem).
+        /// Module name (default: the model's file stem; only with a single model).
         #[arg(long)]
         module: Option<String>,
         #[command(flatten)]
@@ -152,11 +153,11 @@ fn main() -> ExitCode {
             shapes,
         } => check(&model, &data, tol.get(), f64, fused, &shapes.options()),
         Cmd::Compile {
-            model,
+            models,
             out,
             module,
             shapes,
-        } => compile(&model, &out, module, &shapes.options()),
+        } => compile(&models, &out, module, &shapes.options()),
         Cmd::Verify {
             models,
             data,
@@ -410,31 +411,45 @@ fn print_comparison(name: &str, c: &Comparison) {
     }
 }
 
-fn compile(model: &Path, out: &Path, module: Option<String>, opts: &ImportOptions) -> Result<bool> {
-    let module = module.unwrap_or_else(|| builder::default_module_name(model));
-    let start = std::time::Instant::now();
-    let generated = builder::compile(model, &module, opts)?;
-    let built = builder::write(out, &module, &generated)?;
-    let r = &built.report;
-    println!(
-        "{} -> {} + {} in {:.2} s",
-        model.display(),
-        built.source_path.display(),
-        built.weights_path.display(),
-        start.elapsed().as_secs_f64()
-    );
-    println!(
-        "  arena       {} bytes (lower bound {}, naive sum {})",
-        r.arena_bytes, r.arena_lower_bound_bytes, r.arena_naive_bytes
-    );
-    println!(
-        "  weights     {} bytes (parameters {} bytes)",
-        r.weight_bytes, r.parameter_bytes
-    );
-    println!(
-        "  code        {} lines, {} kernel calls, {} FLOPs per run",
-        r.lines, r.kernel_calls, r.flops
-    );
+fn compile(
+    models: &[PathBuf],
+    out: &Path,
+    module: Option<String>,
+    opts: &ImportOptions,
+) -> Result<bool> {
+    if module.is_some() && models.len() != 1 {
+        bail!("--module is only allowed with a single model");
+    }
+    for model in models {
+        let module = module
+            .clone()
+            .unwrap_or_else(|| builder::default_module_name(model));
+        let start = std::time::Instant::now();
+        let generated = builder::compile(model, &module, opts)?;
+        let built = builder::write(out, &module, &generated)?;
+        let r = &built.report;
+        println!(
+            "{} -> {} + {} in {:.2} s",
+            model.display(),
+            built.source_path.display(),
+            built.weights_path.display(),
+            start.elapsed().as_secs_f64()
+        );
+        println!(
+            "  arena       {} bytes (lower bound {}, naive sum of intermediates {})",
+            r.arena_bytes, r.arena_lower_bound_bytes, r.arena_naive_bytes
+        );
+        println!(
+            "  weights     {} bytes (parameters {} bytes)",
+            r.weight_bytes, r.parameter_bytes
+        );
+        println!(
+            "  code        {} lines, {} kernel calls, {:.2} MFLOP per run",
+            r.lines,
+            r.kernel_calls,
+            r.flops as f64 / 1e6
+        );
+    }
     Ok(true)
 }
 

@@ -53,7 +53,8 @@ pub struct Report {
     pub weight_bytes: usize,
     /// Bytes of the distinct constants the kernels read, before alignment padding.
     pub weight_payload_bytes: usize,
-    /// Bytes of the graph's parameters (all constants nodes read).
+    /// Bytes of the distinct constants the graph's nodes read (the parameters after folding
+    /// and fusion).
     pub parameter_bytes: usize,
     pub flops: u64,
     pub kernel_calls: usize,
@@ -203,12 +204,18 @@ pub fn generate(g: &Graph, opts: &Options) -> Result<Generated> {
     })?;
     let body = prettyplease::unparse(&file);
     let source = format!("{}{}", header(g, opts), rewrite_comments(&body));
-    let parameter_bytes = g
-        .values
-        .iter()
-        .filter_map(|v| v.konst.as_ref())
-        .map(|t| t.numel() * t.dtype().size())
-        .sum();
+    // Distinct constants that nodes read (a rewrite may leave several values with one content).
+    let mut distinct = std::collections::HashSet::new();
+    let mut parameter_bytes = 0;
+    for n in &g.nodes {
+        for &i in n.inputs.iter().flatten() {
+            if let Some(t) = g.values[i].konst.as_deref()
+                && distinct.insert((t.dtype(), weights::le_bytes(t)))
+            {
+                parameter_bytes += t.numel() * t.dtype().size();
+            }
+        }
+    }
     let report = Report {
         arena_bytes,
         arena_lower_bound_bytes: plan.stats.lower_bound_bytes,

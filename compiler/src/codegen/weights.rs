@@ -17,7 +17,8 @@ pub struct WeightBlob {
     pub payload_bytes: usize,
 }
 
-fn le_bytes(t: &Tensor) -> Vec<u8> {
+/// The tensor's elements as little-endian bytes.
+pub(crate) fn le_bytes(t: &Tensor) -> Vec<u8> {
     match t.data() {
         Data::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
         Data::F64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
