@@ -130,47 +130,66 @@ impl Operator for Linear {
     }
 }
 
-/// Lowering: the GEMM with its bias, then the activation and the residual in place.
+/// Lowering: one `rt::gemm::gemm_packed` call, the weight panel-packed at compile time, the bias,
+/// activation and residual in its epilogue. The residual is accumulated in place when it dies
+/// here.
 mod lower {
     use proc_macro2::TokenStream;
     use quote::quote;
 
     use super::Act;
-    use crate::codegen::lower::{Lower, LowerCx, lit, usizes};
-    use crate::ops::OpResult;
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, lit};
+    use crate::ir::Tensor;
+    use crate::ops::{OpError, OpResult};
 
     impl Lower for super::Linear {
+        fn rule(&self, n: &NodeView) -> Rule {
+            if n.has_input(3) && n.const_input(3).is_none() {
+                Rule::InPlace(3)
+            } else {
+                Rule::Kernel
+            }
+        }
+
         fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
-            let w = cx.view.in_ty(1)?.clone();
+            let w = cx
+                .view
+                .const_input(1)
+                .ok_or_else(|| OpError::new("W must be a constant"))?
+                .clone();
             let out = cx.view.out_ty(0)?.clone();
-            let (k, n) = (w.shape[0], w.shape[1]);
+            let (k, n) = (w.shape()[0], w.shape()[1]);
             let m = out.numel() / n.max(1);
+            let mut packed = vec![0.0f32; blind_runtime::gemm::packed_len(k, n)];
+            blind_runtime::gemm::pack_b(w.view::<f32>()?, k, n, &mut packed);
+            let packed = Tensor::from_vec(vec![packed.len()], packed)?;
             let x = cx.input(0)?;
-            let wi = cx.input(1)?;
-            let b = cx.opt_input(2)?;
+            let wp = cx.weight(&packed);
+            let bias = cx.opt_input(2)?;
+            let act = match self.act {
+                Act::None => quote!(None),
+                Act::Relu => quote!(Relu),
+                Act::Gelu => quote!(Gelu),
+                Act::GeluTanh => quote!(GeluTanh),
+                Act::Sigmoid => quote!(Sigmoid),
+                Act::Tanh => quote!(Tanh),
+            };
+            let (residual, accumulate) = match cx.inplace() {
+                Some(3) => (quote!(None), true),
+                _ => (cx.opt_input(3)?, false),
+            };
             let o = cx.output(0)?;
             let (ml, kl, nl) = (lit(m), lit(k), lit(n));
-            let mut calls = vec![quote!(rt::linalg::gemm(#x, #wi, #b, #o, #ml, #kl, #nl);)];
-            let act = match self.act {
-                Act::None => None,
-                Act::Relu => Some(quote!(Relu)),
-                Act::Gelu => Some(quote!(Gelu)),
-                Act::GeluTanh => Some(quote!(GeluTanh)),
-                Act::Sigmoid => Some(quote!(Sigmoid)),
-                Act::Tanh => Some(quote!(Tanh)),
-            };
-            if let Some(a) = act {
-                calls.push(quote!(rt::elementwise::unary_inplace(rt::elementwise::UnOp::#a, #o);));
-            }
-            if cx.view.has_input(3) {
-                let r = cx.input(3)?;
-                let sh = usizes(&[m, n]);
-                let st = usizes(&[n, 1]);
-                calls.push(quote!(rt::elementwise::binary_inplace(
-                    rt::elementwise::BinOp::Add, #o, #r, #st, #sh, true
-                );));
-            }
-            Ok(quote!({ #(#calls)* }))
+            Ok(quote!(rt::gemm::gemm_packed(
+                #x, #ml, #kl, #wp, #nl,
+                rt::gemm::Epilogue {
+                    bias: #bias,
+                    act: rt::gemm::Act::#act,
+                    residual: #residual,
+                    accumulate: #accumulate,
+                },
+                #o
+            )))
         }
     }
 }
