@@ -5,6 +5,17 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
+
+/// `println!` that ends the process quietly (status 141, as a SIGPIPE would) when stdout is
+/// closed, e.g. by `blindc inspect ... | head`, instead of panicking.
+macro_rules! say {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        if writeln!(std::io::stdout(), $($t)*).is_err() {
+            std::process::exit(141);
+        }
+    }};
+}
 use clap::{Args, Parser, Subcommand};
 
 use blind_compiler::builder;
@@ -222,7 +233,7 @@ fn load_optimized(path: &Path, opts: &ImportOptions) -> Result<Graph> {
 fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
     for (i, path) in models.iter().enumerate() {
         if i > 0 {
-            println!();
+            say!();
         }
         let Loaded {
             raw,
@@ -230,8 +241,8 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
             fused,
         } = load(path, opts, true)?;
         let (fg, rewrites) = fused.unwrap_or_else(|| (g.clone(), Vec::new()));
-        println!("{}", path.display());
-        println!(
+        say!("{}", path.display());
+        say!(
             "  format      IR {}, opset {}, producer {}",
             g.ir_version,
             g.opset,
@@ -250,9 +261,9 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
                 .collect::<Vec<_>>()
                 .join(", ")
         };
-        println!("  inputs      {}", io(&g.inputs));
-        println!("  outputs     {}", io(&g.outputs));
-        println!(
+        say!("  inputs      {}", io(&g.inputs));
+        say!("  outputs     {}", io(&g.outputs));
+        say!(
             "  nodes       {} as exported, {} after folding, {} after fusion",
             raw.nodes.len(),
             g.nodes.len(),
@@ -265,11 +276,11 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
             .filter_map(|v| v.konst.as_ref())
             .map(|t| t.numel() * t.dtype().size())
             .sum();
-        println!(
+        say!(
             "  parameters  {params} ({:.1} KiB of constants)",
             param_bytes as f64 / 1024.0
         );
-        println!(
+        say!(
             "  FLOPs       {} (after fusion {})",
             human(passes::flops(&g)),
             human(passes::flops(&fg))
@@ -280,7 +291,7 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
             } else {
                 "             "
             };
-            println!("{head} {name:<20} {sites:>8} site(s)");
+            say!("{head} {name:<20} {sites:>8} site(s)");
         }
         let before: BTreeMap<_, _> = raw.op_histogram().into_iter().collect();
         let after: BTreeMap<_, _> = g.op_histogram().into_iter().collect();
@@ -293,12 +304,15 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
             .collect();
         ops.sort();
         ops.dedup();
-        println!(
+        say!(
             "  ops         {:<20} {:>8} {:>8} {:>8}",
-            "op", "exported", "folded", "fused"
+            "op",
+            "exported",
+            "folded",
+            "fused"
         );
         for op in ops {
-            println!(
+            say!(
                 "              {:<20} {:>8} {:>8} {:>8}",
                 op,
                 before.get(op).copied().unwrap_or(0),
@@ -307,9 +321,9 @@ fn inspect(models: &[PathBuf], opts: &ImportOptions) -> Result<bool> {
             );
         }
         if !g.metadata.is_empty() {
-            println!("  metadata");
+            say!("  metadata");
             for (k, v) in &g.metadata {
-                println!("              {k} = {}", shorten(v, 72));
+                say!("              {k} = {}", shorten(v, 72));
             }
         }
     }
@@ -362,7 +376,7 @@ fn check(
     };
     let interp = Interpreter::new(&g)?.accumulate_f64(f64_acc);
     let mut all_ok = true;
-    println!(
+    say!(
         "{}{} (atol {:e}, rtol {:e})",
         model.display(),
         if fused { " [fused]" } else { "" },
@@ -376,14 +390,14 @@ fn check(
         let got = interp
             .run(&inputs)
             .with_context(|| format!("running on {}", dir.display()))?;
-        println!("  {}", dir.display());
+        say!("  {}", dir.display());
         for (k, (w, a)) in want.iter().zip(&got).enumerate() {
             let c = testset::compare(w, a, tol);
             all_ok &= c.ok();
             print_comparison(&g.values[g.outputs[k]].name, &c);
         }
     }
-    println!(
+    say!(
         "{}",
         if all_ok {
             format!("all {} test set(s) match", dirs.len())
@@ -397,16 +411,20 @@ fn check(
 fn print_comparison(name: &str, c: &Comparison) {
     let verdict = if c.ok() { "ok" } else { "MISMATCH" };
     if let Some(e) = &c.type_error {
-        println!("    {name:<16} {verdict}: {e}");
+        say!("    {name:<16} {verdict}: {e}");
     } else if c.exact {
-        println!(
+        say!(
             "    {name:<16} {verdict:<8} exact, {} of {} differ",
-            c.mismatches, c.numel
+            c.mismatches,
+            c.numel
         );
     } else {
-        println!(
+        say!(
             "    {name:<16} {verdict:<8} max abs {:.2e}, max rel {:.2e}, {} of {} outside",
-            c.max_abs, c.max_rel, c.mismatches, c.numel
+            c.max_abs,
+            c.max_rel,
+            c.mismatches,
+            c.numel
         );
     }
 }
@@ -428,22 +446,25 @@ fn compile(
         let generated = builder::compile(model, &module, opts)?;
         let built = builder::write(out, &module, &generated)?;
         let r = &built.report;
-        println!(
+        say!(
             "{} -> {} + {} in {:.2} s",
             model.display(),
             built.source_path.display(),
             built.weights_path.display(),
             start.elapsed().as_secs_f64()
         );
-        println!(
+        say!(
             "  arena       {} bytes (lower bound {}, naive sum of intermediates {})",
-            r.arena_bytes, r.arena_lower_bound_bytes, r.arena_naive_bytes
+            r.arena_bytes,
+            r.arena_lower_bound_bytes,
+            r.arena_naive_bytes
         );
-        println!(
+        say!(
             "  weights     {} bytes (parameters {} bytes)",
-            r.weight_bytes, r.parameter_bytes
+            r.weight_bytes,
+            r.parameter_bytes
         );
-        println!(
+        say!(
             "  code        {} lines, {} kernel calls, {:.2} MFLOP per run",
             r.lines,
             r.kernel_calls,
@@ -508,7 +529,7 @@ fn verify(
                 .iter()
                 .position(|s| s.module == r.module)
                 .unwrap_or(0);
-            println!(
+            say!(
                 "{} (module {}, atol {:e}, rtol {:e})",
                 models[m].display(),
                 r.module,
@@ -517,13 +538,13 @@ fn verify(
             );
             current = r.module.clone();
         }
-        println!("  {}", r.dir.display());
+        say!("  {}", r.dir.display());
         for o in &r.outputs {
             all_ok &= o.comparison.ok();
             print_comparison(&o.name, &o.comparison);
         }
     }
-    println!(
+    say!(
         "{}",
         if all_ok {
             format!(
