@@ -12,7 +12,7 @@ use std::process::Command;
 
 use crate::codegen::Generated;
 use crate::error::{Error, Result};
-use crate::ir::{DType, Data, Graph, Tensor};
+use crate::ir::{Data, Graph, Tensor};
 use crate::testset::{self, Comparison, TestSet, Tolerance};
 
 /// One model to verify.
@@ -57,18 +57,6 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Io {
         path: path.to_path_buf(),
         source,
-    }
-}
-
-fn rust_ty(d: DType) -> &'static str {
-    match d {
-        DType::F32 => "f32",
-        DType::F64 => "f64",
-        DType::I8 => "i8",
-        DType::U8 => "u8",
-        DType::I32 => "i32",
-        DType::I64 => "i64",
-        DType::Bool => "bool",
     }
 }
 
@@ -160,52 +148,16 @@ fn main() {
     s
 }
 
-fn raw_bytes(t: &Tensor) -> Vec<u8> {
-    match t.data() {
-        Data::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::F64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I8(v) => v.iter().map(|&x| x as u8).collect(),
-        Data::U8(v) => v.clone(),
-        Data::Bool(v) => v.iter().map(|&x| x as u8).collect(),
-    }
-}
-
 fn from_raw(bytes: &[u8], like: &Tensor) -> std::result::Result<Tensor, String> {
     let d = like.dtype();
-    let n = like.numel();
-    if bytes.len() != n * d.size() {
+    if bytes.len() != like.numel() * d.size() {
         return Err(format!(
-            "{} bytes, expected {} {} elements",
+            "{} bytes, expected {} {d} elements",
             bytes.len(),
-            n,
-            rust_ty(d)
+            like.numel()
         ));
     }
-    let c = |k: usize| bytes.chunks_exact(k);
-    let data = match d {
-        DType::F32 => Data::F32(
-            c(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        ),
-        DType::F64 => Data::F64(
-            c(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
-                .collect(),
-        ),
-        DType::I64 => Data::I64(
-            c(8).map(|b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
-                .collect(),
-        ),
-        DType::I32 => Data::I32(
-            c(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        ),
-        DType::I8 => Data::I8(bytes.iter().map(|&b| b as i8).collect()),
-        DType::U8 => Data::U8(bytes.to_vec()),
-        DType::Bool => Data::Bool(bytes.iter().map(|&b| b != 0).collect()),
-    };
-    Tensor::new(like.shape().to_vec(), data)
+    Tensor::new(like.shape().to_vec(), Data::from_le_bytes(d, bytes)?)
 }
 
 /// Builds the testbench for `subjects` and runs every test set; `progress` is told about each
@@ -293,7 +245,7 @@ pub fn verify(
                     });
                 }
                 let p = work.join(format!("input_{i}.bin"));
-                std::fs::write(&p, raw_bytes(t)).map_err(io_err(&p))?;
+                std::fs::write(&p, t.data().to_le_bytes()).map_err(io_err(&p))?;
             }
             run_dirs.push(work);
             sets.push(set);

@@ -6,7 +6,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 use super::plan::{ALIGN_BYTES, Region};
-use crate::ir::{DType, Data, Tensor};
+use crate::ir::{DType, Tensor};
 
 #[derive(Default)]
 pub struct WeightBlob {
@@ -19,15 +19,7 @@ pub struct WeightBlob {
 
 /// The tensor's elements as little-endian bytes.
 pub(crate) fn le_bytes(t: &Tensor) -> Vec<u8> {
-    match t.data() {
-        Data::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::F64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I8(v) => v.iter().map(|&x| x as u8).collect(),
-        Data::U8(v) => v.clone(),
-        Data::Bool(v) => v.iter().map(|&x| x as u8).collect(),
-    }
+    t.data().to_le_bytes()
 }
 
 impl WeightBlob {

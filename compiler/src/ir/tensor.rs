@@ -213,6 +213,47 @@ impl Data {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// The elements as little-endian bytes (booleans as 0/1).
+    pub fn to_le_bytes(&self) -> Vec<u8> {
+        match self {
+            Data::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Data::F64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Data::I64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Data::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Data::I8(v) => v.iter().map(|&x| x as u8).collect(),
+            Data::U8(v) => v.clone(),
+            Data::Bool(v) => v.iter().map(|&x| x as u8).collect(),
+        }
+    }
+
+    /// Elements of `dtype` from little-endian bytes.
+    pub fn from_le_bytes(dtype: DType, raw: &[u8]) -> Result<Data, String> {
+        fn chunks<const N: usize, T>(raw: &[u8], f: fn([u8; N]) -> T) -> Vec<T> {
+            raw.chunks_exact(N)
+                .map(|c| {
+                    let mut a = [0u8; N];
+                    a.copy_from_slice(c);
+                    f(a)
+                })
+                .collect()
+        }
+        if raw.len() % dtype.size() != 0 {
+            return Err(format!(
+                "{} data bytes is not a whole number of {dtype} elements",
+                raw.len()
+            ));
+        }
+        Ok(match dtype {
+            DType::F32 => Data::F32(chunks(raw, f32::from_le_bytes)),
+            DType::F64 => Data::F64(chunks(raw, f64::from_le_bytes)),
+            DType::I64 => Data::I64(chunks(raw, i64::from_le_bytes)),
+            DType::I32 => Data::I32(chunks(raw, i32::from_le_bytes)),
+            DType::I8 => Data::I8(raw.iter().map(|&b| b as i8).collect()),
+            DType::U8 => Data::U8(raw.to_vec()),
+            DType::Bool => Data::Bool(raw.iter().map(|&b| b != 0).collect()),
+        })
+    }
 }
 
 /// A Rust element type that a [`Data`] variant stores.

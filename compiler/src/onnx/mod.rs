@@ -124,7 +124,7 @@ pub fn tensor_from_proto(t: &TensorProto, source: &Source) -> Result<Tensor, Str
     let external = t.data_location == Some(proto::tensor_proto::DataLocation::External as i32);
     let data = if external {
         let bytes = read_external(t, source, n * dtype.size())?;
-        from_le_bytes(dtype, &bytes)?
+        Data::from_le_bytes(dtype, &bytes)?
     } else if let Some(raw) = &t.raw_data {
         let want = n * dtype.size();
         if raw.len() != want {
@@ -133,7 +133,7 @@ pub fn tensor_from_proto(t: &TensorProto, source: &Source) -> Result<Tensor, Str
                 raw.len()
             ));
         }
-        from_le_bytes(dtype, raw)?
+        Data::from_le_bytes(dtype, raw)?
     } else {
         typed_fields(t, dtype)?
     };
@@ -166,33 +166,6 @@ fn typed_fields(t: &TensorProto, dtype: DType) -> Result<Data, String> {
         DType::I8 => Data::I8(ints().map(|v| v as i8).collect()),
         DType::U8 => Data::U8(ints().map(|v| v as u8).collect()),
         DType::Bool => Data::Bool(ints().map(|v| v != 0).collect()),
-    })
-}
-
-fn from_le_bytes(dtype: DType, raw: &[u8]) -> Result<Data, String> {
-    fn chunks<const N: usize, T>(raw: &[u8], f: fn([u8; N]) -> T) -> Vec<T> {
-        raw.chunks_exact(N)
-            .map(|c| {
-                let mut a = [0u8; N];
-                a.copy_from_slice(c);
-                f(a)
-            })
-            .collect()
-    }
-    if !raw.len().is_multiple_of(dtype.size()) {
-        return Err(format!(
-            "{} data bytes is not a whole number of {dtype} elements",
-            raw.len()
-        ));
-    }
-    Ok(match dtype {
-        DType::F32 => Data::F32(chunks(raw, f32::from_le_bytes)),
-        DType::F64 => Data::F64(chunks(raw, f64::from_le_bytes)),
-        DType::I64 => Data::I64(chunks(raw, i64::from_le_bytes)),
-        DType::I32 => Data::I32(chunks(raw, i32::from_le_bytes)),
-        DType::I8 => Data::I8(raw.iter().map(|&b| b as i8).collect()),
-        DType::U8 => Data::U8(raw.to_vec()),
-        DType::Bool => Data::Bool(raw.iter().map(|&b| b != 0).collect()),
     })
 }
 
@@ -282,15 +255,7 @@ fn read_external(t: &TensorProto, source: &Source, want: usize) -> Result<Vec<u8
 
 /// Serializes an IR tensor as a `TensorProto` (raw little-endian data), e.g. to write test sets.
 pub fn tensor_to_proto(name: &str, t: &Tensor) -> TensorProto {
-    let raw: Vec<u8> = match t.data() {
-        Data::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::F64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        Data::I8(v) => v.iter().map(|&x| x as u8).collect(),
-        Data::U8(v) => v.clone(),
-        Data::Bool(v) => v.iter().map(|&x| x as u8).collect(),
-    };
+    let raw = t.data().to_le_bytes();
     TensorProto {
         dims: t.shape().iter().map(|&d| d as i64).collect(),
         data_type: Some(t.dtype().onnx_code()),
