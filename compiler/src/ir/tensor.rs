@@ -238,7 +238,7 @@ impl Data {
                 })
                 .collect()
         }
-        if raw.len() % dtype.size() != 0 {
+        if !raw.len().is_multiple_of(dtype.size()) {
             return Err(format!(
                 "{} data bytes is not a whole number of {dtype} elements",
                 raw.len()
