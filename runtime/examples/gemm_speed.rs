@@ -167,6 +167,141 @@ fn main() {
         );
     }
     attention_speed(filter.as_deref());
+    kernels_speed(filter.as_deref());
+}
+
+/// Times the other hot kernels on BLInD shapes (µs per call).
+fn kernels_speed(filter: Option<&str>) {
+    use blind_runtime::elementwise::{self, BinOp};
+    use blind_runtime::gru::{self, GruDims};
+    use blind_runtime::norm;
+    let mut rng = Rng(0x1234_5678_9ABC_DEF1);
+    let report = |name: &str, t: f64| {
+        if filter.is_none_or(|f| name.contains(f)) {
+            println!("{name:<44} {:>9.2} µs", t * 1e6);
+        }
+    };
+    let x = rng.vec(37 * 64);
+    let (g, b) = (rng.vec(64), rng.vec(64));
+    let mut y = vec![0.0; x.len()];
+    report(
+        "layer_norm 37×64",
+        time(|| {
+            norm::layer_norm(black_box(&x), Some(&g), Some(&b), &mut y, 37, 64, 1e-5);
+            black_box(&y);
+        }),
+    );
+    let mut s = rng.vec(4 * 37 * 37);
+    report(
+        "softmax 4×37×37 (last axis)",
+        time(|| {
+            norm::softmax_inplace(black_box(&mut s), 4 * 37, 37, 1);
+        }),
+    );
+    let mut acc = rng.vec(37 * 192);
+    let bias = rng.vec(192);
+    report(
+        "binary_inplace add row bias [37,192]+[192]",
+        time(|| {
+            elementwise::binary_inplace(
+                BinOp::Add,
+                black_box(&mut acc),
+                &bias,
+                &[0, 1],
+                &[37, 192],
+                true,
+            );
+        }),
+    );
+    report(
+        "binary_inplace mul scalar [37,192]·[]",
+        time(|| {
+            elementwise::binary_inplace(
+                BinOp::Mul,
+                black_box(&mut acc),
+                &bias[..1],
+                &[0, 0],
+                &[37, 192],
+                true,
+            );
+        }),
+    );
+    let a2 = rng.vec(37 * 192);
+    let mut o2 = vec![0.0; 37 * 192];
+    report(
+        "binary add [37,192]+[37,192]",
+        time(|| {
+            elementwise::binary(
+                BinOp::Add,
+                black_box(&a2),
+                &[192, 1],
+                &acc,
+                &[192, 1],
+                &mut o2,
+                &[37, 192],
+            );
+            black_box(&o2);
+        }),
+    );
+    let d = GruDims {
+        seq: 1,
+        batch: 10,
+        input: 256,
+        hidden: 64,
+    };
+    let xg = rng.vec(10 * 256);
+    let w = rng.vec(3 * 64 * 256);
+    let r = rng.vec(3 * 64 * 64);
+    let bb = rng.vec(6 * 64);
+    let h0 = rng.vec(10 * 64);
+    let mut yh = vec![0.0; 10 * 64];
+    let mut scratch = vec![0.0; gru::gru_scratch_len(&d)];
+    report(
+        "gru step batch 10, input 256, hidden 64",
+        time(|| {
+            gru::gru(
+                black_box(&xg),
+                &w,
+                &r,
+                Some(&bb),
+                Some(&h0),
+                None,
+                0,
+                Some(&mut yh),
+                &mut scratch,
+                d,
+                false,
+                false,
+                None,
+            );
+            black_box(&yh);
+        }),
+    );
+    let mut wp = vec![0.0; gru::gru_w_packed_len(256, 64)];
+    let mut rp = vec![0.0; gru::gru_r_packed_len(64)];
+    gru::pack_gru_w(&w, 256, 64, &mut wp);
+    gru::pack_gru_r(&r, 64, &mut rp);
+    report(
+        "gru_packed step batch 10, input 256, hidden 64",
+        time(|| {
+            gru::gru_packed(
+                black_box(&xg),
+                &wp,
+                &rp,
+                Some(&bb),
+                Some(&h0),
+                None,
+                0,
+                Some(&mut yh),
+                &mut scratch,
+                d,
+                false,
+                false,
+                None,
+            );
+            black_box(&yh);
+        }),
+    );
 }
 
 /// Times [`attention::attention`] on the BLInD attention shapes (4 heads of 16), with the full

@@ -3,7 +3,7 @@
 //! query rows held in the scratch, the masked softmax row by row in between.
 
 use crate::gemm::{BSrc, Strided, gemm_strided};
-use crate::strided::sub_mut;
+use crate::strided::{sub, sub_mut};
 
 /// Sizes of one attention call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -187,6 +187,12 @@ pub fn attention(
     if rows_per_pass == 0 {
         return;
     }
+    if rows_per_pass < 4 && rows_per_pass < d.q_len {
+        row_at_a_time(
+            q, ql, k, kl, v, vl, out, ol, mask, scores, dims, scale, causal, softcap,
+        );
+        return;
+    }
     for b in 0..d.batch {
         for h in 0..d.q_heads {
             let kvh = h / group;
@@ -222,6 +228,85 @@ pub fn attention(
                     return;
                 }
                 i0 += nr;
+            }
+        }
+    }
+}
+
+/// One query row at a time with scalar dot products (the previous kernel): for a scratch of
+/// fewer than four rows, where re-packing the keys for every group would cost more. Same
+/// order of operations as the grouped path (the tests compare them bit for bit).
+#[allow(clippy::too_many_arguments)]
+fn row_at_a_time(
+    q: &[f32],
+    ql: Layout,
+    k: &[f32],
+    kl: Layout,
+    v: &[f32],
+    vl: Layout,
+    out: &mut [f32],
+    ol: Layout,
+    mask: Mask,
+    scores: &mut [f32],
+    dims: AttnDims,
+    scale: f32,
+    causal: Option<usize>,
+    softcap: f32,
+) {
+    let d = dims;
+    let group = d.q_heads.checked_div(d.kv_heads).unwrap_or(0);
+    if group == 0 {
+        return;
+    }
+    let Some(scores) = scores.get_mut(..d.kv_len) else {
+        return;
+    };
+    for b in 0..d.batch {
+        for h in 0..d.q_heads {
+            let kvh = h / group;
+            for i in 0..d.q_len {
+                let (Some(qrow), Some(orow)) = (
+                    sub(q, ql.at(b, h, i), d.head_dim),
+                    sub_mut(out, ol.at(b, h, i), d.v_head_dim),
+                ) else {
+                    return;
+                };
+                let mut any_allowed = false;
+                let mut max = f32::NEG_INFINITY;
+                for (j, s) in scores.iter_mut().enumerate() {
+                    let Some(krow) = sub(k, kl.at(b, kvh, j), d.head_dim) else {
+                        return;
+                    };
+                    let mut x = scale * qrow.iter().zip(krow).fold(0.0, |s, (&a, &b)| s + a * b);
+                    if softcap > 0.0 {
+                        x = softcap * libm::tanhf(x / softcap);
+                    }
+                    let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
+                    *s = match mask.bias(b, h, i, j) {
+                        Some(bias) if allowed_by_causal => {
+                            any_allowed = true;
+                            x + bias
+                        }
+                        _ => f32::NEG_INFINITY,
+                    };
+                    if *s > max || s.is_nan() {
+                        max = *s;
+                    }
+                }
+                orow.fill(0.0);
+                if !any_allowed || max == f32::NEG_INFINITY {
+                    continue;
+                }
+                let sum = crate::math::exp_sub_sum(scores, max);
+                for (j, &e) in scores.iter().enumerate() {
+                    let Some(vrow) = sub(v, vl.at(b, kvh, j), d.v_head_dim) else {
+                        return;
+                    };
+                    let p = e / sum;
+                    for (o, &vv) in orow.iter_mut().zip(vrow) {
+                        *o += p * vv;
+                    }
+                }
             }
         }
     }
@@ -289,41 +374,9 @@ fn rows_pass(
     // left becomes all zeros (a real row of probabilities always has an element > 0).
     let plain = matches!(mask, Mask::None) && causal.is_none();
     for (r, row) in s.chunks_exact_mut(d.kv_len).enumerate() {
-        let i = i0 + r;
-        let mut any_allowed = plain;
-        if softcap > 0.0 {
-            for sj in row.iter_mut() {
-                *sj = softcap * libm::tanhf((scale * *sj) / softcap);
-            }
-        } else {
-            for sj in row.iter_mut() {
-                *sj *= scale;
-            }
-        }
-        if plain {
-            // No mask: ONNX adds a zero bias (which turns −0 into +0).
-            for sj in row.iter_mut() {
-                *sj += 0.0;
-            }
-        } else {
-            for (j, sj) in row.iter_mut().enumerate() {
-                let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
-                *sj = match mask.bias(b, h, i, j) {
-                    Some(bias) if allowed_by_causal => {
-                        any_allowed = true;
-                        *sj + bias
-                    }
-                    _ => f32::NEG_INFINITY,
-                };
-            }
-        }
-        let max = row.iter().fold(
-            f32::NEG_INFINITY,
-            |m, &v| {
-                if v > m || v.is_nan() { v } else { m }
-            },
-        );
-        if !any_allowed || max == f32::NEG_INFINITY {
+        let allowed = mask_row(row, mask, [b, h, i0 + r], scale, causal, softcap, plain);
+        let max = crate::norm::row_max(row);
+        if !allowed || max == f32::NEG_INFINITY {
             row.fill(0.0);
             continue;
         }
@@ -347,13 +400,55 @@ fn rows_pass(
         o,
     );
     for (r, row) in s.chunks_exact(d.kv_len).enumerate() {
-        if row.iter().all(|&p| p == 0.0) {
-            if let Some(orow) = sub_mut(o, r.wrapping_mul(ol.row), d.v_head_dim) {
-                orow.fill(0.0);
-            }
+        if row.iter().all(|&p| p == 0.0)
+            && let Some(orow) = sub_mut(o, r.wrapping_mul(ol.row), d.v_head_dim)
+        {
+            orow.fill(0.0);
         }
     }
     true
+}
+
+/// Scales (and softcaps) one row of raw scores and applies the mask and causal limit: excluded
+/// keys become −inf. Returns whether any key is allowed.
+#[inline]
+fn mask_row(
+    row: &mut [f32],
+    mask: &Mask,
+    [b, h, i]: [usize; 3],
+    scale: f32,
+    causal: Option<usize>,
+    softcap: f32,
+    plain: bool,
+) -> bool {
+    if softcap > 0.0 {
+        for sj in row.iter_mut() {
+            *sj = softcap * libm::tanhf((scale * *sj) / softcap);
+        }
+    } else {
+        for sj in row.iter_mut() {
+            *sj *= scale;
+        }
+    }
+    if plain {
+        // No mask: ONNX adds a zero bias (which turns −0 into +0).
+        for sj in row.iter_mut() {
+            *sj += 0.0;
+        }
+        return !row.is_empty();
+    }
+    let mut any_allowed = false;
+    for (j, sj) in row.iter_mut().enumerate() {
+        let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
+        *sj = match mask.bias(b, h, i, j) {
+            Some(bias) if allowed_by_causal => {
+                any_allowed = true;
+                *sj + bias
+            }
+            _ => f32::NEG_INFINITY,
+        };
+    }
+    any_allowed
 }
 
 /// Whether every row of a `[n0, n1, n2]` × `width` tensor addressed by `l` lies inside `len`.
@@ -371,7 +466,6 @@ fn layout_fits(len: usize, l: Layout, [n0, n1, n2, width]: [usize; 4]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::strided::sub;
     use crate::test_support::{Rng, assert_close, ok, violates};
     use std::vec;
     use std::vec::Vec;
@@ -492,97 +586,6 @@ mod tests {
             )
         });
         out
-    }
-
-    /// The previous kernel (one query row at a time, scalar dot products), kept as the
-    /// bit-exact reference of the order of operations.
-    #[allow(clippy::too_many_arguments)]
-    fn row_at_a_time(
-        q: &[f32],
-        ql: Layout,
-        k: &[f32],
-        kl: Layout,
-        v: &[f32],
-        vl: Layout,
-        out: &mut [f32],
-        ol: Layout,
-        mask: Mask,
-        scores: &mut [f32],
-        dims: AttnDims,
-        scale: f32,
-        causal: Option<usize>,
-        softcap: f32,
-    ) {
-        let d = dims;
-        let group = d.q_heads.checked_div(d.kv_heads).unwrap_or(0);
-        let _ = (group > 0
-            && d.q_heads.is_multiple_of(d.kv_heads)
-            && layout_fits(q.len(), ql, [d.batch, d.q_heads, d.q_len, d.head_dim])
-            && layout_fits(k.len(), kl, [d.batch, d.kv_heads, d.kv_len, d.head_dim])
-            && layout_fits(v.len(), vl, [d.batch, d.kv_heads, d.kv_len, d.v_head_dim])
-            && layout_fits(out.len(), ol, [d.batch, d.q_heads, d.q_len, d.v_head_dim])
-            && mask.fits(&d)
-            && scores.len() >= d.kv_len,);
-        if group == 0 {
-            return;
-        }
-        let Some(scores) = scores.get_mut(..d.kv_len) else {
-            return;
-        };
-        for b in 0..d.batch {
-            for h in 0..d.q_heads {
-                let kvh = h / group;
-                for i in 0..d.q_len {
-                    let (Some(qrow), Some(orow)) = (
-                        sub(q, ql.at(b, h, i), d.head_dim),
-                        sub_mut(out, ol.at(b, h, i), d.v_head_dim),
-                    ) else {
-                        return;
-                    };
-                    let mut any_allowed = false;
-                    let mut max = f32::NEG_INFINITY;
-                    for (j, s) in scores.iter_mut().enumerate() {
-                        let Some(krow) = sub(k, kl.at(b, kvh, j), d.head_dim) else {
-                            return;
-                        };
-                        let mut x =
-                            scale * qrow.iter().zip(krow).fold(0.0, |s, (&a, &b)| s + a * b);
-                        if softcap > 0.0 {
-                            x = softcap * libm::tanhf(x / softcap);
-                        }
-                        let allowed_by_causal = causal.is_none_or(|off| j <= i.saturating_add(off));
-                        *s = match mask.bias(b, h, i, j) {
-                            Some(bias) if allowed_by_causal => {
-                                any_allowed = true;
-                                x + bias
-                            }
-                            _ => f32::NEG_INFINITY,
-                        };
-                        if *s > max || s.is_nan() {
-                            max = *s;
-                        }
-                    }
-                    orow.fill(0.0);
-                    if !any_allowed || max == f32::NEG_INFINITY {
-                        continue;
-                    }
-                    let mut sum = 0.0f32;
-                    for s in scores.iter_mut() {
-                        *s = libm::expf(*s - max);
-                        sum += *s;
-                    }
-                    for (j, &e) in scores.iter().enumerate() {
-                        let Some(vrow) = sub(v, vl.at(b, kvh, j), d.v_head_dim) else {
-                            return;
-                        };
-                        let p = e / sum;
-                        for (o, &vv) in orow.iter_mut().zip(vrow) {
-                            *o += p * vv;
-                        }
-                    }
-                }
-            }
-        }
     }
 
     /// [`attention`] on contiguous [B, H, L, d] operands with `scratch` elements of scratch.

@@ -398,12 +398,19 @@ fn pack_a<const R: usize>(
         };
         *row = x;
     }
-    // Sixteen columns at a time: contiguous loads from each row, one transposed block out.
+    transpose_rows(&rows, kc, dst);
+    true
+}
+
+/// `dst[kk][r] = rows[r][kk]` for `kk < kc` (a row shorter than `kc` reads as zeros). Sixteen
+/// columns at a time: contiguous loads from each row, then one transposed block out.
+#[inline]
+fn transpose_rows<const R: usize>(rows: &[&[f32]; R], kc: usize, dst: &mut [[f32; R]]) {
     let (blocks, tail) = dst.as_chunks_mut::<16>();
     let mut c = 0;
     for blk in blocks.iter_mut().take(kc / 16) {
         let mut t = [[0.0f32; 16]; R];
-        for (tr, row) in t.iter_mut().zip(&rows) {
+        for (tr, row) in t.iter_mut().zip(rows) {
             if let Some(x) = sub(row, c, 16).and_then(|x| x.first_chunk::<16>()) {
                 *tr = *x;
             }
@@ -425,11 +432,10 @@ fn pack_a<const R: usize>(
         .enumerate()
         .take(kc - c)
     {
-        for (dr, row) in d.iter_mut().zip(&rows) {
+        for (dr, row) in d.iter_mut().zip(rows) {
             *dr = row.get(c + j).copied().unwrap_or(0.0);
         }
     }
-    true
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -458,6 +464,39 @@ pub(crate) fn drive_packed<const MRX: usize, const KCX: usize>(
         ep,
     };
     run_packed::<MRX>(&g, out, buf.as_flattened_mut(), KCX);
+}
+
+/// `out = a · b_packed` (no epilogue) with row strides `lda` and `ldo`: the packed engine for
+/// other kernels (GRU gates). Stops early when an operand is too short.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_packed_strided(
+    a: &[f32],
+    lda: usize,
+    m: usize,
+    k: usize,
+    b_packed: &[f32],
+    n: usize,
+    out: &mut [f32],
+    ldo: usize,
+) {
+    let ep = Epilogue::none();
+    let g = PackedGemm {
+        a,
+        lda,
+        m,
+        k,
+        panels: b_packed.as_chunks::<NR>().0,
+        n,
+        ldo,
+        ep: &ep,
+    };
+    if k <= KC_SMALL {
+        let mut buf = [[0.0f32; MR]; KC_SMALL];
+        run_packed::<MR>(&g, out, buf.as_flattened_mut(), KC_SMALL);
+    } else {
+        let mut buf = [[0.0f32; MR]; KC];
+        run_packed::<MR>(&g, out, buf.as_flattened_mut(), KC);
+    }
 }
 
 /// A product on packed panels: `a[i][kk]` at `i·lda + kk`, `out[i][j]` at `i·ldo + j`
@@ -786,8 +825,9 @@ fn pack_b_block(b: BSrc, k0: usize, c0: usize, w: usize, dst: &mut [[f32; NR]]) 
             }
         }
         BSrc::Cols(b, ld) => {
-            for jj in 0..w.min(NR) {
-                let Some(col) = c0
+            let mut rows: [&[f32]; NR] = [&[]; NR];
+            for (jj, row) in rows.iter_mut().enumerate().take(w) {
+                let Some(x) = c0
                     .checked_add(jj)
                     .and_then(|j| j.checked_mul(ld))
                     .and_then(|s| s.checked_add(k0))
@@ -795,12 +835,9 @@ fn pack_b_block(b: BSrc, k0: usize, c0: usize, w: usize, dst: &mut [[f32; NR]]) 
                 else {
                     return false;
                 };
-                for (d, &v) in dst.iter_mut().zip(col) {
-                    if let Some(x) = d.get_mut(jj) {
-                        *x = v;
-                    }
-                }
+                *row = x;
             }
+            transpose_rows(&rows, kc, dst);
         }
     }
     true

@@ -14,7 +14,7 @@
 //!
 //! `clip`, when given, clamps each pre-activation to `[−clip, clip]` before σ / tanh.
 
-use crate::linalg::dot;
+use crate::gemm::{BSrc, Strided, gemm_packed_strided, gemm_strided, packed_len};
 use crate::strided::{sub, sub_mut};
 
 /// Sizes of a [`gru`] call.
@@ -30,18 +30,73 @@ pub struct GruDims {
     pub hidden: usize,
 }
 
-/// Scratch elements [`gru_cell`] needs: `6·hidden` (reused for every batch row).
+/// Scratch elements [`gru_cell`] needs at least: `6·hidden` (the batch rows then run one at a
+/// time). [`gru_cell_scratch_len_batched`] lets the whole batch run as one group (fastest).
 pub const fn gru_cell_scratch_len(hidden: usize) -> usize {
     hidden.saturating_mul(6)
 }
 
-/// Scratch elements [`gru`] needs: `2·batch·hidden + 6·hidden` (the running state, double
-/// buffered, plus [`gru_cell_scratch_len`]).
+/// Scratch elements for [`gru_cell`] to run all `batch` rows as one group: `6·batch·hidden`
+/// (any multiple of `6·hidden` in between runs that many rows per group; results are
+/// identical).
+pub const fn gru_cell_scratch_len_batched(batch: usize, hidden: usize) -> usize {
+    let rows = if batch == 0 { 1 } else { batch };
+    gru_cell_scratch_len(hidden).saturating_mul(rows)
+}
+
+/// Scratch elements [`gru`] needs: `8·batch·hidden` (the running state, double buffered, plus
+/// [`gru_cell_scratch_len_batched`]; at least `2·batch·hidden + 6·hidden`, which runs the batch
+/// one row at a time).
 pub const fn gru_scratch_len(dims: &GruDims) -> usize {
     dims.batch
         .saturating_mul(dims.hidden)
         .saturating_mul(2)
-        .saturating_add(gru_cell_scratch_len(dims.hidden))
+        .saturating_add(gru_cell_scratch_len_batched(dims.batch, dims.hidden))
+}
+
+/// Elements of `W` `[3·hidden, input]` packed by [`pack_gru_w`].
+pub const fn gru_w_packed_len(input: usize, hidden: usize) -> usize {
+    packed_len(input, hidden.saturating_mul(3))
+}
+
+/// Elements of `R` `[3·hidden, hidden]` packed by [`pack_gru_r`].
+pub const fn gru_r_packed_len(hidden: usize) -> usize {
+    packed_len(hidden, hidden.saturating_mul(2)).saturating_add(packed_len(hidden, hidden))
+}
+
+/// Packs one direction's ONNX `W` `[3·hidden, input]` for [`gru_packed`] / [`gru_cell_packed`]
+/// (the compiler calls it at compile time): [`crate::gemm::pack_bt`] of the whole matrix.
+///
+/// Contract: `w.len() == 3·hidden·input`, `out.len() == gru_w_packed_len(input, hidden)`.
+pub fn pack_gru_w(w: &[f32], input: usize, hidden: usize, out: &mut [f32]) {
+    contract!(
+        w.len() == hidden.saturating_mul(3).saturating_mul(input)
+            && out.len() == gru_w_packed_len(input, hidden)
+    );
+    crate::gemm::pack_bt(w, input, hidden.saturating_mul(3), out);
+}
+
+/// Packs one direction's ONNX `R` `[3·hidden, hidden]` for [`gru_packed`] /
+/// [`gru_cell_packed`]: the `z, r` rows (`2·hidden` columns) and the `h` rows, each by
+/// [`crate::gemm::pack_bt`], one after the other.
+///
+/// Contract: `r.len() == 3·hidden·hidden`, `out.len() == gru_r_packed_len(hidden)`.
+pub fn pack_gru_r(r: &[f32], hidden: usize, out: &mut [f32]) {
+    contract!(
+        r.len() == hidden.saturating_mul(3).saturating_mul(hidden)
+            && out.len() == gru_r_packed_len(hidden)
+    );
+    let h2 = hidden.saturating_mul(2);
+    let zr = h2.saturating_mul(hidden);
+    let pz = packed_len(hidden, h2);
+    let (Some(rz), Some(rh)) = (r.get(..zr), r.get(zr..)) else {
+        return;
+    };
+    let Some((oz, oh)) = out.split_at_mut_checked(pz) else {
+        return;
+    };
+    crate::gemm::pack_bt(rz, hidden, h2, oz);
+    crate::gemm::pack_bt(rh, hidden, hidden, oh);
 }
 
 #[inline]
@@ -89,8 +144,7 @@ pub fn gru_cell(
     cell(
         x,
         h,
-        w,
-        r,
+        Weights::Onnx { w, r },
         b,
         h_out,
         scratch,
@@ -100,6 +154,55 @@ pub fn gru_cell(
     );
 }
 
+/// [`gru_cell`] with `w` and `r` pre-packed by [`pack_gru_w`] and [`pack_gru_r`] (same results,
+/// bit for bit; no weight re-packing per call).
+///
+/// Contract: as [`gru_cell`], with `w.len() == gru_w_packed_len(input, hidden)` and
+/// `r.len() == gru_r_packed_len(hidden)`.
+#[allow(clippy::too_many_arguments)]
+pub fn gru_cell_packed(
+    x: &[f32],
+    h: &[f32],
+    w_packed: &[f32],
+    r_packed: &[f32],
+    b: Option<&[f32]>,
+    h_out: &mut [f32],
+    scratch: &mut [f32],
+    batch: usize,
+    input: usize,
+    hidden: usize,
+    linear_before_reset: bool,
+) {
+    let bh = batch.saturating_mul(hidden);
+    contract!(
+        x.len() == batch.saturating_mul(input)
+            && h.len() == bh
+            && h_out.len() == bh
+            && packed_ok(w_packed, r_packed, b, input, hidden)
+            && scratch.len() >= gru_cell_scratch_len(hidden)
+    );
+    cell(
+        x,
+        h,
+        Weights::Packed {
+            w: w_packed,
+            r: r_packed,
+        },
+        b,
+        h_out,
+        scratch,
+        [batch, input, hidden],
+        linear_before_reset,
+        None,
+    );
+}
+
+fn packed_ok(w: &[f32], r: &[f32], b: Option<&[f32]>, input: usize, hidden: usize) -> bool {
+    w.len() == gru_w_packed_len(input, hidden)
+        && r.len() == gru_r_packed_len(hidden)
+        && b.is_none_or(|b| b.len() == hidden.saturating_mul(6))
+}
+
 fn weights_ok(w: &[f32], r: &[f32], b: Option<&[f32]>, input: usize, hidden: usize) -> bool {
     let h3 = hidden.saturating_mul(3);
     w.len() == h3.saturating_mul(input)
@@ -107,13 +210,77 @@ fn weights_ok(w: &[f32], r: &[f32], b: Option<&[f32]>, input: usize, hidden: usi
         && b.is_none_or(|b| b.len() == hidden.saturating_mul(6))
 }
 
-/// Body of [`gru_cell`] with an optional clip; stops early when a slice is too short.
+/// Gate weights: in the ONNX layout (`B` panels packed on the stack by every product) or
+/// pre-packed by [`pack_gru_w`] / [`pack_gru_r`].
+#[derive(Clone, Copy)]
+enum Weights<'a> {
+    Onnx { w: &'a [f32], r: &'a [f32] },
+    Packed { w: &'a [f32], r: &'a [f32] },
+}
+
+impl Weights<'_> {
+    /// `out[g][0..3H]` (row stride 3H) `= x[g][..input] · Wᵀ`.
+    fn x_gates(&self, x: &[f32], g: usize, input: usize, hidden: usize, out: &mut [f32]) {
+        let h3 = hidden.saturating_mul(3);
+        match *self {
+            Weights::Onnx { w, .. } => gemm_strided(
+                &Strided {
+                    a: x,
+                    lda: input,
+                    b: BSrc::Cols(w, input),
+                    bias: None,
+                    m: g,
+                    k: input,
+                    n: h3,
+                    ldo: h3,
+                },
+                out,
+            ),
+            Weights::Packed { w, .. } => gemm_packed_strided(x, input, g, input, w, h3, out, h3),
+        }
+    }
+
+    /// `out[g][cols]` (row stride 3H) `= a[g][..H] · R_gᵀ` for the `z, r` gates (`hh = false`,
+    /// `2H` columns) or the hidden gate (`hh = true`, `H` columns).
+    fn h_gates(&self, a: &[f32], g: usize, hidden: usize, hh: bool, out: &mut [f32]) {
+        let h2 = hidden.saturating_mul(2);
+        let h3 = hidden.saturating_mul(3);
+        let n = if hh { hidden } else { h2 };
+        match *self {
+            Weights::Onnx { r, .. } => {
+                let zr_len = h2.saturating_mul(hidden);
+                let part = if hh { r.get(zr_len..) } else { r.get(..zr_len) };
+                gemm_strided(
+                    &Strided {
+                        a,
+                        lda: hidden,
+                        b: BSrc::Cols(part.unwrap_or_default(), hidden),
+                        bias: None,
+                        m: g,
+                        k: hidden,
+                        n,
+                        ldo: h3,
+                    },
+                    out,
+                );
+            }
+            Weights::Packed { r, .. } => {
+                let zr_len = packed_len(hidden, h2);
+                let part = if hh { r.get(zr_len..) } else { r.get(..zr_len) };
+                gemm_packed_strided(a, hidden, g, hidden, part.unwrap_or_default(), n, out, h3);
+            }
+        }
+    }
+}
+
+/// Body of [`gru_cell`] with an optional clip: the batch rows in groups of as many as the
+/// scratch holds (`6·hidden` per row: the `x` and `h` gate products), each group's gate
+/// products as register-blocked GEMMs. Stops early when a slice is too short.
 #[allow(clippy::too_many_arguments)]
 fn cell(
     x: &[f32],
     h: &[f32],
-    w: &[f32],
-    r: &[f32],
+    wts: Weights,
     b: Option<&[f32]>,
     h_out: &mut [f32],
     scratch: &mut [f32],
@@ -121,97 +288,102 @@ fn cell(
     linear_before_reset: bool,
     clip: Option<f32>,
 ) {
-    if hidden == 0 {
+    let (Some(h2), Some(h3), Some(h6)) = (
+        hidden.checked_mul(2),
+        hidden.checked_mul(3),
+        hidden.checked_mul(6),
+    ) else {
+        return;
+    };
+    let Some(group) = scratch.len().checked_div(h6).map(|g| g.min(batch)) else {
+        return; // hidden == 0
+    };
+    if group == 0 {
         return;
     }
-    let Some(h2) = hidden.checked_mul(2) else {
-        return;
-    };
-    let Some(h3) = hidden.checked_mul(3) else {
-        return;
-    };
-    let Some((xg, rest)) = scratch.split_at_mut_checked(h3) else {
-        return;
-    };
-    let Some((zr, rest)) = rest.split_at_mut_checked(h2) else {
-        return;
-    };
-    let Some(rh) = rest.get_mut(..hidden) else {
-        return;
-    };
-    let (Some(zr_len), Some(h_len)) = (h2.checked_mul(hidden), hidden.checked_mul(hidden)) else {
-        return;
-    };
-    let (Some(r_zr), Some(r_h)) = (sub(r, 0, zr_len), sub(r, zr_len, h_len)) else {
-        return;
-    };
     let bias = |i: usize| b.and_then(|b| b.get(i)).copied().unwrap_or(0.0);
-
-    for bi in 0..batch {
-        let (Some(xrow), Some(hrow), Some(orow)) = (
-            bi.checked_mul(input).and_then(|s| sub(x, s, input)),
-            bi.checked_mul(hidden).and_then(|s| sub(h, s, hidden)),
-            bi.checked_mul(hidden)
-                .and_then(|s| sub_mut(h_out, s, hidden)),
+    let mut b0 = 0;
+    while b0 < batch {
+        let g = group.min(batch - b0);
+        let (Some(xs), Some(hs), Some(outs)) = (
+            b0.checked_mul(input)
+                .and_then(|s| sub(x, s, g.saturating_mul(input))),
+            b0.checked_mul(hidden)
+                .and_then(|s| sub(h, s, g.saturating_mul(hidden))),
+            b0.checked_mul(hidden)
+                .and_then(|s| sub_mut(h_out, s, g.saturating_mul(hidden))),
         ) else {
             return;
         };
-
-        // x·Wᵀ for all three gates.
-        if input == 0 {
-            xg.fill(0.0);
-        } else {
-            for (g, wrow) in xg.iter_mut().zip(w.chunks_exact(input)) {
-                *g = dot(xrow, wrow);
+        let gh3 = g.saturating_mul(h3);
+        let Some((xg, rest)) = scratch.split_at_mut_checked(gh3) else {
+            return;
+        };
+        let Some(hg) = rest.get_mut(..gh3) else {
+            return;
+        };
+        wts.x_gates(xs, g, input, hidden, xg);
+        wts.h_gates(hs, g, hidden, false, hg);
+        // z and r (in place of their h·Rᵀ).
+        for (xrow, hrow) in xg.chunks_exact(h3).zip(hg.chunks_exact_mut(h3)) {
+            for (gi, (a, &xv)) in hrow.iter_mut().zip(xrow).take(h2).enumerate() {
+                let pre = (xv + *a) + (bias(gi) + bias(h3 + gi));
+                *a = sigmoid(clip_to(pre, clip));
             }
         }
-
-        // z and r.
-        for (gi, ((a, &xv), rrow)) in zr
-            .iter_mut()
-            .zip(xg.iter())
-            .zip(r_zr.chunks_exact(hidden))
-            .enumerate()
-        {
-            let pre = (xv + dot(hrow, rrow)) + (bias(gi) + bias(h3 + gi));
-            *a = sigmoid(clip_to(pre, clip));
-        }
-        let (z, rg) = zr.split_at(hidden);
-
-        // Candidate state and the new hidden state.
-        let xh = xg.get(h2..).unwrap_or_default();
         if linear_before_reset {
-            for (j, ((((o, &xv), rrow), &zj), &rj)) in orow
+            if let Some(hh) = hg.get_mut(h2..) {
+                wts.h_gates(hs, g, hidden, true, hh);
+            }
+        } else {
+            // r ⊙ h, parked in the output rows, is the hidden gate's left operand.
+            for ((o, hrow), grow) in outs
+                .chunks_exact_mut(hidden)
+                .zip(hs.chunks_exact(hidden))
+                .zip(hg.chunks_exact(h3))
+            {
+                for ((p, &hj), &rj) in o
+                    .iter_mut()
+                    .zip(hrow)
+                    .zip(grow.get(hidden..).unwrap_or_default())
+                {
+                    *p = rj * hj;
+                }
+            }
+            let Some(hh) = hg.get_mut(h2..) else {
+                return;
+            };
+            wts.h_gates(outs, g, hidden, true, hh);
+        }
+        // Candidate state and the new hidden state.
+        for (((o, hrow), xrow), grow) in outs
+            .chunks_exact_mut(hidden)
+            .zip(hs.chunks_exact(hidden))
+            .zip(xg.chunks_exact(h3))
+            .zip(hg.chunks_exact(h3))
+        {
+            let (z, rest) = grow.split_at(hidden);
+            let (rg, hh) = rest.split_at(hidden);
+            let xh = xrow.get(h2..).unwrap_or_default();
+            for (j, (((((o, &hj), &xv), &zj), &rj), &hd)) in o
                 .iter_mut()
+                .zip(hrow)
                 .zip(xh)
-                .zip(r_h.chunks_exact(hidden))
                 .zip(z)
                 .zip(rg)
+                .zip(hh)
                 .enumerate()
             {
-                let hh = dot(hrow, rrow) + bias(h3 + h2 + j);
-                let pre = (xv + rj * hh) + bias(h2 + j);
-                let ht = libm::tanhf(clip_to(pre, clip));
-                let hj = hrow.get(j).copied().unwrap_or(0.0);
-                *o = (1.0 - zj) * ht + zj * hj;
-            }
-        } else {
-            for ((p, &rj), &hj) in rh.iter_mut().zip(rg).zip(hrow) {
-                *p = rj * hj;
-            }
-            for (j, ((((o, &xv), rrow), &zj), &hj)) in orow
-                .iter_mut()
-                .zip(xh)
-                .zip(r_h.chunks_exact(hidden))
-                .zip(z)
-                .zip(hrow)
-                .enumerate()
-            {
-                let pre = ((xv + dot(rh, rrow)) + bias(h2 + j)) + bias(h3 + h2 + j);
+                let pre = if linear_before_reset {
+                    (xv + rj * (hd + bias(h3 + h2 + j))) + bias(h2 + j)
+                } else {
+                    ((xv + hd) + bias(h2 + j)) + bias(h3 + h2 + j)
+                };
                 let ht = libm::tanhf(clip_to(pre, clip));
                 *o = (1.0 - zj) * ht + zj * hj;
             }
         }
+        b0 += g;
     }
 }
 
@@ -226,7 +398,8 @@ fn cell(
 ///   starts at `direction·batch·hidden` and `y_step_stride = num_directions·batch·hidden`.
 /// - `y_h`: `[batch, hidden]` final state (the state after the last step processed, i.e. the one
 ///   for `t = 0` when `reverse`); `h0` when `seq = 0`.
-/// - `scratch`: at least [`gru_scratch_len`] = `2·batch·hidden + 6·hidden` elements.
+/// - `scratch`: [`gru_scratch_len`] = `8·batch·hidden` elements for full speed; at least
+///   `2·batch·hidden + 6·hidden` (the batch rows then run one at a time).
 /// - `clip`: clamps every gate pre-activation to `[−clip, clip]`.
 ///
 /// `layout = 1` (batch-major) tensors and `sequence_lens` are not supported: the compiler
@@ -242,7 +415,7 @@ pub fn gru(
     r: &[f32],
     b: Option<&[f32]>,
     h0: Option<&[f32]>,
-    mut y: Option<&mut [f32]>,
+    y: Option<&mut [f32]>,
     y_step_stride: usize,
     y_h: Option<&mut [f32]>,
     scratch: &mut [f32],
@@ -269,8 +442,114 @@ pub fn gru(
                     || (y_step_stride >= bh
                         && (seq - 1).saturating_mul(y_step_stride).saturating_add(bh) <= y.len())
             })
-            && scratch.len() >= gru_scratch_len(&dims)
+            && scratch.len()
+                >= bh
+                    .saturating_mul(2)
+                    .saturating_add(gru_cell_scratch_len(hidden))
     );
+    run_seq(
+        x,
+        Weights::Onnx { w, r },
+        b,
+        h0,
+        y,
+        y_step_stride,
+        y_h,
+        scratch,
+        dims,
+        reverse,
+        linear_before_reset,
+        clip,
+    );
+}
+
+/// [`gru`] with `w` and `r` pre-packed by [`pack_gru_w`] and [`pack_gru_r`] (same results, bit
+/// for bit; no weight re-packing per step).
+///
+/// Contract: as [`gru`], with `w.len() == gru_w_packed_len(input, hidden)` and
+/// `r.len() == gru_r_packed_len(hidden)`.
+#[allow(clippy::too_many_arguments)]
+pub fn gru_packed(
+    x: &[f32],
+    w_packed: &[f32],
+    r_packed: &[f32],
+    b: Option<&[f32]>,
+    h0: Option<&[f32]>,
+    y: Option<&mut [f32]>,
+    y_step_stride: usize,
+    y_h: Option<&mut [f32]>,
+    scratch: &mut [f32],
+    dims: GruDims,
+    reverse: bool,
+    linear_before_reset: bool,
+    clip: Option<f32>,
+) {
+    let GruDims {
+        seq,
+        batch,
+        input,
+        hidden,
+    } = dims;
+    let bh = batch.saturating_mul(hidden);
+    let bi = batch.saturating_mul(input);
+    contract!(
+        x.len() == seq.saturating_mul(bi)
+            && packed_ok(w_packed, r_packed, b, input, hidden)
+            && h0.is_none_or(|h| h.len() == bh)
+            && y_h.as_ref().is_none_or(|h| h.len() == bh)
+            && y.as_ref().is_none_or(|y| {
+                seq == 0
+                    || (y_step_stride >= bh
+                        && (seq - 1).saturating_mul(y_step_stride).saturating_add(bh) <= y.len())
+            })
+            && scratch.len()
+                >= bh
+                    .saturating_mul(2)
+                    .saturating_add(gru_cell_scratch_len(hidden))
+    );
+    run_seq(
+        x,
+        Weights::Packed {
+            w: w_packed,
+            r: r_packed,
+        },
+        b,
+        h0,
+        y,
+        y_step_stride,
+        y_h,
+        scratch,
+        dims,
+        reverse,
+        linear_before_reset,
+        clip,
+    );
+}
+
+/// The body of [`gru`] and [`gru_packed`].
+#[allow(clippy::too_many_arguments)]
+fn run_seq(
+    x: &[f32],
+    wts: Weights,
+    b: Option<&[f32]>,
+    h0: Option<&[f32]>,
+    mut y: Option<&mut [f32]>,
+    y_step_stride: usize,
+    y_h: Option<&mut [f32]>,
+    scratch: &mut [f32],
+    dims: GruDims,
+    reverse: bool,
+    linear_before_reset: bool,
+    clip: Option<f32>,
+) {
+    let GruDims {
+        seq,
+        batch,
+        input,
+        hidden,
+    } = dims;
+    let bh = batch.saturating_mul(hidden);
+    let bi = batch.saturating_mul(input);
     let Some((cur, rest)) = scratch.split_at_mut_checked(bh) else {
         return;
     };
@@ -296,8 +575,7 @@ pub fn gru(
         cell(
             xt,
             cur,
-            w,
-            r,
+            wts,
             b,
             next,
             cell_scratch,
@@ -385,6 +663,163 @@ mod tests {
             }
         }
         (y, h.iter().map(|&v| v as f32).collect())
+    }
+
+    /// One step in the order of operations the module docs give, one scalar dot product at a
+    /// time (the previous kernel): the bit-exact reference.
+    #[allow(clippy::too_many_arguments)]
+    fn ref_step(
+        x: &[f32],
+        h: &[f32],
+        w: &[f32],
+        r: &[f32],
+        b: Option<&[f32]>,
+        [batch, input, hidden]: [usize; 3],
+        lbr: bool,
+        clip: Option<f32>,
+    ) -> Vec<f32> {
+        let dot = |a: &[f32], c: &[f32]| a.iter().zip(c).fold(0.0f32, |s, (&p, &q)| s + p * q);
+        let bias = |i: usize| b.map_or(0.0, |b| b[i]);
+        let (h2, h3) = (2 * hidden, 3 * hidden);
+        let mut out = vec![0.0; batch * hidden];
+        for bi in 0..batch {
+            let xr = &x[bi * input..(bi + 1) * input];
+            let hr = &h[bi * hidden..(bi + 1) * hidden];
+            let xg: Vec<f32> = (0..h3)
+                .map(|g| dot(xr, &w[g * input..(g + 1) * input]))
+                .collect();
+            let zr: Vec<f32> = (0..h2)
+                .map(|g| {
+                    let pre = (xg[g] + dot(hr, &r[g * hidden..(g + 1) * hidden]))
+                        + (bias(g) + bias(h3 + g));
+                    sigmoid(clip_to(pre, clip))
+                })
+                .collect();
+            let rh: Vec<f32> = (0..hidden).map(|j| zr[hidden + j] * hr[j]).collect();
+            for j in 0..hidden {
+                let rrow = &r[(h2 + j) * hidden..(h2 + j + 1) * hidden];
+                let pre = if lbr {
+                    (xg[h2 + j] + zr[hidden + j] * (dot(hr, rrow) + bias(h3 + h2 + j)))
+                        + bias(h2 + j)
+                } else {
+                    ((xg[h2 + j] + dot(&rh, rrow)) + bias(h2 + j)) + bias(h3 + h2 + j)
+                };
+                let ht = libm::tanhf(clip_to(pre, clip));
+                out[bi * hidden + j] = (1.0 - zr[j]) * ht + zr[j] * hr[j];
+            }
+        }
+        out
+    }
+
+    fn bits(x: &[f32]) -> Vec<u32> {
+        x.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn bit_identical_to_reference_packed_and_any_scratch() {
+        let mut rng = Rng::new(52);
+        for (batch, input, hidden) in [(10, 256, 64), (3, 5, 7), (1, 1, 1), (7, 33, 20), (2, 0, 4)]
+        {
+            let d = GruDims {
+                seq: 3,
+                batch,
+                input,
+                hidden,
+            };
+            let x = rng.vec(d.seq * batch * input);
+            let w = rng.vec(3 * hidden * input);
+            let r = rng.vec(3 * hidden * hidden);
+            let b = rng.vec(6 * hidden);
+            let h0 = rng.vec(batch * hidden);
+            let mut wp = vec![0.0; gru_w_packed_len(input, hidden)];
+            let mut rp = vec![0.0; gru_r_packed_len(hidden)];
+            ok(|| pack_gru_w(&w, input, hidden, &mut wp));
+            ok(|| pack_gru_r(&r, hidden, &mut rp));
+            let bh = batch * hidden;
+            for lbr in [false, true] {
+                for clip in [None, Some(0.7)] {
+                    for bias in [Some(&b[..]), None] {
+                        // Reference: step by step.
+                        let mut want = vec![0.0; d.seq * bh];
+                        let mut hcur = h0.clone();
+                        for t in 0..d.seq {
+                            let xt = &x[t * batch * input..(t + 1) * batch * input];
+                            hcur = ref_step(
+                                xt,
+                                &hcur,
+                                &w,
+                                &r,
+                                bias,
+                                [batch, input, hidden],
+                                lbr,
+                                clip,
+                            );
+                            want[t * bh..(t + 1) * bh].copy_from_slice(&hcur);
+                        }
+                        let min = 2 * bh + 6 * hidden;
+                        for scratch_len in [gru_scratch_len(&d), min, min + 6 * hidden] {
+                            for packed in [false, true] {
+                                let mut y = vec![f32::NAN; d.seq * bh];
+                                let mut scratch = vec![0.0; scratch_len];
+                                let (ww, rr) = if packed { (&wp, &rp) } else { (&w, &r) };
+                                let f = if packed { gru_packed } else { gru };
+                                ok(|| {
+                                    f(
+                                        &x,
+                                        ww,
+                                        rr,
+                                        bias,
+                                        Some(&h0),
+                                        Some(&mut y),
+                                        bh,
+                                        None,
+                                        &mut scratch,
+                                        d,
+                                        false,
+                                        lbr,
+                                        clip,
+                                    )
+                                });
+                                assert_eq!(
+                                    bits(&y),
+                                    bits(&want),
+                                    "{d:?} {lbr} {packed} {scratch_len}"
+                                );
+                            }
+                        }
+                        // One cell, grouped and packed.
+                        let xt = &x[..batch * input];
+                        let want1 =
+                            ref_step(xt, &h0, &w, &r, bias, [batch, input, hidden], lbr, None);
+                        for packed in [false, true] {
+                            for sl in [
+                                gru_cell_scratch_len(hidden),
+                                gru_cell_scratch_len_batched(batch, hidden),
+                            ] {
+                                let mut h1 = vec![f32::NAN; bh];
+                                let mut cs = vec![0.0; sl];
+                                if packed {
+                                    ok(|| {
+                                        gru_cell_packed(
+                                            xt, &h0, &wp, &rp, bias, &mut h1, &mut cs, batch,
+                                            input, hidden, lbr,
+                                        )
+                                    });
+                                } else {
+                                    ok(|| {
+                                        gru_cell(
+                                            xt, &h0, &w, &r, bias, &mut h1, &mut cs, batch, input,
+                                            hidden, lbr,
+                                        )
+                                    });
+                                }
+                                assert_eq!(bits(&h1), bits(&want1));
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -74,12 +74,6 @@ fn gemm_bt_core(a: &[f32], b: &[f32], out: &mut [f32], m: usize, k: usize, n: us
     gemm_strided(&s, out);
 }
 
-/// `Σ x[i]·y[i]` in ascending `i`.
-#[inline]
-pub(crate) fn dot(x: &[f32], y: &[f32]) -> f32 {
-    x.iter().zip(y).fold(0.0, |s, (&a, &b)| s + a * b)
-}
-
 /// Batched matrix product with numpy broadcasting over batch axes (ONNX `MatMul`).
 ///
 /// For each batch index `idx` (row-major over `batch_shape`, rank ≤ [`MAX_BATCH_RANK`]),

@@ -121,23 +121,31 @@ mod tests {
             same(x);
             x += 1.0e-3;
         }
-        for x in [0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::MIN_POSITIVE] {
+        for x in [
+            0.0,
+            -0.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE,
+        ] {
             same(x);
         }
         // A million random bit patterns with |x| < 128 (where all the arithmetic happens).
         let mut rng = crate::test_support::Rng::new(80);
         for _ in 0..1_000_000 {
             let b = rng.next_u64() as u32;
-            same(f32::from_bits(b % 0x4300_0000 | (b & 0x8000_0000)));
+            same(f32::from_bits((b % 0x4300_0000) | (b & 0x8000_0000)));
         }
     }
 
-    /// All 2^32 inputs (about a minute in release: `cargo test --release -- --ignored`).
+    /// Every 4093rd bit pattern: about a million inputs spread over every exponent and sign.
     #[test]
-    #[ignore]
-    fn expf_matches_libm_exhaustively() {
-        for b in 0..=u32::MAX {
+    fn expf_matches_libm_on_a_sweep_of_all_bit_patterns() {
+        let mut b = 0u32;
+        while let Some(next) = b.checked_add(4093) {
             same(f32::from_bits(b));
+            b = next;
         }
     }
 

@@ -1,10 +1,37 @@
 //! Normalisations: layer norm and softmax.
 
+/// `Σ f(x[i])` in a fixed order that vectorises: sixteen lane sums, lane `l` adding `f(x[i])` for
+/// `i ≡ l (mod 16)` in ascending `i` (from `+0`), then folded in halves: lane `l` plus lane
+/// `l + 8`, then `+ 4`, `+ 2`, `+ 1`. The same on every target.
+#[inline]
+pub fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut lanes = [0.0f32; 16];
+    let (chunks, tail) = x.as_chunks::<16>();
+    for c in chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += f(v);
+        }
+    }
+    for (l, &v) in lanes.iter_mut().zip(tail) {
+        *l += f(v);
+    }
+    let mut w = 8;
+    while w > 0 {
+        let (lo, hi) = lanes.split_at_mut(w);
+        for (a, &b) in lo.iter_mut().zip(hi.iter()) {
+            *a += b;
+        }
+        w /= 2;
+    }
+    lanes[0]
+}
+
 /// ONNX `LayerNormalization` over the last `cols` elements of each of `rows` rows.
 ///
 /// Per row, in this order: `mean = Σx / cols`, then the biased variance
-/// `var = Σ(x − mean)² / cols` (two passes, ascending), `inv_std = 1 / sqrt(var + epsilon)`, and
-/// `out = (x − mean) · inv_std · scale + bias` (as onnxruntime: multiply by the reciprocal).
+/// `var = Σ(x − mean)² / cols` (two passes, each sum in the fixed order of [`lane_sum`]),
+/// `inv_std = 1 / sqrt(var + epsilon)`, and `out = (x − mean) · inv_std · scale + bias` (as
+/// onnxruntime: multiply by the reciprocal).
 /// `scale` and `bias` have `cols` elements (`None`: 1 and 0). `x` and `out` are `[rows, cols]`.
 ///
 /// Contract: `x.len() == out.len() == rows·cols`, `scale.len() == bias.len() == cols`.
@@ -53,8 +80,8 @@ pub fn layer_norm_stats(
         .take(rows)
         .enumerate()
     {
-        let mu = xr.iter().fold(0.0f32, |s, &v| s + v) / n_cols;
-        let var = xr.iter().fold(0.0f32, |s, &v| s + (v - mu) * (v - mu)) / n_cols;
+        let mu = lane_sum(xr, |v| v) / n_cols;
+        let var = lane_sum(xr, |v| (v - mu) * (v - mu)) / n_cols;
         let is = 1.0 / libm::sqrtf(var + epsilon);
         for (o, &v) in or.iter_mut().zip(xr) {
             *o = (v - mu) * is;
@@ -101,6 +128,39 @@ pub fn softmax_inplace(x: &mut [f32], outer: usize, axis: usize, inner: usize) {
     softmax_body(x, outer, axis, inner);
 }
 
+/// One step of the softmax max: `v` replaces `m` when larger or NaN (so the max of a row with a
+/// NaN is its last NaN).
+#[inline(always)]
+fn max_step(m: f32, v: f32) -> f32 {
+    if v > m || v.is_nan() { v } else { m }
+}
+
+/// `x.iter().fold(−inf, max_step)`, vectorised: sixteen lane maxima and a NaN flag, the scalar
+/// fold only for a row that holds a NaN. Without NaN the two agree except possibly for the sign
+/// of a zero maximum, which no use of it can tell apart (`x − (±0)` and `exp` of it are equal).
+#[inline]
+pub(crate) fn row_max(x: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    let mut nan = false;
+    let (chunks, tail) = x.as_chunks::<16>();
+    for c in chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            nan |= v.is_nan();
+            *l = if v > *l { v } else { *l };
+        }
+    }
+    for (l, &v) in lanes.iter_mut().zip(tail) {
+        nan |= v.is_nan();
+        *l = if v > *l { v } else { *l };
+    }
+    if nan {
+        return x.iter().fold(f32::NEG_INFINITY, |m, &v| max_step(m, v));
+    }
+    lanes
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m })
+}
+
 fn softmax_body(x: &mut [f32], outer: usize, axis: usize, inner: usize) {
     let Some(slab) = axis.checked_mul(inner) else {
         return;
@@ -121,13 +181,13 @@ fn softmax_body(x: &mut [f32], outer: usize, axis: usize, inner: usize) {
 #[inline]
 fn softmax_lane(x: &mut [f32], stride: usize) {
     // A NaN makes the max NaN (and so every output), like numpy and onnxruntime.
-    let max =
-        x.iter().step_by(stride).fold(
-            f32::NEG_INFINITY,
-            |m, &v| {
-                if v > m || v.is_nan() { v } else { m }
-            },
-        );
+    let max = if stride == 1 {
+        row_max(x)
+    } else {
+        x.iter()
+            .step_by(stride)
+            .fold(f32::NEG_INFINITY, |m, &v| max_step(m, v))
+    };
     if stride == 1 {
         // Contiguous (softmax over the last axis): vectorised exp and division.
         let sum = crate::math::exp_sub_sum(x, max);
@@ -166,6 +226,30 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn lane_sum_follows_its_documented_order() {
+        let mut rng = Rng::new(22);
+        for n in [0, 1, 2, 15, 16, 17, 37, 64, 100, 256, 1000] {
+            let x: Vec<f32> = rng.vec(n).iter().map(|v| v * 1e3).collect();
+            let mut lanes = [0.0f32; 16];
+            for (i, &v) in x.iter().enumerate() {
+                lanes[i % 16] += v * 2.0;
+            }
+            for w in [8, 4, 2, 1] {
+                for l in 0..w {
+                    lanes[l] += lanes[l + w];
+                }
+            }
+            let got = lane_sum(&x, |v| v * 2.0);
+            assert_eq!(got.to_bits(), lanes[0].to_bits(), "n = {n}");
+            let exact: f64 = x.iter().map(|&v| 2.0 * v as f64).sum();
+            assert!(
+                (got as f64 - exact).abs() <= 1e-3 * (1.0 + exact.abs()),
+                "{got} vs {exact}"
+            );
+        }
     }
 
     #[test]

@@ -762,17 +762,26 @@ mod lower {
 
     impl Lower for super::Attention {
         fn scratch(&self, n: &NodeView) -> Vec<(DType, usize)> {
-            let kv_len = n
-                .inputs
-                .get(1)
-                .copied()
-                .flatten()
-                .map_or(0, |f| f.ty.shape[f.ty.rank().saturating_sub(2)]);
-            let kv_len = match n.inputs.get(1).copied().flatten().map(|f| f.ty.rank()) {
-                Some(3) => n.inputs[1].map_or(0, |f| f.ty.shape[1]),
-                _ => kv_len,
-            };
-            vec![(DType::F32, kv_len)]
+            // Rows of scores: `attention_scratch_len` of the call's dimensions.
+            let dims = (|| {
+                let q = n.in_ty(0).ok()?;
+                let k = n.in_ty(1).ok()?;
+                let rank = q.rank();
+                let q_len = q.shape[rank.checked_sub(2)?];
+                let kv_len = k.shape[k.rank().checked_sub(2)?];
+                Some(blind_runtime::attention::AttnDims {
+                    batch: 1,
+                    q_heads: 1,
+                    kv_heads: 1,
+                    q_len,
+                    kv_len,
+                    head_dim: 1,
+                    v_head_dim: 1,
+                })
+            })();
+            dims.map_or_else(Vec::new, |d| {
+                vec![(DType::F32, blind_runtime::attention::attention_scratch_len(&d))]
+            })
         }
 
         fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {

@@ -546,7 +546,7 @@ mod tests {
     }
 }
 
-/// Lowering: one `rt::gru::gru` call per direction (layout 0, default activations, no
+/// Lowering: one `rt::gru::gru_packed` call per direction (layout 0, default activations, no
 /// `sequence_lens`); W, R and B are read from the weight blob per direction.
 mod lower {
     use proc_macro2::TokenStream;
@@ -574,6 +574,20 @@ mod lower {
         let v = t.view::<f32>()?;
         let part = v.get(d * per..(d + 1) * per).unwrap_or(&[]).to_vec();
         Ok(Tensor::from_vec(t.shape()[1..].to_vec(), part)?)
+    }
+
+    /// `W` of one direction, packed for `gru_packed` at compile time.
+    fn packed_w(w: &Tensor, d: &blind_runtime::gru::GruDims) -> OpResult<Tensor> {
+        let mut out = vec![0.0f32; blind_runtime::gru::gru_w_packed_len(d.input, d.hidden)];
+        blind_runtime::gru::pack_gru_w(w.view::<f32>()?, d.input, d.hidden, &mut out);
+        Ok(Tensor::from_vec(vec![out.len()], out)?)
+    }
+
+    /// `R` of one direction, packed for `gru_packed` at compile time.
+    fn packed_r(r: &Tensor, d: &blind_runtime::gru::GruDims) -> OpResult<Tensor> {
+        let mut out = vec![0.0f32; blind_runtime::gru::gru_r_packed_len(d.hidden)];
+        blind_runtime::gru::pack_gru_r(r.view::<f32>()?, d.hidden, &mut out);
+        Ok(Tensor::from_vec(vec![out.len()], out)?)
     }
 
     impl Lower for super::GRU {
@@ -616,8 +630,8 @@ mod lower {
                 let r = consts[1]
                     .as_ref()
                     .ok_or_else(|| OpError::new("a run-time R is not lowered"))?;
-                let wd = cx.weight(&direction(w, dir)?);
-                let rd = cx.weight(&direction(r, dir)?);
+                let wd = cx.weight(&packed_w(&direction(w, dir)?, &d)?);
+                let rd = cx.weight(&packed_r(&direction(r, dir)?, &d)?);
                 let bd = match (&consts[2], cx.view.has_input(3)) {
                     (Some(b), _) => {
                         let b = cx.weight(&direction(b, dir)?);
@@ -657,7 +671,7 @@ mod lower {
                 };
                 let (seq, batch, input, hidden) =
                     (lit(d.seq), lit(d.batch), lit(d.input), lit(d.hidden));
-                calls.push(quote!(rt::gru::gru(
+                calls.push(quote!(rt::gru::gru_packed(
                     #xi, #wd, #rd, #bd, #h0d, #yd, #stride, #yhd, #s,
                     rt::gru::GruDims { seq: #seq, batch: #batch, input: #input, hidden: #hidden },
                     #reverse, #lbr, #clip
