@@ -10,7 +10,6 @@
 
 pub mod lower;
 pub mod names;
-mod pending;
 pub mod plan;
 pub mod weights;
 

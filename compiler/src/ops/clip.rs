@@ -199,3 +199,7 @@ mod tests {
         );
     }
 }
+
+/// No kernel yet: code generation reports this op with a clear error (the BLInD graphs have none
+/// after folding).
+impl crate::codegen::Lower for Clip {}

@@ -164,3 +164,7 @@ mod tests {
         assert!(v[2] == 0.0 && v[2].is_sign_negative());
     }
 }
+
+/// No kernel yet: code generation reports this op with a clear error (the BLInD graphs have none
+/// after folding).
+impl crate::codegen::Lower for Mod {}
