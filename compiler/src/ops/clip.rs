@@ -130,6 +130,10 @@ impl Operator for Clip {
     }
 }
 
+/// No kernel yet: code generation reports this op with a clear error (the BLInD graphs have none
+/// after folding).
+impl crate::codegen::Lower for Clip {}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -199,7 +203,3 @@ mod tests {
         );
     }
 }
-
-/// No kernel yet: code generation reports this op with a clear error (the BLInD graphs have none
-/// after folding).
-impl crate::codegen::Lower for Clip {}

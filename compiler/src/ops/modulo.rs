@@ -110,6 +110,10 @@ impl Operator for Mod {
     }
 }
 
+/// No kernel yet: code generation reports this op with a clear error (the BLInD graphs have none
+/// after folding).
+impl crate::codegen::Lower for Mod {}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -164,7 +168,3 @@ mod tests {
         assert!(v[2] == 0.0 && v[2].is_sign_negative());
     }
 }
-
-/// No kernel yet: code generation reports this op with a clear error (the BLInD graphs have none
-/// after folding).
-impl crate::codegen::Lower for Mod {}
