@@ -7,59 +7,14 @@ use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::ir::Graph;
 use blind_compiler::onnx::proto::{
     self, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto, attribute_proto::AttributeType,
+    attribute_proto::AttributeType,
 };
 use blind_compiler::onnx::{self as onnx_mod, Source};
 use blind_compiler::passes;
 use prost::Message;
 
-fn value_info(name: &str, elem: i32, dims: &[Option<i64>]) -> ValueInfoProto {
-    use proto::tensor_shape_proto::{Dimension, dimension::Value as D};
-    ValueInfoProto {
-        name: Some(name.into()),
-        r#type: Some(TypeProto {
-            value: Some(proto::type_proto::Value::TensorType(
-                proto::type_proto::Tensor {
-                    elem_type: Some(elem),
-                    shape: Some(TensorShapeProto {
-                        dim: dims
-                            .iter()
-                            .map(|d| Dimension {
-                                value: Some(match d {
-                                    Some(v) => D::DimValue(*v),
-                                    None => D::DimParam("batch".into()),
-                                }),
-                                ..Default::default()
-                            })
-                            .collect(),
-                    }),
-                },
-            )),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
-
-fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str]) -> NodeProto {
-    NodeProto {
-        op_type: Some(op.into()),
-        name: Some(name.into()),
-        input: inputs.iter().map(|s| s.to_string()).collect(),
-        output: outputs.iter().map(|s| s.to_string()).collect(),
-        ..Default::default()
-    }
-}
-
-fn f32_tensor(name: &str, dims: &[i64], values: &[f32]) -> TensorProto {
-    TensorProto {
-        name: Some(name.into()),
-        dims: dims.to_vec(),
-        data_type: Some(1),
-        raw_data: Some(values.iter().flat_map(|v| v.to_le_bytes()).collect()),
-        ..Default::default()
-    }
-}
+mod common;
+use common::{f32_tensor, node, value_info};
 
 /// `y = Relu(x + w)` with x: f32[2,3].
 fn model(nodes: Vec<NodeProto>) -> ModelProto {

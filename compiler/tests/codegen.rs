@@ -7,56 +7,11 @@ use blind_compiler::codegen::{self, Generated, Options};
 use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::ir::Graph;
 use blind_compiler::onnx::Source;
-use blind_compiler::onnx::proto::{
-    GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto,
-    TypeProto, ValueInfoProto,
-};
+use blind_compiler::onnx::proto::{GraphProto, ModelProto, OperatorSetIdProto};
 use blind_compiler::passes;
 
-fn value_info(name: &str, dims: &[i64]) -> ValueInfoProto {
-    use blind_compiler::onnx::proto::tensor_shape_proto::{Dimension, dimension::Value as D};
-    ValueInfoProto {
-        name: Some(name.into()),
-        r#type: Some(TypeProto {
-            value: Some(blind_compiler::onnx::proto::type_proto::Value::TensorType(
-                blind_compiler::onnx::proto::type_proto::Tensor {
-                    elem_type: Some(1),
-                    shape: Some(TensorShapeProto {
-                        dim: dims
-                            .iter()
-                            .map(|&d| Dimension {
-                                value: Some(D::DimValue(d)),
-                                ..Default::default()
-                            })
-                            .collect(),
-                    }),
-                },
-            )),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
-
-fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str]) -> NodeProto {
-    NodeProto {
-        op_type: Some(op.into()),
-        name: Some(name.into()),
-        input: inputs.iter().map(|s| s.to_string()).collect(),
-        output: outputs.iter().map(|s| s.to_string()).collect(),
-        ..Default::default()
-    }
-}
-
-fn weight(name: &str, dims: &[i64], values: &[f32]) -> TensorProto {
-    TensorProto {
-        name: Some(name.into()),
-        dims: dims.to_vec(),
-        data_type: Some(1),
-        raw_data: Some(values.iter().flat_map(|v| v.to_le_bytes()).collect()),
-        ..Default::default()
-    }
-}
+mod common;
+use common::{f32_tensor, node, value_info};
 
 /// x[2,3] → Relu → +w → Relu → +w → y: a chain whose intermediates can all share one buffer.
 fn chain() -> Graph {
@@ -74,9 +29,9 @@ fn chain() -> Graph {
                 node("Relu", "relu_2", &["b"], &["c"]),
                 node("Add", "add_2", &["c", "w"], &["y"]),
             ],
-            initializer: vec![weight("w", &[3], &[0.5, -1.0, 2.0])],
-            input: vec![value_info("x", &[2, 3])],
-            output: vec![value_info("y", &[2, 3])],
+            initializer: vec![f32_tensor("w", &[3], &[0.5, -1.0, 2.0])],
+            input: vec![value_info("x", 1, &[Some(2), Some(3)])],
+            output: vec![value_info("y", 1, &[Some(2), Some(3)])],
             ..Default::default()
         }),
         ..Default::default()
