@@ -337,9 +337,9 @@ pub enum UnOp {
     Sqrt,
     /// `libm::expf` (computed by the bit-identical, vectorisable [`crate::math::expf`]).
     Exp,
-    /// `libm::erff`.
+    /// [`crate::math::erf`] (branch-free, vectorises; abs error ≤ 2e-7 vs `libm::erff`).
     Erf,
-    /// `libm::tanhf`.
+    /// [`crate::math::tanh`] (branch-free, vectorises; abs error ≤ 2e-7 vs `libm::tanhf`).
     Tanh,
     /// `1 / (1 + exp(-x))`, evaluated as `exp(x) / (1 + exp(x))` for negative x so it stays
     /// accurate and NaN-free for large |x|.
@@ -350,7 +350,7 @@ pub enum UnOp {
     Sin,
     /// `libm::cosf`.
     Cos,
-    /// Exact GELU: `0.5·x·(1 + erf(x/√2))`.
+    /// Exact GELU: `0.5·x·(1 + erf(x/√2))` (with [`crate::math::erf`]).
     Gelu,
     /// Tanh-approximated GELU: `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`.
     GeluTanh,
@@ -360,25 +360,20 @@ pub enum UnOp {
     Reciprocal,
 }
 
-/// `1 / (1 + exp(-x))` for `x ≥ 0`, else `e / (1 + e)` with `e = exp(x)`; branch-free (with
-/// [`crate::math::expf`], bit-identical to `libm::expf`) so slices vectorise.
-#[inline]
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    let pos = x >= 0.0;
-    let e = crate::math::expf(if pos { -x } else { x });
-    let num = if pos { 1.0 } else { e };
-    num / (1.0 + e)
+    crate::math::sigmoid(x)
 }
 
-#[inline]
+#[inline(always)]
 fn gelu(x: f32) -> f32 {
-    0.5 * x * (1.0 + libm::erff(x * core::f32::consts::FRAC_1_SQRT_2))
+    0.5 * x * (1.0 + crate::math::erf(x * core::f32::consts::FRAC_1_SQRT_2))
 }
 
-#[inline]
+#[inline(always)]
 fn gelu_tanh(x: f32) -> f32 {
     const SQRT_2_OVER_PI: f32 = 0.797_884_6;
-    0.5 * x * (1.0 + libm::tanhf(SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x)))
+    0.5 * x * (1.0 + crate::math::tanh(SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x)))
 }
 
 #[inline]
@@ -403,11 +398,11 @@ macro_rules! per_unop {
                 $body
             }
             UnOp::Erf => {
-                let $f = libm::erff;
+                let $f = crate::math::erf;
                 $body
             }
             UnOp::Tanh => {
-                let $f = libm::tanhf;
+                let $f = crate::math::tanh;
                 $body
             }
             UnOp::Sigmoid => {

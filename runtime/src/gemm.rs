@@ -26,10 +26,12 @@
 //!
 //! An `R × NR` tile of accumulators (`R ≤` [`MR`] rows, chosen from the compile-time target
 //! features) is held in registers over the whole `k` loop, reading one packed row of `B` and `R`
-//! values of `A` (packed on the stack, `[k][R]`) per step; fixed-size arrays let LLVM vectorise
-//! it for whatever SIMD the build enables (SSE2, AVX2, AVX-512, NEON). Rows are split into
+//! values of `A` per step; fixed-size arrays let LLVM vectorise it for whatever SIMD the build
+//! enables (SSE2, AVX2, AVX-512, NEON). Rows are split into
 //! balanced tiles of at most [`MR`] rows (37 rows at `MR = 10` run as 10 + 9 + 9 + 9).
-//! `k` is blocked by 256 (`A` packs of `MR·256` floats on the stack: 10 KiB at `MR = 10`).
+//! `k` is blocked by 256. `A` is read in place, never packed (its `R` rows, sixteen values of
+//! each per block of steps): at the BLInD sizes a tile meets only a few panels, and packing
+//! cost more than it saved.
 
 use crate::elementwise::UnOp;
 use crate::strided::{sub, sub_mut};
@@ -37,7 +39,7 @@ use crate::strided::{sub, sub_mut};
 /// Columns per packed panel of `B` (part of the packed format; independent of the target).
 pub const NR: usize = 16;
 
-/// Depth of one `k` block (the `A` pack on the stack holds `MR·KC` floats).
+/// Depth of one `k` block (the strided path packs `B` panels of `NR·KC` floats on the stack).
 const KC: usize = 256;
 
 /// The `k` block for `k ≤ KC_SMALL`: smaller stack buffers, which are zeroed on every call.
@@ -201,7 +203,7 @@ fn pack_with(k: usize, n: usize, out: &mut [f32], get: impl Fn(usize, usize) -> 
 /// `out[m][n] = act(a[m][k] · b + bias) (+ residual) (+ out)`, with `b` packed by [`pack_b`] or
 /// [`pack_bt`] (order of operations in the module docs).
 ///
-/// Stack use: one `A` pack of `MR·256` floats.
+/// Stack use: a few hundred bytes (`A` is read in place, not packed).
 ///
 /// Contract: `a.len() == m·k`, `b_packed.len() == packed_len(k, n)`, `bias.len() == n`,
 /// `residual.len() == m·n`, `out.len() == m·n`. Broken: `out` is partly written.
@@ -303,10 +305,11 @@ fn madd(acc: &mut [f32; NR], a: f32, b: &[f32; NR]) {
     }
 }
 
-/// An `R × NR` register tile: `acc[r] += Σ_kk a[kk][r] · b[kk]` over `a.len().min(b.len())`
-/// steps in ascending order.
+/// An `R × NR` register tile: `acc[r] += Σ_kk rows[r][kk] · b[kk]` over `b.len()` steps in
+/// ascending order, `A` read in place (every row must hold `b.len()` values; the sum stops
+/// early otherwise).
 trait Micro<const R: usize> {
-    fn run(acc: &mut [[f32; NR]; R], a: &[[f32; R]], b: &[[f32; NR]]);
+    fn run_rows(acc: &mut [[f32; NR]; R], rows: &[&[f32]; R], b: &[[f32; NR]]);
 }
 
 /// The micro-kernels, one per tile height (rows written out so that LLVM keeps every
@@ -314,13 +317,31 @@ trait Micro<const R: usize> {
 struct Kern;
 
 macro_rules! micro {
-    ($($r:literal: [$($i:literal)*];)*) => {$(
+    ($($r:literal: [$(($i:literal $a:ident))*];)*) => {$(
         impl Micro<$r> for Kern {
             #[inline(always)]
-            fn run(acc: &mut [[f32; NR]; $r], a: &[[f32; $r]], b: &[[f32; NR]]) {
+            fn run_rows(acc: &mut [[f32; NR]; $r], rows: &[&[f32]; $r], b: &[[f32; NR]]) {
                 let mut t = *acc;
-                for (av, bv) in a.iter().zip(b) {
-                    $(madd(&mut t[$i], av[$i], bv);)*
+                let (blocks, tail) = b.as_chunks::<16>();
+                let mut c = 0;
+                for bblk in blocks {
+                    // Sixteen steps per block: one checked 16-value window of each row.
+                    let ($(Some($a),)*) =
+                        ($(sub(rows[$i], c, 16).and_then(|x| x.first_chunk::<16>()),)*)
+                    else {
+                        *acc = t;
+                        return;
+                    };
+                    for (j, bv) in bblk.iter().enumerate() {
+                        $(madd(&mut t[$i], $a.get(j).copied().unwrap_or(0.0), bv);)*
+                    }
+                    c += 16;
+                }
+                for (j, bv) in tail.iter().enumerate() {
+                    let ($(Some(&$a),)*) = ($(rows[$i].get(c + j),)*) else {
+                        break;
+                    };
+                    $(madd(&mut t[$i], $a, bv);)*
                 }
                 *acc = t;
             }
@@ -329,18 +350,18 @@ macro_rules! micro {
 }
 
 micro! {
-    1: [0];
-    2: [0 1];
-    3: [0 1 2];
-    4: [0 1 2 3];
-    5: [0 1 2 3 4];
-    6: [0 1 2 3 4 5];
-    7: [0 1 2 3 4 5 6];
-    8: [0 1 2 3 4 5 6 7];
-    9: [0 1 2 3 4 5 6 7 8];
-    10: [0 1 2 3 4 5 6 7 8 9];
-    11: [0 1 2 3 4 5 6 7 8 9 10];
-    12: [0 1 2 3 4 5 6 7 8 9 10 11];
+    1: [(0 a0)];
+    2: [(0 a0) (1 a1)];
+    3: [(0 a0) (1 a1) (2 a2)];
+    4: [(0 a0) (1 a1) (2 a2) (3 a3)];
+    5: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4)];
+    6: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4) (5 a5)];
+    7: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4) (5 a5) (6 a6)];
+    8: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4) (5 a5) (6 a6) (7 a7)];
+    9: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4) (5 a5) (6 a6) (7 a7) (8 a8)];
+    10: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4) (5 a5) (6 a6) (7 a7) (8 a8) (9 a9)];
+    11: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4) (5 a5) (6 a6) (7 a7) (8 a8) (9 a9) (10 a10)];
+    12: [(0 a0) (1 a1) (2 a2) (3 a3) (4 a4) (5 a5) (6 a6) (7 a7) (8 a8) (9 a9) (10 a10) (11 a11)];
 }
 
 /// Calls `$f::<R>($args)` for the runtime tile height `$r` (`1 ≤ $r ≤ $mr ≤ MAX_MR`); arms
@@ -375,31 +396,6 @@ fn row_tiles(m: usize, mr: usize) -> impl Iterator<Item = (usize, usize)> {
         let first = t.saturating_mul(base).saturating_add(t.min(extra));
         (first, base + usize::from(t < extra))
     })
-}
-
-/// Packs `R` rows of `a` (row `r` at `r·lda`), columns `k0..k0 + kc`, into `dst[kk][r]`.
-/// `false` when a row is outside `a`.
-#[inline]
-fn pack_a<const R: usize>(
-    a: &[f32],
-    lda: usize,
-    k0: usize,
-    kc: usize,
-    dst: &mut [[f32; R]],
-) -> bool {
-    let mut rows: [&[f32]; R] = [&[]; R];
-    for (r, row) in rows.iter_mut().enumerate() {
-        let Some(x) = r
-            .checked_mul(lda)
-            .and_then(|s| s.checked_add(k0))
-            .and_then(|s| sub(a, s, kc))
-        else {
-            return false;
-        };
-        *row = x;
-    }
-    transpose_rows(&rows, kc, dst);
-    true
 }
 
 /// `dst[kk][r] = rows[r][kk]` for `kk < kc` (a row shorter than `kc` reads as zeros). Sixteen
@@ -452,7 +448,6 @@ pub(crate) fn drive_packed<const MRX: usize, const KCX: usize>(
     ep: &Epilogue,
     out: &mut [f32],
 ) {
-    let mut buf = [[0.0f32; MRX]; KCX];
     let g = PackedGemm {
         a,
         lda: k,
@@ -463,7 +458,7 @@ pub(crate) fn drive_packed<const MRX: usize, const KCX: usize>(
         ldo: n,
         ep,
     };
-    run_packed::<MRX>(&g, out, buf.as_flattened_mut(), KCX);
+    run_packed::<MRX>(&g, out, KCX);
 }
 
 /// `out = a · b_packed` (no epilogue) with row strides `lda` and `ldo`: the packed engine for
@@ -490,13 +485,7 @@ pub(crate) fn gemm_packed_strided(
         ldo,
         ep: &ep,
     };
-    if k <= KC_SMALL {
-        let mut buf = [[0.0f32; MR]; KC_SMALL];
-        run_packed::<MR>(&g, out, buf.as_flattened_mut(), KC_SMALL);
-    } else {
-        let mut buf = [[0.0f32; MR]; KC];
-        run_packed::<MR>(&g, out, buf.as_flattened_mut(), KC);
-    }
+    run_packed::<MR>(&g, out, if k <= KC_SMALL { KC_SMALL } else { KC });
 }
 
 /// A product on packed panels: `a[i][kk]` at `i·lda + kk`, `out[i][j]` at `i·ldo + j`
@@ -512,8 +501,8 @@ struct PackedGemm<'a, 'e> {
     ep: &'a Epilogue<'e>,
 }
 
-/// Row tiles outside, panels inside; `buf` holds the `A` pack (`MRX·kcb` floats).
-fn run_packed<const MRX: usize>(g: &PackedGemm, out: &mut [f32], buf: &mut [f32], kcb: usize) {
+/// Row tiles outside, panels inside, `k` in blocks of `kcb`.
+fn run_packed<const MRX: usize>(g: &PackedGemm, out: &mut [f32], kcb: usize) {
     if g.n == 0 || g.m == 0 {
         return;
     }
@@ -525,29 +514,34 @@ fn run_packed<const MRX: usize>(g: &PackedGemm, out: &mut [f32], buf: &mut [f32]
             return;
         };
         let tile = PackedTile { g, row0: i0, kcb };
-        with_rows!(rows, MRX, tile_packed(&tile, at, ot, buf));
+        with_rows!(rows, MRX, tile_packed(&tile, at, ot));
     }
 }
 
 struct PackedTile<'a, 'b, 'e> {
     g: &'a PackedGemm<'b, 'e>,
     row0: usize,
-    /// `k` block (the pack holds `R·kcb` floats or more).
+    /// `k` block.
     kcb: usize,
 }
 
-/// One row tile against every panel: `a` and `out` start at the tile's first row.
-fn tile_packed<const R: usize>(t: &PackedTile, a: &[f32], out: &mut [f32], buf: &mut [f32])
+/// One row tile against every panel: `a` and `out` start at the tile's first row. `A` is read
+/// in place (its rows are contiguous in `k`): packing it cost more than it saved at the BLInD
+/// sizes, where each tile meets only a few panels.
+fn tile_packed<const R: usize>(t: &PackedTile, a: &[f32], out: &mut [f32])
 where
     Kern: Micro<R>,
 {
     let g = t.g;
     let k = g.k;
-    let (apack, _) = buf.as_chunks_mut::<R>();
-    let one_block = k <= t.kcb;
-    if one_block && !pack_a::<R>(a, g.lda, 0, k, apack) {
-        return;
+    let mut rows: [&[f32]; R] = [&[]; R];
+    for (r, row) in rows.iter_mut().enumerate() {
+        let Some(x) = r.checked_mul(g.lda).and_then(|s| sub(a, s, k)) else {
+            return;
+        };
+        *row = x;
     }
+    let kcb = t.kcb.max(1);
     for p in 0..g.n.div_ceil(NR) {
         let Some(panel) = p.checked_mul(k).and_then(|s| sub(g.panels, s, k)) else {
             return;
@@ -555,14 +549,12 @@ where
         let mut acc = [[0.0f32; NR]; R];
         let mut k0 = 0;
         while k0 < k {
-            let kc = t.kcb.min(k - k0);
-            if !one_block && !pack_a::<R>(a, g.lda, k0, kc, apack) {
-                return;
-            }
-            let (Some(ap), Some(bp)) = (apack.get(..kc), sub(panel, k0, kc)) else {
+            let kc = kcb.min(k - k0);
+            let blk = rows.map(|r| sub(r, k0, kc).unwrap_or_default());
+            let Some(bp) = sub(panel, k0, kc) else {
                 return;
             };
-            Kern::run(&mut acc, ap, bp);
+            Kern::run_rows(&mut acc, &blk, bp);
             k0 += kc;
         }
         let dst = Dst {
@@ -736,12 +728,10 @@ pub(crate) fn drive_strided<const MRX: usize, const KCX: usize>(s: &Strided, out
         return;
     }
     let mut bbuf = [[0.0f32; NR]; KCX];
-    let mut abuf = [[0.0f32; MRX]; KCX];
-    let abuf = abuf.as_flattened_mut();
     let np = s.n.div_ceil(NR);
     if s.k.saturating_mul(np) <= KCX {
         // All of B fits in the stack buffer as panels: pack it once, then run the packed
-        // driver (each row tile's A packed once for every panel).
+        // driver (A read in place).
         for p in 0..np {
             let c0 = p * NR;
             let w = NR.min(s.n - c0);
@@ -766,7 +756,7 @@ pub(crate) fn drive_strided<const MRX: usize, const KCX: usize>(s: &Strided, out
             ldo: s.ldo,
             ep: &ep,
         };
-        run_packed::<MRX>(&g, out, abuf, KCX);
+        run_packed::<MRX>(&g, out, KCX);
         return;
     }
     for p in 0..np {
@@ -791,7 +781,7 @@ pub(crate) fn drive_strided<const MRX: usize, const KCX: usize>(s: &Strided, out
                 last: k0 + kc == s.k,
             };
             for (i0, rows) in row_tiles(s.m, MRX) {
-                with_rows!(rows, MRX, tile_strided(&blk, i0, out, abuf));
+                with_rows!(rows, MRX, tile_strided(&blk, i0, out));
             }
             k0 += kc;
             if k0 >= s.k {
@@ -853,21 +843,24 @@ struct StridedBlock<'a, 'b> {
     last: bool,
 }
 
-fn tile_strided<const R: usize>(blk: &StridedBlock, i0: usize, out: &mut [f32], buf: &mut [f32])
+fn tile_strided<const R: usize>(blk: &StridedBlock, i0: usize, out: &mut [f32])
 where
     Kern: Micro<R>,
 {
     let s = blk.s;
-    let (apack, _) = buf.as_chunks_mut::<R>();
     let kc = blk.bp.len();
-    let Some(ap) = apack.get_mut(..kc) else {
-        return;
-    };
-    let Some(a) = i0.checked_mul(s.lda).and_then(|x| s.a.get(x..)) else {
-        return;
-    };
-    if !pack_a::<R>(a, s.lda, blk.k0, kc, ap) {
-        return;
+    // A is read in place (packing it again for every panel cost more than it saved).
+    let mut rows: [&[f32]; R] = [&[]; R];
+    for (r, row) in rows.iter_mut().enumerate() {
+        let Some(x) = i0
+            .checked_add(r)
+            .and_then(|i| i.checked_mul(s.lda))
+            .and_then(|x| x.checked_add(blk.k0))
+            .and_then(|x| sub(s.a, x, kc))
+        else {
+            return;
+        };
+        *row = x;
     }
     let mut acc = [[0.0f32; NR]; R];
     if !blk.first {
@@ -877,7 +870,7 @@ where
             load_rows(&mut acc, s, i0, blk.c0, blk.w, out);
         }
     }
-    Kern::run(&mut acc, ap, blk.bp);
+    Kern::run_rows(&mut acc, &rows, blk.bp);
     let bias = if blk.last { s.bias } else { None };
     if blk.w == NR {
         store_strided(&acc, s, bias, i0, blk.c0, NR, out);

@@ -101,7 +101,7 @@ pub fn pack_gru_r(r: &[f32], hidden: usize, out: &mut [f32]) {
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {
-    crate::elementwise::UnOp::Sigmoid.apply(x)
+    crate::math::sigmoid(x)
 }
 
 /// Clamps to `[-c, c]` without `f32::clamp` (which panics on a NaN or negative bound).
@@ -328,7 +328,11 @@ fn cell(
         for (xrow, hrow) in xg.chunks_exact(h3).zip(hg.chunks_exact_mut(h3)) {
             for (gi, (a, &xv)) in hrow.iter_mut().zip(xrow).take(h2).enumerate() {
                 let pre = (xv + *a) + (bias(gi) + bias(h3 + gi));
-                *a = sigmoid(clip_to(pre, clip));
+                *a = clip_to(pre, clip);
+            }
+            // The activation in a pass of its own, so that it vectorises.
+            for a in hrow.get_mut(..h2).unwrap_or_default() {
+                *a = sigmoid(*a);
             }
         }
         if linear_before_reset {
@@ -365,22 +369,20 @@ fn cell(
             let (z, rest) = grow.split_at(hidden);
             let (rg, hh) = rest.split_at(hidden);
             let xh = xrow.get(h2..).unwrap_or_default();
-            for (j, (((((o, &hj), &xv), &zj), &rj), &hd)) in o
-                .iter_mut()
-                .zip(hrow)
-                .zip(xh)
-                .zip(z)
-                .zip(rg)
-                .zip(hh)
-                .enumerate()
-            {
+            for (j, (((o, &xv), &rj), &hd)) in o.iter_mut().zip(xh).zip(rg).zip(hh).enumerate() {
                 let pre = if linear_before_reset {
                     (xv + rj * (hd + bias(h3 + h2 + j))) + bias(h2 + j)
                 } else {
                     ((xv + hd) + bias(h2 + j)) + bias(h3 + h2 + j)
                 };
-                let ht = libm::tanhf(clip_to(pre, clip));
-                *o = (1.0 - zj) * ht + zj * hj;
+                *o = clip_to(pre, clip);
+            }
+            // tanh and the blend in passes of their own, so that they vectorise.
+            for o in o.iter_mut() {
+                *o = crate::math::tanh(*o);
+            }
+            for ((o, &hj), &zj) in o.iter_mut().zip(hrow).zip(z) {
+                *o = (1.0 - zj) * *o + zj * hj;
             }
         }
         b0 += g;
@@ -704,7 +706,7 @@ mod tests {
                 } else {
                     ((xg[h2 + j] + dot(&rh, rrow)) + bias(h2 + j)) + bias(h3 + h2 + j)
                 };
-                let ht = libm::tanhf(clip_to(pre, clip));
+                let ht = crate::math::tanh(clip_to(pre, clip));
                 out[bi * hidden + j] = (1.0 - zr[j]) * ht + zr[j] * hr[j];
             }
         }
