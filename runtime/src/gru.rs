@@ -389,6 +389,37 @@ fn cell(
     }
 }
 
+/// The size contract of [`gru`] and [`gru_packed`] beyond the weights.
+fn seq_ok(
+    x: &[f32],
+    h0: Option<&[f32]>,
+    y: Option<&[f32]>,
+    y_step_stride: usize,
+    y_h: Option<&[f32]>,
+    scratch: &[f32],
+    dims: GruDims,
+) -> bool {
+    let bh = dims.batch.saturating_mul(dims.hidden);
+    x.len()
+        == dims
+            .seq
+            .saturating_mul(dims.batch.saturating_mul(dims.input))
+        && h0.is_none_or(|h| h.len() == bh)
+        && y_h.is_none_or(|h| h.len() == bh)
+        && y.is_none_or(|y| {
+            dims.seq == 0
+                || (y_step_stride >= bh
+                    && (dims.seq - 1)
+                        .saturating_mul(y_step_stride)
+                        .saturating_add(bh)
+                        <= y.len())
+        })
+        && scratch.len()
+            >= bh
+                .saturating_mul(2)
+                .saturating_add(gru_cell_scratch_len(dims.hidden))
+}
+
 /// ONNX `GRU` over a whole sequence for ONE direction (the compiler calls it once per direction
 /// of a bidirectional GRU, with that direction's weight slices and output offsets).
 ///
@@ -426,28 +457,17 @@ pub fn gru(
     linear_before_reset: bool,
     clip: Option<f32>,
 ) {
-    let GruDims {
-        seq,
-        batch,
-        input,
-        hidden,
-    } = dims;
-    let bh = batch.saturating_mul(hidden);
-    let bi = batch.saturating_mul(input);
     contract!(
-        x.len() == seq.saturating_mul(bi)
-            && weights_ok(w, r, b, input, hidden)
-            && h0.is_none_or(|h| h.len() == bh)
-            && y_h.as_ref().is_none_or(|h| h.len() == bh)
-            && y.as_ref().is_none_or(|y| {
-                seq == 0
-                    || (y_step_stride >= bh
-                        && (seq - 1).saturating_mul(y_step_stride).saturating_add(bh) <= y.len())
-            })
-            && scratch.len()
-                >= bh
-                    .saturating_mul(2)
-                    .saturating_add(gru_cell_scratch_len(hidden))
+        weights_ok(w, r, b, dims.input, dims.hidden)
+            && seq_ok(
+                x,
+                h0,
+                y.as_deref(),
+                y_step_stride,
+                y_h.as_deref(),
+                scratch,
+                dims
+            )
     );
     run_seq(
         x,
@@ -486,28 +506,17 @@ pub fn gru_packed(
     linear_before_reset: bool,
     clip: Option<f32>,
 ) {
-    let GruDims {
-        seq,
-        batch,
-        input,
-        hidden,
-    } = dims;
-    let bh = batch.saturating_mul(hidden);
-    let bi = batch.saturating_mul(input);
     contract!(
-        x.len() == seq.saturating_mul(bi)
-            && packed_ok(w_packed, r_packed, b, input, hidden)
-            && h0.is_none_or(|h| h.len() == bh)
-            && y_h.as_ref().is_none_or(|h| h.len() == bh)
-            && y.as_ref().is_none_or(|y| {
-                seq == 0
-                    || (y_step_stride >= bh
-                        && (seq - 1).saturating_mul(y_step_stride).saturating_add(bh) <= y.len())
-            })
-            && scratch.len()
-                >= bh
-                    .saturating_mul(2)
-                    .saturating_add(gru_cell_scratch_len(hidden))
+        packed_ok(w_packed, r_packed, b, dims.input, dims.hidden)
+            && seq_ok(
+                x,
+                h0,
+                y.as_deref(),
+                y_step_stride,
+                y_h.as_deref(),
+                scratch,
+                dims
+            )
     );
     run_seq(
         x,
