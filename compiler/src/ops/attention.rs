@@ -670,21 +670,10 @@ impl Operator for Attention {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::{Attr, Attrs};
+    use crate::ops::Attr;
 
     fn parse(opset: i64, attrs: &[(&str, Attr)]) -> OpResult<Attention> {
-        let map = attrs
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.clone()))
-            .collect();
-        let attrs = Attrs::new(map);
-        let ctx = ParseCtx {
-            attrs: &attrs,
-            opset,
-            n_inputs: 3,
-            n_outputs: 1,
-        };
-        Attention::parse(&ctx)
+        crate::ops::parse_test(opset, 3, 1, attrs)
     }
 
     #[test]

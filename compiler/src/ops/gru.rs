@@ -477,18 +477,7 @@ mod tests {
     use crate::ops::{Attr, Attrs};
 
     fn parse(opset: i64, attrs: &[(&str, Attr)]) -> OpResult<GRU> {
-        let map = attrs
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.clone()))
-            .collect();
-        let attrs = Attrs::new(map);
-        let ctx = ParseCtx {
-            attrs: &attrs,
-            opset,
-            n_inputs: 3,
-            n_outputs: 2,
-        };
-        GRU::parse(&ctx)
+        crate::ops::parse_test(opset, 3, 2, attrs)
     }
 
     #[test]

@@ -178,21 +178,10 @@ impl Operator for LayerNormalization {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::{Attr, Attrs};
+    use crate::ops::Attr;
 
     fn parse(opset: i64, attrs: &[(&str, Attr)]) -> OpResult<LayerNormalization> {
-        let map = attrs
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.clone()))
-            .collect();
-        let attrs = Attrs::new(map);
-        let ctx = ParseCtx {
-            attrs: &attrs,
-            opset,
-            n_inputs: 2,
-            n_outputs: 3,
-        };
-        LayerNormalization::parse(&ctx)
+        crate::ops::parse_test(opset, 2, 3, attrs)
     }
 
     #[test]

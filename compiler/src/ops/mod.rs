@@ -72,6 +72,27 @@ pub struct EvalCtx {
     pub accumulate_f64: bool,
 }
 
+/// Parses `T` from attributes given as pairs, for the op files' unit tests.
+#[cfg(test)]
+pub(crate) fn parse_test<T: ParseOp>(
+    opset: i64,
+    n_inputs: usize,
+    n_outputs: usize,
+    attrs: &[(&str, Attr)],
+) -> OpResult<T> {
+    let map = attrs
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect();
+    let attrs = Attrs::new(map);
+    T::parse(&ParseCtx {
+        attrs: &attrs,
+        opset,
+        n_inputs,
+        n_outputs,
+    })
+}
+
 /// Builds an op from its node's attributes.
 pub trait ParseOp: Sized {
     fn parse(ctx: &ParseCtx) -> OpResult<Self>;
