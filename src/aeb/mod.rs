@@ -1,0 +1,1 @@
+//! The AEB trigger evaluation.

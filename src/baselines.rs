@@ -1,0 +1,1 @@
+//! CTRV and k-CTRV baselines.

@@ -1,0 +1,8 @@
+//! `blind data`.
+
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`blind data` is not available in this build")
+}

@@ -1,0 +1,8 @@
+//! `blind eval`.
+
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`blind eval` is not available in this build")
+}

@@ -1,0 +1,1 @@
+//! Datasets: NGSIM tracks, the synthetic generator and `.npz` files.

@@ -1,0 +1,1 @@
+//! Open-loop evaluation: per dataset and method tables.

@@ -1,0 +1,1 @@
+//! Open-loop metrics: top-k minADE, minFDE, miss rate.
