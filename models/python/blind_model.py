@@ -335,19 +335,187 @@ class FlowHead(nn.Module):
 AR_INIT_GAIN = 8.0
 
 
-def build_models(seed: int = 0) -> dict[str, nn.Module]:
-    """Random-init models (until trained), deterministic for a seed, eval mode."""
+def build_models(seed: int = 0, weights: str | None = None) -> dict[str, nn.Module]:
+    """The models in eval mode: random-init for a seed (deterministic), or the
+    trained weights of a checkpoint written by train.py (``weights``)."""
     torch.manual_seed(seed)
     enc = Encoder().eval()
     ar = ARHead().eval()
-    # Untrained logits are nearly flat, so top-k ranks and argmaxes would sit
-    # within ~1e-4 of a tie; scale the output layers so that the discrete
-    # choices have clear margins and any correct implementation agrees on them.
-    with torch.no_grad():
-        for lin in (ar.mode_head, ar.speed_head, ar.curv_head):
-            lin.weight.mul_(AR_INIT_GAIN)
-            lin.bias.mul_(AR_INIT_GAIN)
     flow = FlowHead().eval()
+    if weights is None:
+        # Untrained logits are nearly flat, so top-k ranks and argmaxes would sit
+        # within ~1e-4 of a tie; scale the output layers so that the discrete
+        # choices have clear margins and any correct implementation agrees on them.
+        with torch.no_grad():
+            for lin in (ar.mode_head, ar.speed_head, ar.curv_head):
+                lin.weight.mul_(AR_INIT_GAIN)
+                lin.bias.mul_(AR_INIT_GAIN)
+    else:
+        ckpt = torch.load(weights, map_location="cpu", weights_only=True)
+        enc.load_state_dict(ckpt["encoder"])
+        ar.load_state_dict(ckpt["ar_head"])
+        flow.load_state_dict(ckpt["flow_head"])
     ar_gru = ARHead(use_nn_gru=True).eval()
     ar_gru.load_gru_cell_weights(ar)
     return {"encoder": enc, "ar_head": ar, "flow_head": flow, "ar_head_nngru": ar_gru}
+
+
+# ---------------------------------------------------------------------------
+# Training and batched evaluation (same parameters as the inference graphs;
+# not exported)
+# ---------------------------------------------------------------------------
+def integrate_arcs(speed: torch.Tensor, curvature: torch.Tensor) -> torch.Tensor:
+    """[..., T] per-step speeds (m/s) and curvatures (1/m) -> [..., T, 2] waypoints.
+
+    Step j drives the arc of length speed_j * STEP_S with curvature_j from the
+    previous pose, starting at the origin heading +x (the chord of the arc has
+    length s * sinc(dtheta / 2) and direction heading + dtheta / 2), as the
+    Rust integrator does.
+    """
+    s = speed * STEP_S
+    dtheta = curvature * s
+    heading = torch.cumsum(dtheta, dim=-1) - dtheta  # heading at the start of each step
+    half = 0.5 * dtheta
+    chord = s * torch.sinc(half / math.pi)
+    direction = heading + half
+    x = torch.cumsum(chord * torch.cos(direction), dim=-1)
+    y = torch.cumsum(chord * torch.sin(direction), dim=-1)
+    return torch.stack((x, y), dim=-1)
+
+
+def ar_context(ar: ARHead, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """ctx [B,64] and mode logits [B,M] of ARHead.forward."""
+    ctx = F.gelu(ar.ctx_proj(tokens.mean(dim=1)))
+    return ctx, ar.mode_head(ctx)
+
+
+def ar_teacher_forced(
+    ar: ARHead, ctx: torch.Tensor, modes: torch.Tensor, speed_bin: torch.Tensor, curvature_bin: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Teacher-forced decode of the given modes.
+
+    ctx [B,64] (ar_context); modes [B,M'] mode indices; speed_bin,
+    curvature_bin [B,T] ground-truth bins. Returns speed logits [B,M',T,64] and
+    curvature logits [B,M',T,256] (conditioned on the ground-truth speed bin of
+    the step).
+
+    Mathematically the GRUCell recurrence of ARHead.forward with the previous
+    ground-truth bins as inputs; the input projection is split by input part
+    (speed emb, curvature emb, mode emb, ctx) so the parts shared by all modes
+    are computed once.
+    """
+    assert not ar.use_nn_gru
+    b, t_steps = speed_bin.shape
+    m = modes.shape[1]
+    d = D_MODEL
+    mode = ar.mode_emb(modes)  # [B,M',64]
+    h = torch.tanh(ar.h0_proj(torch.cat((ctx.unsqueeze(1).expand(b, m, d), mode), dim=-1)))  # [B,M',64]
+    start_s = torch.full((b, 1), N_SPEED_BINS, dtype=torch.long)
+    start_c = torch.full((b, 1), N_CURV_BINS, dtype=torch.long)
+    prev_s = torch.cat((start_s, speed_bin[:, :-1]), dim=1)  # [B,T]
+    prev_c = torch.cat((start_c, curvature_bin[:, :-1]), dim=1)
+    w_ih, w_hh = ar.gru.weight_ih, ar.gru.weight_hh  # [192,256], [192,64]
+    w_s, w_c, w_m, w_x = w_ih[:, :d], w_ih[:, d : 2 * d], w_ih[:, 2 * d : 3 * d], w_ih[:, 3 * d :]
+    gi_step = F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih)  # [B,T,192]
+    gi_mode = F.linear(mode, w_m) + F.linear(ctx, w_x).unsqueeze(1)  # [B,M',192]
+    hs = []
+    for j in range(t_steps):
+        gi = gi_step[:, j].unsqueeze(1) + gi_mode
+        gh = F.linear(h, w_hh, ar.gru.bias_hh)
+        i_r, i_z, i_n = gi.chunk(3, dim=-1)
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        h = (1.0 - z) * n + z * h
+        hs.append(h)
+    hs_t = torch.stack(hs, dim=2)  # [B,M',T,64]
+    speed_logits = ar.speed_head(hs_t)
+    w_ch, w_cs = ar.curv_head.weight[:, :d], ar.curv_head.weight[:, d:]
+    cond = F.linear(ar.speed_cond_emb(speed_bin), w_cs, ar.curv_head.bias)  # [B,T,256]
+    curv_logits = F.linear(hs_t, w_ch) + cond.unsqueeze(1)
+    return speed_logits, curv_logits
+
+
+@torch.no_grad()
+def ar_greedy_batched(ar: ARHead, tokens: torch.Tensor, k: int = K) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """ARHead.forward for a batch: tokens [B,37,64] -> mode_prob [B,k],
+    speed_bin [B,k,T], curvature_bin [B,k,T]."""
+    b = tokens.shape[0]
+    ctx = F.gelu(ar.ctx_proj(tokens.mean(dim=1)))
+    probs = torch.softmax(ar.mode_head(ctx), dim=-1)
+    mode_prob, mode_idx = torch.topk(probs, k, dim=-1)
+    mode = ar.mode_emb(mode_idx.reshape(b * k))
+    ctx_k = ctx.unsqueeze(1).expand(b, k, D_MODEL).reshape(b * k, D_MODEL)
+    h = torch.tanh(ar.h0_proj(torch.cat((ctx_k, mode), dim=-1)))
+    prev_s = torch.full((b * k,), N_SPEED_BINS, dtype=torch.long)
+    prev_c = torch.full((b * k,), N_CURV_BINS, dtype=torch.long)
+    speeds, curvs = [], []
+    for _ in range(STEPS):
+        x = torch.cat((ar.speed_emb(prev_s), ar.curv_emb(prev_c), mode, ctx_k), dim=-1)
+        h = ar.step(x, h)
+        s = torch.argmax(ar.speed_head(h), dim=-1)
+        c = torch.argmax(ar.curv_head(torch.cat((h, ar.speed_cond_emb(s)), dim=-1)), dim=-1)
+        speeds.append(s)
+        curvs.append(c)
+        prev_s, prev_c = s, c
+    return mode_prob, torch.stack(speeds, 1).reshape(b, k, STEPS), torch.stack(curvs, 1).reshape(b, k, STEPS)
+
+
+def _attend(att: Attention, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Attention.forward with precomputed keys/values kv ([B,1,H,L,16] each,
+    broadcast over the P candidates of x [B,P,Lq,64])."""
+    b, p, lq, _ = x.shape
+    dh = D_MODEL // HEADS
+    q = att.q(x).reshape(b, p, lq, HEADS, dh).transpose(2, 3)  # [B,P,H,Lq,16]
+    k, v = kv
+    w = torch.softmax(torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(dh), dim=-1)
+    o = torch.matmul(w, v)  # [B,P,H,Lq,16]
+    return att.out(o.transpose(2, 3).reshape(b, p, lq, D_MODEL))
+
+
+def _kv(att: Attention, mem: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    b, lk, _ = mem.shape
+    dh = D_MODEL // HEADS
+    k = att.k(mem).reshape(b, 1, lk, HEADS, dh).transpose(2, 3)
+    v = att.v(mem).reshape(b, 1, lk, HEADS, dh).transpose(2, 3)
+    return k, v
+
+
+def flow_memory(flow: FlowHead, tokens: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Cross-attention keys/values of every flow block for tokens [B,37,64]."""
+    return [_kv(blk.cross, tokens) for blk in flow.blocks]
+
+
+def flow_velocity_batched(flow: FlowHead, mem_kv: list, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """FlowHead.forward for a batch: mem_kv = flow_memory(tokens [B,37,64]),
+    x_t [B,P,T,2], t [B,P] -> velocity [B,P,T,2]. The cross-attention keys and
+    values are computed once per window, not once per candidate."""
+    args = t.unsqueeze(-1) * flow.time_freqs  # [B,P,32]
+    temb = flow.time_mlp(torch.cat((torch.sin(args), torch.cos(args)), dim=-1))  # [B,P,64]
+    x = flow.wp_proj(x_t) + flow.step_emb + temb.unsqueeze(2)  # [B,P,T,64]
+    for blk, kv in zip(flow.blocks, mem_kv):
+        x = x + _attend(blk.cross, blk.ln1(x), kv)
+        h = blk.ln2(x)
+        x = x + _self_attend(blk.self_attn, h)
+        x = x + blk.ffn(blk.ln3(x))
+    return flow.out(flow.ln_f(x))
+
+
+def _self_attend(att: Attention, h: torch.Tensor) -> torch.Tensor:
+    b, p, l, _ = h.shape
+    return att(h.reshape(b * p, l, D_MODEL), h.reshape(b * p, l, D_MODEL)).reshape(b, p, l, D_MODEL)
+
+
+@torch.no_grad()
+def flow_sample_batched(flow: FlowHead, tokens: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+    """The sampler: Euler t = 0 -> 1 in EULER_STEPS steps from bases x0 [B,P,T,2];
+    returns trajectories in metres [B,P,T,2]."""
+    b, p = x0.shape[:2]
+    mem_kv = flow_memory(flow, tokens)
+    x = x0.clone()
+    dt = 1.0 / EULER_STEPS
+    for i in range(EULER_STEPS):
+        t = torch.full((b, p), i * dt)
+        x = x + dt * flow_velocity_batched(flow, mem_kv, x, t)
+    return x * torch.tensor(TRAJ_SCALE)

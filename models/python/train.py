@@ -1,0 +1,381 @@
+"""Train the BLInD encoder with both heads (paper, Method section), on CPU.
+
+One shared Encoder, trained jointly with the AR head and the flow head:
+loss = AR loss + flow_weight * flow loss.
+
+AR head (teacher forced): all 16 modes are decoded with the previous
+ground-truth speed / curvature bins as inputs (start rows at step 0); the
+curvature logits are conditioned on the ground-truth speed bin of the step.
+Each mode's trajectory reconstruction error is the mean waypoint distance
+(ADE) of the integrated soft-expected speeds and curvatures (softmax-weighted
+bin centres) against the ground truth; only the best mode's speed and
+curvature cross-entropies propagate, and the best mode is the label of a
+mode-classification cross-entropy.
+
+Flow head: rectified flow on x1 = future / TRAJ_SCALE: x0 ~ N(0, 1),
+t ~ U(0, 1), x_t = (1 - t) x0 + t x1, target velocity x1 - x0, MSE;
+--flow-pairs (t, x0) pairs per window, all on the same encoder tokens.
+
+Validation (per dataset file): AR greedy decode of the top-10 modes,
+flow 10 Euler steps from zero (candidate 0) and 9 N(0, 1) bases, and
+CTRV (constant speed and curvature of the last history sample);
+minADE / minFDE / miss rate (no candidate's final point within 2 m) at
+k = 1 and k = 10, on all windows and on moving ones (speed now >= 2 m/s).
+
+Deterministic for a seed and thread count. Checkpoints (model, optimizer,
+schedule, RNG states) go to --ckpt-dir every --eval-every steps;
+--resume continues from the last one.
+
+Example (from the repository root):
+    models/python/.venv/bin/python models/python/train.py \\
+        --train target/train-data/ngsim-train.npz target/train-data/synth-train \\
+        --val target/train-data/ngsim-val.npz target/train-data/synth-val
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+import blind_model as bm
+import dataset
+
+MISS_M = 2.0
+MOVING_MPS = 2.0
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="Arrays expected in every .npz: " + ", ".join(dataset.FIELDS))
+    p.add_argument("--train", nargs="+", required=True, help=".npz files or directories of them (all used for training)")
+    p.add_argument("--val", nargs="+", required=True, help=".npz files or directories; one dataset per file")
+    p.add_argument("--steps", type=int, default=6000, help="optimizer steps (default 6000)")
+    p.add_argument("--batch", type=int, default=128, help="windows per step (default 128)")
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--warmup", type=float, default=0.03, help="linear warm-up share of the steps, then cosine to 1%% of the peak")
+    p.add_argument("--flow-pairs", type=int, default=4, help="(t, noise) pairs per window for the flow loss (default 4)")
+    p.add_argument("--flow-weight", type=float, default=1.0)
+    p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--eval-every", type=int, default=500, help="validation + checkpoint every N steps")
+    p.add_argument("--val-max", type=int, default=1000, help="windows per dataset for intermediate validation")
+    p.add_argument("--final-val-max", type=int, default=5000, help="windows per dataset for the final validation")
+    p.add_argument("--ckpt-dir", default="target/train-ckpt")
+    p.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
+    p.add_argument("--out", default="models/training/blind_weights.pt", help="trained weights (for export.py --weights)")
+    p.add_argument("--report-dir", default="models/training", help="metrics.json, log.jsonl and curves.png go here")
+    return p.parse_args(argv)
+
+
+# ---------------------------------------------------------------------------
+# Losses
+# ---------------------------------------------------------------------------
+SPEED_CENTERS = torch.tensor(bm.speed_bin_centers(), dtype=torch.float32)
+CURV_CENTERS = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float32)
+TRAJ_SCALE = torch.tensor(bm.TRAJ_SCALE)
+
+
+def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+    tokens = enc(b.speed, b.curvature, b.indicator, b.vehicle_type)
+    n = tokens.shape[0]
+
+    # AR head: all modes teacher forced without gradients to pick the best
+    # mode, then the best mode again with gradients (the same computation).
+    ctx, mode_logits = bm.ar_context(ar, tokens)
+    with torch.no_grad():
+        all_modes = torch.arange(bm.MODES).expand(n, bm.MODES)
+        s_all, c_all = bm.ar_teacher_forced(ar, ctx, all_modes, b.speed_bin, b.curvature_bin)
+        v = torch.softmax(s_all, -1) @ SPEED_CENTERS  # [B,M,T] soft-expected speed
+        k = torch.softmax(c_all, -1) @ CURV_CENTERS  # soft-expected curvature
+        wp = bm.integrate_arcs(v, k)  # [B,M,T,2]
+        err = (wp - b.future.unsqueeze(1)).norm(dim=-1).mean(-1)  # [B,M] ADE
+        best = err.argmin(dim=1)  # [B]
+        del s_all, c_all
+    rows = torch.arange(n)
+    s_sel, c_sel = bm.ar_teacher_forced(ar, ctx, best.unsqueeze(1), b.speed_bin, b.curvature_bin)
+    speed_ce = F.cross_entropy(s_sel.reshape(-1, bm.N_SPEED_BINS), b.speed_bin.reshape(-1))
+    curv_ce = F.cross_entropy(c_sel.reshape(-1, bm.N_CURV_BINS), b.curvature_bin.reshape(-1))
+    mode_ce = F.cross_entropy(mode_logits, best)
+    ar_loss = speed_ce + curv_ce + mode_ce
+
+    # Flow head, rectified flow.
+    p = args.flow_pairs
+    x1 = (b.future / TRAJ_SCALE).unsqueeze(1).expand(n, p, bm.STEPS, 2)
+    x0 = torch.randn(n, p, bm.STEPS, 2, generator=gen)
+    t = torch.rand(n, p, generator=gen)
+    x_t = (1.0 - t)[..., None, None] * x0 + t[..., None, None] * x1
+    vel = bm.flow_velocity_batched(flow, bm.flow_memory(flow, tokens), x_t, t)
+    flow_mse = F.mse_loss(vel, x1 - x0)
+
+    total = ar_loss + args.flow_weight * flow_mse
+    stats = {
+        "loss": float(total.detach()),
+        "speed_ce": float(speed_ce),
+        "curv_ce": float(curv_ce),
+        "mode_ce": float(mode_ce),
+        "flow_mse": float(flow_mse),
+        "best_mode_ade": float(err[rows, best].mean()),
+    }
+    return total, stats, best
+
+
+# ---------------------------------------------------------------------------
+# Validation
+# ---------------------------------------------------------------------------
+def ctrv(w: dataset.Windows) -> torch.Tensor:
+    v = w.speed[:, -1:].expand(-1, bm.STEPS).double()
+    k = w.curvature[:, -1:].expand(-1, bm.STEPS).double()
+    return bm.integrate_arcs(v, k).float().unsqueeze(1)  # [B,1,T,2]
+
+
+def displacement(cands: torch.Tensor, future: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """cands [B,K,T,2] ranked -> per-candidate ADE and FDE [B,K]."""
+    d = (cands - future.unsqueeze(1)).norm(dim=-1)
+    return d.mean(-1), d[..., -1]
+
+
+def topk_metrics(ade: torch.Tensor, fde: torch.Tensor, k: int) -> dict[str, float]:
+    a, f = ade[:, :k].min(1).values, fde[:, :k].min(1).values
+    return {"ade": float(a.mean()), "fde": float(f.mean()), "mr": float((f > MISS_M).float().mean() * 100.0)}
+
+
+@torch.no_grad()
+def predict(enc, ar, flow, w: dataset.Windows, seed: int, chunk: int = 500) -> dict[str, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    out: dict[str, list[torch.Tensor]] = {"ar": [], "flow": [], "ctrv": []}
+    for i in range(0, len(w), chunk):
+        c = w.take(torch.arange(i, min(i + chunk, len(w))))
+        tokens = enc(c.speed, c.curvature, c.indicator, c.vehicle_type)
+        _, sb, cb = bm.ar_greedy_batched(ar, tokens)
+        out["ar"].append(bm.integrate_arcs(SPEED_CENTERS.double()[sb], CURV_CENTERS.double()[cb]).float())
+        x0 = torch.randn(len(c), bm.K, bm.STEPS, 2, generator=gen)
+        x0[:, 0] = 0.0
+        out["flow"].append(bm.flow_sample_batched(flow, tokens, x0))
+        out["ctrv"].append(ctrv(c))
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+def evaluate(enc, ar, flow, vals: list[dataset.Windows], seed: int) -> dict[str, dict]:
+    enc.eval(), ar.eval(), flow.eval()
+    res: dict[str, dict] = {}
+    for w in vals:
+        pred = predict(enc, ar, flow, w, seed)
+        moving = w.speed[:, -1] >= MOVING_MPS
+        entry: dict[str, dict] = {"n": len(w), "n_moving": int(moving.sum())}
+        for subset, mask in (("all", torch.ones(len(w), dtype=torch.bool)), ("moving", moving)):
+            if not bool(mask.any()):
+                continue
+            m: dict[str, dict] = {}
+            for method, cands in pred.items():
+                ade, fde = displacement(cands[mask], w.future[mask])
+                m[method] = {f"k{k}": topk_metrics(ade, fde, k) for k in ((1,) if method == "ctrv" else (1, 10))}
+            entry[subset] = m
+        res[w.name] = entry
+    enc.train(), ar.train(), flow.train()
+    return res
+
+
+def summary_line(res: dict[str, dict]) -> str:
+    parts = []
+    for name, e in res.items():
+        m = e["all"]
+        parts.append(
+            f"{name}: CTRV@1 {m['ctrv']['k1']['fde']:.2f} | AR@1 {m['ar']['k1']['fde']:.2f} @10 {m['ar']['k10']['fde']:.2f}"
+            f" MR {m['ar']['k10']['mr']:.1f}% | flow@1 {m['flow']['k1']['fde']:.2f} @10 {m['flow']['k10']['fde']:.2f}"
+            f" MR {m['flow']['k10']['mr']:.1f}%"
+        )
+    return "\n      ".join(parts)
+
+
+def subsample(w: dataset.Windows, n: int, seed: int) -> dataset.Windows:
+    if len(w) <= n:
+        return w
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.sort(torch.randperm(len(w), generator=g)[:n]).values
+    return w.take(idx)
+
+
+# ---------------------------------------------------------------------------
+# Curves
+# ---------------------------------------------------------------------------
+def plot_curves(log: list[dict], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train = [r for r in log if r["kind"] == "train"]
+    val = [r for r in log if r["kind"] == "val"]
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.5))
+    steps = [r["step"] for r in train]
+    ax = axes[0]
+    for key, label in (("speed_ce", "AR speed CE"), ("curv_ce", "AR curvature CE"), ("mode_ce", "AR mode CE")):
+        ax.plot(steps, [r[key] for r in train], label=label)
+    ax.set_xlabel("step"), ax.set_ylabel("cross-entropy (nats)"), ax.set_title("AR head (train)")
+    ax.legend(), ax.grid(alpha=0.3)
+    ax = axes[1]
+    ax.plot(steps, [r["flow_mse"] for r in train], label="flow MSE", color="C3")
+    ax.set_yscale("log"), ax.set_xlabel("step"), ax.set_title("flow head (train)")
+    ax.legend(), ax.grid(alpha=0.3, which="both")
+    ax = axes[2]
+    if val:
+        names = list(val[0]["metrics"].keys())
+        vs = [r["step"] for r in val]
+        for i, name in enumerate(names):
+            col = f"C{i}"
+            ax.plot(vs, [r["metrics"][name]["all"]["ar"]["k10"]["fde"] for r in val], "-o", ms=3, color=col, label=f"{name} AR minFDE@10")
+            ax.plot(vs, [r["metrics"][name]["all"]["flow"]["k10"]["fde"] for r in val], "--s", ms=3, color=col, label=f"{name} flow minFDE@10")
+            ax.axhline(val[0]["metrics"][name]["all"]["ctrv"]["k1"]["fde"], color=col, ls=":", lw=1, label=f"{name} CTRV FDE@1")
+        ax.set_yscale("log")
+        ax.legend(fontsize=6)
+    ax.set_xlabel("step"), ax.set_ylabel("m"), ax.set_title("validation"), ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------
+# Main loop
+# ---------------------------------------------------------------------------
+def lr_factor(step: int, total: int, warmup: float) -> float:
+    w = max(1, int(total * warmup))
+    if step < w:
+        return (step + 1) / w
+    p = (step - w) / max(1, total - w)
+    return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * p))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    t_start = time.time()
+
+    train_files = dataset.expand_paths(args.train)
+    val_files = dataset.expand_paths(args.val)
+    parts = [dataset.load(f) for f in train_files]
+    vals_full = [dataset.load(f) for f in val_files]
+    names = [w.name for w in vals_full]
+    if len(set(names)) != len(names):  # make validation dataset names unique
+        for i, w in enumerate(vals_full):
+            w.name = os.path.splitext(os.path.basename(val_files[i]))[0]
+    train = dataset.concat(parts, "train")
+    print("train:", ", ".join(f"{p.name} {len(p)}" for p in parts), f"= {len(train)} windows")
+    print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
+    vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
+
+    models = bm.build_models(args.seed)
+    enc, ar, flow = models["encoder"].train(), models["ar_head"].train(), models["flow_head"].train()
+    params = [p for m in (enc, ar, flow) for p in m.parameters()]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                            lr=args.lr, betas=(0.9, 0.99))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, args.steps, args.warmup))
+    data_gen = torch.Generator().manual_seed(args.seed + 100)
+    noise_gen = torch.Generator().manual_seed(args.seed + 200)
+    os.makedirs(args.ckpt_dir, exist_ok=True)
+    last = os.path.join(args.ckpt_dir, "last.pt")
+    log: list[dict] = []
+    step, perm, pos, elapsed0 = 0, torch.randperm(len(train), generator=data_gen), 0, 0.0
+    if args.resume and os.path.exists(last):
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        enc.load_state_dict(ck["encoder"]), ar.load_state_dict(ck["ar_head"]), flow.load_state_dict(ck["flow_head"])
+        opt.load_state_dict(ck["opt"]), sched.load_state_dict(ck["sched"])
+        data_gen.set_state(ck["data_gen"]), noise_gen.set_state(ck["noise_gen"])
+        step, perm, pos, log, elapsed0 = ck["step"], ck["perm"], ck["pos"], ck["log"], ck["elapsed"]
+        print(f"resumed at step {step}")
+
+    def save_ckpt() -> None:
+        tmp = last + ".tmp"
+        torch.save({"encoder": enc.state_dict(), "ar_head": ar.state_dict(), "flow_head": flow.state_dict(),
+                    "opt": opt.state_dict(), "sched": sched.state_dict(), "data_gen": data_gen.get_state(),
+                    "noise_gen": noise_gen.get_state(), "step": step, "perm": perm, "pos": pos, "log": log,
+                    "elapsed": elapsed0 + time.time() - t_start, "args": vars(args)}, tmp)
+        os.replace(tmp, last)
+
+    acc: dict[str, float] = {}
+    mode_hist = torch.zeros(bm.MODES, dtype=torch.long)
+    n_acc, t_last = 0, time.time()
+    while step < args.steps:
+        if pos + args.batch > len(train):
+            perm, pos = torch.randperm(len(train), generator=data_gen), 0
+        b = train.take(perm[pos : pos + args.batch])
+        pos += args.batch
+        loss, stats, best = losses(enc, ar, flow, b, args, noise_gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(params, args.clip)
+        opt.step()
+        sched.step()
+        step += 1
+        for k, v in stats.items():
+            acc[k] = acc.get(k, 0.0) + v
+        acc["gnorm"] = acc.get("gnorm", 0.0) + float(gnorm)
+        mode_hist += torch.bincount(best, minlength=bm.MODES)
+        n_acc += 1
+        if step % 50 == 0 or step == args.steps:
+            rec = {"kind": "train", "step": step, "lr": sched.get_last_lr()[0], **{k: v / n_acc for k, v in acc.items()}}
+            used = int((mode_hist > 0).sum())
+            top = mode_hist.float().max() / mode_hist.sum()
+            rec["modes_used"], rec["top_mode_share"] = used, float(top)
+            log.append(rec)
+            rate = n_acc * args.batch / (time.time() - t_last)
+            el = elapsed0 + time.time() - t_start
+            print(f"step {step:5d}/{args.steps} lr {rec['lr']:.2e} loss {rec['loss']:.3f} speed {rec['speed_ce']:.3f} "
+                  f"curv {rec['curv_ce']:.3f} mode {rec['mode_ce']:.3f} flow {rec['flow_mse']:.4f} "
+                  f"bestADE {rec['best_mode_ade']:.2f} m, modes {used} (top {top:.2f}) | {rate:.0f} win/s, {el / 60:.1f} min",
+                  flush=True)
+            acc, n_acc, t_last = {}, 0, time.time()
+            mode_hist.zero_()
+        if step % args.eval_every == 0 and step < args.steps:
+            res = evaluate(enc, ar, flow, vals_small, args.seed + 2)
+            log.append({"kind": "val", "step": step, "metrics": res})
+            print(f"  val @ {step}: " + summary_line(res), flush=True)
+            save_ckpt()
+            t_last = time.time()
+
+    save_ckpt()
+    print("final validation ...", flush=True)
+    vals_final = [subsample(w, args.final_val_max, args.seed + 1) for w in vals_full]
+    res = evaluate(enc, ar, flow, vals_final, args.seed + 2)
+    log.append({"kind": "val", "step": step, "metrics": res})
+    print("  final: " + summary_line(res))
+    wall = elapsed0 + time.time() - t_start
+
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    torch.save({"encoder": enc.state_dict(), "ar_head": ar.state_dict(), "flow_head": flow.state_dict()}, args.out)
+    os.makedirs(args.report_dir, exist_ok=True)
+    final_train = [r for r in log if r["kind"] == "train"][-1]
+    report = {
+        "train": {p.name: len(p) for p in parts},
+        "train_files": [os.path.relpath(f) for f in train_files],
+        "val": {w.name: len(w) for w in vals_full},
+        "val_files": [os.path.relpath(f) for f in val_files],
+        "args": {k: v for k, v in vars(args).items()},
+        "wall_s": round(wall, 1),
+        "final_train": final_train,
+        "final_val": res,
+    }
+    with open(os.path.join(args.report_dir, "metrics.json"), "w") as f:
+        json.dump(report, f, indent=1, sort_keys=True)
+    with open(os.path.join(args.report_dir, "log.jsonl"), "w") as f:
+        for r in log:
+            f.write(json.dumps(r, sort_keys=True) + "\n")
+    plot_curves(log, os.path.join(args.report_dir, "curves.png"))
+    print(f"wrote {args.out}, {args.report_dir}/{{metrics.json,log.jsonl,curves.png}}; wall {wall / 60:.1f} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
