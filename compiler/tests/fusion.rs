@@ -147,6 +147,26 @@ fn check(model: &str, rewrite: &str, expected_sites: usize) -> f64 {
     compare_all(model, &base, &fused, rewrite)
 }
 
+/// [`check`] for the rewrites that work on the fused graph: the rewrites before `rewrite` (in
+/// [`fuse::REWRITES`] order) run first, and the comparison is between that graph and the same
+/// graph with `rewrite` applied.
+fn check_after_prefix(model: &str, rewrite: &str, expected_sites: usize) -> f64 {
+    let mut base = simplified(model);
+    let pos = fuse::REWRITES
+        .iter()
+        .position(|r| r.name == rewrite)
+        .unwrap_or_else(|| panic!("no rewrite '{rewrite}'"));
+    for r in &fuse::REWRITES[..pos] {
+        (r.run)(&mut base).unwrap();
+        passes::simplify(&mut base).unwrap();
+    }
+    let mut fused = base.clone();
+    let sites = (fuse::REWRITES[pos].run)(&mut fused).unwrap();
+    assert_eq!(sites, expected_sites, "{model}: sites of '{rewrite}'");
+    passes::simplify(&mut fused).unwrap();
+    compare_all(model, &base, &fused, rewrite)
+}
+
 fn compare_all(model: &str, base: &Graph, fused: &Graph, what: &str) -> f64 {
     let mut worst = 0.0f64;
     for seed in [1u64, 2, 3] {
@@ -193,6 +213,49 @@ fn gru_cell() {
 }
 
 #[test]
+fn gru_input() {
+    // Every one-step GRU (the fused GRUCells and nn.GRU's steps) splits off its input product.
+    for (model, n) in MODELS.iter().zip([0, 10, 0, 0, 10, 0, 10, 0, 0]) {
+        check_after_prefix(model, "gru_input", n);
+    }
+}
+
+#[test]
+fn gather_linear() {
+    // Per AR head: h0 (mode lookup + context), 10 GRU input products (speed, curvature and
+    // mode lookups + context), 10 curvature heads (speed-bin lookup + h).
+    for (model, n) in MODELS.iter().zip([0, 21, 0, 0, 21, 0, 21, 0, 0]) {
+        check_after_prefix(model, "gather_linear", n);
+    }
+}
+
+#[test]
+fn cse() {
+    // Per AR head: the steps' copies of the mode lookup, the context projection and their sum
+    // (9 + 9 + 9 against step 1 and h0)…
+    for (model, n) in MODELS.iter().zip([0, 25, 0, 0, 25, 0, 25, 0, 0]) {
+        check_after_prefix(model, "cse", n);
+    }
+}
+
+#[test]
+fn ar_head_flops_drop_by_two_thirds() {
+    // The AR head's GRU input products and the speed conditioning of the curvature logits
+    // become table lookups, and the decode-invariant parts are computed once.
+    for model in [AR_HEAD, L17_AR_HEAD, L17_NNGRU] {
+        let mut g = import::load(&root().join(model), &Default::default()).unwrap();
+        passes::simplify(&mut g).unwrap();
+        let before = passes::flops(&g);
+        passes::optimize(&mut g).unwrap();
+        let after = passes::flops(&g);
+        assert!(
+            (after as f64) < 0.4 * before as f64,
+            "{model}: {before} → {after} FLOPs"
+        );
+    }
+}
+
+#[test]
 fn attention() {
     // Four attention blocks per encoder and flow head; the opset-23 fixtures have Attention.
     check_all("attention", [4, 0, 4, 4, 0, 4, 0, 0, 0]);
@@ -216,7 +279,7 @@ fn fused_ar_head_looks_like_the_nn_gru_export() {
         g.op_histogram()
     };
     let want = optimized(L17_NNGRU);
-    assert!(want.contains(&("GRU", 10)), "{want:?}");
+    assert!(want.contains(&("GruGates", 10)), "{want:?}");
     assert_eq!(optimized(L17_AR_HEAD), want);
     assert_eq!(optimized(AR_HEAD), want);
 }
@@ -281,12 +344,13 @@ fn inspect_shows_the_fused_graph_and_check_runs_it() {
     let (code, text) = blindc(&["inspect", AR_HEAD]);
     assert_eq!(code, 0, "{text}");
     for want in [
-        "264 after folding, 162 after fusion",
+        "264 after folding, 156 after fusion",
+        "FLOPs       20.12 M (after fusion 7.26 M)",
         "(after fusion ",
         "rewrites    layer_norm                  0 site(s)",
         "gru_cell                   10 site(s)",
         "op                   exported   folded    fused",
-        "GRU                         0        0       10",
+        "GruGates                    0        0       10",
         "Split                      20       20        0",
     ] {
         assert!(text.contains(want), "missing '{want}' in:\n{text}");

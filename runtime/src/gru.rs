@@ -197,6 +197,81 @@ pub fn gru_cell_packed(
     );
 }
 
+/// One GRU step whose input products are already computed: `gates` `[batch, 3·hidden]` holds
+/// `x·Wᵀ + Wb` in the ONNX gate order `z, r, h` (for instance looked up from tables that the
+/// compiler folded from an embedding and `W`), `r_packed` is packed by [`pack_gru_r`], and `rb`
+/// is `R`'s bias `[3·hidden]` (`None`: zeros). Otherwise as [`gru_cell_packed`], whose
+/// formulas it computes with `Wb` moved into `gates`.
+///
+/// Contract: `gates.len() == 3·batch·hidden`, `h.len() == h_out.len() == batch·hidden`,
+/// `r_packed.len() == gru_r_packed_len(hidden)`, `rb.len() == 3·hidden`, `scratch.len() >=
+/// gru_cell_scratch_len(hidden)`.
+#[allow(clippy::too_many_arguments)]
+pub fn gru_gates_packed(
+    gates: &[f32],
+    h: &[f32],
+    r_packed: &[f32],
+    rb: Option<&[f32]>,
+    h_out: &mut [f32],
+    scratch: &mut [f32],
+    batch: usize,
+    hidden: usize,
+    linear_before_reset: bool,
+) {
+    let bh = batch.saturating_mul(hidden);
+    let h3 = hidden.saturating_mul(3);
+    contract!(
+        gates.len() == bh.saturating_mul(3)
+            && h.len() == bh
+            && h_out.len() == bh
+            && r_packed.len() == gru_r_packed_len(hidden)
+            && rb.is_none_or(|b| b.len() == h3)
+            && scratch.len() >= gru_cell_scratch_len(hidden)
+    );
+    // `cell` reads one 6H bias (Wb then Rb); Wb is inside `gates`, so that half reads zero.
+    cell_bias_split(
+        gates,
+        h,
+        r_packed,
+        rb,
+        h_out,
+        scratch,
+        [batch, hidden],
+        linear_before_reset,
+    );
+}
+
+#[allow(clippy::too_many_arguments)]
+fn cell_bias_split(
+    gates: &[f32],
+    h: &[f32],
+    r_packed: &[f32],
+    rb: Option<&[f32]>,
+    h_out: &mut [f32],
+    scratch: &mut [f32],
+    [batch, hidden]: [usize; 2],
+    linear_before_reset: bool,
+) {
+    cell_with(
+        gates,
+        h,
+        Weights::Gates { r: r_packed },
+        |i: usize| {
+            let h3 = hidden.saturating_mul(3);
+            if i < h3 {
+                0.0
+            } else {
+                rb.and_then(|b| b.get(i - h3)).copied().unwrap_or(0.0)
+            }
+        },
+        h_out,
+        scratch,
+        [batch, hidden.saturating_mul(3), hidden],
+        linear_before_reset,
+        None,
+    );
+}
+
 fn packed_ok(w: &[f32], r: &[f32], b: Option<&[f32]>, input: usize, hidden: usize) -> bool {
     w.len() == gru_w_packed_len(input, hidden)
         && r.len() == gru_r_packed_len(hidden)
@@ -214,8 +289,19 @@ fn weights_ok(w: &[f32], r: &[f32], b: Option<&[f32]>, input: usize, hidden: usi
 /// pre-packed by [`pack_gru_w`] / [`pack_gru_r`].
 #[derive(Clone, Copy)]
 enum Weights<'a> {
-    Onnx { w: &'a [f32], r: &'a [f32] },
-    Packed { w: &'a [f32], r: &'a [f32] },
+    Onnx {
+        w: &'a [f32],
+        r: &'a [f32],
+    },
+    Packed {
+        w: &'a [f32],
+        r: &'a [f32],
+    },
+    /// The input products are given (the `x` operand is `gates` `[batch, 3·hidden]`); `r` is
+    /// pre-packed.
+    Gates {
+        r: &'a [f32],
+    },
 }
 
 impl Weights<'_> {
@@ -237,6 +323,12 @@ impl Weights<'_> {
                 out,
             ),
             Weights::Packed { w, .. } => gemm_packed_strided(x, input, g, input, w, h3, out, h3),
+            Weights::Gates { .. } => {
+                let n = g.saturating_mul(h3);
+                for (o, &v) in out.iter_mut().zip(x).take(n) {
+                    *o = v;
+                }
+            }
         }
     }
 
@@ -264,7 +356,7 @@ impl Weights<'_> {
                     out,
                 );
             }
-            Weights::Packed { r, .. } => {
+            Weights::Packed { r, .. } | Weights::Gates { r, .. } => {
                 let zr_len = packed_len(hidden, h2);
                 let part = if hh { r.get(zr_len..) } else { r.get(..zr_len) };
                 gemm_packed_strided(a, hidden, g, hidden, part.unwrap_or_default(), n, out, h3);
@@ -284,6 +376,33 @@ fn cell(
     b: Option<&[f32]>,
     h_out: &mut [f32],
     scratch: &mut [f32],
+    dims: [usize; 3],
+    linear_before_reset: bool,
+    clip: Option<f32>,
+) {
+    let bias = |i: usize| b.and_then(|b| b.get(i)).copied().unwrap_or(0.0);
+    cell_with(
+        x,
+        h,
+        wts,
+        bias,
+        h_out,
+        scratch,
+        dims,
+        linear_before_reset,
+        clip,
+    );
+}
+
+/// [`cell`] with the 6H bias (`Wb` then `Rb`) read through `bias`.
+#[allow(clippy::too_many_arguments)]
+fn cell_with(
+    x: &[f32],
+    h: &[f32],
+    wts: Weights,
+    bias: impl Fn(usize) -> f32,
+    h_out: &mut [f32],
+    scratch: &mut [f32],
     [batch, input, hidden]: [usize; 3],
     linear_before_reset: bool,
     clip: Option<f32>,
@@ -301,7 +420,6 @@ fn cell(
     if group == 0 {
         return;
     }
-    let bias = |i: usize| b.and_then(|b| b.get(i)).copied().unwrap_or(0.0);
     let mut b0 = 0;
     while b0 < batch {
         let g = group.min(batch - b0);
@@ -1064,6 +1182,80 @@ mod tests {
             });
             assert_close(&y, &want, 2e-6);
         }
+    }
+
+    #[test]
+    fn given_gates_match_the_packed_cell() {
+        let (batch, input, hidden) = (3, 5, 4);
+        let mut rng = Rng::new(11);
+        let x = rng.vec(batch * input);
+        let h = rng.vec(batch * hidden);
+        let w = rng.vec(3 * hidden * input);
+        let r = rng.vec(3 * hidden * hidden);
+        let b = rng.vec(6 * hidden);
+        let mut wp = vec![0.0; gru_w_packed_len(input, hidden)];
+        let mut rp = vec![0.0; gru_r_packed_len(hidden)];
+        pack_gru_w(&w, input, hidden, &mut wp);
+        pack_gru_r(&r, hidden, &mut rp);
+        // gates = x·Wᵀ + Wb, in f64 as a compiler would fold it.
+        let mut gates = vec![0.0f32; batch * 3 * hidden];
+        for bb in 0..batch {
+            for o in 0..3 * hidden {
+                let dot: f64 = (0..input)
+                    .map(|c| f64::from(x[bb * input + c]) * f64::from(w[o * input + c]))
+                    .sum();
+                gates[bb * 3 * hidden + o] = (dot + f64::from(b[o])) as f32;
+            }
+        }
+        for lbr in [false, true] {
+            let mut want = vec![0.0; batch * hidden];
+            let mut got = vec![0.0; batch * hidden];
+            let mut s = vec![0.0; gru_cell_scratch_len_batched(batch, hidden)];
+            ok(|| {
+                gru_cell_packed(
+                    &x,
+                    &h,
+                    &wp,
+                    &rp,
+                    Some(&b),
+                    &mut want,
+                    &mut s,
+                    batch,
+                    input,
+                    hidden,
+                    lbr,
+                )
+            });
+            ok(|| {
+                gru_gates_packed(
+                    &gates,
+                    &h,
+                    &rp,
+                    Some(&b[3 * hidden..]),
+                    &mut got,
+                    &mut s,
+                    batch,
+                    hidden,
+                    lbr,
+                )
+            });
+            assert_close(&got, &want, 1e-5);
+        }
+        violates(|| {
+            let mut out = vec![0.0; batch * hidden];
+            let mut s = vec![0.0; 6 * hidden];
+            gru_gates_packed(
+                &gates[1..],
+                &h,
+                &rp,
+                None,
+                &mut out,
+                &mut s,
+                batch,
+                hidden,
+                false,
+            )
+        });
     }
 
     #[rustfmt::skip]

@@ -21,7 +21,7 @@ pub enum Act {
 }
 
 impl Act {
-    fn op(self) -> Option<super::Op> {
+    pub(crate) fn op(self) -> Option<super::Op> {
         use super::Op;
         Some(match self {
             Act::None => return None,

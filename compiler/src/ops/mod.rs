@@ -235,6 +235,7 @@ registry! {
     Where => where_op,
     }
     internal: {
+    GruGates => gru_gates,
     Linear => linear,
     }
 }

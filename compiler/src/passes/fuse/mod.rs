@@ -10,16 +10,24 @@
 //! | [`gru_cell`] | GRUCell: Gemm ×2 → Split ×2 → Sigmoid(r), Sigmoid(z), Tanh(n) → blend → `GRU` (seq 1, linear_before_reset) |
 //! | [`attention`] | MatMul(q·c, kᵀ·c) → Softmax → MatMul v (+ head split/merge layouts) → `Attention` |
 //! | [`linear`] | MatMul/Gemm with a constant weight (+ bias Add, + activation, + residual Add) → `Linear` |
+//! | [`gru_input`] | one-step forward `GRU` → `Linear` (input product) + `GruGates` (the rest of the step) |
+//! | [`gather_linear`] | `Linear` of a `Concat` of table lookups → lookups in tables folded with `W`, summed (+ a smaller `Linear` for the other parts) |
+//! | [`cse`] | nodes with the same op and inputs (constants compared by value) → one |
 //!
 //! The first four turn exporter decompositions back into ONNX ops; they run before `linear`,
 //! which would otherwise take the GRU cell's `Gemm`s, and which can then absorb a `Gelu` as its
-//! activation. [`pattern`] holds the matching helpers they share.
+//! activation. The last three are algebra on the fused graph: they remove FLOPs rather than
+//! kernel launches, and `cse` runs last so that it sees every copy the others left.
+//! [`pattern`] holds the matching helpers they share.
 //!
 //! Each rewrite is tested equal to the unfused graph by the reference interpreter.
 
 pub mod attention;
+pub mod cse;
+pub mod gather_linear;
 pub mod gelu;
 pub mod gru_cell;
+pub mod gru_input;
 pub mod layer_norm;
 pub mod linear;
 pub mod pattern;
@@ -55,6 +63,18 @@ pub const REWRITES: &[Rewrite] = &[
     Rewrite {
         name: "linear",
         run: linear::run,
+    },
+    Rewrite {
+        name: "gru_input",
+        run: gru_input::run,
+    },
+    Rewrite {
+        name: "gather_linear",
+        run: gather_linear::run,
+    },
+    Rewrite {
+        name: "cse",
+        run: cse::run,
     },
 ];
 
