@@ -1,1 +1,354 @@
-//! The predictor on the generated modules: AR top-k decode and the flow sampler.
+//! The predictor on the generated modules: the AR top-k decode ([`ArPredictor`]) and the
+//! rectified-flow sampler ([`FlowPredictor`]), both behind [`IntentModel`].
+//!
+//! Both run the shared encoder on the [`History`], then their head:
+//!
+//! - **AR**: `ar_head` gives the top-10 intent modes (`mode_prob` descending) with greedy
+//!   speed/curvature bin decodes. The first `k` modes become the candidates, their mode
+//!   probabilities the weights; bins map to the bin centres in `ar_head::meta` and
+//!   [`kinematics::integrate`] turns them into waypoints.
+//! - **Flow**: candidate 0 starts from a zero base, candidates 1..9 from N(0,1) bases drawn
+//!   from a PCG64 stream seeded with the predictor's seed (reset on every call, so the output
+//!   depends only on the history and the seed), then 10 Euler steps t = 0, 0.1, …, 0.9 of the
+//!   `flow_head` velocity field, scaled by `flow_head::meta::TRAJ_SCALE` to metres. Weights are
+//!   uniform, 1/k.
+//!
+//! For both, the candidates for `k` are the first `k` of those for [`MAX_K`]: the evaluation
+//! may predict once and score every k on prefixes.
+//!
+//! # Input validation
+//!
+//! Predictors never trust a history: [`sanitize`] runs first, and its result is what the
+//! encoder sees. It fixes, in this order:
+//!
+//! 1. a non-finite speed or curvature (NaN, ±inf): replaced by the latest finite earlier
+//!    sample of the same signal, or the earliest finite later one when no earlier exists, or
+//!    0 when the signal has no finite sample at all;
+//! 2. a negative speed: 0 (the model knows forward driving only);
+//! 3. a speed above [`MAX_SPEED_MPS`] (70 m/s): clamped to it;
+//! 4. a curvature beyond ±[`MAX_CURVATURE`] (0.25 1/m, the curvature bins' range): clamped.
+//!
+//! [`InputIssues`] counts each kind of fix so callers can log or reject such histories.
+//! Indicator and vehicle-type codes are checked where they are converted:
+//! [`History::from_codes`] returns an [`InputError`] naming the step and code.
+
+use rand_distr::{Distribution as _, StandardNormal};
+use rand_pcg::Pcg64;
+use rand_pcg::rand_core::SeedableRng;
+
+use crate::kinematics;
+use crate::models::{ar_head, encoder, flow_head};
+use crate::types::{
+    Distribution, HISTORY_LEN, History, Indicator, IntentModel, MAX_K, STEPS, Trajectory,
+    VehicleType,
+};
+
+// The heads' shapes must fit the interface types; a checkpoint that changes them fails here.
+const _: () = assert!(ar_head::meta::STEPS == STEPS && ar_head::meta::K <= MAX_K);
+const _: () = assert!(flow_head::X_T_SHAPE[1] == STEPS && flow_head::X_T_SHAPE[0] <= MAX_K);
+
+/// Speeds above this (m/s, 252 km/h) are clamped by [`sanitize`].
+pub const MAX_SPEED_MPS: f32 = 70.0;
+/// Curvatures beyond ± this (1/m) are clamped by [`sanitize`]: the range of the AR head's bins.
+pub const MAX_CURVATURE: f32 = 0.25;
+
+/// What [`sanitize`] changed: per kind of fix, how many of the 12 samples it touched.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct InputIssues {
+    /// Non-finite speeds replaced.
+    pub non_finite_speed: u8,
+    /// Non-finite curvatures replaced.
+    pub non_finite_curvature: u8,
+    /// Negative speeds set to 0.
+    pub negative_speed: u8,
+    /// Speeds above [`MAX_SPEED_MPS`] clamped.
+    pub excessive_speed: u8,
+    /// Curvatures beyond ±[`MAX_CURVATURE`] clamped.
+    pub curvature_clamped: u8,
+}
+
+impl InputIssues {
+    /// True when the history needed no fix.
+    pub fn is_clean(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// A history the predictor cannot be given: a code outside its enum's range.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum InputError {
+    /// `indicator[step]` is not 0 (off), 1 (left) or 2 (right).
+    #[error("indicator[{step}] = {code}: expected 0 (off), 1 (left) or 2 (right)")]
+    Indicator { step: usize, code: i64 },
+    /// `vehicle_type` is not 0..=3.
+    #[error("vehicle_type = {code}: expected 0 (car), 1 (van), 2 (truck) or 3 (bus)")]
+    VehicleType { code: i64 },
+}
+
+impl History {
+    /// A history from the encoder's raw input codes. Speeds and curvatures are taken as they
+    /// are (the predictors [`sanitize`] them); codes outside their range are an error.
+    pub fn from_codes(
+        speed: [f32; HISTORY_LEN],
+        curvature: [f32; HISTORY_LEN],
+        indicator: [i64; HISTORY_LEN],
+        vehicle_type: i64,
+    ) -> Result<Self, InputError> {
+        let mut ind = [Indicator::Off; HISTORY_LEN];
+        for (step, (slot, &code)) in ind.iter_mut().zip(indicator.iter()).enumerate() {
+            *slot = Indicator::from_code(code).ok_or(InputError::Indicator { step, code })?;
+        }
+        let vehicle_type = VehicleType::from_code(vehicle_type)
+            .ok_or(InputError::VehicleType { code: vehicle_type })?;
+        Ok(Self {
+            speed,
+            curvature,
+            indicator: ind,
+            vehicle_type,
+        })
+    }
+}
+
+/// Replaces each non-finite value by the latest finite earlier one, else the earliest finite
+/// later one, else 0. Returns how many it replaced.
+fn fill_non_finite(x: &mut [f32; HISTORY_LEN]) -> u8 {
+    let mut count = 0;
+    let first_finite = x.iter().copied().find(|v| v.is_finite()).unwrap_or(0.0);
+    let mut last = first_finite;
+    for v in x.iter_mut() {
+        if v.is_finite() {
+            last = *v;
+        } else {
+            *v = last;
+            count += 1;
+        }
+    }
+    count
+}
+
+/// The history the predictors actually encode, and what had to be fixed (see the module
+/// docs for the rules). A clean history comes back unchanged, bit for bit.
+pub fn sanitize(h: &History) -> (History, InputIssues) {
+    let mut out = *h;
+    let mut issues = InputIssues {
+        non_finite_speed: fill_non_finite(&mut out.speed),
+        non_finite_curvature: fill_non_finite(&mut out.curvature),
+        ..InputIssues::default()
+    };
+    for v in out.speed.iter_mut() {
+        if *v < 0.0 {
+            *v = 0.0;
+            issues.negative_speed += 1;
+        } else if *v > MAX_SPEED_MPS {
+            *v = MAX_SPEED_MPS;
+            issues.excessive_speed += 1;
+        }
+    }
+    for c in out.curvature.iter_mut() {
+        if c.abs() > MAX_CURVATURE {
+            *c = c.clamp(-MAX_CURVATURE, MAX_CURVATURE);
+            issues.curvature_clamped += 1;
+        }
+    }
+    (out, issues)
+}
+
+/// The encoder with its arena and IO, boxed once.
+struct Encoder {
+    arena: Box<encoder::Arena>,
+    inputs: Box<encoder::Inputs>,
+    outputs: Box<encoder::Outputs>,
+}
+
+impl Encoder {
+    fn new() -> Self {
+        Self {
+            arena: Box::new(encoder::Arena::new()),
+            inputs: Box::new(encoder::Inputs::zeroed()),
+            outputs: Box::new(encoder::Outputs::zeroed()),
+        }
+    }
+
+    /// Sanitizes and encodes `history`; the tokens are in `self.outputs.tokens`.
+    fn encode(&mut self, history: &History) {
+        let (h, _) = sanitize(history);
+        self.inputs.speed = h.speed;
+        self.inputs.curvature = h.curvature;
+        for (code, ind) in self.inputs.indicator.iter_mut().zip(h.indicator.iter()) {
+            *code = ind.code();
+        }
+        self.inputs.vehicle_type = [h.vehicle_type.code()];
+        encoder::run(&mut self.arena, &self.inputs, &mut self.outputs);
+    }
+}
+
+/// The speed (m/s) of a speed-bin index: its centre in `ar_head::meta`. An index outside the
+/// table (which a well-formed head never emits) takes the nearest end.
+pub fn speed_of_bin(bin: i64) -> f32 {
+    let c = &ar_head::meta::SPEED_BIN_CENTERS;
+    c[bin.clamp(0, c.len() as i64 - 1) as usize]
+}
+
+/// The curvature (1/m) of a curvature-bin index: its centre in `ar_head::meta`, nearest end
+/// for an index outside the table.
+pub fn curvature_of_bin(bin: i64) -> f32 {
+    let c = &ar_head::meta::CURVATURE_BIN_CENTERS;
+    c[bin.clamp(0, c.len() as i64 - 1) as usize]
+}
+
+/// The AR head's mode `m` of `out`: per-step speeds and curvatures from its bins.
+pub fn ar_mode_values(out: &ar_head::Outputs, m: usize) -> ([f32; STEPS], [f32; STEPS]) {
+    let (mut speed, mut curvature) = ([0.0; STEPS], [0.0; STEPS]);
+    for j in 0..STEPS {
+        speed[j] = speed_of_bin(out.speed_bin[m * STEPS + j]);
+        curvature[j] = curvature_of_bin(out.curvature_bin[m * STEPS + j]);
+    }
+    (speed, curvature)
+}
+
+/// The autoregressive head: top-k intent modes with their probabilities as weights.
+pub struct ArPredictor {
+    encoder: Encoder,
+    arena: Box<ar_head::Arena>,
+    inputs: Box<ar_head::Inputs>,
+    outputs: Box<ar_head::Outputs>,
+}
+
+impl Default for ArPredictor {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ArPredictor {
+    pub fn new() -> Self {
+        Self {
+            encoder: Encoder::new(),
+            arena: Box::new(ar_head::Arena::new()),
+            inputs: Box::new(ar_head::Inputs::zeroed()),
+            outputs: Box::new(ar_head::Outputs::zeroed()),
+        }
+    }
+
+    /// The raw head outputs of the last [`IntentModel::predict`] (all 10 modes).
+    pub fn outputs(&self) -> &ar_head::Outputs {
+        &self.outputs
+    }
+}
+
+impl IntentModel for ArPredictor {
+    fn name(&self) -> &'static str {
+        "ar"
+    }
+
+    fn predict(&mut self, history: &History, k: usize, out: &mut Distribution) {
+        self.encoder.encode(history);
+        self.inputs.tokens = self.encoder.outputs.tokens;
+        ar_head::run(&mut self.arena, &self.inputs, &mut self.outputs);
+        let k = k.min(MAX_K).min(ar_head::meta::K);
+        out.len = k;
+        for m in 0..k {
+            let (speed, curvature) = ar_mode_values(&self.outputs, m);
+            kinematics::integrate(&speed, &curvature, &mut out.trajectories[m]);
+            out.weights[m] = self.outputs.mode_prob[m];
+        }
+    }
+}
+
+/// Flow state: K candidates × 10 waypoints × (x, y), in `traj_scale` units.
+pub type FlowState = [f32; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2];
+
+/// Integrates the flow from the bases in `x` (overwritten with the samples, still in
+/// `traj_scale` units): `EULER_STEPS` Euler steps of `flow_head::run`, x ← x + dt·velocity at
+/// t = 0, dt, …, 1 − dt. `inputs.tokens` must hold the encoder output.
+pub fn flow_euler(
+    arena: &mut flow_head::Arena,
+    inputs: &mut flow_head::Inputs,
+    outputs: &mut flow_head::Outputs,
+    x: &mut FlowState,
+) {
+    let n = flow_head::meta::EULER_STEPS;
+    let dt = 1.0 / n as f32;
+    for s in 0..n {
+        inputs.t = [s as f32 * dt; flow_head::T_SHAPE[0]];
+        inputs.x_t = *x;
+        flow_head::run(arena, inputs, outputs);
+        for (xi, vi) in x.iter_mut().zip(outputs.velocity.iter()) {
+            *xi += dt * vi;
+        }
+    }
+}
+
+/// The rectified-flow head: candidate 0 deterministic, 1..9 from seeded Gaussian bases;
+/// uniform weights.
+pub struct FlowPredictor {
+    seed: u64,
+    encoder: Encoder,
+    arena: Box<flow_head::Arena>,
+    inputs: Box<flow_head::Inputs>,
+    outputs: Box<flow_head::Outputs>,
+    state: Box<FlowState>,
+}
+
+impl FlowPredictor {
+    /// A sampler whose Gaussian bases come from `seed`: the same history and seed give
+    /// bit-identical candidates.
+    pub fn new(seed: u64) -> Self {
+        Self {
+            seed,
+            encoder: Encoder::new(),
+            arena: Box::new(flow_head::Arena::new()),
+            inputs: Box::new(flow_head::Inputs::zeroed()),
+            outputs: Box::new(flow_head::Outputs::zeroed()),
+            state: Box::new([0.0; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2]),
+        }
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    pub fn set_seed(&mut self, seed: u64) {
+        self.seed = seed;
+    }
+
+    /// Fills `x` with the bases: zeros for candidate 0, N(0,1) for the others, drawn in
+    /// row-major order from a PCG64 stream seeded with `seed`.
+    pub fn bases(seed: u64, x: &mut FlowState) {
+        let per_candidate = flow_head::X_T_SHAPE[1] * 2;
+        let mut rng = Pcg64::seed_from_u64(seed);
+        x[..per_candidate].fill(0.0);
+        for v in x[per_candidate..].iter_mut() {
+            *v = StandardNormal.sample(&mut rng);
+        }
+    }
+}
+
+impl IntentModel for FlowPredictor {
+    fn name(&self) -> &'static str {
+        "flow"
+    }
+
+    fn predict(&mut self, history: &History, k: usize, out: &mut Distribution) {
+        self.encoder.encode(history);
+        self.inputs.tokens = self.encoder.outputs.tokens;
+        Self::bases(self.seed, &mut self.state);
+        flow_euler(
+            &mut self.arena,
+            &mut self.inputs,
+            &mut self.outputs,
+            &mut self.state,
+        );
+        let k = k.min(MAX_K).min(flow_head::meta::K);
+        let scale = flow_head::meta::TRAJ_SCALE;
+        out.len = k;
+        for c in 0..k {
+            let traj: &mut Trajectory = &mut out.trajectories[c];
+            for (j, p) in traj.iter_mut().enumerate() {
+                let i = (c * STEPS + j) * 2;
+                *p = [self.state[i] * scale[0], self.state[i + 1] * scale[1]];
+            }
+            out.weights[c] = 1.0 / k as f32;
+        }
+    }
+}

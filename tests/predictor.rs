@@ -1,0 +1,304 @@
+//! The predictors on the generated models: determinism, the AR decode, the flow sampler's
+//! seeding, input sanitizing, and no allocation per `predict`.
+//!
+//! The shipped weights are random-init, so nothing here asserts accuracy.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use blind::baselines::{Ctrv, KCtrv};
+use blind::kinematics;
+use blind::models::{ar_head, encoder};
+use blind::predictor::{
+    ArPredictor, FlowPredictor, InputError, InputIssues, MAX_CURVATURE, MAX_SPEED_MPS,
+    ar_mode_values, curvature_of_bin, sanitize, speed_of_bin,
+};
+use blind::types::{Distribution, History, Indicator, IntentModel, MAX_K, STEPS, VehicleType};
+
+struct Counting;
+
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.with(|c| c.set(c.get() + 1));
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations_during(f: impl FnOnce()) -> usize {
+    let before = ALLOCATIONS.with(|c| c.get());
+    f();
+    ALLOCATIONS.with(|c| c.get()) - before
+}
+
+/// A gently accelerating left turn with the left indicator on from step 6.
+fn history() -> History {
+    let mut h = History::default();
+    for i in 0..12 {
+        h.speed[i] = 12.0 + 0.1 * i as f32;
+        h.curvature[i] = 0.002 * i as f32;
+        h.indicator[i] = if i >= 6 {
+            Indicator::Left
+        } else {
+            Indicator::Off
+        };
+    }
+    h.vehicle_type = VehicleType::Van;
+    h
+}
+
+fn predict(m: &mut dyn IntentModel, h: &History, k: usize) -> Distribution {
+    let mut d = Distribution::default();
+    m.predict(h, k, &mut d);
+    d
+}
+
+fn bits(d: &Distribution) -> Vec<u32> {
+    let mut v: Vec<u32> = d.weights[..d.len].iter().map(|w| w.to_bits()).collect();
+    for t in &d.trajectories[..d.len] {
+        v.extend(t.iter().flatten().map(|x| x.to_bits()));
+    }
+    v
+}
+
+#[test]
+fn ar_is_deterministic_and_weights_follow_mode_prob() {
+    let h = history();
+    let mut a = ArPredictor::new();
+    let d1 = predict(&mut a, &h, 10);
+    let mode_prob = a.outputs().mode_prob;
+    let d2 = predict(&mut ArPredictor::new(), &h, 10);
+    assert_eq!(bits(&d1), bits(&d2));
+    assert_eq!(d1.len, 10);
+    assert_eq!(d1.weights, mode_prob);
+    assert!(
+        d1.weights.windows(2).all(|w| w[0] >= w[1]),
+        "{:?}",
+        d1.weights
+    );
+    assert!(d1.weights.iter().all(|&w| (0.0..=1.0).contains(&w)));
+    assert!(d1.weights.iter().sum::<f32>() <= 1.0 + 1e-5);
+    // Top-k is a prefix of top-10.
+    let d5 = predict(&mut a, &h, 5);
+    assert_eq!(d5.len, 5);
+    assert_eq!(d5.trajectories[..5], d1.trajectories[..5]);
+    assert_eq!(d5.weights[..5], d1.weights[..5]);
+    assert_eq!(predict(&mut a, &h, 99).len, MAX_K);
+    assert_eq!(predict(&mut a, &h, 0).len, 0);
+}
+
+#[test]
+fn ar_bins_become_waypoints_through_integrate() {
+    let h = history();
+    // Run the generated modules by hand.
+    let mut ea = Box::new(encoder::Arena::new());
+    let mut ei = Box::new(encoder::Inputs::zeroed());
+    let mut eo = Box::new(encoder::Outputs::zeroed());
+    ei.speed = h.speed;
+    ei.curvature = h.curvature;
+    ei.indicator = h.indicator.map(Indicator::code);
+    ei.vehicle_type = [h.vehicle_type.code()];
+    encoder::run(&mut ea, &ei, &mut eo);
+    let mut aa = Box::new(ar_head::Arena::new());
+    let mut ai = Box::new(ar_head::Inputs::zeroed());
+    let mut ao = Box::new(ar_head::Outputs::zeroed());
+    ai.tokens = eo.tokens;
+    ar_head::run(&mut aa, &ai, &mut ao);
+
+    let d = predict(&mut ArPredictor::new(), &h, 10);
+    for m in 0..10 {
+        let (speed, curvature) = ar_mode_values(&ao, m);
+        for j in 0..STEPS {
+            let (sb, cb) = (ao.speed_bin[m * STEPS + j], ao.curvature_bin[m * STEPS + j]);
+            assert!((0..64).contains(&sb) && (0..256).contains(&cb));
+            assert_eq!(speed[j], (sb as f32 + 0.5) * 40.0 / 64.0);
+            assert_eq!(
+                curvature[j],
+                ar_head::meta::CURVATURE_BIN_CENTERS[cb as usize]
+            );
+        }
+        let mut want = [[0.0; 2]; STEPS];
+        kinematics::integrate(&speed, &curvature, &mut want);
+        assert_eq!(d.trajectories[m], want, "mode {m}");
+    }
+}
+
+#[test]
+fn bin_tables_clamp_out_of_range_indices() {
+    assert_eq!(speed_of_bin(-3), speed_of_bin(0));
+    assert_eq!(speed_of_bin(1000), speed_of_bin(63));
+    assert_eq!(curvature_of_bin(256), curvature_of_bin(255));
+    assert!(curvature_of_bin(0) < -0.24 && curvature_of_bin(255) > 0.24);
+    // Curvature centres are symmetric about 0 and finest near it.
+    let c = ar_head::meta::CURVATURE_BIN_CENTERS;
+    assert!((c[127] + c[128]).abs() < 1e-7);
+    assert!(c[128] - c[127] < c[255] - c[254]);
+}
+
+#[test]
+fn flow_depends_only_on_history_and_seed() {
+    let h = history();
+    let d1 = predict(&mut FlowPredictor::new(7), &h, 10);
+    let mut f = FlowPredictor::new(7);
+    let _ = predict(&mut f, &History::default(), 10); // a call in between changes nothing
+    let d2 = predict(&mut f, &h, 10);
+    assert_eq!(bits(&d1), bits(&d2));
+    assert_eq!(d1.len, 10);
+    assert!(d1.weights.iter().all(|&w| w == 0.1));
+    assert!(
+        d1.trajectories
+            .iter()
+            .flatten()
+            .flatten()
+            .all(|x| x.is_finite())
+    );
+
+    let d3 = predict(&mut FlowPredictor::new(8), &h, 10);
+    assert_eq!(
+        d1.trajectories[0], d3.trajectories[0],
+        "candidate 0 has a zero base"
+    );
+    for c in 1..10 {
+        assert_ne!(d1.trajectories[c], d3.trajectories[c], "candidate {c}");
+    }
+    // Top-k is a prefix of top-10, with weights 1/k.
+    let d4 = predict(&mut f, &h, 4);
+    assert_eq!(d4.len, 4);
+    assert_eq!(d4.trajectories[..4], d1.trajectories[..4]);
+    assert!(d4.weights[..4].iter().all(|&w| w == 0.25));
+}
+
+#[test]
+fn flow_bases_are_zero_then_standard_normal() {
+    let mut x = [1.0; 200];
+    FlowPredictor::bases(3, &mut x);
+    assert!(x[..20].iter().all(|&v| v == 0.0));
+    let rest = &x[20..];
+    let mean = rest.iter().sum::<f32>() / rest.len() as f32;
+    let var = rest.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / rest.len() as f32;
+    assert!(
+        mean.abs() < 0.25 && (0.6..1.5).contains(&var),
+        "{mean} {var}"
+    );
+    let mut y = [0.0; 200];
+    FlowPredictor::bases(3, &mut y);
+    assert_eq!(x, y);
+}
+
+#[test]
+fn sanitize_fixes_and_counts() {
+    let h = history();
+    assert_eq!(sanitize(&h), (h, InputIssues::default()));
+    assert!(InputIssues::default().is_clean());
+
+    let mut bad = h;
+    bad.speed[0] = f32::NAN; // no earlier sample: takes the next finite one
+    bad.speed[5] = f32::INFINITY; // takes speed[4]
+    bad.speed[6] = -1.0;
+    bad.speed[7] = 300.0;
+    bad.curvature[3] = f32::NEG_INFINITY;
+    bad.curvature[9] = 0.9;
+    bad.curvature[10] = -2.0;
+    let (s, issues) = sanitize(&bad);
+    assert_eq!(
+        issues,
+        InputIssues {
+            non_finite_speed: 2,
+            non_finite_curvature: 1,
+            negative_speed: 1,
+            excessive_speed: 1,
+            curvature_clamped: 2,
+        }
+    );
+    assert!(!issues.is_clean());
+    assert_eq!(s.speed[0], h.speed[1]);
+    assert_eq!(s.speed[5], h.speed[4]);
+    assert_eq!((s.speed[6], s.speed[7]), (0.0, MAX_SPEED_MPS));
+    assert_eq!(s.curvature[3], h.curvature[2]);
+    assert_eq!(
+        (s.curvature[9], s.curvature[10]),
+        (MAX_CURVATURE, -MAX_CURVATURE)
+    );
+    assert_eq!(s.speed[11], h.speed[11]);
+
+    let mut all_nan = h;
+    all_nan.speed = [f32::NAN; 12];
+    assert_eq!(sanitize(&all_nan).0.speed, [0.0; 12]);
+}
+
+#[test]
+fn predictors_see_the_sanitized_history() {
+    let h = history();
+    let mut bad = h;
+    bad.speed[3] = f32::NAN;
+    bad.curvature[11] = 1.0;
+    let (clean, _) = sanitize(&bad);
+    for m in [
+        &mut ArPredictor::new() as &mut dyn IntentModel,
+        &mut FlowPredictor::new(1),
+        &mut Ctrv,
+        &mut KCtrv,
+    ] {
+        let a = predict(m, &bad, 10);
+        let b = predict(m, &clean, 10);
+        assert_eq!(bits(&a), bits(&b), "{}", m.name());
+        assert!(
+            a.trajectories
+                .iter()
+                .flatten()
+                .flatten()
+                .all(|x| x.is_finite())
+        );
+    }
+}
+
+#[test]
+fn from_codes_rejects_out_of_range_codes() {
+    let h = history();
+    let ind = h.indicator.map(Indicator::code);
+    assert_eq!(History::from_codes(h.speed, h.curvature, ind, 1), Ok(h));
+    let mut bad = ind;
+    bad[4] = 3;
+    assert_eq!(
+        History::from_codes(h.speed, h.curvature, bad, 1),
+        Err(InputError::Indicator { step: 4, code: 3 })
+    );
+    let e = History::from_codes(h.speed, h.curvature, ind, -1).unwrap_err();
+    assert_eq!(e, InputError::VehicleType { code: -1 });
+    assert!(e.to_string().contains("vehicle_type = -1"));
+}
+
+#[test]
+fn predict_does_not_allocate() {
+    let h = history();
+    let mut d = Box::new(Distribution::default());
+    let mut models: Vec<Box<dyn IntentModel>> = vec![
+        Box::new(ArPredictor::new()),
+        Box::new(FlowPredictor::new(42)),
+        Box::new(Ctrv),
+        Box::new(KCtrv),
+    ];
+    for m in models.iter_mut() {
+        m.predict(&h, 10, &mut d); // warm-up
+        let n = allocations_during(|| {
+            m.predict(&h, 10, &mut d);
+            m.predict(&h, 3, &mut d);
+        });
+        assert_eq!(n, 0, "{}", m.name());
+    }
+    assert!(allocations_during(|| drop(vec![1u8; 16])) >= 1);
+}
