@@ -67,9 +67,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--eval-every", type=int, default=500, help="validation + checkpoint every N steps")
-    p.add_argument("--val-max", type=int, default=1000, help="windows per dataset for intermediate validation")
-    p.add_argument("--final-val-max", type=int, default=5000, help="windows per dataset for the final validation")
+    p.add_argument("--eval-every", type=int, default=250, help="validation + checkpoint every N steps")
+    p.add_argument("--val-max", type=int, default=200, help="windows per dataset for intermediate validation")
+    p.add_argument("--final-val-max", type=int, default=1000, help="windows per dataset for the final validation")
     p.add_argument("--ckpt-dir", default="target/train-ckpt")
     p.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
     p.add_argument("--out", default="models/training/blind_weights.pt", help="trained weights (for export.py --weights)")
@@ -120,10 +120,10 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tup
     total = ar_loss + args.flow_weight * flow_mse
     stats = {
         "loss": float(total.detach()),
-        "speed_ce": float(speed_ce),
-        "curv_ce": float(curv_ce),
-        "mode_ce": float(mode_ce),
-        "flow_mse": float(flow_mse),
+        "speed_ce": float(speed_ce.detach()),
+        "curv_ce": float(curv_ce.detach()),
+        "mode_ce": float(mode_ce.detach()),
+        "flow_mse": float(flow_mse.detach()),
         "best_mode_ade": float(err[rows, best].mean()),
     }
     return total, stats, best
