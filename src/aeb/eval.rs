@@ -1,0 +1,202 @@
+//! TP score and FP rate of an [`IntentModel`] under a set of trigger [`Policy`]s.
+
+use indicatif::ProgressBar;
+
+use super::collision::{Footprint, trajectory_collides};
+use super::policy::Policy;
+use super::scenario::{AebSet, Kind};
+use crate::types::{Distribution, IntentModel, MAX_K};
+
+/// Triggers up to this long after the expert's brake time still score 1 (s).
+pub const LATE_GRACE_S: f32 = 0.5;
+/// A trigger this much earlier than the expert scores 0 (s).
+pub const EARLY_SPAN_S: f32 = 1.0;
+/// Tolerance on timestamp comparisons (timestamps are 0.01 s ticks stored as f32).
+const TIME_EPS: f32 = 1e-3;
+
+/// The score of one TP scenario whose first trigger is at `trigger` (scenario time; `None`:
+/// never), with the expert braking at `expert` and the collision at `collision`.
+///
+/// With `T` the time-to-collision at the trigger and `T_e = collision − expert`:
+/// 0 for no trigger or `T ≤ 0`; 1 for `T_e − LATE_GRACE_S ≤ T ≤ T_e`; rising linearly from 0
+/// at `T = 0` to 1 at `T_e − LATE_GRACE_S` (late: less room to brake); falling linearly from 1
+/// at `T_e` to 0 at `T_e + EARLY_SPAN_S` (early: braking where an attentive driver would not).
+pub fn tp_score(trigger: Option<f32>, expert: f32, collision: f32) -> f32 {
+    let Some(t) = trigger else { return 0.0 };
+    if !(t.is_finite() && expert.is_finite() && collision.is_finite()) {
+        return 0.0;
+    }
+    let ttc = collision - t;
+    let te = collision - expert;
+    let full_from = (te - LATE_GRACE_S).max(0.0);
+    if ttc <= TIME_EPS {
+        0.0
+    } else if ttc > te + TIME_EPS {
+        (1.0 - (ttc - te) / EARLY_SPAN_S).max(0.0)
+    } else if ttc + TIME_EPS >= full_from {
+        1.0
+    } else {
+        ttc / full_from
+    }
+}
+
+/// One policy's result on both sets.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Outcome {
+    pub policy: Policy,
+    /// Sum of the per-scenario scores.
+    pub tp_score_sum: f64,
+    /// TP scenarios that triggered before the collision.
+    pub tp_triggered: usize,
+    pub tp_scenarios: usize,
+    pub fp_triggers: usize,
+    pub fp_samples: usize,
+    /// Per kind: (kind, score sum or trigger count, scenarios or samples).
+    pub by_kind: Vec<(Kind, f64, usize)>,
+}
+
+impl Outcome {
+    /// Mean TP score in percent (0 for an empty set).
+    pub fn tp_score_pct(&self) -> f64 {
+        pct(self.tp_score_sum, self.tp_scenarios)
+    }
+
+    /// Share of FP samples that triggered, in percent (0 for an empty set).
+    pub fn fp_rate_pct(&self) -> f64 {
+        pct(self.fp_triggers as f64, self.fp_samples)
+    }
+}
+
+fn pct(x: f64, n: usize) -> f64 {
+    if n == 0 { 0.0 } else { 100.0 * x / n as f64 }
+}
+
+fn bump(by_kind: &mut Vec<(Kind, f64, usize)>, kind: Kind, x: f64) {
+    match by_kind.iter_mut().find(|e| e.0 == kind) {
+        Some(e) => {
+            e.1 += x;
+            e.2 += 1;
+        }
+        None => by_kind.push((kind, x, 1)),
+    }
+}
+
+/// Which candidates of `k` collide for one sample; writes the flags and weights.
+fn query(
+    model: &mut dyn IntentModel,
+    k: usize,
+    sample: &super::scenario::Sample,
+    dist: &mut Distribution,
+    collides: &mut Vec<bool>,
+    weights: &mut Vec<f32>,
+) {
+    *dist = Distribution::default();
+    model.predict(&sample.history, k, dist);
+    let n = dist.len.min(k).min(MAX_K);
+    let fp = Footprint::of(sample.history.vehicle_type);
+    collides.clear();
+    weights.clear();
+    for (traj, w) in dist.candidates().take(n) {
+        collides.push(trajectory_collides(traj, &fp, &sample.obstacles));
+        weights.push(w);
+    }
+}
+
+/// Evaluates `model` with `k` candidates on the TP and FP sets under every policy.
+///
+/// A TP scenario triggers at its first timestamp (in time order) where the policy fires; its
+/// score is [`tp_score`]. An FP sample counts when the policy fires on it.
+pub fn evaluate(
+    model: &mut dyn IntentModel,
+    k: usize,
+    tp: &AebSet,
+    fp: &AebSet,
+    policies: &[Policy],
+    progress: Option<&ProgressBar>,
+) -> Vec<Outcome> {
+    let mut out: Vec<Outcome> = policies
+        .iter()
+        .map(|&policy| Outcome {
+            policy,
+            tp_score_sum: 0.0,
+            tp_triggered: 0,
+            tp_scenarios: tp.scenarios.len(),
+            fp_triggers: 0,
+            fp_samples: fp.samples.len(),
+            by_kind: vec![],
+        })
+        .collect();
+    let mut dist = Distribution::default();
+    let (mut collides, mut weights) = (vec![], vec![]);
+
+    // First firing time per scenario and policy.
+    let mut first = vec![vec![None::<f32>; policies.len()]; tp.scenarios.len()];
+    for s in &tp.samples {
+        let Some(row) = first.get_mut(s.scenario as usize) else {
+            continue;
+        };
+        query(model, k, s, &mut dist, &mut collides, &mut weights);
+        for (p, slot) in policies.iter().zip(row.iter_mut()) {
+            if p.fires(&collides, &weights) && slot.is_none_or(|t| s.time < t) {
+                *slot = Some(s.time);
+            }
+        }
+        if let Some(pb) = progress {
+            pb.inc(1);
+        }
+    }
+    for (sc, row) in tp.scenarios.iter().zip(&first) {
+        for (o, &trigger) in out.iter_mut().zip(row) {
+            let score = tp_score(trigger, sc.expert_time, sc.collision_time);
+            o.tp_score_sum += f64::from(score);
+            if trigger.is_some_and(|t| t < sc.collision_time) {
+                o.tp_triggered += 1;
+            }
+            bump(&mut o.by_kind, sc.kind, f64::from(score));
+        }
+    }
+    for s in &fp.samples {
+        query(model, k, s, &mut dist, &mut collides, &mut weights);
+        for (p, o) in policies.iter().zip(out.iter_mut()) {
+            let fired = p.fires(&collides, &weights);
+            o.fp_triggers += usize::from(fired);
+            bump(&mut o.by_kind, s.kind, f64::from(u8::from(fired)));
+        }
+        if let Some(pb) = progress {
+            pb.inc(1);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn score_shape() {
+        let (e, c) = (8.0, 10.0); // expert at TTC 2.0
+        assert_eq!(tp_score(None, e, c), 0.0);
+        assert_eq!(
+            tp_score(Some(10.0), e, c),
+            0.0,
+            "at the collision is too late"
+        );
+        assert_eq!(tp_score(Some(10.5), e, c), 0.0, "after it");
+        assert_eq!(tp_score(Some(8.0), e, c), 1.0, "with the expert");
+        assert_eq!(tp_score(Some(8.5), e, c), 1.0, "within the grace");
+        assert!(
+            (tp_score(Some(9.25), e, c) - 0.5).abs() < 1e-5,
+            "TTC 0.75 of 1.5"
+        );
+        assert!(
+            (tp_score(Some(7.5), e, c) - 0.5).abs() < 1e-5,
+            "0.5 s early"
+        );
+        assert_eq!(tp_score(Some(7.0), e, c), 0.0, "a full second early");
+        assert_eq!(tp_score(Some(3.0), e, c), 0.0);
+        assert_eq!(tp_score(Some(f32::NAN), e, c), 0.0);
+        // Rounding of tick times does not cost the full score.
+        assert_eq!(tp_score(Some(7.9999), e, c), 1.0);
+    }
+}
