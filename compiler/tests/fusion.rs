@@ -213,6 +213,32 @@ fn gru_cell() {
 }
 
 #[test]
+fn broadcast() {
+    // Flow heads: the 4 cross-attention K/V projections of the expanded tokens, and the 2
+    // cross-attentions then read K/V of batch 1. In the opset-23 export the heads' 4-D
+    // reshapes and transposes sit between the Expand and the Attention op, which then keeps
+    // its broadcast K/V (the projections still run once).
+    for (model, n) in MODELS.iter().zip([0, 0, 6, 0, 0, 6, 0, 0, 4]) {
+        check_after_prefix(model, "broadcast", n);
+    }
+}
+
+#[test]
+fn flow_step_flops_drop_by_a_quarter() {
+    for model in [FLOW_HEAD, L17_FLOW_HEAD, D23_FLOW_HEAD] {
+        let mut g = import::load(&root().join(model), &Default::default()).unwrap();
+        passes::simplify(&mut g).unwrap();
+        let before = passes::flops(&g);
+        passes::optimize(&mut g).unwrap();
+        let after = passes::flops(&g);
+        assert!(
+            (after as f64) < 0.75 * before as f64,
+            "{model}: {before} → {after} FLOPs"
+        );
+    }
+}
+
+#[test]
 fn gru_input() {
     // Every one-step GRU (the fused GRUCells and nn.GRU's steps) splits off its input product.
     for (model, n) in MODELS.iter().zip([0, 10, 0, 0, 10, 0, 10, 0, 0]) {

@@ -56,6 +56,12 @@ impl Layout {
         }
     }
 
+    /// The same layout read for every batch entry (batch stride 0): one `K` / `V` shared by a
+    /// batch of queries.
+    pub const fn broadcast(self) -> Layout {
+        Layout { batch: 0, ..self }
+    }
+
     /// Offset of row `(b, h, i)`.
     #[inline]
     fn at(self, b: usize, h: usize, i: usize) -> usize {
@@ -628,6 +634,65 @@ mod tests {
 
     fn bits(x: &[f32]) -> Vec<u32> {
         x.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn broadcast_kv_equals_repeated_kv() {
+        let d = AttnDims {
+            batch: 3,
+            q_heads: 2,
+            kv_heads: 2,
+            q_len: 4,
+            kv_len: 5,
+            head_dim: 3,
+            v_head_dim: 3,
+        };
+        let mut rng = Rng::new(5);
+        let q = rng.vec(3 * 4 * 6);
+        let k1 = rng.vec(5 * 6);
+        let v1 = rng.vec(5 * 6);
+        let (k3, v3) = (k1.repeat(3), v1.repeat(3));
+        let l = |len| Layout::blhd(2, len, 3);
+        let mut s = vec![0.0; attention_scratch_len(&d)];
+        let (mut want, mut got) = (vec![0.0; 3 * 4 * 6], vec![0.0; 3 * 4 * 6]);
+        let scale = 1.0 / 3f32.sqrt();
+        ok(|| {
+            attention(
+                &q,
+                l(4),
+                &k3,
+                l(5),
+                &v3,
+                l(5),
+                &mut want,
+                l(4),
+                Mask::None,
+                &mut s,
+                d,
+                scale,
+                None,
+                0.0,
+            )
+        });
+        ok(|| {
+            attention(
+                &q,
+                l(4),
+                &k1,
+                l(5).broadcast(),
+                &v1,
+                l(5).broadcast(),
+                &mut got,
+                l(4),
+                Mask::None,
+                &mut s,
+                d,
+                scale,
+                None,
+                0.0,
+            )
+        });
+        assert_eq!(got, want);
     }
 
     #[test]

@@ -23,6 +23,22 @@ use super::softmax::nan_max;
 use super::{EvalCtx, Fact, OpError, OpResult, Operator, ParseCtx, ParseOp};
 use crate::ir::{DType, ShapeDisplay, Tensor, TensorType, numel};
 
+/// K and V match Q's batch, or (the compiler's extension, which the `broadcast` rewrite makes;
+/// ONNX models never have it) both have a batch of 1 that every query batch entry reads, when
+/// there is no past key/value.
+fn kv_batch_ok(batch: usize, kb: usize, vb: usize, past: bool) -> bool {
+    (kb == batch && vb == batch) || (kb == 1 && vb == 1 && !past)
+}
+
+/// `t` [1, ...] repeated `batch` times along axis 0.
+fn repeat_batch(t: &Tensor, batch: usize) -> OpResult<Tensor> {
+    let mut shape = t.shape().to_vec();
+    shape[0] = batch;
+    let raw = t.data().to_le_bytes();
+    let data = crate::ir::Data::from_le_bytes(t.dtype(), &raw.repeat(batch))?;
+    Ok(Tensor::new(shape, data)?)
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct Attention {
     pub is_causal: bool,
@@ -195,7 +211,7 @@ impl Attention {
             dk = split("K", s.k, nkv)?;
             dv = split("V", s.v, nkv)?;
             (lkv, lv) = (s.k[1], s.v[1]);
-            if s.k[0] != batch || s.v[0] != batch {
+            if !kv_batch_ok(batch, s.k[0], s.v[0], s.past_k.is_some()) {
                 return Err(OpError::new(format!(
                     "Q, K and V have batch sizes {}, {} and {}",
                     batch, s.k[0], s.v[0]
@@ -210,7 +226,7 @@ impl Attention {
             (batch, hq, lq, d) = (s.q[0], s.q[1], s.q[2], s.q[3]);
             (hkv, lkv, dk) = (s.k[1], s.k[2], s.k[3]);
             (lv, dv) = (s.v[2], s.v[3]);
-            if s.k[0] != batch || s.v[0] != batch {
+            if !kv_batch_ok(batch, s.k[0], s.v[0], s.past_k.is_some()) {
                 return Err(OpError::new(format!(
                     "Q, K and V have batch sizes {}, {} and {}",
                     batch, s.k[0], s.v[0]
@@ -630,6 +646,16 @@ impl Operator for Attention {
 
     fn eval(&self, inputs: &[Option<&Tensor>], ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
         let q = tensor(inputs, 0, "Q")?;
+        let (k, v) = (tensor(inputs, 1, "K")?, tensor(inputs, 2, "V")?);
+        let batch = q.shape().first().copied().unwrap_or(1);
+        if batch != 1 && k.shape().first() == Some(&1) && v.shape().first() == Some(&1) {
+            // A broadcast K / V: evaluate on the repeated tensors.
+            let (k, v) = (repeat_batch(k, batch)?, repeat_batch(v, batch)?);
+            let mut args = inputs.to_vec();
+            args[1] = Some(&k);
+            args[2] = Some(&v);
+            return self.eval(&args, ctx);
+        }
         match q.dtype() {
             DType::F32 => self.compute::<f32>(inputs, ctx.accumulate_f64),
             DType::F64 => self.compute::<f64>(inputs, ctx.accumulate_f64),
@@ -803,8 +829,13 @@ mod lower {
                 (self.q_num_heads.unwrap_or(0), self.kv_num_heads.unwrap_or(0))
             };
             let (ql, batch, q_len, head_dim) = attn_layout(&q, qh)?;
-            let (kl, _, kv_len, _) = attn_layout(&k, kvh)?;
-            let (vl, _, _, v_dim) = attn_layout(&v, kvh)?;
+            let (mut kl, kb, kv_len, _) = attn_layout(&k, kvh)?;
+            let (mut vl, _, _, v_dim) = attn_layout(&v, kvh)?;
+            if kb != batch {
+                // K and V of batch 1, read by every query batch entry.
+                kl = quote!(#kl.broadcast());
+                vl = quote!(#vl.broadcast());
+            }
             let (ol, _, _, _) = attn_layout(&out, qh)?;
             let mask = if cx.view.has_input(3) {
                 let m = cx.view.in_ty(3)?.clone();

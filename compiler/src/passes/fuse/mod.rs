@@ -10,19 +10,21 @@
 //! | [`gru_cell`] | GRUCell: Gemm ×2 → Split ×2 → Sigmoid(r), Sigmoid(z), Tanh(n) → blend → `GRU` (seq 1, linear_before_reset) |
 //! | [`attention`] | MatMul(q·c, kᵀ·c) → Softmax → MatMul v (+ head split/merge layouts) → `Attention` |
 //! | [`linear`] | MatMul/Gemm with a constant weight (+ bias Add, + activation, + residual Add) → `Linear` |
+//! | [`broadcast`] | `Linear` of an `Expand` → `Expand` of the `Linear`; `Attention` of `Expand`ed K, V → K, V of batch 1 |
 //! | [`gru_input`] | one-step forward `GRU` → `Linear` (input product) + `GruGates` (the rest of the step) |
 //! | [`gather_linear`] | `Linear` of a `Concat` of table lookups → lookups in tables folded with `W`, summed (+ a smaller `Linear` for the other parts) |
 //! | [`cse`] | nodes with the same op and inputs (constants compared by value) → one |
 //!
 //! The first four turn exporter decompositions back into ONNX ops; they run before `linear`,
 //! which would otherwise take the GRU cell's `Gemm`s, and which can then absorb a `Gelu` as its
-//! activation. The last three are algebra on the fused graph: they remove FLOPs rather than
+//! activation. The last four are algebra on the fused graph: they remove FLOPs rather than
 //! kernel launches, and `cse` runs last so that it sees every copy the others left.
 //! [`pattern`] holds the matching helpers they share.
 //!
 //! Each rewrite is tested equal to the unfused graph by the reference interpreter.
 
 pub mod attention;
+pub mod broadcast;
 pub mod cse;
 pub mod gather_linear;
 pub mod gelu;
@@ -63,6 +65,10 @@ pub const REWRITES: &[Rewrite] = &[
     Rewrite {
         name: "linear",
         run: linear::run,
+    },
+    Rewrite {
+        name: "broadcast",
+        run: broadcast::run,
     },
     Rewrite {
         name: "gru_input",
