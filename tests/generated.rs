@@ -144,3 +144,67 @@ fn metadata_travels_as_typed_consts() {
     assert_eq!(flow_head::meta::TRAJ_SCALE, [40.0, 5.0]);
     assert!((ar_head::meta::SPEED_BIN_CENTERS[0] - 0.3125).abs() < 1e-6);
 }
+
+/// `sample` (the token-only part hoisted out of the Euler loop) gives bit for bit what ten
+/// `run`s of the whole graph give, and matches the reference interpreter's Euler loop over the
+/// ONNX graph.
+#[test]
+fn flow_sampler_equals_the_euler_loop_over_run() {
+    use blind_compiler::interp::Interpreter;
+
+    let set = &sets("flow_head")[1];
+    let tokens: &[f32] = input(set, "tokens").view::<f32>().unwrap();
+    let mut bases = [0.0f32; 200];
+    for (i, b) in bases.iter_mut().enumerate().skip(20) {
+        *b = ((i as f32) * 0.37).sin();
+    }
+    let mut arena = Box::new(flow_head::Arena::new());
+    let mut tok = [0.0f32; 2368];
+    tok.copy_from_slice(tokens);
+    let mut got = [0.0f32; 200];
+    flow_head::sample(&mut arena, &tok, &bases, &mut got);
+
+    let mut inputs = Box::new(flow_head::Inputs::zeroed());
+    inputs.tokens = tok;
+    inputs.x_t = bases;
+    let mut out = Box::new(flow_head::Outputs::zeroed());
+    for i in 0..flow_head::EULER_STEPS {
+        inputs.t = [i as f32 / flow_head::EULER_STEPS as f32; 10];
+        flow_head::run(&mut arena, &inputs, &mut out);
+        for (x, v) in inputs.x_t.iter_mut().zip(out.velocity.iter()) {
+            *x += 0.1 * *v;
+        }
+    }
+    assert_eq!(got.map(f32::to_bits), inputs.x_t.map(f32::to_bits));
+
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let g = blind_compiler::import::load(
+        &root.join("models/blind/flow_head.onnx"),
+        &Default::default(),
+    )
+    .unwrap();
+    let interp = Interpreter::new(&g).unwrap();
+    let mut x = bases.to_vec();
+    for i in 0..10 {
+        let outs = interp
+            .run(&[
+                f32s(&[1, 37, 64], tokens),
+                f32s(&[10, 10, 2], &x),
+                f32s(&[10], &[i as f32 / 10.0; 10]),
+            ])
+            .unwrap();
+        for (x, v) in x.iter_mut().zip(outs[0].view::<f32>().unwrap()) {
+            *x += 0.1 * *v;
+        }
+    }
+    let worst = x
+        .iter()
+        .zip(&got)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst < 1e-4,
+        "sample vs interpreter: max abs difference {worst:e}"
+    );
+    assert!(flow_head::SAMPLE_FLOPS < 8 * flow_head::FLOPS);
+}

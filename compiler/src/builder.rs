@@ -130,7 +130,10 @@ pub fn default_module_name(path: &Path) -> String {
 pub fn compile(path: &Path, module: &str, opts: &ImportOptions) -> Result<Generated> {
     let mut g = import::load(path, opts)?;
     passes::optimize(&mut g)?;
-    codegen::generate(&g, &Options::new(module))
+    match codegen::sampler::euler_steps(&g)? {
+        Some(steps) => codegen::sampler::generate(&g, module, steps),
+        None => codegen::generate(&g, &Options::new(module)),
+    }
 }
 
 /// Writes `<module>.rs` and `<module>.weights.bin` into `dir` (only when they change).
@@ -143,6 +146,9 @@ pub fn write(dir: &Path, module: &str, generated: &Generated) -> Result<Built> {
     let weights_path = dir.join(Generated::weights_file(module));
     write_if_changed(&source_path, generated.source.as_bytes())?;
     write_if_changed(&weights_path, &generated.weights)?;
+    for (name, bytes) in &generated.extra_files {
+        write_if_changed(&dir.join(name), bytes)?;
+    }
     Ok(Built {
         module: module.to_string(),
         source_path,

@@ -188,6 +188,9 @@ pub fn verify(
             &src.join(Generated::weights_file(&s.module)),
             &s.generated.weights,
         )?;
+        for (name, bytes) in &s.generated.extra_files {
+            write_if_changed(&src.join(name), bytes)?;
+        }
     }
     write_if_changed(&src.join("main.rs"), main_rs(subjects).as_bytes())?;
 

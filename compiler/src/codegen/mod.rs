@@ -11,6 +11,7 @@
 pub mod lower;
 pub mod names;
 pub mod plan;
+pub mod sampler;
 pub mod weights;
 
 pub use lower::{Lower, LowerCx, NodeView, Rule};
@@ -66,6 +67,8 @@ pub struct Generated {
     pub source: String,
     /// The weight blob `<module>.weights.bin`.
     pub weights: Vec<u8>,
+    /// Further files `<module>.rs` includes (name, bytes), e.g. a second weight blob.
+    pub extra_files: Vec<(String, Vec<u8>)>,
     pub report: Report,
 }
 
@@ -229,6 +232,7 @@ pub fn generate(g: &Graph, opts: &Options) -> Result<Generated> {
     Ok(Generated {
         source,
         weights,
+        extra_files: Vec::new(),
         report,
     })
 }

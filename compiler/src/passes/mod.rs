@@ -18,6 +18,7 @@ use crate::ir::Graph;
 use crate::ops::{Fact, Op, Operator};
 
 pub mod fuse;
+pub mod hoist;
 
 /// [`simplify`], then every fusion rewrite: what code generation compiles.
 pub fn optimize(g: &mut Graph) -> Result<Vec<(&'static str, usize)>> {

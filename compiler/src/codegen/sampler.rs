@@ -1,0 +1,288 @@
+//! The rectified-flow sampler: for a flow head (metadata `blind.euler_steps`, inputs `tokens`,
+//! `x_t`, `t`, output `velocity` shaped like `x_t`) the module also gets
+//! `sample(arena, tokens, bases, out)`, which integrates `x` from the bases over `t = 0 → 1` in
+//! `EULER_STEPS` Euler steps (`x += velocity(x, t) / EULER_STEPS` at `t = i / EULER_STEPS`).
+//!
+//! The graph is split by [`passes::hoist`] at `tokens`: what depends only on the tokens (the
+//! cross-attention keys and values) is the `prelude` module, run once per `sample`; the rest is
+//! the `step` module, run per Euler step. `run` keeps the graph's meaning (one velocity
+//! evaluation: prelude, then step) and its `Inputs` / `Outputs`.
+
+use proc_macro2::TokenStream;
+use quote::quote;
+
+use super::lower::{ident, lit};
+use super::{Generated, Options, Report, names};
+use crate::error::{Error, Result};
+use crate::ir::{DType, Graph, ValueId};
+use crate::passes::hoist;
+
+/// The conditioning input, the state, the time and the velocity of the flow contract.
+const TOKENS: &str = "tokens";
+const STATE: &str = "x_t";
+const TIME: &str = "t";
+const VELOCITY: &str = "velocity";
+
+/// The Euler step count when `g` is a flow head this generator knows (see the module docs);
+/// `Ok(None)` for any other graph; an error when the metadata is there but the graph does not
+/// fit the contract.
+pub fn euler_steps(g: &Graph) -> Result<Option<usize>> {
+    let Some(raw) = g.meta("blind.euler_steps") else {
+        return Ok(None);
+    };
+    let bad = |msg: String| Error::Model {
+        model: g.source.clone(),
+        msg: format!("flow sampler (metadata 'blind.euler_steps' = '{raw}'): {msg}"),
+    };
+    let steps: usize = raw
+        .trim()
+        .parse()
+        .ok()
+        .filter(|&s| (1..=1000).contains(&s))
+        .ok_or_else(|| bad("not a step count in 1..=1000".into()))?;
+    let input = |name: &str| {
+        g.inputs
+            .iter()
+            .copied()
+            .find(|&i| g.values[i].name == name)
+            .and_then(|i| g.ty(i).cloned())
+            .ok_or_else(|| bad(format!("the graph has no input '{name}'")))
+    };
+    let (x, t) = (input(STATE)?, input(TIME)?);
+    input(TOKENS)?;
+    let v = g
+        .outputs
+        .iter()
+        .copied()
+        .find(|&o| g.values[o].name == VELOCITY)
+        .and_then(|o| g.ty(o).cloned())
+        .ok_or_else(|| bad(format!("the graph has no output '{VELOCITY}'")))?;
+    if g.inputs.len() != 3 || g.outputs.len() != 1 {
+        return Err(bad(format!(
+            "expected exactly the inputs {TOKENS}, {STATE}, {TIME} and the output {VELOCITY}"
+        )));
+    }
+    if x.dtype != DType::F32
+        || v != x
+        || t.dtype != DType::F32
+        || t.shape.first() != x.shape.first()
+    {
+        return Err(bad(format!(
+            "'{VELOCITY}' {v} must be f32 shaped like '{STATE}' {x}, and '{TIME}' {t} f32 [{}]",
+            x.shape.first().copied().unwrap_or(0)
+        )));
+    }
+    Ok(Some(steps))
+}
+
+fn find(g: &Graph, list: &[ValueId], name: &str) -> Result<proc_macro2::Ident> {
+    let v = list
+        .iter()
+        .copied()
+        .find(|&i| g.values[i].name == name)
+        .ok_or_else(|| Error::Model {
+            model: g.source.clone(),
+            msg: format!("flow sampler: no value '{name}' after hoisting (a compiler bug)"),
+        })?;
+    Ok(names::field(g, v, list))
+}
+
+/// Generates the module with the sampler for a flow head (`steps` from [`euler_steps`]). Falls
+/// back to the plain module when nothing depends on the tokens alone.
+pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
+    let Some(split) = hoist::split(g, &[TOKENS])? else {
+        return super::generate(g, &Options::new(module));
+    };
+    let pre = super::generate(&split.prelude, &Options::new(module))?;
+    let step_module = format!("{module}_step");
+    let step = super::generate(&split.step, &Options::new(&step_module))?;
+
+    let (p, s) = (&split.prelude, &split.step);
+    let hoisted: Vec<TokenStream> = (0..split.hoisted)
+        .map(|k| {
+            let f = ident(&format!("hoisted_{k}"));
+            quote!(arena.step_inputs.#f = arena.hoisted.#f;)
+        })
+        .collect();
+    let tokens = find(p, &p.inputs, TOKENS)?;
+    let x_t = find(s, &s.inputs, STATE)?;
+    let t = find(s, &s.inputs, TIME)?;
+    let velocity = find(s, &s.outputs, VELOCITY)?;
+    let numel = |g: &Graph, v: ValueId| g.ty(v).map_or(0, |t| t.numel());
+    let x_id = s
+        .inputs
+        .iter()
+        .copied()
+        .find(|&i| s.values[i].name == STATE);
+    let t_id = s.inputs.iter().copied().find(|&i| s.values[i].name == TIME);
+    let tok_id = p.inputs.first().copied();
+    let (nx, nt, ntok) = (
+        lit(x_id.map_or(0, |v| numel(s, v))),
+        lit(t_id.map_or(0, |v| numel(s, v))),
+        lit(tok_id.map_or(0, |v| numel(p, v))),
+    );
+    let steps_l = lit(steps);
+    let steps_u64 = proc_macro2::Literal::u64_suffixed(steps as u64);
+    let dt = super::lower::f32_lit(1.0 / steps as f32);
+    let shape_of = |g: &Graph, list: &[ValueId], name: &str| {
+        list.iter()
+            .copied()
+            .find(|&i| g.values[i].name == name)
+            .map(|v| ident(&format!("{}_SHAPE", names::upper(&g.values[v].name))))
+    };
+    let shapes: Vec<TokenStream> = [
+        shape_of(s, &s.inputs, STATE),
+        shape_of(s, &s.inputs, TIME),
+        shape_of(s, &s.outputs, VELOCITY),
+    ]
+    .into_iter()
+    .flatten()
+    .map(|c| quote!(pub use step::#c;))
+    .collect();
+    let tok_shape = shape_of(p, &p.inputs, TOKENS).map(|c| quote!(pub use prelude::#c;));
+
+    let wrapper = quote! {
+        pub use step::{meta, Outputs};
+        #(#shapes)*
+        #tok_shape
+
+        /// Euler steps of [`sample`].
+        pub const EULER_STEPS: usize = #steps_l;
+
+        /// Bytes of the static arena `run` and `sample` work in (both parts' arenas and the
+        /// hoisted values).
+        pub const ARENA_BYTES: usize = core::mem::size_of::<Arena>();
+
+        /// Bytes of the packed weights (in read-only memory), both parts.
+        pub const WEIGHT_BYTES: usize = prelude::WEIGHT_BYTES + step::WEIGHT_BYTES;
+
+        /// Floating-point operations per `run` (prelude and one step).
+        pub const FLOPS: u64 = prelude::FLOPS + step::FLOPS;
+
+        /// Floating-point operations per `sample`: the prelude once, the step per Euler step.
+        pub const SAMPLE_FLOPS: u64 = prelude::FLOPS + #steps_u64 * step::FLOPS;
+
+        /// The graph's inputs: the conditioning tokens, the state `x_t` and the time `t`.
+        #[derive(Clone, Debug, PartialEq)]
+        pub struct Inputs {
+            pub #tokens: [f32; #ntok],
+            pub #x_t: [f32; #nx],
+            pub #t: [f32; #nt],
+        }
+
+        impl Inputs {
+            pub const fn zeroed() -> Self {
+                Inputs { #tokens: [0.0; #ntok], #x_t: [0.0; #nx], #t: [0.0; #nt] }
+            }
+        }
+
+        impl Default for Inputs {
+            fn default() -> Self {
+                Self::zeroed()
+            }
+        }
+
+        /// Scratch memory of `run` and `sample`. Put it in a `static`, on the stack or in a
+        /// linker section; its contents between calls do not matter.
+        pub struct Arena {
+            tokens: prelude::Inputs,
+            prelude: prelude::Arena,
+            hoisted: prelude::Outputs,
+            step_inputs: step::Inputs,
+            step: step::Arena,
+            step_outputs: step::Outputs,
+        }
+
+        impl Arena {
+            /// A zeroed arena (usable in a `static`).
+            pub const fn new() -> Self {
+                Arena {
+                    tokens: prelude::Inputs::zeroed(),
+                    prelude: prelude::Arena::new(),
+                    hoisted: prelude::Outputs::zeroed(),
+                    step_inputs: step::Inputs::zeroed(),
+                    step: step::Arena::new(),
+                    step_outputs: step::Outputs::zeroed(),
+                }
+            }
+        }
+
+        impl Default for Arena {
+            fn default() -> Self {
+                Self::new()
+            }
+        }
+
+        /// The token-only part: computes the hoisted values into the arena.
+        fn run_prelude(arena: &mut Arena, tokens: &[f32; #ntok]) {
+            arena.tokens.#tokens = *tokens;
+            prelude::run(&mut arena.prelude, &arena.tokens, &mut arena.hoisted);
+            #(#hoisted)*
+        }
+
+        /// One velocity evaluation, as the graph defines it.
+        pub fn run(arena: &mut Arena, inputs: &Inputs, outputs: &mut Outputs) {
+            run_prelude(arena, &inputs.#tokens);
+            arena.step_inputs.#x_t = inputs.#x_t;
+            arena.step_inputs.#t = inputs.#t;
+            step::run(&mut arena.step, &arena.step_inputs, outputs);
+        }
+
+        /// Integrates every candidate from `bases` (`x` at `t = 0`) to `t = 1` in
+        /// [`EULER_STEPS`] Euler steps, `x += velocity(x, t) / EULER_STEPS` at
+        /// `t = i / EULER_STEPS`, and writes the result to `out`. The token-only part runs
+        /// once.
+        pub fn sample(arena: &mut Arena, tokens: &[f32; #ntok], bases: &[f32; #nx], out: &mut [f32; #nx]) {
+            run_prelude(arena, tokens);
+            arena.step_inputs.#x_t = *bases;
+            for i in 0..EULER_STEPS {
+                arena.step_inputs.#t = [i as f32 / EULER_STEPS as f32; #nt];
+                step::run(&mut arena.step, &arena.step_inputs, &mut arena.step_outputs);
+                for (x, v) in arena.step_inputs.#x_t.iter_mut().zip(arena.step_outputs.#velocity.iter()) {
+                    *x += #dt * *v;
+                }
+            }
+            *out = arena.step_inputs.#x_t;
+        }
+    };
+    let file: syn::File = syn::parse2(wrapper).map_err(|e| Error::Model {
+        model: g.source.clone(),
+        msg: format!("generated sampler does not parse (a compiler bug): {e}"),
+    })?;
+    let body = prettyplease::unparse(&file);
+    let file_name = std::path::Path::new(&g.source)
+        .file_name()
+        .map_or_else(|| g.source.clone(), |f| f.to_string_lossy().into_owned());
+    let source = format!(
+        "// @generated by blind-compiler {} from {file_name} (opset {}). Do not edit.\n\
+         // Module `{module}`: a rectified-flow head. `run` evaluates the velocity once; `sample`\n\
+         // runs {steps} Euler steps, the token-only part (`prelude`) once and the rest (`step`) per step.\n\n\
+         {body}\n\
+         /// The part of the graph that depends only on the tokens.\n\
+         pub mod prelude {{\n{}\n}}\n\n\
+         /// The part of the graph run per Euler step.\n\
+         pub mod step {{\n{}\n}}\n",
+        env!("CARGO_PKG_VERSION"),
+        g.opset,
+        pre.source,
+        step.source,
+    );
+    let (a, b) = (&pre.report, &step.report);
+    let report = Report {
+        arena_bytes: a.arena_bytes + b.arena_bytes,
+        arena_lower_bound_bytes: a.arena_lower_bound_bytes + b.arena_lower_bound_bytes,
+        arena_naive_bytes: a.arena_naive_bytes + b.arena_naive_bytes,
+        weight_bytes: a.weight_bytes + b.weight_bytes,
+        weight_payload_bytes: a.weight_payload_bytes + b.weight_payload_bytes,
+        parameter_bytes: a.parameter_bytes + b.parameter_bytes,
+        flops: a.flops + b.flops,
+        kernel_calls: a.kernel_calls + b.kernel_calls,
+        lines: source.lines().count(),
+    };
+    Ok(Generated {
+        source,
+        weights: pre.weights,
+        extra_files: vec![(Generated::weights_file(&step_module), step.weights)],
+        report,
+    })
+}

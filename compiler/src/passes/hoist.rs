@@ -1,0 +1,128 @@
+//! Cross-graph hoisting: splits a graph into the part that depends only on some of its inputs
+//! (the *prelude*) and the rest (the *step*). A caller that evaluates the graph many times with
+//! those inputs fixed (the flow sampler: the same encoder tokens for every Euler step) runs the
+//! prelude once and the step per evaluation.
+//!
+//! The values where the two parts meet (the prelude's outputs, the step's extra inputs) are
+//! renamed `hoisted_0`, `hoisted_1`, … in the order the step first reads them.
+
+use crate::error::{Error, Result};
+use crate::ir::{Graph, ValueId};
+
+/// The two parts of a graph; see the module docs.
+pub struct Split {
+    /// Inputs: the fixed inputs. Outputs: the hoisted values.
+    pub prelude: Graph,
+    /// Inputs: the other inputs of the original graph, in their order, then the hoisted values.
+    /// Outputs: the original graph's outputs.
+    pub step: Graph,
+    /// Number of hoisted values.
+    pub hoisted: usize,
+}
+
+/// Splits `g` (simplified, nodes in execution order) at the inputs named `fixed`. Returns
+/// `None` when nothing but the inputs themselves would be hoisted.
+pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
+    let mut invariant = vec![false; g.values.len()];
+    for name in fixed {
+        let v = g
+            .inputs
+            .iter()
+            .copied()
+            .find(|&i| g.values[i].name == *name)
+            .ok_or_else(|| Error::Model {
+                model: g.source.clone(),
+                msg: format!("hoisting: the graph has no input '{name}'"),
+            })?;
+        invariant[v] = true;
+    }
+    for (i, v) in g.values.iter().enumerate() {
+        if v.konst.is_some() {
+            invariant[i] = true;
+        }
+    }
+    let mut node_inv = vec![false; g.nodes.len()];
+    for (ni, n) in g.nodes.iter().enumerate() {
+        if n.inputs.iter().flatten().all(|&i| invariant[i]) {
+            node_inv[ni] = true;
+            for &o in n.outputs.iter().flatten() {
+                invariant[o] = true;
+            }
+        }
+    }
+    // Hoisted: invariant node outputs that a step node or a graph output reads.
+    let produced: Vec<bool> = {
+        let mut p = vec![false; g.values.len()];
+        for (ni, n) in g.nodes.iter().enumerate() {
+            if node_inv[ni] {
+                for &o in n.outputs.iter().flatten() {
+                    p[o] = true;
+                }
+            }
+        }
+        p
+    };
+    let mut hoisted: Vec<ValueId> = Vec::new();
+    let reads = g
+        .nodes
+        .iter()
+        .enumerate()
+        .filter(|(ni, _)| !node_inv[*ni])
+        .flat_map(|(_, n)| n.inputs.iter().flatten().copied())
+        .chain(g.outputs.iter().copied());
+    for v in reads {
+        if produced[v] && !hoisted.contains(&v) {
+            hoisted.push(v);
+        }
+    }
+    if hoisted.is_empty() {
+        return Ok(None);
+    }
+    let fixed_ids: Vec<ValueId> = g
+        .inputs
+        .iter()
+        .copied()
+        .filter(|&i| fixed.contains(&g.values[i].name.as_str()))
+        .collect();
+
+    let mut prelude = g.clone();
+    prelude.inputs = fixed_ids.clone();
+    prelude.outputs = hoisted.clone();
+    let keep: Vec<bool> = node_inv.clone();
+    prelude.nodes = prelude
+        .nodes
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| keep[*i])
+        .map(|(_, n)| n)
+        .collect();
+
+    let mut step = g.clone();
+    step.nodes = step
+        .nodes
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| !keep[*i])
+        .map(|(_, n)| n)
+        .collect();
+    step.inputs = g
+        .inputs
+        .iter()
+        .copied()
+        .filter(|i| !fixed_ids.contains(i))
+        .chain(hoisted.iter().copied())
+        .collect();
+    for (k, &v) in hoisted.iter().enumerate() {
+        for part in [&mut prelude, &mut step] {
+            part.values[v].name = format!("hoisted_{k}");
+        }
+    }
+    // Each part keeps only the constants it reads.
+    super::eliminate_dead(&mut prelude);
+    super::eliminate_dead(&mut step);
+    Ok(Some(Split {
+        prelude,
+        step,
+        hoisted: hoisted.len(),
+    }))
+}
