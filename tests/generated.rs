@@ -183,6 +183,8 @@ fn flow_sampler_equals_the_euler_loop_over_run() {
         &Default::default(),
     )
     .unwrap();
+    let mut g = g;
+    blind_compiler::passes::simplify(&mut g).unwrap();
     let interp = Interpreter::new(&g).unwrap();
     let mut x = bases.to_vec();
     for i in 0..10 {
