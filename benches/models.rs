@@ -17,10 +17,8 @@ use criterion::{
     BenchmarkGroup, Criterion, SamplingMode, Throughput, criterion_group, criterion_main,
 };
 
-/// Candidates, Euler steps and the step size of the flow sampler, as the predictor uses them.
+/// Flow candidates, as the predictor uses them.
 const K: usize = flow_head::meta::K;
-const EULER_STEPS: usize = flow_head::meta::EULER_STEPS;
-const DT: f32 = 1.0 / EULER_STEPS as f32;
 
 fn golden(graph: &str) -> TestSet {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -114,17 +112,11 @@ impl FlowHead {
         flow_head::run(&mut self.arena, &self.inputs, &mut self.outputs);
     }
 
-    /// The sampler: x ← base, then for step s in 0..10, t = s/10 for every candidate and
-    /// x ← x + 0.1·v(tokens, x, t). Leaves the scaled trajectories in `inputs.x_t`.
+    /// The generated sampler: x ← base, then 10 Euler steps (t = s/10, x ← x + 0.1·v) with the
+    /// token-only part of the graph run once. Leaves the scaled trajectories in `inputs.x_t`.
     fn sample(&mut self, base: &[f32; K * 20]) {
-        self.inputs.x_t = *base;
-        for step in 0..EULER_STEPS {
-            self.inputs.t = [step as f32 / EULER_STEPS as f32; K];
-            flow_head::run(&mut self.arena, &self.inputs, &mut self.outputs);
-            for (x, v) in self.inputs.x_t.iter_mut().zip(&self.outputs.velocity) {
-                *x += DT * v;
-            }
-        }
+        let out = &mut self.inputs.x_t;
+        flow_head::sample(&mut self.arena, &self.inputs.tokens, base, out);
     }
 }
 
@@ -189,7 +181,7 @@ fn pipelines(c: &mut Criterion) {
     let mut flow = FlowHead::new();
     let base = flow_bases(flow_head::meta::SEED as u64);
     g.throughput(Throughput::Elements(
-        encoder::FLOPS + EULER_STEPS as u64 * flow_head::FLOPS,
+        encoder::FLOPS + flow_head::SAMPLE_FLOPS,
     ));
     g.bench_function("flow", |b| {
         b.iter(|| {
