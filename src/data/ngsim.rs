@@ -18,13 +18,16 @@
 //!
 //! # Heading at "now" (causal)
 //! The CSV's `heading_rad` at step k is the direction from k to k+1, so it looks 0.1 s ahead;
-//! it is not used while the vehicle moves. Instead the heading at state k is the direction of
-//! the least-squares velocity of a straight-line fit to the positions k−4 … k (0.4 s), which
-//! is the tangent at the middle of that span, advanced to k by the estimated curvature times
-//! half the span's path length. This needs a path of at least [`HEADING_MIN_PATH_M`] over the
-//! span; below that (a standing or creeping vehicle) the last reliable heading is held, and
-//! before the first one the CSV heading of step k−1 (the direction k−1 → k, which the data
-//! holds constant while the vehicle stands) is used.
+//! it is not used while the vehicle moves. The heading at state k is the direction of the
+//! shortest backward chord p(k−m) → p(k), m = 1 … 5 (up to 0.5 s), that is at least
+//! [`HEADING_MIN_CHORD_M`] (0.2 m) long: above 2 m/s the last step, slower the chord grows
+//! until it is long enough for the position jitter not to dominate. When no chord qualifies
+//! (a standing vehicle) the last such heading is held, and before the first one the CSV
+//! heading of step k−1 (the direction k−1 → k, which the data holds constant while the
+//! vehicle stands) is used. On the NGSIM tracks, longer fits (least squares over 0.2–0.5 s,
+//! with or without a curvature correction) made the future's first steps *less* consistent
+//! with the rest (larger jumps between the first two curvature targets and a larger linear
+//! term of a cubic fit to the ego-frame future), so the shortest reliable chord is used.
 //!
 //! # Curvature (causal)
 //! At state k, with a span of m = min(k, 5) steps (0.5 s) and chords of h = max(1, m/2)
@@ -62,8 +65,10 @@ pub const WINDOW_STATES: usize = HISTORY_LEN + FUTURE_STATES;
 pub const CURVATURE_MIN_SPEED: f64 = 2.0;
 /// Curvature estimates are clipped to ± this (1/m).
 pub const CURVATURE_CLIP: f64 = 0.25;
-/// Path length (m) over the 0.4 s heading fit below which the heading is held.
-pub const HEADING_MIN_PATH_M: f64 = 0.5;
+/// Shortest chord (m) that gives a heading.
+pub const HEADING_MIN_CHORD_M: f64 = 0.2;
+/// Longest chord (steps) that gives a heading.
+pub const HEADING_SPAN: usize = 5;
 /// Default share of each location's scenario files held out for validation.
 pub const DEFAULT_VAL_FRACTION: f64 = 0.2;
 
@@ -425,36 +430,34 @@ pub fn curvature_estimates(x: &[f64], y: &[f64], speed: &[f64]) -> Vec<f64> {
 }
 
 /// Causal heading estimate at every state of a track (see the module docs). `csv_heading` is
-/// the fallback before the first reliable fit; `curvature` comes from
-/// [`curvature_estimates`].
-pub fn heading_estimates(x: &[f64], y: &[f64], csv_heading: &[f64], curvature: &[f64]) -> Vec<f64> {
-    let n = x
-        .len()
-        .min(y.len())
-        .min(csv_heading.len())
-        .min(curvature.len());
+/// the fallback before the first reliable chord.
+pub fn heading_estimates(x: &[f64], y: &[f64], csv_heading: &[f64]) -> Vec<f64> {
+    heading_estimates_with(x, y, csv_heading, HEADING_MIN_CHORD_M, HEADING_SPAN)
+}
+
+/// [`heading_estimates`] with the chord's shortest length `min_chord` (m) and longest span
+/// `max_span` (steps) as parameters.
+pub fn heading_estimates_with(
+    x: &[f64],
+    y: &[f64],
+    csv_heading: &[f64],
+    min_chord: f64,
+    max_span: usize,
+) -> Vec<f64> {
+    let n = x.len().min(y.len()).min(csv_heading.len());
     let mut held: Option<f64> = None;
     (0..n)
         .map(|k| {
-            let m = k.min(4);
-            let path: f64 = (k + 1 - m..=k)
-                .skip(1)
-                .map(|j| (x[j] - x[j - 1]).hypot(y[j] - y[j - 1]))
-                .sum();
-            if m >= 1 && path >= HEADING_MIN_PATH_M {
-                // Least-squares slope over t = −m..0 (centre −m/2), relative to the centre.
-                let c = m as f64 / 2.0;
-                let (mut vx, mut vy) = (0.0, 0.0);
-                for i in 0..=m {
-                    let t = i as f64 - c;
-                    vx += t * x[k - m + i];
-                    vy += t * y[k - m + i];
-                }
-                let h = vy.atan2(vx) + curvature[k] * 0.5 * path;
+            // The shortest chord back from k that reaches `min_chord`.
+            let chord = (1..=max_span.min(k)).find_map(|m| {
+                let (dx, dy) = (x[k] - x[k - m], y[k] - y[k - m]);
+                (dx.hypot(dy) >= min_chord).then(|| dy.atan2(dx))
+            });
+            if let Some(h) = chord {
                 held = Some(h);
-                wrap(h)
+                h
             } else if let Some(h) = held {
-                wrap(h)
+                h
             } else {
                 csv_heading[k.saturating_sub(1)]
             }
@@ -475,7 +478,7 @@ pub fn push_track_windows(track: &Track, stride: usize, group: i64, out: &mut Da
         return;
     }
     let kappa = curvature_estimates(&track.x, &track.y, &track.speed);
-    let heading = heading_estimates(&track.x, &track.y, &track.heading, &kappa);
+    let heading = heading_estimates(&track.x, &track.y, &track.heading);
     for s in (0..=track.len() - WINDOW_STATES).step_by(stride) {
         let now = s + HISTORY_LEN - 1;
         let history = History {
