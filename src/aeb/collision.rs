@@ -289,8 +289,8 @@ mod tests {
         let traj = straight(40.0);
         let fp = Footprint::of(VehicleType::Car);
         let pole = [bx(30.0, 0.0, 0.0, 0.1, 0.1); OBS_TIMES];
-        for j in 0..STEPS {
-            let b = fp.at(traj[j][0], 0.0, 0.0);
+        for w in &traj {
+            let b = fp.at(w[0], 0.0, 0.0);
             assert!(!boxes_overlap(&b, &pole[0]), "no waypoint box touches it");
         }
         let t = first_collision_time(&traj, &fp, &[pole]).expect("swept box hits the pole");

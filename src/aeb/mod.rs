@@ -50,6 +50,7 @@
 pub mod collision;
 pub mod eval;
 pub mod io;
+pub mod plot;
 pub mod policy;
 pub mod scenario;
 

@@ -642,13 +642,12 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
 }
 
 /// A world obstacle standing where a sample's CTRV path is at `tau` s (ego frame of "now"
-/// `origin`), its rear `gap` m beyond the ego's front bumper.
+/// `origin`), its rear at the ego's front bumper.
 fn on_path(
     origin: Pose,
     ctrv: &Trajectory,
     fp: &Footprint,
     tau: f64,
-    gap: f64,
     size: (f32, f32),
     across: bool,
     lateral: f64,
@@ -657,7 +656,7 @@ fn on_path(
     let j = ((tau / 0.2).round() as usize).clamp(1, STEPS);
     let [x, y, h] = poses[j].map(f64::from);
     let depth = if across { size.1 } else { size.0 };
-    let ahead = f64::from(fp.length - fp.rear_overhang) + gap + 0.5 * f64::from(depth);
+    let ahead = f64::from(fp.length - fp.rear_overhang) + 0.5 * f64::from(depth);
     let (lx, ly) = (
         x + ahead * h.cos() - lateral * h.sin(),
         y + ahead * h.sin() + lateral * h.cos(),
@@ -709,7 +708,6 @@ fn fp_draw(kind: Kind, rng: &mut Rng) -> Option<Sample> {
                 &ctrv,
                 &fp,
                 tau,
-                0.0,
                 size,
                 false,
                 rng.uniform(-0.5, 0.5),
@@ -718,7 +716,7 @@ fn fp_draw(kind: Kind, rng: &mut Rng) -> Option<Sample> {
         Kind::IndicatorTurn => {
             let size = (rng.uniform(14.0, 24.0) as f32, rng.uniform(0.3, 0.6) as f32);
             let tau = rng.uniform(1.0, 2.0);
-            vec![on_path(origin, &ctrv, &fp, tau, 0.0, size, true, 0.0)]
+            vec![on_path(origin, &ctrv, &fp, tau, size, true, 0.0)]
         }
         Kind::CurveRoadside => {
             let size = match rng.next() % 3 {
@@ -735,7 +733,6 @@ fn fp_draw(kind: Kind, rng: &mut Rng) -> Option<Sample> {
                 &ctrv,
                 &fp,
                 tau,
-                0.0,
                 size,
                 false,
                 rng.uniform(-0.6, 0.6),

@@ -1,8 +1,259 @@
-//! `blind aeb`.
+//! `blind aeb`: generate the AEB scenario sets, evaluate CTRV, AR and flow on them.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use blind::aeb::{self, AebSet, Outcome, Policy, io};
+use blind::baselines::KCtrv;
+use blind::predictor::{ArPredictor, FlowPredictor};
+use blind::types::IntentModel;
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
 
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`blind aeb` is not available in this build")
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Write `tp.npz` and `fp.npz` (synthetic, deterministic from the seed) into a directory.
+    Generate(GenerateArgs),
+    /// TP score / FP rate per method and k (Table II), and the operating curve over policies.
+    Eval(EvalArgs),
+}
+
+#[derive(Parser, Debug)]
+struct GenerateArgs {
+    /// TP collision scenarios (40 timestamps each).
+    #[arg(long, default_value_t = 228)]
+    tp: usize,
+    /// FP non-collision samples.
+    #[arg(long, default_value_t = 5000)]
+    fp: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Output directory (created if missing).
+    #[arg(short, long)]
+    out: PathBuf,
+}
+
+#[derive(Parser, Debug)]
+struct EvalArgs {
+    /// Directory with `tp.npz` and `fp.npz`.
+    #[arg(long, default_value = "data/aeb")]
+    sets: PathBuf,
+    /// Candidate counts, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,5,10")]
+    k: Vec<usize>,
+    /// Methods, comma separated: ctrv (top-k CTRV), ar, flow.
+    #[arg(long, value_delimiter = ',', default_value = "ctrv,ar,flow")]
+    methods: Vec<String>,
+    /// Policy of the table: all, any or w<θ> (e.g. w0.5).
+    #[arg(long, default_value = "all")]
+    policy: String,
+    /// Seed of the flow sampler's Gaussian bases.
+    #[arg(long, default_value_t = 0)]
+    flow_seed: u64,
+    /// Write every result (all policies, per-kind breakdown) as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Draw the TP/FP operating curve over the policies as a PNG here.
+    #[arg(long)]
+    curve: Option<PathBuf>,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    match args.command {
+        Command::Generate(a) => generate(a),
+        Command::Eval(a) => eval(a),
+    }
+}
+
+fn generate(a: GenerateArgs) -> Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let tp = aeb::generate_tp(a.tp, a.seed);
+    io::write_set(&a.out.join("tp.npz"), &tp)?;
+    let fp = aeb::generate_fp(a.fp, a.seed);
+    io::write_set(&a.out.join("fp.npz"), &fp)?;
+    println!(
+        "{}: {} TP scenarios ({} timestamps), {} FP samples, seed {}",
+        a.out.display(),
+        tp.scenarios.len(),
+        tp.samples.len(),
+        fp.samples.len(),
+        a.seed
+    );
+    Ok(())
+}
+
+fn model(name: &str, flow_seed: u64) -> Result<Box<dyn IntentModel>> {
+    Ok(match name {
+        "ctrv" => Box::new(KCtrv),
+        "ar" => Box::new(ArPredictor::new()),
+        "flow" => Box::new(FlowPredictor::new(flow_seed)),
+        other => bail!("unknown method `{other}` (expected ctrv, ar or flow)"),
+    })
+}
+
+fn label(name: &str) -> &str {
+    match name {
+        "ctrv" => "CTRV top-k",
+        "ar" => "AR",
+        "flow" => "Flow",
+        other => other,
+    }
+}
+
+fn load(dir: &Path) -> Result<(AebSet, AebSet)> {
+    let tp = io::read_set(&dir.join("tp.npz"))?;
+    let fp = io::read_set(&dir.join("fp.npz"))?;
+    if tp.scenarios.is_empty() {
+        bail!("{}: no TP scenarios", dir.join("tp.npz").display());
+    }
+    Ok((tp, fp))
+}
+
+/// One method at one k: outcomes for every policy of [`Policy::sweep`].
+struct Run {
+    method: String,
+    k: usize,
+    outcomes: Vec<Outcome>,
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    let table_policy = Policy::parse(&a.policy).with_context(|| {
+        format!(
+            "--policy `{}`: expected all, any or w<θ in (0,1]>",
+            a.policy
+        )
+    })?;
+    if a.k.is_empty() || a.k.iter().any(|&k| k == 0 || k > blind::types::MAX_K) {
+        bail!("--k: each value must be in 1..={}", blind::types::MAX_K);
+    }
+    let (tp, fp) = load(&a.sets)?;
+    let mut policies = Policy::sweep();
+    if !policies.contains(&table_policy) {
+        policies.push(table_policy);
+    }
+    let mut models = Vec::new();
+    for m in &a.methods {
+        models.push((m.clone(), model(m, a.flow_seed)?));
+    }
+    let per_run = (tp.samples.len() + fp.samples.len()) as u64;
+    let pb = ProgressBar::new(per_run * (models.len() * a.k.len()) as u64);
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    let mut runs = Vec::new();
+    for (name, m) in &mut models {
+        for &k in &a.k {
+            pb.set_message(format!("{name} k={k}"));
+            let outcomes = aeb::evaluate(m.as_mut(), k, &tp, &fp, &policies, Some(&pb));
+            runs.push(Run {
+                method: name.clone(),
+                k,
+                outcomes,
+            });
+        }
+    }
+    pb.finish_and_clear();
+
+    println!(
+        "AEB evaluation, policy `{table_policy}`: TP score (%) / FP rate (%); {} TP scenarios, {} FP samples",
+        tp.scenarios.len(),
+        fp.samples.len()
+    );
+    print!("{:<12}", "Method");
+    for k in &a.k {
+        print!(" {:>15}", format!("k={k}"));
+    }
+    println!();
+    for (name, _) in &models {
+        print!("{:<12}", label(name));
+        for run in runs.iter().filter(|r| &r.method == name) {
+            let o = pick(&run.outcomes, table_policy);
+            print!(
+                " {:>15}",
+                format!("{:.1}/{:.2}", o.tp_score_pct(), o.fp_rate_pct())
+            );
+        }
+        println!();
+    }
+    println!("\nOperating curve (TP score % / FP rate %) per policy:");
+    print!("{:<16}", "");
+    for p in &policies {
+        print!(" {:>11}", p.to_string());
+    }
+    println!();
+    for run in &runs {
+        print!("{:<16}", format!("{} k={}", run.method, run.k));
+        for p in &policies {
+            let o = pick(&run.outcomes, *p);
+            print!(
+                " {:>11}",
+                format!("{:.1}/{:.1}", o.tp_score_pct(), o.fp_rate_pct())
+            );
+        }
+        println!();
+    }
+
+    if let Some(path) = &a.json {
+        let doc = json!({
+            "sets": a.sets.display().to_string(),
+            "tp_scenarios": tp.scenarios.len(),
+            "tp_timestamps": tp.samples.len(),
+            "fp_samples": fp.samples.len(),
+            "table_policy": table_policy.to_string(),
+            "runs": runs.iter().map(|r| json!({
+                "method": r.method,
+                "k": r.k,
+                "policies": r.outcomes.iter().map(|o| json!({
+                    "policy": o.policy.to_string(),
+                    "tp_score_pct": o.tp_score_pct(),
+                    "tp_triggered": o.tp_triggered,
+                    "tp_scenarios": o.tp_scenarios,
+                    "fp_rate_pct": o.fp_rate_pct(),
+                    "fp_triggers": o.fp_triggers,
+                    "fp_samples": o.fp_samples,
+                    "by_kind": o.by_kind.iter().map(|(kind, x, n)| json!({
+                        "kind": kind.name(),
+                        "n": n,
+                        (if kind.is_tp() { "tp_score_pct" } else { "fp_rate_pct" }):
+                            100.0 * x / (*n).max(1) as f64,
+                    })).collect::<Vec<_>>(),
+                })).collect::<Vec<_>>(),
+            })).collect::<Vec<_>>(),
+        });
+        let text = serde_json::to_string_pretty(&doc)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &a.curve {
+        let curves: Vec<aeb::plot::Curve> = runs
+            .iter()
+            .map(|r| aeb::plot::Curve {
+                label: format!("{} k={}", label(&r.method), r.k),
+                points: Policy::sweep()
+                    .iter()
+                    .map(|&p| {
+                        let o = pick(&r.outcomes, p);
+                        (o.fp_rate_pct(), o.tp_score_pct())
+                    })
+                    .collect(),
+            })
+            .collect();
+        aeb::plot::operating_curve(path, &curves)?;
+    }
+    Ok(())
+}
+
+fn pick(outcomes: &[Outcome], p: Policy) -> &Outcome {
+    outcomes
+        .iter()
+        .find(|o| o.policy == p)
+        .expect("every run evaluates every policy")
 }

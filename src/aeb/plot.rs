@@ -1,0 +1,128 @@
+//! The TP/FP operating-curve PNG of `blind aeb eval --curve`.
+//!
+//! Text (axis labels, legend) needs a TrueType font; DejaVu Sans or Liberation Sans is looked
+//! up at the usual system paths and the chart is drawn without text when none is found.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+use std::sync::OnceLock;
+
+use anyhow::{Context, Result, anyhow};
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+/// One method at one k: (FP rate %, TP score %) per policy.
+#[derive(Clone, Debug)]
+pub struct Curve {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+const FAMILY: &str = "aeb-sans";
+const FONTS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+];
+
+fn text_available() -> bool {
+    static OK: OnceLock<bool> = OnceLock::new();
+    *OK.get_or_init(|| {
+        FONTS.iter().any(|p| {
+            std::fs::read(p).is_ok_and(|bytes| {
+                // plotters keeps registered fonts for the life of the process.
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                plotters::style::register_font(FAMILY, FontStyle::Normal, bytes).is_ok()
+            })
+        })
+    })
+}
+
+const COLORS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+/// Writes the operating curves (x: FP rate %, y: TP score %) to `path`.
+pub fn operating_curve(path: &Path, curves: &[Curve]) -> Result<()> {
+    let size = (900u32, 640u32);
+    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
+    let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", path.display());
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
+        let x_max = curves
+            .iter()
+            .flat_map(|c| c.points.iter().map(|p| p.0))
+            .fold(1.0f64, f64::max)
+            * 1.05;
+        let text = text_available();
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(16);
+        if text {
+            builder
+                .caption("AEB operating curve", (FAMILY, 20))
+                .x_label_area_size(45)
+                .y_label_area_size(55);
+        }
+        let mut chart = builder
+            .build_cartesian_2d(0.0..x_max, 0.0..100.0)
+            .map_err(|e| err(&e))?;
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("FP rate (%)")
+                .y_desc("TP score (%)")
+                .label_style((FAMILY, 14));
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(|e| err(&e))?;
+        for (i, c) in curves.iter().enumerate() {
+            let color = COLORS[i % COLORS.len()];
+            let mut pts = c.points.clone();
+            pts.retain(|p| p.0.is_finite() && p.1.is_finite());
+            pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+            let dash = i / COLORS.len() % 2 == 1;
+            let style = color.stroke_width(if dash { 1 } else { 2 });
+            let series = chart
+                .draw_series(LineSeries::new(pts.iter().copied(), style))
+                .map_err(|e| err(&e))?;
+            if text {
+                series.label(c.label.clone()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                });
+            }
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                .map_err(|e| err(&e))?;
+        }
+        if text {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .label_font((FAMILY, 13))
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| err(&e))?;
+        }
+        root.present().map_err(|e| err(&e))?;
+    }
+    let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = png::Encoder::new(BufWriter::new(file), size.0, size.1);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut w = enc
+        .write_header()
+        .with_context(|| format!("writing {}", path.display()))?;
+    w.write_image_data(&buf)
+        .with_context(|| format!("writing {}", path.display()))?;
+    w.finish()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
