@@ -221,6 +221,18 @@ fn scoring_is_time_series_first_trigger() {
     for o in &out {
         assert_eq!((o.tp_score_sum, o.fp_triggers), (0.0, 0), "{}", o.policy);
     }
+    // A model claiming more candidates than a distribution holds is clamped, not a panic.
+    struct Greedy;
+    impl IntentModel for Greedy {
+        fn name(&self) -> &'static str {
+            "greedy"
+        }
+        fn predict(&mut self, _h: &History, _k: usize, out: &mut Distribution) {
+            out.len = usize::MAX;
+        }
+    }
+    let out = evaluate(&mut Greedy, 10, &tp, &fp, &[Policy::All], None);
+    assert_eq!(out[0].tp_scenarios, tp.scenarios.len());
     let out = evaluate(&mut Fixed(60.0), 3, &tp, &fp, &[Policy::Any], None);
     // At 60 m/s the path reaches everything ahead early: triggers more than a second before
     // the expert are worth nothing.

@@ -96,7 +96,8 @@ fn query(
     let fp = Footprint::of(sample.history.vehicle_type);
     collides.clear();
     weights.clear();
-    for (traj, w) in dist.candidates().take(n) {
+    // Indexing up to `n` (not `candidates()`) keeps a model reporting `len > MAX_K` harmless.
+    for (traj, &w) in dist.trajectories.iter().zip(&dist.weights).take(n) {
         collides.push(trajectory_collides(traj, &fp, &sample.obstacles));
         weights.push(w);
     }
