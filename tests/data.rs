@@ -1,6 +1,6 @@
 //! Datasets: NGSIM CSV reading and windowing, the synthetic generator, the `.npz` format.
 
-use std::f64::consts::{FRAC_PI_2, PI};
+use std::f64::consts::PI;
 use std::path::PathBuf;
 
 use blind::data::ngsim::{self, NgsimOptions, Split, Track};
@@ -825,5 +825,26 @@ fn domains_are_listed_and_named() {
         )
         .is_err()
     );
-    let _ = FRAC_PI_2;
+}
+
+/// `data/README.md`'s command reproduces the committed evaluation sets byte for byte.
+#[test]
+fn committed_eval_sets_are_reproducible() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/eval");
+    for d in synth::domains() {
+        let opts = SynthOptions {
+            samples: 500,
+            seed: 1000,
+            noise_scale: 1.0,
+        };
+        let ds = synth::generate(&d, &opts).unwrap();
+        let path = dir.join(format!("{}.npz", d.name));
+        let committed = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(
+            npz_bytes(&ds) == committed,
+            "{} differs from a fresh run",
+            path.display()
+        );
+        assert_eq!(Dataset::read_npz(&path).unwrap(), ds);
+    }
 }

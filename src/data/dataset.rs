@@ -260,3 +260,39 @@ pub struct Stats {
     /// Windows per behaviour code + 1 (index 0 is code −1).
     pub behaviours: [usize; 10],
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn behaviour_codes_round_trip() {
+        for b in Behaviour::ALL {
+            assert_eq!(Behaviour::from_code(b.code()), Some(b));
+        }
+        assert_eq!(Behaviour::from_code(9), None);
+        assert_eq!(Behaviour::from_code(-2), None);
+        assert_eq!(Behaviour::Unlabelled.code(), -1);
+    }
+
+    #[test]
+    fn push_derives_the_targets_and_filter_keeps_rows() {
+        let mut ds = Dataset::new("t");
+        let mut future = [[0.0; 2]; STEPS];
+        kinematics::integrate(&[5.0; STEPS], &[0.02; STEPS], &mut future);
+        for g in 0..4 {
+            ds.push(&History::default(), &future, g, Behaviour::Cruise);
+        }
+        assert_eq!(ds.len(), 4);
+        for j in 0..STEPS {
+            assert!((ds.future_speed[0][j] - 5.0).abs() < 1e-4);
+            assert!((ds.future_curvature[0][j] - 0.02).abs() < 1e-4);
+        }
+        let odd = ds.filter(|i| i % 2 == 1);
+        assert_eq!(odd.group, [1, 3]);
+        assert_eq!(odd.name, "t");
+        let mut both = odd.clone();
+        both.extend(&odd);
+        assert_eq!(both.len(), 4);
+    }
+}

@@ -14,7 +14,12 @@
 //! | `name` | u8 | [L] | the dataset's name, UTF-8 |
 //!
 //! `future_speed`/`future_curvature` are `kinematics::speed_curvature_of(future, 0.05, ..)`, so
-//! `kinematics::integrate` of them reproduces `future`. Entries are deflate-compressed (numpy's
+//! `kinematics::integrate` of them reproduces `future`. They are not clipped: on real tracks,
+//! position jitter at low speed gives some steps a curvature far outside ±0.25 1/m (about 5 %
+//! of the NGSIM steps), which a binned target has to clip.
+//!
+//! `behaviour` codes: −1 unlabelled (real data), 0 cruise, 1 follow, 2 stop-and-go,
+//! 3 lane change left, 4 lane change right, 5 turn left, 6 turn right, 7 roundabout, 8 stop. Entries are deflate-compressed (numpy's
 //! `np.load` reads them as it reads `np.savez_compressed` output) and carry a fixed timestamp,
 //! so the same dataset always gives the same bytes.
 

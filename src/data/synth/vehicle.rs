@@ -113,3 +113,31 @@ pub fn step(st: &mut State, lim: &Limits, accel_cmd: f64, kappa_cmd: f64, dt: f6
     st.a = a;
     st.kappa = kappa;
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_respects_the_limits() {
+        let lim = Limits::of(VehicleType::Truck);
+        let mut st = State {
+            v: 20.0,
+            ..State::default()
+        };
+        // Full braking and full steering from straight driving at 20 m/s.
+        for _ in 0..10 {
+            let (a0, k0) = (st.a, st.kappa);
+            step(&mut st, &lim, -100.0, 1.0, 0.02);
+            assert!((st.a - a0).abs() <= lim.jerk_max * 0.02 + 1e-12);
+            assert!((st.kappa - k0).abs() <= lim.curvature_rate_max * 0.02 + 1e-12);
+            assert!(st.v * st.v * st.kappa.abs() <= lim.lat_accel_max + 1e-9);
+        }
+        for _ in 0..2000 {
+            step(&mut st, &lim, -100.0, 1.0, 0.02);
+            assert!(st.a >= -lim.decel_max && st.v >= 0.0);
+        }
+        assert_eq!((st.v, st.a), (0.0, 0.0), "stops and stays");
+        assert_eq!(st.kappa, lim.curvature_max, "steers to the turning circle");
+    }
+}
