@@ -19,6 +19,7 @@
 //! | [`arena`] | disjoint views of the one scratch pool: [`arena::view`], [`arena::view_mut`], [`arena::split`] |
 //! | [`elementwise`] | broadcasting binary ops ([`elementwise::BinOp`]), unary ops ([`elementwise::UnOp`]), comparisons, `Where`, `Not`, `i64` arithmetic, casts ([`elementwise::CastFrom`]) |
 //! | [`gemm`] | packed GEMM with a fused epilogue: [`gemm::pack_b`], [`gemm::gemm_packed`] ([`gemm::Epilogue`], [`gemm::Act`]) |
+//! | [`qgemm`] | int8 GEMM with a dequantising epilogue: [`qgemm::pack_b`], [`qgemm::zero_point_correction`], [`qgemm::qgemm`] ([`qgemm::QEpilogue`]), [`qgemm::quantize`] |
 //! | [`linalg`] | [`linalg::gemm`], batched [`linalg::matmul`] and [`linalg::matmul_bt`] |
 //! | [`math`] | [`math::expf`]: branch-free (vectorisable) `expf`, bit-identical to `libm::expf` |
 //! | [`norm`] | [`norm::layer_norm`], [`norm::layer_norm_stats`], [`norm::softmax`], [`norm::softmax_inplace`] |
@@ -69,6 +70,7 @@ pub mod index;
 pub mod linalg;
 pub mod math;
 pub mod norm;
+pub mod qgemm;
 pub mod reduce;
 
 #[cfg(test)]

@@ -237,6 +237,7 @@ registry! {
     internal: {
     GruGates => gru_gates,
     Linear => linear,
+    QLinear => qlinear,
     }
 }
 

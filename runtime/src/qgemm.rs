@@ -1,0 +1,594 @@
+//! int8 GEMM with a dequantising epilogue: `y = act((Σ_k (q[i][k] - zp) · w[k][j]) · s[j] +
+//! bias[j]) + residual[i][j]`, where `q` is the f32 activation quantised per tensor on entry.
+//!
+//! # Numerics (identical on every target)
+//!
+//! 1. Quantisation ([`quantize`]): `q = clamp(round_half_even(clamp(x / x_scale, -256, 256)) +
+//!    zp, -128, 127)`; a NaN becomes `-256` in the inner clamp.
+//! 2. The dot products are exact integer sums in i32 (`K ≤` [`MAX_K`]), so tiling, vector width
+//!    and summation order cannot change them. The kernels compute `Σ (q + 128) · w` on `u8 × i8`
+//!    (what AVX-512 VNNI's `vpdpbusd` multiplies) and subtract the correction
+//!    `(128 + zp) · Σ_k w[k][j]` computed at pack time ([`zero_point_correction`]).
+//! 3. Epilogue, in this order: `(acc as f32) · scale[j]` (one f32 multiply; `scale[j] = x_scale
+//!    · w_scale[j]` is computed by the compiler), `+ bias[j]`, the activation (the same
+//!    functions as [`crate::gemm::Act`]), `+ residual[i][j]`, `+ out[i][j]` (with
+//!    `accumulate`).
+//!
+//! # Packed `B`
+//!
+//! [`pack_b`] stores `w [k][n]` (i8) as `⌈n / 16⌉` column panels of [`NR`] = 16 columns, each
+//! `⌈k / 4⌉` groups of 64 bytes: group `g` of panel `p` holds `w[4g + t][16p + c]` at byte
+//! `(p · ⌈k/4⌉ + g) · 64 + 4c + t`, zero outside `w`. That is one 512-bit register of four `k`
+//! steps for sixteen columns, the operand layout of `vpdpbusd`. The layout does not depend on
+//! target features.
+//!
+//! # Kernels
+//!
+//! The rows are quantised once into the caller's `u8` scratch (`m · ⌈k/4⌉ · 4` bytes), then
+//! tiles of up to [`MR`] rows × one panel are accumulated in registers over the whole `k`.
+//! With `avx512f` and `avx512vnni` enabled at compile time (e.g. `-C target-cpu=native` on a
+//! machine that has them) the tile uses `vpdpbusd`; otherwise portable loops that LLVM
+//! vectorises for the enabled features (`pmaddwd`-style widening on SSE2/AVX2). Both give the
+//! same i32 sums; [`qgemm_portable`] is always compiled and the tests compare against it.
+
+use crate::gemm::Act;
+
+/// Columns per packed panel.
+pub const NR: usize = 16;
+/// `k` steps per packed group.
+pub const KG: usize = 4;
+/// Rows per register tile.
+pub const MR: usize = 4;
+/// The largest `k`: `255 · 128 · MAX_K` fits in i32.
+pub const MAX_K: usize = 65_536;
+
+const fn round_up(v: usize, to: usize) -> usize {
+    v.div_ceil(to).saturating_mul(to)
+}
+
+/// Bytes of packed `w [k][n]`: `⌈n/16⌉·16 · ⌈k/4⌉·4` (saturating).
+pub const fn packed_len(k: usize, n: usize) -> usize {
+    round_up(n, NR).saturating_mul(round_up(k, KG))
+}
+
+/// Elements of the correction and scale vectors: `n` rounded up to [`NR`].
+pub const fn corr_len(n: usize) -> usize {
+    round_up(n, NR)
+}
+
+/// Bytes of `u8` scratch [`qgemm`] needs: `m · ⌈k/4⌉·4` (saturating).
+pub const fn scratch_len(m: usize, k: usize) -> usize {
+    m.saturating_mul(round_up(k, KG))
+}
+
+/// Packs `w [k][n]` (see the module docs). Contract: `w.len() ≥ k·n`,
+/// `out.len() ≥ packed_len(k, n)`; otherwise nothing is written.
+pub fn pack_b(w: &[i8], k: usize, n: usize, out: &mut [i8]) {
+    let ok = k.checked_mul(n).is_some_and(|kn| w.len() >= kn) && out.len() >= packed_len(k, n);
+    contract!(ok);
+    if !ok {
+        return;
+    }
+    let groups = k.div_ceil(KG);
+    for (idx, o) in out[..packed_len(k, n)].iter_mut().enumerate() {
+        let (block, byte) = (idx / 64, idx % 64);
+        let (p, g) = (block / groups.max(1), block % groups.max(1));
+        let (c, t) = (byte / KG, byte % KG);
+        let (kk, j) = (g * KG + t, p * NR + c);
+        *o = if kk < k && j < n { w[kk * n + j] } else { 0 };
+    }
+}
+
+/// The per-column correction `(128 + zp) · Σ_k w[k][j]` (zero for padding columns). Contract:
+/// `w.len() ≥ k·n`, `k ≤ MAX_K`, `out.len() ≥ corr_len(n)`; otherwise nothing is written.
+pub fn zero_point_correction(w: &[i8], k: usize, n: usize, zp: i8, out: &mut [i32]) {
+    let ok =
+        k <= MAX_K && k.checked_mul(n).is_some_and(|kn| w.len() >= kn) && out.len() >= corr_len(n);
+    contract!(ok);
+    if !ok {
+        return;
+    }
+    for (j, o) in out[..corr_len(n)].iter_mut().enumerate() {
+        let mut s = 0i32;
+        if j < n {
+            for kk in 0..k {
+                s = s.wrapping_add(w[kk * n + j] as i32);
+            }
+        }
+        *o = s.wrapping_mul(128 + zp as i32);
+    }
+}
+
+/// Quantises one value (step 1 of the module docs).
+#[inline]
+pub fn quantize(x: f32, scale: f32, zp: i8) -> i8 {
+    // 1.5 · 2^23: adding and subtracting it rounds |v| ≤ 2^22 to an integer, ties to even.
+    const MAGIC: f32 = 12_582_912.0;
+    let v = (x / scale).max(-256.0).min(256.0);
+    let r = (v + MAGIC) - MAGIC;
+    (r as i32 + zp as i32).clamp(-128, 127) as i8
+}
+
+/// Quantises `x` into `out` as `q + 128` (u8), zero-filling `out` past `x`. No contract: the
+/// shorter of the two bounds what is quantised.
+pub fn quantize_row(x: &[f32], scale: f32, zp: i8, out: &mut [u8]) {
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = match x.get(i) {
+            Some(&v) => (quantize(v, scale, zp) as i32 + 128) as u8,
+            None => 0,
+        };
+    }
+}
+
+/// What [`qgemm`] does with each integer dot product (see the module docs for the order).
+#[derive(Clone, Copy, Debug)]
+pub struct QEpilogue<'a> {
+    /// `[corr_len(n)]`: `x_scale · w_scale[j]`.
+    pub scale: &'a [f32],
+    /// `[n]`, added to every row after the scale.
+    pub bias: Option<&'a [f32]>,
+    /// Activation, after the bias.
+    pub act: Act,
+    /// `[m][n]`, added after the activation.
+    pub residual: Option<&'a [f32]>,
+    /// Add the value `out` holds on entry (after `residual`): `out` is an in-place residual.
+    pub accumulate: bool,
+}
+
+struct Problem<'a> {
+    m: usize,
+    n: usize,
+    kp: usize,
+    packed: &'a [i8],
+    corr: &'a [i32],
+    ep: QEpilogue<'a>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn problem<'a>(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    packed: &'a [i8],
+    corr: &'a [i32],
+    n: usize,
+    ep: QEpilogue<'a>,
+    scratch: &[u8],
+    out: &[f32],
+) -> Option<Problem<'a>> {
+    let mn = m.checked_mul(n)?;
+    let ok = k <= MAX_K
+        && x.len() >= m.checked_mul(k)?
+        && packed.len() >= packed_len(k, n)
+        && corr.len() >= corr_len(n)
+        && ep.scale.len() >= corr_len(n)
+        && ep.bias.is_none_or(|b| b.len() >= n)
+        && ep.residual.is_none_or(|r| r.len() >= mn)
+        && scratch.len() >= scratch_len(m, k)
+        && out.len() >= mn
+        && packed_len(k, n) < usize::MAX;
+    ok.then_some(Problem {
+        m,
+        n,
+        kp: round_up(k, KG),
+        packed,
+        corr,
+        ep,
+    })
+}
+
+/// `out [m][n] = epilogue(quantise(x [m][k]) · w)` with `w` packed by [`pack_b`] and `corr`
+/// from [`zero_point_correction`] with the same `zp`. `scratch` receives the quantised rows.
+///
+/// Contract: `k ≤ MAX_K`, `x.len() ≥ m·k`, `packed.len() ≥ packed_len(k, n)`, `corr` and
+/// `ep.scale` ≥ `corr_len(n)`, `bias` ≥ `n`, `residual` ≥ `m·n`, `scratch.len() ≥
+/// scratch_len(m, k)`, `out.len() ≥ m·n`; otherwise nothing is written.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    x_scale: f32,
+    zp: i8,
+    packed: &[i8],
+    corr: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    out: &mut [f32],
+) {
+    let Some(p) = problem(x, m, k, packed, corr, n, ep, scratch, out) else {
+        contract!(false);
+        return;
+    };
+    quantize_rows(x, m, k, p.kp, x_scale, zp, scratch);
+    run(&p, scratch, out, tile_fast);
+}
+
+/// [`qgemm`] on the plain reference loops, whatever the target features.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm_portable(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    x_scale: f32,
+    zp: i8,
+    packed: &[i8],
+    corr: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    out: &mut [f32],
+) {
+    let Some(p) = problem(x, m, k, packed, corr, n, ep, scratch, out) else {
+        contract!(false);
+        return;
+    };
+    quantize_rows(x, m, k, p.kp, x_scale, zp, scratch);
+    run(&p, scratch, out, tile_portable);
+}
+
+fn quantize_rows(x: &[f32], m: usize, k: usize, kp: usize, scale: f32, zp: i8, s: &mut [u8]) {
+    if kp == 0 {
+        return;
+    }
+    for (row, dst) in x.chunks_exact(k.max(1)).zip(s.chunks_exact_mut(kp)).take(m) {
+        quantize_row(row, scale, zp, dst);
+    }
+}
+
+/// A tile kernel: `rows` (1..=MR) quantised rows of `kp` bytes each (row `r` at `r · kp`) times
+/// one packed panel, into `acc[r][c]`.
+type Tile = fn(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]);
+
+fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
+    let panel_len = p.kp * NR;
+    let panels = p.n.div_ceil(NR);
+    let mut i0 = 0;
+    while i0 < p.m {
+        let rows = (p.m - i0).min(MR);
+        let Some(a_tile) = a.get(i0 * p.kp..(i0 + rows) * p.kp) else {
+            return;
+        };
+        for pi in 0..panels {
+            let Some(panel) = p.packed.get(pi * panel_len..(pi + 1) * panel_len) else {
+                return;
+            };
+            let mut acc = [[0i32; NR]; MR];
+            tile(a_tile, rows, p.kp, panel, &mut acc);
+            epilogue(p, &acc, i0, rows, pi * NR, out);
+        }
+        i0 += rows;
+    }
+}
+
+fn epilogue(
+    p: &Problem,
+    acc: &[[i32; NR]; MR],
+    i0: usize,
+    rows: usize,
+    c0: usize,
+    out: &mut [f32],
+) {
+    let w = (p.n - c0).min(NR);
+    let (Some(corr), Some(scale)) = (p.corr.get(c0..c0 + NR), p.ep.scale.get(c0..c0 + NR)) else {
+        return;
+    };
+    for (r, acc_r) in acc.iter().enumerate().take(rows) {
+        let mut v = [0.0f32; NR];
+        for c in 0..NR {
+            v[c] = acc_r[c].wrapping_sub(corr[c]) as f32 * scale[c];
+        }
+        if let Some(b) = p.ep.bias.and_then(|b| b.get(c0..c0 + w)) {
+            for (x, &bv) in v.iter_mut().zip(b) {
+                *x += bv;
+            }
+        }
+        p.ep.act.apply_slice(&mut v[..w]);
+        let at = (i0 + r) * p.n + c0;
+        if let Some(res) = p.ep.residual.and_then(|res| res.get(at..at + w)) {
+            for (x, &rv) in v.iter_mut().zip(res) {
+                *x += rv;
+            }
+        }
+        let Some(o) = out.get_mut(at..at + w) else {
+            return;
+        };
+        if p.ep.accumulate {
+            for (o, &x) in o.iter_mut().zip(&v) {
+                *o += x;
+            }
+        } else {
+            o.copy_from_slice(&v[..w]);
+        }
+    }
+}
+
+fn tile_portable(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+    match rows {
+        4 => tile_rows::<4>(a, kp, panel, acc),
+        3 => tile_rows::<3>(a, kp, panel, acc),
+        2 => tile_rows::<2>(a, kp, panel, acc),
+        _ => tile_rows::<1>(a, kp, panel, acc),
+    }
+}
+
+fn tile_rows<const R: usize>(a: &[u8], kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+    let mut t = [[0i32; NR]; R];
+    for (g, b) in panel.chunks_exact(NR * KG).enumerate() {
+        for (r, tr) in t.iter_mut().enumerate() {
+            let Some(a4) = a.get(r * kp + g * KG..r * kp + g * KG + KG) else {
+                return;
+            };
+            for (c, tc) in tr.iter_mut().enumerate() {
+                let mut s = 0i32;
+                for q in 0..KG {
+                    s += a4[q] as i32 * b[c * KG + q] as i32;
+                }
+                *tc = tc.wrapping_add(s);
+            }
+        }
+    }
+    acc[..R].copy_from_slice(&t);
+}
+
+#[cfg(not(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "avx512vnni"
+)))]
+use tile_portable as tile_fast;
+
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "avx512vnni"
+))]
+use vnni::tile as tile_fast;
+
+/// The AVX-512 VNNI tile: one `vpdpbusd` per row and group of four `k` steps.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "avx512vnni"
+))]
+mod vnni {
+    use super::{KG, MR, NR};
+    use core::arch::x86_64::{
+        __m512i, _mm512_dpbusd_epi32, _mm512_loadu_si512, _mm512_set1_epi32, _mm512_setzero_si512,
+        _mm512_storeu_si512,
+    };
+
+    pub(super) fn tile(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+        // SAFETY: this module is compiled only when the build enables avx512f and avx512vnni.
+        unsafe {
+            match rows {
+                4 => rows_n::<4>(a, kp, panel, acc),
+                3 => rows_n::<3>(a, kp, panel, acc),
+                2 => rows_n::<2>(a, kp, panel, acc),
+                _ => rows_n::<1>(a, kp, panel, acc),
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512vnni")]
+    fn rows_n<const R: usize>(a: &[u8], kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+        let mut v: [__m512i; R] = [_mm512_setzero_si512(); R];
+        for (g, b) in panel.chunks_exact(NR * KG).enumerate() {
+            // SAFETY: `b` is a chunk of exactly 64 bytes; the load is unaligned.
+            let bv = unsafe { _mm512_loadu_si512(b.as_ptr().cast()) };
+            for (r, vr) in v.iter_mut().enumerate() {
+                let Some(a4) = a.get(r * kp + g * KG..r * kp + g * KG + KG) else {
+                    return;
+                };
+                let word = i32::from_le_bytes([a4[0], a4[1], a4[2], a4[3]]);
+                *vr = _mm512_dpbusd_epi32(*vr, _mm512_set1_epi32(word), bv);
+            }
+        }
+        for (dst, vr) in acc.iter_mut().zip(v) {
+            // SAFETY: `dst` is 16 i32 = 64 bytes; the store is unaligned.
+            unsafe { _mm512_storeu_si512(dst.as_mut_ptr().cast(), vr) };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{Rng, ok, violates};
+    use std::vec;
+    use std::vec::Vec;
+
+    fn naive(
+        x: &[f32],
+        m: usize,
+        k: usize,
+        xs: f32,
+        zp: i8,
+        w: &[i8],
+        n: usize,
+        scale: &[f32],
+        bias: Option<&[f32]>,
+        act: Act,
+    ) -> Vec<f32> {
+        let mut y = vec![0.0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut acc = 0i32;
+                for kk in 0..k {
+                    let q = quantize(x[i * k + kk], xs, zp) as i32 - zp as i32;
+                    acc += q * w[kk * n + j] as i32;
+                }
+                let mut v = acc as f32 * scale[j];
+                if let Some(b) = bias {
+                    v += b[j];
+                }
+                y[i * n + j] = v;
+            }
+            act.apply_slice(&mut y[i * n..(i + 1) * n]);
+        }
+        y
+    }
+
+    struct Case {
+        m: usize,
+        k: usize,
+        n: usize,
+        zp: i8,
+        act: Act,
+    }
+
+    fn check(c: Case, seed: u64) {
+        let Case { m, k, n, zp, act } = c;
+        let mut rng = Rng::new(seed);
+        let x: Vec<f32> = rng.vec(m * k).iter().map(|v| v * 3.0).collect();
+        let w: Vec<i8> = (0..k * n)
+            .map(|_| (rng.below(255) as i32 - 127) as i8)
+            .collect();
+        let xs = 0.02f32;
+        let scale: Vec<f32> = (0..corr_len(n))
+            .map(|j| xs * (0.001 + j as f32 * 1e-4))
+            .collect();
+        let bias = rng.vec(n);
+        let residual = rng.vec(m * n);
+        let mut packed = vec![0i8; packed_len(k, n)];
+        ok(|| pack_b(&w, k, n, &mut packed));
+        let mut corr = vec![0i32; corr_len(n)];
+        ok(|| zero_point_correction(&w, k, n, zp, &mut corr));
+        let mut want = naive(&x, m, k, xs, zp, &w, n, &scale, Some(&bias), act);
+        for (y, r) in want.iter_mut().zip(&residual) {
+            *y += r;
+        }
+        let ep = QEpilogue {
+            scale: &scale,
+            bias: Some(&bias),
+            act,
+            residual: Some(&residual),
+            accumulate: false,
+        };
+        let mut s = vec![0u8; scratch_len(m, k)];
+        let mut fast = vec![f32::NAN; m * n];
+        ok(|| qgemm(&x, m, k, xs, zp, &packed, &corr, n, ep, &mut s, &mut fast));
+        let mut port = vec![f32::NAN; m * n];
+        ok(|| qgemm_portable(&x, m, k, xs, zp, &packed, &corr, n, ep, &mut s, &mut port));
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&fast),
+            bits(&port),
+            "fast vs portable, m={m} k={k} n={n}"
+        );
+        assert_eq!(
+            bits(&port),
+            bits(&want),
+            "portable vs naive, m={m} k={k} n={n}"
+        );
+        // In-place residual: out holds the residual on entry.
+        let mut acc_out = residual.clone();
+        let ep = QEpilogue {
+            residual: None,
+            accumulate: true,
+            ..ep
+        };
+        ok(|| {
+            qgemm(
+                &x,
+                m,
+                k,
+                xs,
+                zp,
+                &packed,
+                &corr,
+                n,
+                ep,
+                &mut s,
+                &mut acc_out,
+            )
+        });
+        assert_eq!(bits(&acc_out), bits(&want), "accumulate, m={m} k={k} n={n}");
+    }
+
+    #[test]
+    fn qgemm_matches_naive_and_portable() {
+        let shapes = [
+            (1, 1, 1),
+            (37, 64, 192),
+            (37, 256, 64),
+            (100, 64, 64),
+            (5, 7, 17),
+            (9, 130, 33),
+            (4, 4, 16),
+        ];
+        for (i, &(m, k, n)) in shapes.iter().enumerate() {
+            for (zp, act) in [(0, Act::None), (-3, Act::Gelu), (17, Act::Relu)] {
+                check(Case { m, k, n, zp, act }, i as u64 * 7 + 1);
+            }
+        }
+    }
+
+    #[test]
+    fn qgemm_extreme_values_stay_exact() {
+        // Saturated activations and weights at both ends, the largest sums per column.
+        let (m, k, n) = (3, 300, 20);
+        let x: Vec<f32> = (0..m * k)
+            .map(|i| if i % 2 == 0 { 1e9 } else { -1e9 })
+            .collect();
+        let w: Vec<i8> = (0..k * n)
+            .map(|i| if i % 3 == 0 { -128 } else { 127 })
+            .collect();
+        let scale = vec![1.0f32; corr_len(n)];
+        let mut packed = vec![0i8; packed_len(k, n)];
+        pack_b(&w, k, n, &mut packed);
+        let mut corr = vec![0i32; corr_len(n)];
+        zero_point_correction(&w, k, n, 0, &mut corr);
+        let ep = QEpilogue {
+            scale: &scale,
+            bias: None,
+            act: Act::None,
+            residual: None,
+            accumulate: false,
+        };
+        let mut s = vec![0u8; scratch_len(m, k)];
+        let mut out = vec![0.0f32; m * n];
+        ok(|| qgemm(&x, m, k, 1.0, 0, &packed, &corr, n, ep, &mut s, &mut out));
+        let want = naive(&x, m, k, 1.0, 0, &w, n, &scale, None, Act::None);
+        assert_eq!(out, want);
+    }
+
+    #[test]
+    fn quantize_rounds_half_to_even_and_saturates() {
+        let q = |x| quantize(x, 1.0, 0);
+        assert_eq!([q(0.5), q(1.5), q(2.5), q(-0.5), q(-1.5)], [0, 2, 2, 0, -2]);
+        assert_eq!(
+            [q(1e30), q(-1e30), q(f32::INFINITY), q(f32::NAN)],
+            [127, -128, 127, -128]
+        );
+        assert_eq!(quantize(126.0, 1.0, 5), 127);
+        assert_eq!(quantize(-0.49, 0.001, -3), -128);
+    }
+
+    #[test]
+    fn qgemm_contract_violations_write_nothing() {
+        let scale = [1.0f32; NR];
+        let ep = QEpilogue {
+            scale: &scale,
+            bias: None,
+            act: Act::None,
+            residual: None,
+            accumulate: false,
+        };
+        let packed = [0i8; 64];
+        let corr = [0i32; NR];
+        let mut s = [0u8; 4];
+        let mut out = [7.0f32; 2];
+        // x too short.
+        violates(|| {
+            qgemm(
+                &[1.0; 3], 2, 4, 1.0, 0, &packed, &corr, 1, ep, &mut s, &mut out,
+            )
+        });
+        assert_eq!(out, [7.0; 2]);
+        let mut small = [0i8; 3];
+        violates(|| pack_b(&[1; 8], 2, 4, &mut small));
+        assert_eq!(small, [0; 3]);
+    }
+}
