@@ -22,11 +22,11 @@ use std::path::PathBuf;
 /// Why reading or making a dataset failed. Every variant names the file it concerns.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
-    #[error("{}: {source}", path.display())]
+    // The I/O error is part of the message (not a `source`), so it is printed once.
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// A bad value in a CSV file: `line` is 1-based and counts the header.
     #[error("{}, line {line}, field `{field}`: {message}", path.display())]

@@ -265,7 +265,7 @@ fn csv_error(path: &Path, e: csv::Error) -> DataError {
     match e.kind() {
         csv::ErrorKind::Io(_) => DataError::Io {
             path: path.to_path_buf(),
-            source: match e.into_kind() {
+            error: match e.into_kind() {
                 csv::ErrorKind::Io(io) => io,
                 _ => std::io::Error::other("csv"),
             },

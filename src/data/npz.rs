@@ -52,9 +52,9 @@ impl Dataset {
     /// Writes the dataset to `path` (see the module docs for the schema).
     pub fn write_npz(&self, path: impl AsRef<Path>) -> Result<(), DataError> {
         let path = path.as_ref();
-        let io_err = |source| DataError::Io {
+        let io_err = |error| DataError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         };
         let file = File::create(path).map_err(io_err)?;
         let mut w = BufWriter::new(file);
@@ -122,9 +122,9 @@ impl Dataset {
     /// checking every array's presence, dtype, shape and value range.
     pub fn read_npz(path: impl AsRef<Path>) -> Result<Self, DataError> {
         let path = path.as_ref();
-        let file = File::open(path).map_err(|source| DataError::Io {
+        let file = File::open(path).map_err(|error| DataError::Io {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         let mut npz = NpzArchive::new(BufReader::new(file)).map_err(|e| DataError::File {
             path: path.to_path_buf(),
