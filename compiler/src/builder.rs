@@ -19,11 +19,26 @@ use crate::codegen::{self, Generated, Options, Report};
 use crate::error::{Error, Result};
 use crate::import::{self, ImportOptions};
 use crate::passes;
+use crate::quant::{self, CalibSet, Method, QuantConfig, QuantReport};
+
+/// The arithmetic of a compiled model.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum Precision {
+    /// Everything in f32 (the default).
+    #[default]
+    F32,
+    /// int8 post-training quantisation of every `Linear` (see [`crate::quant`]), calibrated on
+    /// `calib`: an `.npz` with one array per graph input (leading axis = samples) or an ONNX
+    /// test-set folder.
+    Int8 { calib: PathBuf, method: Method },
+}
 
 struct ModelSpec {
     path: PathBuf,
     module: Option<String>,
     input_shapes: Vec<(String, Vec<usize>)>,
+    precision: Precision,
+    keep_f32: Vec<String>,
 }
 
 /// A typed builder: add models, then [`run`](Build::run).
@@ -55,7 +70,26 @@ impl Build {
             path: path.as_ref().to_path_buf(),
             module: None,
             input_shapes: Vec::new(),
+            precision: Precision::F32,
+            keep_f32: Vec::new(),
         });
+        self
+    }
+
+    /// Sets the precision of the model added last.
+    pub fn precision(mut self, p: Precision) -> Build {
+        if let Some(m) = self.models.last_mut() {
+            m.precision = p;
+        }
+        self
+    }
+
+    /// Keeps the `Linear` layers whose fused node name contains `node` in f32 (int8 models
+    /// only; a name that matches no layer is an error).
+    pub fn keep_f32(mut self, node: &str) -> Build {
+        if let Some(m) = self.models.last_mut() {
+            m.keep_f32.push(node.to_string());
+        }
         self
     }
 
@@ -99,18 +133,28 @@ impl Build {
         for m in &self.models {
             if self.cargo {
                 println!("cargo:rerun-if-changed={}", m.path.display());
+                if let Precision::Int8 { calib, .. } = &m.precision {
+                    println!("cargo:rerun-if-changed={}", calib.display());
+                }
             }
             let module = match &m.module {
                 Some(n) => n.clone(),
                 None => default_module_name(&m.path),
             };
-            let generated = compile(
-                &m.path,
-                &module,
-                &ImportOptions {
-                    input_shapes: m.input_shapes.clone(),
-                },
-            )?;
+            let opts = ImportOptions {
+                input_shapes: m.input_shapes.clone(),
+            };
+            let generated = match &m.precision {
+                Precision::F32 => compile(&m.path, &module, &opts)?,
+                Precision::Int8 { calib, method } => {
+                    let cfg = QuantConfig {
+                        method: *method,
+                        keep_f32: m.keep_f32.clone(),
+                        ..QuantConfig::default()
+                    };
+                    compile_int8(&m.path, &module, &opts, calib, &cfg, |_, _| {})?.0
+                }
+            };
             built.push(write(&out, &module, &generated)?);
         }
         Ok(built)
@@ -130,9 +174,32 @@ pub fn default_module_name(path: &Path) -> String {
 pub fn compile(path: &Path, module: &str, opts: &ImportOptions) -> Result<Generated> {
     let mut g = import::load(path, opts)?;
     passes::optimize(&mut g)?;
-    match codegen::sampler::euler_steps(&g)? {
-        Some(steps) => codegen::sampler::generate(&g, module, steps),
-        None => codegen::generate(&g, &Options::new(module)),
+    generate(&g, module)
+}
+
+/// Imports, optimises, calibrates on `calib` and quantises one model, and generates it.
+/// `progress(done, total)` follows the calibration samples.
+pub fn compile_int8(
+    path: &Path,
+    module: &str,
+    opts: &ImportOptions,
+    calib: &Path,
+    cfg: &QuantConfig,
+    progress: impl FnMut(usize, usize),
+) -> Result<(Generated, QuantReport)> {
+    let mut g = import::load(path, opts)?;
+    passes::optimize(&mut g)?;
+    let set = CalibSet::load(calib, &g)?;
+    let report = quant::quantize_graph(&mut g, &set, cfg, progress)?;
+    let generated = generate(&g, module)?;
+    Ok((generated, report))
+}
+
+/// Generates an optimised (and possibly quantised) graph: flow heads get the sampler.
+pub fn generate(g: &crate::ir::Graph, module: &str) -> Result<Generated> {
+    match codegen::sampler::euler_steps(g)? {
+        Some(steps) => codegen::sampler::generate(g, module, steps),
+        None => codegen::generate(g, &Options::new(module)),
     }
 }
 

@@ -7,6 +7,7 @@
 //! | [`ir`] | tensors, values, nodes: the one currency between stages |
 //! | [`ops`] | one file per op: attributes, shape rule, reference evaluation |
 //! | [`passes`] | shape inference with constant folding, dead-node and identity elimination |
+//! | [`quant`] | int8 post-training quantisation: calibration, `Linear → QLinear` |
 //! | [`interp`] | the reference interpreter: the oracle for every later stage |
 //! | [`codegen`] | lowering to `blind-runtime` calls, memory plan, weight blob, module emission |
 //! | [`builder`] | the `build.rs` API ([`Build`]) |
@@ -22,6 +23,7 @@ pub mod ir;
 pub mod onnx;
 pub mod ops;
 pub mod passes;
+pub mod quant;
 pub mod testset;
 pub mod verify;
 

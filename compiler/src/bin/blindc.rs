@@ -86,7 +86,43 @@ enum Cmd {
         #[arg(long)]
         module: Option<String>,
         #[command(flatten)]
+        quant: QuantArgs,
+        #[command(flatten)]
         shapes: ShapeArgs,
+    },
+    /// Make calibration sets: the encoder's (histories, subsampled) and the heads' (the
+    /// encoder's tokens on those histories; for the flow head also the states and times of its
+    /// sampler's trajectory from a zero base and seeded Gaussian bases).
+    CalibSet {
+        /// The encoder model.
+        #[arg(long)]
+        encoder: PathBuf,
+        /// The AR head model (writes ar_head.npz).
+        #[arg(long)]
+        ar_head: Option<PathBuf>,
+        /// The flow head model (writes flow_head.npz).
+        #[arg(long)]
+        flow_head: Option<PathBuf>,
+        /// Encoder-input .npz files (arrays named after the encoder's inputs, leading axis =
+        /// samples) or test-set folders.
+        #[arg(long, required = true, num_args = 1..)]
+        histories: Vec<PathBuf>,
+        /// Take every N-th history of each file.
+        #[arg(long, default_value_t = 25)]
+        every: usize,
+        /// At most this many histories per file.
+        #[arg(long, default_value_t = 8)]
+        per_file: usize,
+        /// Histories (from the start of the selection) that the flow set follows through the
+        /// sampler; each gives EULER_STEPS samples.
+        #[arg(long, default_value_t = 4)]
+        flow_histories: usize,
+        /// Seed of the Gaussian bases.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Output folder (encoder.npz, ar_head.npz, flow_head.npz).
+        #[arg(short, long)]
+        out: PathBuf,
     },
     /// Check the generated code itself: build the modules into a testbench crate with cargo,
     /// run it on ONNX test sets and compare, with the same rules and exit codes as `check`.
@@ -124,6 +160,35 @@ struct TolArgs {
     /// Relative tolerance for float outputs.
     #[arg(long, default_value_t = 1e-4)]
     rtol: f64,
+}
+
+#[derive(Args)]
+struct QuantArgs {
+    /// Arithmetic of the generated code: f32, or int8 (post-training quantisation of every
+    /// Linear, calibrated on --calib).
+    #[arg(long, default_value = "f32", value_parser = ["f32", "int8"])]
+    precision: String,
+    /// Calibration data for int8: an .npz (one array per graph input, leading axis = samples)
+    /// or an ONNX test-set folder; one per model, in order (or one for a single model).
+    #[arg(long, num_args = 1..)]
+    calib: Vec<PathBuf>,
+    /// How the activation clipping range is chosen: minmax, percentile (99.99), percentile:P
+    /// or mse.
+    #[arg(long, default_value = "mse", value_parser = blind_compiler::quant::Method::parse)]
+    calib_method: blind_compiler::quant::Method,
+    /// Keep the Linear layers whose node name contains NODE in f32 (repeatable).
+    #[arg(long = "keep-f32", value_name = "NODE", num_args = 1..)]
+    keep_f32: Vec<String>,
+}
+
+impl QuantArgs {
+    fn config(&self) -> blind_compiler::quant::QuantConfig {
+        blind_compiler::quant::QuantConfig {
+            method: self.calib_method,
+            keep_f32: self.keep_f32.clone(),
+            ..Default::default()
+        }
+    }
 }
 
 #[derive(Args)]
@@ -167,8 +232,27 @@ fn main() -> ExitCode {
             models,
             out,
             module,
+            quant,
             shapes,
-        } => compile(&models, &out, module, &shapes.options()),
+        } => compile(&models, &out, module, &quant, &shapes.options()),
+        Cmd::CalibSet {
+            encoder,
+            ar_head,
+            flow_head,
+            histories,
+            every,
+            per_file,
+            flow_histories,
+            seed,
+            out,
+        } => calib_set(
+            &encoder,
+            ar_head.as_deref(),
+            flow_head.as_deref(),
+            &histories,
+            (every, per_file, flow_histories, seed),
+            &out,
+        ),
         Cmd::Verify {
             models,
             data,
@@ -429,21 +513,77 @@ fn print_comparison(name: &str, c: &Comparison) {
     }
 }
 
+fn progress_bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
 fn compile(
     models: &[PathBuf],
     out: &Path,
     module: Option<String>,
+    quant: &QuantArgs,
     opts: &ImportOptions,
 ) -> Result<bool> {
     if module.is_some() && models.len() != 1 {
         bail!("--module is only allowed with a single model");
     }
-    for model in models {
+    let int8 = quant.precision == "int8";
+    if int8 && quant.calib.len() != models.len() {
+        bail!(
+            "--precision int8 needs one --calib per model ({} models, {} calibration sets)",
+            models.len(),
+            quant.calib.len()
+        );
+    }
+    if !int8 && (!quant.calib.is_empty() || !quant.keep_f32.is_empty()) {
+        bail!("--calib and --keep-f32 need --precision int8");
+    }
+    for (mi, model) in models.iter().enumerate() {
         let module = module
             .clone()
             .unwrap_or_else(|| builder::default_module_name(model));
         let start = std::time::Instant::now();
-        let generated = builder::compile(model, &module, opts)?;
+        let generated = if int8 {
+            let calib = &quant.calib[mi];
+            let mut pb: Option<indicatif::ProgressBar> = None;
+            let (generated, report) =
+                builder::compile_int8(model, &module, opts, calib, &quant.config(), |d, n| {
+                    pb.get_or_insert_with(|| progress_bar(n, "calibrating"))
+                        .set_position(d as u64)
+                })?;
+            if let Some(pb) = pb {
+                pb.finish_and_clear();
+            }
+            let q = report.layers.iter().filter(|l| l.x_scale.is_some()).count();
+            say!(
+                "{}: int8, {} calibration samples, method {}: {q} of {} Linear layers quantised",
+                model.display(),
+                report.samples,
+                report.method,
+                report.layers.len()
+            );
+            for l in &report.layers {
+                say!(
+                    "  {:<56} K {:>4} N {:>4}  max|x| {:>9.4}  clip {:>9.4}  {}",
+                    shorten(&l.node, 56),
+                    l.k,
+                    l.n,
+                    l.max_abs,
+                    l.clip,
+                    l.reason
+                );
+            }
+            generated
+        } else {
+            builder::compile(model, &module, opts)?
+        };
         let built = builder::write(out, &module, &generated)?;
         let r = &built.report;
         say!(
@@ -470,6 +610,62 @@ fn compile(
             r.kernel_calls,
             r.flops as f64 / 1e6
         );
+    }
+    Ok(true)
+}
+
+fn calib_set(
+    encoder: &Path,
+    ar_head: Option<&Path>,
+    flow_head: Option<&Path>,
+    histories: &[PathBuf],
+    (every, per_file, flow_histories, seed): (usize, usize, usize, u64),
+    out: &Path,
+) -> Result<bool> {
+    use blind_compiler::quant::{CalibSet, calib_set as cs, npz};
+    let opts = ImportOptions::default();
+    let enc = load_optimized(encoder, &opts)?;
+    let mut sets = Vec::new();
+    for h in histories {
+        let set = CalibSet::load(h, &enc)?;
+        sets.push(cs::subsample(&set, every, per_file));
+    }
+    let hist = cs::concat(sets);
+    std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
+    let write = |name: &str, arrays: &[(String, blind_compiler::ir::Tensor)]| -> Result<()> {
+        let p = out.join(name);
+        npz::write(&p, arrays)?;
+        let n = arrays.first().map_or(0, |(_, t)| t.shape()[0]);
+        say!("{}: {n} samples", p.display());
+        Ok(())
+    };
+    write("encoder.npz", &cs::to_arrays(&enc, &hist)?)?;
+    if ar_head.is_none() && flow_head.is_none() {
+        return Ok(true);
+    }
+    let pb = progress_bar(hist.samples.len(), "encoder");
+    let mut tokens = Vec::new();
+    for s in &hist.samples {
+        let one = CalibSet {
+            source: hist.source.clone(),
+            samples: vec![s.clone()],
+        };
+        tokens.extend(cs::encoder_outputs(&enc, &one)?);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    if ar_head.is_some() {
+        write("ar_head.npz", &cs::tokens_arrays(&tokens)?)?;
+    }
+    if let Some(f) = flow_head {
+        let g = load_optimized(f, &opts)?;
+        let steps = blind_compiler::codegen::sampler::euler_steps(&g)?
+            .with_context(|| format!("{}: no 'blind.euler_steps' metadata", f.display()))?;
+        let n = flow_histories.min(tokens.len());
+        write(
+            "flow_head.npz",
+            &cs::flow_arrays(&g, &tokens[..n], steps, seed)?,
+        )?;
     }
     Ok(true)
 }
