@@ -3,7 +3,11 @@
 Run from the repository root (regenerates models/blind/ and models/fixtures/
 from scratch; byte-identical on every run):
 
-    models/python/.venv/bin/python models/python/export.py
+    models/python/.venv/bin/python models/python/export.py [--weights CKPT | --weights random]
+
+--weights defaults to the trained weights models/training/blind_weights.pt
+(written by train.py, see models/training/README.md); `random` exports the
+random-init network of build_models(seed=0) instead.
 
 Writes
     models/blind/{encoder,ar_head,flow_head}.onnx          dynamo exporter, opset 20
@@ -12,13 +16,13 @@ Writes
     models/fixtures/dynamo23/{encoder,flow_head}.onnx      dynamo exporter, opset 23 (Attention op)
 and, next to every X.onnx, X/test_data_set_N/{input,output}_K.pb (make_goldens.py).
 
-All files share the weights of build_models(seed=0) (random init until trained);
-ar_head_nngru is ar_head with its GRUCell swapped for an nn.GRU holding the same
+All files share the same weights; ar_head_nngru is ar_head with its GRUCell swapped for an nn.GRU holding the same
 weights, so it must reproduce ar_head's outputs exactly.
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
 import io
 import json
@@ -38,6 +42,8 @@ MODELS_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPO_ROOT = os.path.dirname(MODELS_DIR)
 OUT_DIRS = ("blind", "fixtures")
 FORBIDDEN = (b"/root", b"/work", b"/home", b"site-packages")
+DEFAULT_WEIGHTS = os.path.join(MODELS_DIR, "training", "blind_weights.pt")
+TRAINING_NOTE = os.path.join(MODELS_DIR, "training", "weights.txt")
 
 IO_NAMES = {
     "encoder": (["speed", "curvature", "indicator", "vehicle_type"], ["tokens"]),
@@ -64,14 +70,28 @@ def floats_json(xs) -> str:
     return json.dumps([float(x) for x in xs], separators=(",", ":"))
 
 
-def metadata(key: str, exporter: str, opset: int) -> dict[str, str]:
+def weights_path(arg: str | None) -> str | None:
+    """None for random init, else the checkpoint path."""
+    if arg == "random":
+        return None
+    return arg or DEFAULT_WEIGHTS
+
+
+def training_note() -> str:
+    with open(TRAINING_NOTE, encoding="utf-8") as f:
+        return " ".join(f.read().split())
+
+
+def metadata(key: str, exporter: str, opset: int, trained: bool = False) -> dict[str, str]:
     graph = "ar_head" if key.startswith("ar_head") else key
     md = {
         "blind.graph": graph,
         "blind.seed": str(SEED),
-        "blind.weights": "random-init",
+        "blind.weights": "trained" if trained else "random-init",
         "blind.export": f"{exporter}-opset{opset}",
     }
+    if trained:
+        md["blind.training"] = training_note()
     if key == "ar_head_nngru":
         md["blind.variant"] = "nn_gru"
     if graph == "encoder":
@@ -222,17 +242,23 @@ def check(path: str) -> str:
     return f"checker ok, shape inference ok, {static}/{len(vis)} tensors static"
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Export the BLInD graphs, fixtures and goldens.")
+    ap.add_argument("--weights", default=None,
+                    help="train.py checkpoint (default models/training/blind_weights.pt); 'random' for random init")
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    weights = weights_path(args.weights)
     for d in OUT_DIRS:
         shutil.rmtree(os.path.join(MODELS_DIR, d), ignore_errors=True)
-    models = bm.build_models(SEED)
+    models = bm.build_models(SEED, weights)
+    print("weights:", os.path.relpath(weights, REPO_ROOT) if weights else "random-init (seed 0)")
 
     all_ops: collections.Counter[str] = collections.Counter()
     written: list[tuple[str, str]] = []
     for rel, key, exporter, opset in EXPORTS:
         m = export_one(models[key], key, exporter, opset)
-        m = postprocess(m, metadata(key, exporter, opset))
+        m = postprocess(m, metadata(key, exporter, opset, trained=weights is not None))
         path = os.path.join(MODELS_DIR, rel)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         data = m.SerializeToString(deterministic=True)

@@ -21,7 +21,7 @@ by less than MIN_LOGIT_GAP / MIN_PROB_GAP in PyTorch) are skipped, so every
 correct implementation must reproduce the integer outputs.
 
 Normally run through export.py; standalone (goldens only, files must exist):
-    models/python/.venv/bin/python models/python/make_goldens.py
+    models/python/.venv/bin/python models/python/make_goldens.py [--weights CKPT | --weights random]
 """
 
 from __future__ import annotations
@@ -182,10 +182,15 @@ def write_all(models_dir: str, exported: list[tuple[str, str]], models: dict[str
 
 
 def main() -> int:
+    import argparse
+
     import export
 
+    ap = argparse.ArgumentParser(description="Golden sets for the exported graphs (the .onnx files must exist).")
+    ap.add_argument("--weights", default=None, help="as for export.py: the weights the .onnx files were exported with")
+    args = ap.parse_args()
     torch.set_num_threads(1)
-    models = bm.build_models(export.SEED)
+    models = bm.build_models(export.SEED, export.weights_path(args.weights))
     write_all(export.MODELS_DIR, [(rel, key) for rel, key, _, _ in export.EXPORTS], models)
     return 0
 
