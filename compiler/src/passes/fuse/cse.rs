@@ -12,9 +12,14 @@ use std::collections::HashMap;
 use crate::error::Result;
 use crate::ir::{Graph, ValueId};
 
+/// A constant by value: dtype, shape, little-endian bytes.
+type ConstKey = (String, Vec<usize>, Vec<u8>);
+/// A node by what it computes: the op (attributes included) and its canonical inputs.
+type NodeKey = (String, Vec<Option<ValueId>>);
+
 pub fn run(g: &mut Graph) -> Result<usize> {
     let mut canon: Vec<ValueId> = (0..g.values.len()).collect();
-    let mut consts: HashMap<(String, Vec<usize>, Vec<u8>), ValueId> = HashMap::new();
+    let mut consts: HashMap<ConstKey, ValueId> = HashMap::new();
     for (id, v) in g.values.iter().enumerate() {
         if let Some(t) = &v.konst {
             let key = (
@@ -25,7 +30,7 @@ pub fn run(g: &mut Graph) -> Result<usize> {
             canon[id] = *consts.entry(key).or_insert(id);
         }
     }
-    let mut seen: HashMap<(String, Vec<Option<ValueId>>), Vec<Option<ValueId>>> = HashMap::new();
+    let mut seen: HashMap<NodeKey, Vec<Option<ValueId>>> = HashMap::new();
     let mut merged = 0;
     for n in &g.nodes {
         let inputs: Vec<Option<ValueId>> = n.inputs.iter().map(|i| i.map(|i| canon[i])).collect();
