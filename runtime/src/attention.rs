@@ -193,6 +193,28 @@ pub fn attention(
     if rows_per_pass == 0 {
         return;
     }
+    // K and V shared by the whole batch (batch stride 0) and contiguous query / output rows
+    // across batch entries: the batch's queries are one longer sequence against the same
+    // keys, so each head's keys are packed once instead of once per batch entry. Only without
+    // a mask or causal limit, which depend on the batch entry and the row.
+    if d.batch > 1
+        && kl.batch == 0
+        && vl.batch == 0
+        && matches!(mask, Mask::None)
+        && causal.is_none()
+        && ql.batch == d.q_len.saturating_mul(ql.row)
+        && ol.batch == d.q_len.saturating_mul(ol.row)
+    {
+        let merged = AttnDims {
+            batch: 1,
+            q_len: d.q_len.saturating_mul(d.batch),
+            ..d
+        };
+        attention(
+            q, ql, k, kl, v, vl, out, ol, mask, scores, merged, scale, causal, softcap,
+        );
+        return;
+    }
     if rows_per_pass < 4 && rows_per_pass < d.q_len {
         row_at_a_time(
             q, ql, k, kl, v, vl, out, ol, mask, scores, dims, scale, causal, softcap,

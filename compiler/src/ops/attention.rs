@@ -782,8 +782,13 @@ mod lower {
                 let q = n.in_ty(0).ok()?;
                 let k = n.in_ty(1).ok()?;
                 let rank = q.rank();
-                let q_len = q.shape[rank.checked_sub(2)?];
+                let mut q_len = q.shape[rank.checked_sub(2)?];
                 let kv_len = k.shape[k.rank().checked_sub(2)?];
+                // K / V of batch 1 for a larger query batch: the kernel runs the batch's
+                // queries as one sequence (without a mask), so the rows of all of them.
+                if k.shape[0] == 1 && q.shape[0] > 1 && !n.has_input(3) && !self.is_causal {
+                    q_len = q_len.saturating_mul(q.shape[0]);
+                }
                 Some(blind_runtime::attention::AttnDims {
                     batch: 1,
                     q_heads: 1,
