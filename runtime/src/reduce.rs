@@ -125,6 +125,12 @@ fn arg_scan(
         .zip(x.chunks_exact(slab))
         .take(outer)
     {
+        if inner == 1
+            && let (Some(o), Some(i)) = (os.first_mut(), first_extreme(xs, &replaces))
+        {
+            *o = i as i64;
+            continue;
+        }
         for (c, o) in os.iter_mut().enumerate() {
             let mut lane = xs.iter().skip(c).step_by(inner).copied().enumerate();
             let Some((_, mut best)) = lane.next() else {
@@ -140,6 +146,37 @@ fn arg_scan(
             *o = best_i as i64;
         }
     }
+}
+
+/// The index [`arg_scan`]'s scan finds in a contiguous row, for the first-index rule
+/// (`replaces` is `v > best` or `v < best`; `None` for the last-index rules): the extreme value
+/// in 16 independent lanes (a NaN never replaces a lane's value, as in the scan; a NaN first
+/// element keeps index 0), then the first element equal to it. Equal values (±0 included)
+/// are one value to both, so the index is the scan's.
+fn first_extreme(xs: &[f32], replaces: &impl Fn(f32, f32) -> bool) -> Option<usize> {
+    const L: usize = 16;
+    let &x0 = xs.first()?;
+    // The last-index rules replace on equality; they keep the scan.
+    if replaces(x0, x0) {
+        return None;
+    }
+    if x0.is_nan() {
+        return Some(0);
+    }
+    let mut lanes = [x0; L];
+    let mut chunks = xs.chunks_exact(L);
+    for c in &mut chunks {
+        for (m, &v) in lanes.iter_mut().zip(c) {
+            *m = if replaces(v, *m) { v } else { *m };
+        }
+    }
+    let mut best = x0;
+    for &v in lanes.iter().chain(chunks.remainder()) {
+        if replaces(v, best) {
+            best = v;
+        }
+    }
+    xs.iter().position(|&v| v == best)
 }
 
 /// Value order used by [`topk`]: NaN above every number (NaNs equal), −0 equal to +0.
@@ -314,6 +351,49 @@ mod tests {
                 .collect();
             ok(|| reduce_mean(&x, &mut out, outer, axis, inner));
             assert_eq!(out, mean);
+        }
+    }
+
+    /// The scan as the docs state it, one element at a time.
+    fn naive_arg(row: &[f32], replaces: impl Fn(f32, f32) -> bool) -> i64 {
+        let (mut best, mut at) = (row[0], 0);
+        for (i, &v) in row.iter().enumerate().skip(1) {
+            if replaces(v, best) {
+                best = v;
+                at = i;
+            }
+        }
+        at as i64
+    }
+
+    #[test]
+    fn long_rows_match_the_scan() {
+        // Rows longer than the 16 lanes, with ties, signed zeros and NaNs anywhere.
+        let mut rng = Rng::new(31);
+        let pool = [0.0f32, -0.0, 1.0, -1.0, 2.5, NAN, 2.5, -7.0];
+        for len in [1usize, 15, 16, 17, 40, 64, 256, 257] {
+            for _ in 0..200 {
+                let row: Vec<f32> = (0..len)
+                    .map(|_| pool[rng.below(pool.len() as u64) as usize])
+                    .collect();
+                for last in [false, true] {
+                    let mut got = [0i64];
+                    ok(|| argmax(&row, &mut got, 1, len, 1, last));
+                    let want = if last {
+                        naive_arg(&row, |v, b| v >= b)
+                    } else {
+                        naive_arg(&row, |v, b| v > b)
+                    };
+                    assert_eq!(got[0], want, "argmax {row:?} last={last}");
+                    ok(|| argmin(&row, &mut got, 1, len, 1, last));
+                    let want = if last {
+                        naive_arg(&row, |v, b| v <= b)
+                    } else {
+                        naive_arg(&row, |v, b| v < b)
+                    };
+                    assert_eq!(got[0], want, "argmin {row:?} last={last}");
+                }
+            }
         }
     }
 
