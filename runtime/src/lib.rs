@@ -23,6 +23,7 @@
 //! | [`linalg`] | [`linalg::gemm`], batched [`linalg::matmul`] and [`linalg::matmul_bt`] |
 //! | [`math`] | [`math::expf`]: branch-free (vectorisable) `expf`, bit-identical to `libm::expf` |
 //! | [`norm`] | [`norm::layer_norm`], [`norm::layer_norm_stats`], [`norm::softmax`], [`norm::softmax_inplace`] |
+//! | [`quant`] | ONNX quantization: [`quant::quantize_linear`], [`quant::dequantize_linear`] (per tensor or per axis), [`quant::dynamic_quantize_linear`], [`quant::matmul_integer`] |
 //! | [`reduce`] | [`reduce::reduce_sum`], [`reduce::reduce_mean`], [`reduce::argmax`], [`reduce::argmin`], [`reduce::topk`], [`reduce::cumsum`] |
 //! | [`index`] | data movement: [`index::copy`], [`index::gather`], [`index::concat`], [`index::transpose`], [`index::slice`], [`index::broadcast`] |
 //! | [`attention`](mod@attention) | fused scaled-dot-product [`attention::attention`] with masks, causal masking, grouped-query heads and softcap |
@@ -71,6 +72,7 @@ pub mod linalg;
 pub mod math;
 pub mod norm;
 pub mod qgemm;
+pub mod quant;
 pub mod reduce;
 
 #[cfg(test)]
