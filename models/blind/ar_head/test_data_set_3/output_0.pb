@@ -1,2 +1,2 @@
 
-B	mode_probJ(è>ÏTA>~ÛØ=B¼Œ=(¶u=Èy`={1M=7 G=xª=ª˜=
+B	mode_probJ(Md`>W‚G>G{>a˜í=Çi±=x8„=i¯#=;Ì=‚†=?a°<

@@ -1,1 +1,2 @@
-BspeedJ0’Ú'A)w(A`(A”B(AÃµ&AÿŠ%AW&A2Œ%Aü˜#A¥#A#A>ê"A
+BspeedJ0@ ÕAÙ§ÔAa,ÔAÕÓA…ŞÑA
+?ÑAp¼ÏAáÏAœëÍA^¡ÌAXÈÊA¯qÊA

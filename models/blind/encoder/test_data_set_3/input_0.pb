@@ -1,1 +1,1 @@
-BspeedJ0¢~‰AT‰A0P‰A$‰A&$‰Aé‰AÒ²ˆA ›ˆA:ˆA”;ˆAëˆAÆJ‡A
+BspeedJ0±~Am1€A€	Ai5‚A!X‚AªD‚Ağ«‚A[æ‚AÔ‚AšQƒA&3ƒAg`ƒA
