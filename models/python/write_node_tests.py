@@ -36,6 +36,7 @@ LayerNormalization ReduceMean Attention GRU Gather ArgMax TopK Split Slice
 Concat Reshape Transpose Unsqueeze Squeeze Expand Where Equal Cast Shape
 ConstantOfShape Constant Identity Mod Cos Sin CumSum Relu Range Neg Exp Less
 Not ReduceSum Max Min Clip
+QuantizeLinear DequantizeLinear MatMulInteger DynamicQuantizeLinear
 """.split()
 
 MAX_CASE_BYTES = 1 << 20
