@@ -11,6 +11,7 @@ pub mod data;
 pub mod eval;
 pub mod kinematics;
 pub mod metrics;
+pub mod npz;
 pub mod plot;
 pub mod predictor;
 pub mod types;

@@ -256,27 +256,18 @@ impl IntentModel for ArPredictor {
 }
 
 /// Flow state: K candidates × 10 waypoints × (x, y), in `traj_scale` units.
+/// The encoder's output as the heads read it.
+pub type Tokens =
+    [f32; flow_head::TOKENS_SHAPE[0] * flow_head::TOKENS_SHAPE[1] * flow_head::TOKENS_SHAPE[2]];
+
 pub type FlowState = [f32; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2];
 
 /// Integrates the flow from the bases in `x` (overwritten with the samples, still in
-/// `traj_scale` units): `EULER_STEPS` Euler steps of `flow_head::run`, x ← x + dt·velocity at
-/// t = 0, dt, …, 1 − dt. `inputs.tokens` must hold the encoder output.
-pub fn flow_euler(
-    arena: &mut flow_head::Arena,
-    inputs: &mut flow_head::Inputs,
-    outputs: &mut flow_head::Outputs,
-    x: &mut FlowState,
-) {
-    let n = flow_head::meta::EULER_STEPS;
-    let dt = 1.0 / n as f32;
-    for s in 0..n {
-        inputs.t = [s as f32 * dt; flow_head::T_SHAPE[0]];
-        inputs.x_t = *x;
-        flow_head::run(arena, inputs, outputs);
-        for (xi, vi) in x.iter_mut().zip(outputs.velocity.iter()) {
-            *xi += dt * vi;
-        }
-    }
+/// `traj_scale` units) with the generated sampler: `EULER_STEPS` Euler steps, x ← x + dt·velocity
+/// at t = 0, dt, …, 1 − dt, the token-only part of the head run once.
+pub fn flow_euler(arena: &mut flow_head::Arena, tokens: &Tokens, x: &mut FlowState) {
+    let bases = *x;
+    flow_head::sample(arena, tokens, &bases, x);
 }
 
 /// The rectified-flow head: candidate 0 deterministic, 1..9 from seeded Gaussian bases;
@@ -285,8 +276,6 @@ pub struct FlowPredictor {
     seed: u64,
     encoder: Encoder,
     arena: Box<flow_head::Arena>,
-    inputs: Box<flow_head::Inputs>,
-    outputs: Box<flow_head::Outputs>,
     state: Box<FlowState>,
 }
 
@@ -298,8 +287,6 @@ impl FlowPredictor {
             seed,
             encoder: Encoder::new(),
             arena: Box::new(flow_head::Arena::new()),
-            inputs: Box::new(flow_head::Inputs::zeroed()),
-            outputs: Box::new(flow_head::Outputs::zeroed()),
             state: Box::new([0.0; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2]),
         }
     }
@@ -331,12 +318,10 @@ impl IntentModel for FlowPredictor {
 
     fn predict(&mut self, history: &History, k: usize, out: &mut Distribution) {
         self.encoder.encode(history);
-        self.inputs.tokens = self.encoder.outputs.tokens;
         Self::bases(self.seed, &mut self.state);
         flow_euler(
             &mut self.arena,
-            &mut self.inputs,
-            &mut self.outputs,
+            &self.encoder.outputs.tokens,
             &mut self.state,
         );
         let k = k.min(MAX_K).min(flow_head::meta::K);

@@ -274,17 +274,9 @@ fn bad_files_are_errors_naming_the_file() {
     // A valid archive missing an array.
     let q = d.join("partial.npz");
     {
-        let mut w = npyz::npz::NpzWriter::create(&q).unwrap();
-        use npyz::WriterBuilder;
-        let mut a = w
-            .array::<f32>("speed", Default::default())
-            .unwrap()
-            .default_dtype()
-            .shape(&[1, 12])
-            .begin_nd()
-            .unwrap();
-        a.extend([0.0f32; 12]).unwrap();
-        a.finish().unwrap();
+        let mut w = blind::npz::NpzWriter::create(&q).unwrap();
+        w.put("speed", &[1, 12], [0.0f32; 12]).unwrap();
+        w.finish().unwrap();
     }
     let e = format!("{:#}", io::read_set(&q).unwrap_err());
     assert!(e.contains("partial.npz") && e.contains("curvature"), "{e}");

@@ -501,7 +501,7 @@ fn npz_round_trip_and_shapes() {
     );
 
     // Shapes and dtypes as numpy sees them.
-    let mut npz = npyz::npz::NpzArchive::open(&path).unwrap();
+    let mut npz = blind::npz::NpzArchive::open(&path).unwrap();
     let mut names: Vec<String> = npz.array_names().map(String::from).collect();
     names.sort();
     let mut expected: Vec<&str> = blind::data::npz::ARRAYS.to_vec();
@@ -537,42 +537,25 @@ fn npz_round_trip_and_shapes() {
 
 /// Writes an `.npz` of `ds` with array `replace` swapped for `data` of `shape` (or dropped).
 fn write_broken(ds: &Dataset, path: &PathBuf, replace: &str, data: Option<(&[u64], Vec<i64>)>) {
-    use npyz::WriterBuilder;
     let bytes = {
         let mut c = std::io::Cursor::new(Vec::new());
         ds.write_npz_to(&mut c).unwrap();
         c.into_inner()
     };
-    let mut src = npyz::npz::NpzArchive::new(std::io::Cursor::new(bytes)).unwrap();
-    let mut out = npyz::npz::NpzWriter::create(path).unwrap();
+    let mut src = blind::npz::NpzArchive::new(std::io::Cursor::new(bytes)).unwrap();
+    let mut out = blind::npz::NpzWriter::create(path).unwrap();
     let names: Vec<String> = src.array_names().map(String::from).collect();
     for name in names {
-        let opts = npyz::zip::write::FileOptions::default();
         if name == replace {
             if let Some((shape, values)) = &data {
-                let mut w = out
-                    .array::<i64>(&name, opts)
-                    .unwrap()
-                    .default_dtype()
-                    .shape(shape)
-                    .begin_nd()
-                    .unwrap();
-                w.extend(values.iter().copied()).unwrap();
-                w.finish().unwrap();
+                out.put(&name, shape, values.iter().copied()).unwrap();
             }
             continue;
         }
-        let zip = src.zip_archive();
-        let mut f = zip.by_name(&format!("{name}.npy")).unwrap();
-        let mut raw = Vec::new();
-        std::io::Read::read_to_end(&mut f, &mut raw).unwrap();
-        drop(f);
-        out.zip_writer()
-            .start_file(format!("{name}.npy"), opts)
-            .unwrap();
-        std::io::Write::write_all(out.zip_writer(), &raw).unwrap();
+        let raw = src.raw(&name).unwrap().unwrap();
+        out.put_raw(&name, &raw).unwrap();
     }
-    out.zip_writer().finish().unwrap();
+    out.finish().unwrap();
 }
 
 #[test]

@@ -4,11 +4,8 @@ use std::fs::File;
 use std::io::{BufWriter, Read, Seek};
 use std::path::Path;
 
+use crate::npz::{NpzArchive, NpzWriter};
 use anyhow::{Context, Result, anyhow, bail, ensure};
-use npyz::WriterBuilder;
-use npyz::npz::{NpzArchive, NpzWriter};
-use npyz::zip::DateTime;
-use npyz::zip::write::FileOptions;
 
 use super::collision::{OBS_TIMES, OrientedBox};
 use super::scenario::{AebSet, Kind, MAX_OBS, Sample, TpScenario};
@@ -115,8 +112,7 @@ pub fn write_set(path: &Path, set: &AebSet) -> Result<()> {
     let ids: Vec<i32> = s.iter().map(|x| x.scenario as i32).collect();
     write_array(&mut npz, "scenario", &[n], &ids)
         .with_context(|| format!("{}: scenario", path.display()))?;
-    npz.zip_writer()
-        .finish()
+    npz.finish()
         .with_context(|| format!("finishing {}", path.display()))?;
     Ok(())
 }
@@ -126,16 +122,7 @@ where
     T: npyz::AutoSerialize + Copy,
     W: std::io::Write + Seek,
 {
-    let options = FileOptions::default()
-        .compression_method(npyz::zip::CompressionMethod::Deflated)
-        .last_modified_time(DateTime::default());
-    let mut w = npz
-        .array::<T>(name, options)?
-        .default_dtype()
-        .shape(shape)
-        .begin_nd()?;
-    w.extend(data.iter().copied())?;
-    w.finish()?;
+    npz.put(name, shape, data.iter().copied())?;
     Ok(())
 }
 

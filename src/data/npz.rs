@@ -27,9 +27,7 @@ use std::fs::File;
 use std::io::{self, BufReader, BufWriter, Read, Seek, Write};
 use std::path::Path;
 
-use npyz::WriterBuilder;
-use npyz::npz::{NpzArchive, NpzWriter};
-use npyz::zip::{CompressionMethod, DateTime, write::FileOptions};
+use crate::npz::{NpzArchive, NpzWriter};
 
 use super::{Behaviour, DataError, Dataset};
 use crate::types::{HISTORY_LEN, Indicator, STEPS, VehicleType};
@@ -114,7 +112,7 @@ impl Dataset {
         )?;
         put(&mut npz, "group", &[n], self.group.iter().copied())?;
         put(&mut npz, "behaviour", &[n], self.behaviour.iter().copied())?;
-        npz.zip_writer().finish()?;
+        npz.finish()?;
         Ok(())
     }
 
@@ -215,16 +213,7 @@ where
     T: npyz::AutoSerialize,
     W: Write + Seek,
 {
-    let options = FileOptions::default()
-        .compression_method(CompressionMethod::Deflated)
-        .last_modified_time(DateTime::default());
-    let mut w = npz
-        .array::<T>(name, options)?
-        .default_dtype()
-        .shape(shape)
-        .begin_nd()?;
-    w.extend(data)?;
-    w.finish()
+    npz.put(name, shape, data)
 }
 
 fn rows<T: Copy, const K: usize>(flat: &[T]) -> Vec<[T; K]> {
