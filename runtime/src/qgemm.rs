@@ -104,6 +104,8 @@ pub fn zero_point_correction(w: &[i8], k: usize, n: usize, zp: i8, out: &mut [i3
 pub fn quantize(x: f32, scale: f32, zp: i8) -> i8 {
     // 1.5 · 2^23: adding and subtracting it rounds |v| ≤ 2^22 to an integer, ties to even.
     const MAGIC: f32 = 12_582_912.0;
+    // Not `clamp`: that keeps a NaN, this maps it to -256.
+    #[allow(clippy::manual_clamp)]
     let v = (x / scale).max(-256.0).min(256.0);
     let r = (v + MAGIC) - MAGIC;
     (r as i32 + zp as i32).clamp(-128, 127) as i8
@@ -399,6 +401,7 @@ mod tests {
     use std::vec;
     use std::vec::Vec;
 
+    #[allow(clippy::too_many_arguments)]
     fn naive(
         x: &[f32],
         m: usize,

@@ -90,6 +90,46 @@ enum Cmd {
         #[command(flatten)]
         shapes: ShapeArgs,
     },
+    /// What int8 costs: run the f32 and int8 builds (optimised and quantised graphs through the
+    /// reference interpreter) on an evaluation set; print a report (outputs, task-level
+    /// agreement, the layers where divergence starts) and write it as markdown / JSON.
+    ///
+    /// MODEL is a pipeline: the encoder and/or the AR and flow heads (recognised by their
+    /// `blind.graph` metadata, else by their inputs). With the encoder, --eval holds encoder
+    /// inputs (histories) and each build's heads read its own tokens; without, the head's
+    /// inputs.
+    Compare {
+        /// ONNX models (encoder, ar_head, flow_head; any subset).
+        #[arg(required = true)]
+        models: Vec<PathBuf>,
+        /// Calibration data, one per model in order.
+        #[arg(long, required = true, num_args = 1..)]
+        calib: Vec<PathBuf>,
+        /// Evaluation data (.npz or test-set folders; concatenated).
+        #[arg(long, required = true, num_args = 1..)]
+        eval: Vec<PathBuf>,
+        /// Use every N-th evaluation sample.
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        /// onnxruntime-quantised (QDQ) models, one per model in order: compared against f32
+        /// the same way (outputs and task level; no per-layer matching).
+        #[arg(long, num_args = 1..)]
+        ort_quantized: Vec<PathBuf>,
+        /// Seed of the flow sampler's Gaussian bases.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Write the report as markdown.
+        #[arg(long)]
+        md: Option<PathBuf>,
+        /// Write the report as JSON (every layer included).
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[arg(long, default_value = "mse", value_parser = blind_compiler::quant::Method::parse)]
+        calib_method: blind_compiler::quant::Method,
+        /// Keep the Linear layers whose node name contains NODE in f32 (repeatable).
+        #[arg(long = "keep-f32", value_name = "NODE", num_args = 1..)]
+        keep_f32: Vec<String>,
+    },
     /// Make calibration sets: the encoder's (histories, subsampled) and the heads' (the
     /// encoder's tokens on those histories; for the flow head also the states and times of its
     /// sampler's trajectory from a zero base and seeded Gaussian bases).
@@ -235,6 +275,32 @@ fn main() -> ExitCode {
             quant,
             shapes,
         } => compile(&models, &out, module, &quant, &shapes.options()),
+        Cmd::Compare {
+            models,
+            calib,
+            eval,
+            every,
+            ort_quantized,
+            seed,
+            md,
+            json,
+            calib_method,
+            keep_f32,
+        } => compare(
+            &models,
+            &calib,
+            &eval,
+            every,
+            &ort_quantized,
+            seed,
+            md.as_deref(),
+            json.as_deref(),
+            &blind_compiler::quant::QuantConfig {
+                method: calib_method,
+                keep_f32,
+                ..Default::default()
+            },
+        ),
         Cmd::CalibSet {
             encoder,
             ar_head,
@@ -610,6 +676,150 @@ fn compile(
             r.kernel_calls,
             r.flops as f64 / 1e6
         );
+    }
+    Ok(true)
+}
+
+/// The pipeline role of a graph: `encoder`, `ar_head` or `flow_head`.
+fn role(g: &Graph) -> &'static str {
+    match g.meta("blind.graph") {
+        Some("encoder") => "encoder",
+        Some("ar_head") => "ar_head",
+        Some("flow_head") => "flow_head",
+        _ => {
+            let has = |n: &str| g.inputs.iter().any(|&i| g.values[i].name == n);
+            if has("x_t") {
+                "flow_head"
+            } else if has("tokens") {
+                "ar_head"
+            } else {
+                "encoder"
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn compare(
+    models: &[PathBuf],
+    calib: &[PathBuf],
+    eval: &[PathBuf],
+    every: usize,
+    ort: &[PathBuf],
+    seed: u64,
+    md: Option<&Path>,
+    json: Option<&Path>,
+    cfg: &blind_compiler::quant::QuantConfig,
+) -> Result<bool> {
+    use blind_compiler::quant::{self, CalibSet, calib_set as cs, compare as cmp};
+    if calib.len() != models.len() {
+        bail!(
+            "--calib needs one calibration set per model ({} models, {} sets)",
+            models.len(),
+            calib.len()
+        );
+    }
+    if !ort.is_empty() && ort.len() != models.len() {
+        bail!(
+            "--ort-quantized needs one model per MODEL ({} models, {} given)",
+            models.len(),
+            ort.len()
+        );
+    }
+    let opts = ImportOptions::default();
+    let mut pairs: Vec<(&'static str, cmp::Pair)> = Vec::new();
+    let mut ort_pairs: Vec<(&'static str, cmp::Pair)> = Vec::new();
+    for (i, m) in models.iter().enumerate() {
+        let g = load_optimized(m, &opts)?;
+        let r = role(&g);
+        if pairs.iter().any(|(x, _)| *x == r) {
+            bail!("{}: a second {r}", m.display());
+        }
+        let set = CalibSet::load(&calib[i], &g)?;
+        let mut q = g.clone();
+        let pb = progress_bar(set.samples.len(), &format!("calibrating {r}"));
+        let rep = quant::quantize_graph(&mut q, &set, cfg, |d, _| pb.set_position(d as u64))?;
+        pb.finish_and_clear();
+        say!(
+            "{r}: {} of {} Linear layers int8 ({} calibration samples, {})",
+            rep.layers.iter().filter(|l| l.x_scale.is_some()).count(),
+            rep.layers.len(),
+            rep.samples,
+            rep.method
+        );
+        if let Some(o) = ort.get(i) {
+            let og = load_optimized(o, &opts)?;
+            ort_pairs.push((
+                r,
+                cmp::Pair {
+                    name: r.into(),
+                    f32: g.clone(),
+                    int8: og,
+                    match_layers: false,
+                },
+            ));
+        }
+        pairs.push((
+            r,
+            cmp::Pair {
+                name: r.into(),
+                f32: g,
+                int8: q,
+                match_layers: true,
+            },
+        ));
+    }
+    let get = |v: &'_ [(&'static str, cmp::Pair)], r: &str| -> Option<usize> {
+        v.iter().position(|(x, _)| *x == r)
+    };
+    let first = &pairs[0].1.f32;
+    let lead = if get(&pairs, "encoder").is_some() {
+        "encoder"
+    } else {
+        role(first)
+    };
+    let lead_g = &pairs[get(&pairs, lead).unwrap_or(0)].1.f32;
+    let mut sets = Vec::new();
+    for e in eval {
+        sets.push(cs::subsample(
+            &CalibSet::load(e, lead_g)?,
+            every,
+            usize::MAX,
+        ));
+    }
+    let set = cs::concat(sets);
+    let run = |v: &[(&'static str, cmp::Pair)], what: &str| -> Result<cmp::Report> {
+        let pick = |r: &str| get(v, r).map(|i| &v[i].1);
+        let pb = progress_bar(set.samples.len(), what);
+        let rep = cmp::compare(
+            pick("encoder"),
+            pick("ar_head"),
+            pick("flow_head"),
+            &set,
+            seed,
+            |d, _| pb.set_position(d as u64),
+        )?;
+        pb.finish_and_clear();
+        Ok(rep)
+    };
+    let ours = run(&pairs, "comparing int8")?;
+    let mut text = ours.markdown("int8 against f32");
+    if !ort_pairs.is_empty() {
+        let theirs = run(&ort_pairs, "comparing onnxruntime QDQ")?;
+        text.push('\n');
+        text.push_str(
+            &theirs
+                .markdown("onnxruntime QDQ against f32")
+                .replacen("# ", "## ", 1)
+                .replace("\n## ", "\n### "),
+        );
+    }
+    say!("{text}");
+    if let Some(p) = md {
+        std::fs::write(p, &text).with_context(|| p.display().to_string())?;
+    }
+    if let Some(p) = json {
+        std::fs::write(p, ours.json()).with_context(|| p.display().to_string())?;
     }
     Ok(true)
 }

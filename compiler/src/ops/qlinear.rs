@@ -66,12 +66,14 @@ pub fn quantize_value(x: f32, scale: f32, zp: i8) -> i8 {
     // 1.5 · 2^23: adding and subtracting it rounds an |v| ≤ 2^22 to the nearest integer, ties
     // to even, in the default rounding mode.
     const MAGIC: f32 = 12_582_912.0;
+    // Not `clamp`: that keeps a NaN, this maps it to -256.
+    #[allow(clippy::manual_clamp)]
     let v = (x / scale).max(-256.0).min(256.0);
     let r = (v + MAGIC) - MAGIC;
     (r as i32 + zp as i32).clamp(-128, 127) as i8
 }
 
-fn scalar_of<'a, T: crate::ir::Elem>(t: &'a Tensor, what: &str) -> OpResult<T> {
+fn scalar_of<T: crate::ir::Elem>(t: &Tensor, what: &str) -> OpResult<T> {
     match t.view::<T>() {
         Ok([v]) => Ok(*v),
         Ok(_) => Err(OpError::new(format!(

@@ -22,6 +22,7 @@
 
 pub mod calib_set;
 pub mod calibrate;
+pub mod compare;
 pub mod npz;
 pub mod quantize;
 
