@@ -23,6 +23,16 @@ impl<W: Write + Seek> NpzWriter<W> {
         }
     }
 
+    /// Starts entry `name.npy`: deflated, with a fixed timestamp.
+    fn start(&mut self, name: &str) -> io::Result<()> {
+        let options = SimpleFileOptions::default()
+            .compression_method(CompressionMethod::Deflated)
+            .last_modified_time(DateTime::default());
+        self.zip
+            .start_file(format!("{name}.npy"), options)
+            .map_err(io::Error::other)
+    }
+
     /// Adds array `name` of `shape` (C order) with the elements of `data`.
     pub fn put<T: npyz::AutoSerialize>(
         &mut self,
@@ -30,12 +40,7 @@ impl<W: Write + Seek> NpzWriter<W> {
         shape: &[u64],
         data: impl IntoIterator<Item = T>,
     ) -> io::Result<()> {
-        let options = SimpleFileOptions::default()
-            .compression_method(CompressionMethod::Deflated)
-            .last_modified_time(DateTime::default());
-        self.zip
-            .start_file(format!("{name}.npy"), options)
-            .map_err(io::Error::other)?;
+        self.start(name)?;
         let mut w = npyz::WriteOptions::new()
             .default_dtype()
             .shape(shape)
@@ -47,12 +52,7 @@ impl<W: Write + Seek> NpzWriter<W> {
 
     /// Adds an entry `name.npy` holding `npy` as given (for tools that copy or patch files).
     pub fn put_raw(&mut self, name: &str, npy: &[u8]) -> io::Result<()> {
-        let options = SimpleFileOptions::default()
-            .compression_method(CompressionMethod::Deflated)
-            .last_modified_time(DateTime::default());
-        self.zip
-            .start_file(format!("{name}.npy"), options)
-            .map_err(io::Error::other)?;
+        self.start(name)?;
         self.zip.write_all(npy)
     }
 

@@ -223,18 +223,23 @@ fn broadcast() {
     }
 }
 
+/// Asserts that `optimize` leaves less than `share` of `model`'s FLOPs after folding.
+fn assert_flops_below(model: &str, share: f64) {
+    let mut g = import::load(&root().join(model), &Default::default()).unwrap();
+    passes::simplify(&mut g).unwrap();
+    let before = passes::flops(&g);
+    passes::optimize(&mut g).unwrap();
+    let after = passes::flops(&g);
+    assert!(
+        (after as f64) < share * before as f64,
+        "{model}: {before} → {after} FLOPs"
+    );
+}
+
 #[test]
 fn flow_step_flops_drop_by_a_quarter() {
     for model in [FLOW_HEAD, L17_FLOW_HEAD, D23_FLOW_HEAD] {
-        let mut g = import::load(&root().join(model), &Default::default()).unwrap();
-        passes::simplify(&mut g).unwrap();
-        let before = passes::flops(&g);
-        passes::optimize(&mut g).unwrap();
-        let after = passes::flops(&g);
-        assert!(
-            (after as f64) < 0.75 * before as f64,
-            "{model}: {before} → {after} FLOPs"
-        );
+        assert_flops_below(model, 0.75);
     }
 }
 
@@ -257,8 +262,9 @@ fn gather_linear() {
 
 #[test]
 fn cse() {
-    // Per AR head: the steps' copies of the mode lookup, the context projection and their sum
-    // (9 + 9 + 9 against step 1 and h0)…
+    // Per AR head: the later decode steps' copies of the mode-embedding lookup, of the context
+    // projection and of their sum merge into the first step's (the first step's sum differs:
+    // its speed and curvature lookups are constants there).
     for (model, n) in MODELS.iter().zip([0, 25, 0, 0, 25, 0, 25, 0, 0]) {
         check_after_prefix(model, "cse", n);
     }
@@ -269,15 +275,7 @@ fn ar_head_flops_drop_by_two_thirds() {
     // The AR head's GRU input products and the speed conditioning of the curvature logits
     // become table lookups, and the decode-invariant parts are computed once.
     for model in [AR_HEAD, L17_AR_HEAD, L17_NNGRU] {
-        let mut g = import::load(&root().join(model), &Default::default()).unwrap();
-        passes::simplify(&mut g).unwrap();
-        let before = passes::flops(&g);
-        passes::optimize(&mut g).unwrap();
-        let after = passes::flops(&g);
-        assert!(
-            (after as f64) < 0.4 * before as f64,
-            "{model}: {before} → {after} FLOPs"
-        );
+        assert_flops_below(model, 0.4);
     }
 }
 
