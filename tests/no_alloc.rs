@@ -1,9 +1,13 @@
-//! `run` allocates nothing: a counting global allocator watches each generated model's `run`.
+//! Inference allocates nothing: a counting global allocator watches each generated model's `run`,
+//! the flow sampler and every predictor's `predict`.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+use blind::baselines::{Ctrv, KCtrv};
 use blind::models::{ar_head, encoder, flow_head};
+use blind::predictor::{ArPredictor, FlowPredictor};
+use blind::types::{Distribution, History, IntentModel};
 
 struct Counting;
 
@@ -64,6 +68,36 @@ fn generated_models_do_not_allocate() {
         0
     );
 
+    let mut x = [0.0f32; 200];
+    let bases = x;
+    assert_eq!(
+        allocations_during(|| flow_head::sample(&mut fa, &eo.tokens, &bases, &mut x)),
+        0
+    );
+
     // The counter itself works.
+    assert!(allocations_during(|| drop(vec![1u8; 16])) >= 1);
+}
+
+#[test]
+fn predict_does_not_allocate() {
+    let mut h = History::default();
+    h.speed = [12.0; 12];
+    h.curvature = [0.01; 12];
+    let mut d = Box::new(Distribution::default());
+    let mut models: Vec<Box<dyn IntentModel>> = vec![
+        Box::new(ArPredictor::new()),
+        Box::new(FlowPredictor::new(42)),
+        Box::new(Ctrv),
+        Box::new(KCtrv),
+    ];
+    for m in models.iter_mut() {
+        m.predict(&h, 10, &mut d); // warm-up
+        let n = allocations_during(|| {
+            m.predict(&h, 10, &mut d);
+            m.predict(&h, 3, &mut d);
+        });
+        assert_eq!(n, 0, "{}", m.name());
+    }
     assert!(allocations_during(|| drop(vec![1u8; 16])) >= 1);
 }

@@ -1,10 +1,7 @@
 //! The predictors on the generated models: determinism, the AR decode, the flow sampler's
-//! seeding, input sanitizing, and no allocation per `predict`.
+//! seeding and input sanitizing (`tests/no_alloc.rs` shows `predict` allocates nothing).
 //!
 //! The shipped weights are random-init, so nothing here asserts accuracy.
-
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 
 use blind::baselines::{Ctrv, KCtrv};
 use blind::kinematics;
@@ -14,36 +11,6 @@ use blind::predictor::{
     ar_mode_values, curvature_of_bin, sanitize, speed_of_bin,
 };
 use blind::types::{Distribution, History, Indicator, IntentModel, MAX_K, STEPS, VehicleType};
-
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations_during(f: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.with(|c| c.get());
-    f();
-    ALLOCATIONS.with(|c| c.get()) - before
-}
 
 /// A gently accelerating left turn with the left indicator on from step 6.
 fn history() -> History {
@@ -280,25 +247,4 @@ fn from_codes_rejects_out_of_range_codes() {
     let e = History::from_codes(h.speed, h.curvature, ind, -1).unwrap_err();
     assert_eq!(e, InputError::VehicleType { code: -1 });
     assert!(e.to_string().contains("vehicle_type = -1"));
-}
-
-#[test]
-fn predict_does_not_allocate() {
-    let h = history();
-    let mut d = Box::new(Distribution::default());
-    let mut models: Vec<Box<dyn IntentModel>> = vec![
-        Box::new(ArPredictor::new()),
-        Box::new(FlowPredictor::new(42)),
-        Box::new(Ctrv),
-        Box::new(KCtrv),
-    ];
-    for m in models.iter_mut() {
-        m.predict(&h, 10, &mut d); // warm-up
-        let n = allocations_during(|| {
-            m.predict(&h, 10, &mut d);
-            m.predict(&h, 3, &mut d);
-        });
-        assert_eq!(n, 0, "{}", m.name());
-    }
-    assert!(allocations_during(|| drop(vec![1u8; 16])) >= 1);
 }
