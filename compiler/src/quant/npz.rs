@@ -28,7 +28,10 @@ pub fn read(path: &Path) -> Result<Vec<(String, Tensor)>> {
         let mut f = zip
             .by_index(i)
             .map_err(|e| bad(path, format!("zip member {i}: {e}")))?;
-        let name = f.name().to_string();
+        let name = f
+            .name()
+            .map_err(|e| bad(path, format!("zip member {i}: {e}")))?
+            .to_string();
         let Some(stem) = name.strip_suffix(".npy") else {
             continue;
         };
@@ -152,8 +155,10 @@ pub fn write(path: &Path, arrays: &[(String, Tensor)]) -> Result<()> {
     };
     let file = std::fs::File::create(path).map_err(io)?;
     let mut zip = zip::ZipWriter::new(file);
-    let opts =
-        zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+    // A fixed timestamp: identical arrays give identical bytes.
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated)
+        .last_modified_time(zip::DateTime::default());
     for (name, t) in arrays {
         zip.start_file(format!("{name}.npy"), opts)
             .map_err(|e| bad(path, format!("array '{name}': {e}")))?;
