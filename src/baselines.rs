@@ -103,8 +103,10 @@ mod tests {
 
     #[test]
     fn ctrv_is_one_constant_arc() {
-        let mut h = History::default();
-        h.speed = [10.0; 12];
+        let mut h = History {
+            speed: [10.0; 12],
+            ..Default::default()
+        };
         h.curvature[11] = 0.02;
         let mut d = Distribution::default();
         Ctrv.predict(&h, 10, &mut d);
@@ -119,8 +121,10 @@ mod tests {
 
     #[test]
     fn kctrv_first_is_ctrv_and_spreads_left_then_right() {
-        let mut h = History::default();
-        h.speed = [8.0; 12];
+        let h = History {
+            speed: [8.0; 12],
+            ..Default::default()
+        };
         let (mut a, mut b) = (Distribution::default(), Distribution::default());
         Ctrv.predict(&h, 1, &mut a);
         KCtrv.predict(&h, 5, &mut b);

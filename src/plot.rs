@@ -465,8 +465,10 @@ mod tests {
 
     #[test]
     fn history_path_ends_at_origin_and_lies_behind() {
-        let mut h = History::default();
-        h.speed = [10.0; HISTORY_LEN];
+        let h = History {
+            speed: [10.0; HISTORY_LEN],
+            ..Default::default()
+        };
         let p = history_path(&h);
         assert_eq!(p[HISTORY_LEN - 1], [0.0, 0.0]);
         assert!(
@@ -478,9 +480,11 @@ mod tests {
     #[test]
     fn history_path_continues_a_constant_arc() {
         // Driving the past backwards and the future forwards on one circle.
-        let mut h = History::default();
-        h.speed = [10.0; HISTORY_LEN];
-        h.curvature = [0.05; HISTORY_LEN];
+        let h = History {
+            speed: [10.0; HISTORY_LEN],
+            curvature: [0.05; HISTORY_LEN],
+            ..Default::default()
+        };
         let p = history_path(&h);
         for q in &p {
             let r = (q[0].powi(2) + (q[1] - 20.0).powi(2)).sqrt();

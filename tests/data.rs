@@ -502,7 +502,7 @@ fn npz_round_trip_and_shapes() {
 
     // Shapes and dtypes as numpy sees them.
     let mut npz = blind::npz::NpzArchive::open(&path).unwrap();
-    let mut names: Vec<String> = npz.array_names().map(String::from).collect();
+    let mut names: Vec<String> = npz.array_names().collect();
     names.sort();
     let mut expected: Vec<&str> = blind::data::npz::ARRAYS.to_vec();
     expected.sort();
@@ -544,7 +544,7 @@ fn write_broken(ds: &Dataset, path: &PathBuf, replace: &str, data: Option<(&[u64
     };
     let mut src = blind::npz::NpzArchive::new(std::io::Cursor::new(bytes)).unwrap();
     let mut out = blind::npz::NpzWriter::create(path).unwrap();
-    let names: Vec<String> = src.array_names().map(String::from).collect();
+    let names: Vec<String> = src.array_names().collect();
     for name in names {
         if name == replace {
             if let Some((shape, values)) = &data {

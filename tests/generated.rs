@@ -209,5 +209,5 @@ fn flow_sampler_equals_the_euler_loop_over_run() {
         "sample vs interpreter: max abs difference {worst:e}"
     );
     // The hoisted part is not repeated.
-    assert!(flow_head::SAMPLE_FLOPS < 10 * flow_head::FLOPS);
+    const { assert!(flow_head::SAMPLE_FLOPS < 10 * flow_head::FLOPS) };
 }

@@ -81,9 +81,11 @@ fn generated_models_do_not_allocate() {
 
 #[test]
 fn predict_does_not_allocate() {
-    let mut h = History::default();
-    h.speed = [12.0; 12];
-    h.curvature = [0.01; 12];
+    let h = History {
+        speed: [12.0; 12],
+        curvature: [0.01; 12],
+        ..Default::default()
+    };
     let mut d = Box::new(Distribution::default());
     let mut models: Vec<Box<dyn IntentModel>> = vec![
         Box::new(ArPredictor::new()),
