@@ -179,8 +179,24 @@ mod tests {
         assert_eq!(s.clip(Method::MinMax), 50.0);
         let p = s.clip(Method::Percentile(99.0));
         assert!((0.95..=1.0).contains(&p), "{p}");
+        // With one far outlier the squared error of clipping it outweighs the finer grid for
+        // the rest: the MSE range is the one of the candidates with the least error, which
+        // here is the full range.
         let m = s.clip(Method::Mse);
-        assert!(m < 50.0 && m > 1.0, "{m}");
+        let abs: Vec<f32> = v.iter().map(|x| x.abs()).collect();
+        assert!(m > 0.0 && m <= 50.0, "{m}");
+        assert!(
+            clip_error(&abs, m) <= clip_error(&abs, p),
+            "{m} vs percentile {p}"
+        );
+        assert!(clip_error(&abs, m) <= clip_error(&abs, 25.0), "{m}");
+        // A wide bulk with a thin tail: clipping the tail wins.
+        let mut tail: Vec<f32> = (0..20_000)
+            .map(|i| (i % 2000) as f32 / 1000.0 - 1.0)
+            .collect();
+        tail.extend([1.3f32, -1.25, 1.2]);
+        let t = stats(&tail).clip(Method::Mse);
+        assert!(t < 1.3 && t >= 1.0, "{t}");
         assert_eq!(stats(&[0.0; 4]).clip(Method::Mse), 0.0);
     }
 
