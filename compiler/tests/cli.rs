@@ -84,7 +84,7 @@ fn inspect_reports_folding_parameters_flops_and_metadata() {
         "IR 8, opset 17",
         "inputs      speed f32[1,12], curvature f32[1,12], indicator i64[1,12], vehicle_type i64[1]",
         "outputs     tokens f32[1,37,64]",
-        "387 as exported",
+        "364 as exported",
         "Constant                  108        0",
         "Shape                       8        0",
         "FLOPs       16.",
