@@ -229,44 +229,17 @@ pub fn gru_gates_packed(
             && scratch.len() >= gru_cell_scratch_len(hidden)
     );
     // `cell` reads one 6H bias (Wb then Rb); Wb is inside `gates`, so that half reads zero.
-    cell_bias_split(
-        gates,
-        h,
-        r_packed,
-        rb,
-        h_out,
-        scratch,
-        [batch, hidden],
-        linear_before_reset,
-    );
-}
-
-#[allow(clippy::too_many_arguments)]
-fn cell_bias_split(
-    gates: &[f32],
-    h: &[f32],
-    r_packed: &[f32],
-    rb: Option<&[f32]>,
-    h_out: &mut [f32],
-    scratch: &mut [f32],
-    [batch, hidden]: [usize; 2],
-    linear_before_reset: bool,
-) {
     cell_with(
         gates,
         h,
         Weights::Gates { r: r_packed },
-        |i: usize| {
-            let h3 = hidden.saturating_mul(3);
-            if i < h3 {
-                0.0
-            } else {
-                rb.and_then(|b| b.get(i - h3)).copied().unwrap_or(0.0)
-            }
+        |i: usize| match i.checked_sub(h3) {
+            Some(k) => rb.and_then(|b| b.get(k)).copied().unwrap_or(0.0),
+            None => 0.0,
         },
         h_out,
         scratch,
-        [batch, hidden.saturating_mul(3), hidden],
+        [batch, h3, hidden],
         linear_before_reset,
         None,
     );

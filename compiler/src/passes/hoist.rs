@@ -50,18 +50,10 @@ pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
             }
         }
     }
-    // Hoisted: invariant node outputs that a step node or a graph output reads.
-    let produced: Vec<bool> = {
-        let mut p = vec![false; g.values.len()];
-        for (ni, n) in g.nodes.iter().enumerate() {
-            if node_inv[ni] {
-                for &o in n.outputs.iter().flatten() {
-                    p[o] = true;
-                }
-            }
-        }
-        p
-    };
+    // Hoisted: invariant node outputs (neither constants nor the fixed inputs) that a step node
+    // or a graph output reads.
+    let produced =
+        |v: ValueId| invariant[v] && g.values[v].konst.is_none() && !g.inputs.contains(&v);
     let mut hoisted: Vec<ValueId> = Vec::new();
     let reads = g
         .nodes
@@ -71,7 +63,7 @@ pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
         .flat_map(|(_, n)| n.inputs.iter().flatten().copied())
         .chain(g.outputs.iter().copied());
     for v in reads {
-        if produced[v] && !hoisted.contains(&v) {
+        if produced(v) && !hoisted.contains(&v) {
             hoisted.push(v);
         }
     }

@@ -196,7 +196,7 @@ mod tests {
             .collect();
         tail.extend([1.3f32, -1.25, 1.2]);
         let t = stats(&tail).clip(Method::Mse);
-        assert!(t < 1.3 && t >= 1.0, "{t}");
+        assert!((1.0..1.3).contains(&t), "{t}");
         assert_eq!(stats(&[0.0; 4]).clip(Method::Mse), 0.0);
     }
 

@@ -154,11 +154,7 @@ fn fold_table(
 }
 
 pub fn run(g: &mut Graph) -> Result<usize> {
-    Ok(rewrite_all_lookups(g))
-}
-
-fn rewrite_all_lookups(g: &mut Graph) -> usize {
-    super::pattern::rewrite_all(g, find, |g, mut m| {
+    Ok(super::pattern::rewrite_all(g, find, |g, mut m| {
         let name = fused_name(g, &m.nodes, "gather_linear");
         m.parts.sort_by_key(|p| p.3);
         let others: Vec<&(Part, usize, usize, usize)> = m
@@ -253,5 +249,5 @@ fn rewrite_all_lookups(g: &mut Graph) -> usize {
             sum = push_typed(g, &format!("{name}/act"), op, vec![Some(sum)], 1)[0];
         }
         g.replace_uses(m.out, sum);
-    })
+    }))
 }
