@@ -2,7 +2,7 @@
 //! the compiler fuses): per head, `Q·Kᵀ` and `P·V` as register-blocked products over a group of
 //! query rows held in the scratch, the masked softmax row by row in between.
 
-use crate::gemm::{BSrc, Strided, gemm_strided};
+use crate::gemm::{BSrc, Strided, gemm_strided, mul_acc};
 use crate::strided::{sub, sub_mut};
 
 /// Sizes of one attention call.
@@ -305,7 +305,11 @@ fn row_at_a_time(
                     let Some(krow) = sub(k, kl.at(b, kvh, j), d.head_dim) else {
                         return;
                     };
-                    let mut x = scale * qrow.iter().zip(krow).fold(0.0, |s, (&a, &b)| s + a * b);
+                    let mut x = scale
+                        * qrow
+                            .iter()
+                            .zip(krow)
+                            .fold(0.0, |s, (&a, &b)| mul_acc(s, a, b));
                     if softcap > 0.0 {
                         x = softcap * libm::tanhf(x / softcap);
                     }
@@ -332,7 +336,7 @@ fn row_at_a_time(
                     };
                     let p = e / sum;
                     for (o, &vv) in orow.iter_mut().zip(vrow) {
-                        *o += p * vv;
+                        *o = mul_acc(*o, p, vv);
                     }
                 }
             }

@@ -1,20 +1,25 @@
 //! Register-blocked matrix products: a GEMM on pre-packed `B` with a fused epilogue
 //! ([`gemm_packed`]), and the strided engine behind [`crate::linalg`] and [`crate::attention()`].
 //!
-//! # Numerics (identical on every target)
+//! # Numerics
 //!
-//! Every output element is `Σ_k a[i][k]·b[k][j]`, accumulated from `+0.0` in ascending `k`, each
-//! term a separate `f32` multiply then add (no fused multiply-add, no reassociation). The
+//! Every output element is `Σ_k a[i][k]·b[k][j]`, accumulated from `+0.0` in ascending `k`,
+//! each term added by [`mul_acc`]: one fused multiply-add (`a·b + acc`, rounded once) on builds
+//! whose target has FMA ([`FUSED`]: x86-64 with the `fma` feature, which AVX2 and AVX-512
+//! builds for current cores have), a multiply then an add elsewhere. No reassociation. The
 //! epilogue then applies, in this order: `+ bias[j]`, the activation, `+ residual[i][j]`,
 //! `+ out[i][j]` (with `accumulate`) — the order of the unfused `MatMul → Add → act → Add`.
-//! Tiling, vector width and the target's features change only which elements are computed
-//! together, never any element's sequence of operations, so results are bit-identical across
-//! targets, builds and runs, and bit-identical to [`gemm_packed_portable`] (the plain reference
-//! loops, always compiled and tested).
+//! Tiling, vector width and the target's SIMD change only which elements are computed
+//! together, never any element's sequence of operations, so results are bit-identical run after
+//! run and bit-identical to [`gemm_packed_portable`] (the plain reference loops on
+//! [`mul_acc`], always compiled and tested). Builds with and without FMA differ in the last
+//! bits; each is deterministic.
 //!
-//! FMA is not used: stable Rust has no vectorisable fused multiply-add in `core`
-//! (`core::f32::math::mul_add` is unstable; `libm::fmaf` is a scalar software routine), and a
-//! build-dependent FMA would make results differ between targets with and without it.
+//! The fused path uses the `core::arch` FMA intrinsics (AVX-512F, or AVX + FMA on 256-bit
+//! halves) and the scalar FMA for [`mul_acc`], compiled only when the build enables those
+//! features; the tests check [`mul_acc`] against the correctly rounded `libm::fmaf`.
+//! Stable Rust has no portable vector FMA in `core`, and LLVM does not contract a separate
+//! multiply and add on its own.
 //!
 //! # Packed `B`
 //!
@@ -275,7 +280,7 @@ pub fn gemm_packed_portable(
                 let Some(&bv) = at.and_then(|x| b_packed.get(x)) else {
                     return;
                 };
-                s += av * bv;
+                s = mul_acc(s, av, bv);
             }
             let mut v = [s];
             if let Some(&bv) = ep.bias.and_then(|b| b.get(j)) {
@@ -297,9 +302,74 @@ pub fn gemm_packed_portable(
 // ---------------------------------------------------------------------------------------------
 // Micro-kernels.
 
-/// `acc[j] += a · b[j]` for one row of a tile: the only arithmetic of the product.
+/// Whether products use fused multiply-adds on this build (see the module docs).
+pub const FUSED: bool = cfg!(all(target_arch = "x86_64", target_feature = "fma"));
+
+/// `acc + a·b` as every product in this module computes it: rounded once (the scalar FMA
+/// instruction, the same bits as the correctly rounded `libm::fmaf`) when [`FUSED`],
+/// `acc + a * b` otherwise. The scalar reference of the vector kernels.
+#[inline(always)]
+pub fn mul_acc(acc: f32, a: f32, b: f32) -> f32 {
+    #[cfg(all(target_arch = "x86_64", target_feature = "fma"))]
+    {
+        use core::arch::x86_64::{_mm_cvtss_f32, _mm_fmadd_ss, _mm_set_ss};
+        // SAFETY: the build enables FMA (cfg above); no memory is touched.
+        unsafe { _mm_cvtss_f32(_mm_fmadd_ss(_mm_set_ss(a), _mm_set_ss(b), _mm_set_ss(acc))) }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "fma")))]
+    {
+        acc + a * b
+    }
+}
+
+/// `acc[j] = mul_acc(acc[j], a, b[j])` for one row of a tile: the only arithmetic of the
+/// product.
 #[inline(always)]
 fn madd(acc: &mut [f32; NR], a: f32, b: &[f32; NR]) {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "fma",
+        target_feature = "avx512f"
+    ))]
+    {
+        use core::arch::x86_64::{
+            _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_storeu_ps,
+        };
+        // SAFETY: the build enables AVX-512F (cfg above); `acc` and `b` hold exactly the 16
+        // floats each unaligned load and store touches.
+        unsafe {
+            let v = _mm512_fmadd_ps(
+                _mm512_set1_ps(a),
+                _mm512_loadu_ps(b.as_ptr()),
+                _mm512_loadu_ps(acc.as_ptr()),
+            );
+            _mm512_storeu_ps(acc.as_mut_ptr(), v);
+        }
+    }
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "fma",
+        not(target_feature = "avx512f")
+    ))]
+    {
+        use core::arch::x86_64::{
+            _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm256_storeu_ps,
+        };
+        // SAFETY: the build enables FMA, which implies AVX (cfg above); each half is 8 floats
+        // inside the 16 of `acc` and `b`.
+        unsafe {
+            let va = _mm256_set1_ps(a);
+            for h in [0usize, 8] {
+                let v = _mm256_fmadd_ps(
+                    va,
+                    _mm256_loadu_ps(b.as_ptr().add(h)),
+                    _mm256_loadu_ps(acc.as_ptr().add(h)),
+                );
+                _mm256_storeu_ps(acc.as_mut_ptr().add(h), v);
+            }
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "fma")))]
     for (c, &bv) in acc.iter_mut().zip(b) {
         *c += a * bv;
     }
@@ -959,7 +1029,7 @@ mod tests {
             for j in 0..n {
                 let mut s = 0.0f32;
                 for kk in 0..k {
-                    s += a[i * k + kk] * b[kk * n + j];
+                    s = mul_acc(s, a[i * k + kk], b[kk * n + j]);
                 }
                 if let Some(bias) = ep.bias {
                     s += bias[j];
@@ -1074,6 +1144,46 @@ mod tests {
                     assert_eq!(bits(o), bits(&port), "height {} {m}x{k}x{n}", h / 2 + 1);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn mul_acc_rounds_as_documented() {
+        let mut rng = Rng::new(7);
+        let mut cases: Vec<[f32; 3]> = (0..20_000)
+            .map(|_| {
+                [
+                    rng.f32() * 8.0 - 4.0,
+                    rng.f32() * 8.0 - 4.0,
+                    rng.f32() * 8.0 - 4.0,
+                ]
+            })
+            .collect();
+        // a·b + c where the separate product's rounding shows, and the special values.
+        let e = f32::EPSILON;
+        cases.extend([
+            [1.0 + e, 1.0 - e, -1.0],
+            [f32::MAX, 2.0, -f32::MAX],
+            [f32::INFINITY, 0.0, 1.0],
+            [f32::NAN, 1.0, 1.0],
+            [-0.0, 0.0, -0.0],
+            [1e-30, 1e-30, 0.0],
+        ]);
+        for [a, b, c] in cases {
+            let got = mul_acc(c, a, b);
+            let want = if FUSED {
+                libm::fmaf(a, b, c)
+            } else {
+                c + a * b
+            };
+            assert!(
+                got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                "mul_acc({c:e}, {a:e}, {b:e}) = {got:e}, want {want:e}"
+            );
+        }
+        if FUSED {
+            // The fused result differs from the separate one here (one rounding, not two).
+            assert_ne!(mul_acc(-1.0, 1.0 + e, 1.0 - e), (1.0 + e) * (1.0 - e) - 1.0);
         }
     }
 

@@ -780,7 +780,11 @@ mod tests {
         lbr: bool,
         clip: Option<f32>,
     ) -> Vec<f32> {
-        let dot = |a: &[f32], c: &[f32]| a.iter().zip(c).fold(0.0f32, |s, (&p, &q)| s + p * q);
+        let dot = |a: &[f32], c: &[f32]| {
+            a.iter()
+                .zip(c)
+                .fold(0.0f32, |s, (&p, &q)| crate::gemm::mul_acc(s, p, q))
+        };
         let bias = |i: usize| b.map_or(0.0, |b| b[i]);
         let (h2, h3) = (2 * hidden, 3 * hidden);
         let mut out = vec![0.0; batch * hidden];

@@ -6,8 +6,10 @@
 //!   float functions), so transcendental results are the same on every target.
 //! - Deterministic: every reduction sums in a fixed order (ascending index unless a kernel's docs
 //!   say otherwise), independent of the data and of the target's SIMD features (vectorised
-//!   kernels compute several independent sums side by side, never split one). No fused
-//!   multiply-add is introduced, so results are bit-identical on every target.
+//!   kernels compute several independent sums side by side, never split one), so results are
+//!   bit-identical run after run. The matrix products use fused multiply-adds exactly where the
+//!   build's target has FMA ([`gemm::FUSED`]); every other kernel gives the same bits on every
+//!   target.
 //! - Panic-free: no out-of-bounds indexing, no unwrap, no integer overflow, no integer division by
 //!   zero. Each kernel documents its size contract; the generated code proves it at compile time
 //!   and debug builds check it with `debug_assert!`. A caller that breaks a contract gets garbage

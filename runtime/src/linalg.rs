@@ -1,8 +1,8 @@
 //! Matrix products.
 //!
 //! All matrices are row-major `f32`. Each output element is `Σ_k a[i][k]·b[k][j]` accumulated
-//! from 0 in ascending `k` with separate multiply and add (no FMA), then `+ bias[j]` where there
-//! is a bias, i.e. the same order as an unfused `MatMul` followed by `Add`. They run on the
+//! from 0 in ascending `k`, each term added by [`crate::gemm::mul_acc`] (fused where the build
+//! has FMA), then `+ bias[j]` where there is a bias, i.e. the same order as an unfused `MatMul` followed by `Add`. They run on the
 //! register-blocked engine of [`crate::gemm`] (`B` panels packed on the stack per call); for
 //! constant weights prefer [`crate::gemm::gemm_packed`], which packs once at compile time.
 
@@ -224,7 +224,7 @@ mod tests {
             for j in 0..n {
                 let mut s = 0.0;
                 for kk in 0..k {
-                    s += a[i * k + kk] * b[kk * n + j];
+                    s = crate::gemm::mul_acc(s, a[i * k + kk], b[kk * n + j]);
                 }
                 out[i * n + j] = s;
             }
