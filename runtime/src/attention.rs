@@ -404,17 +404,38 @@ fn rows_pass(
     );
     // 2–3. Scale, softcap, mask and softmax each row into probabilities; a row with no key
     // left becomes all zeros (a real row of probabilities always has an element > 0).
+    // The elementwise steps run over the whole group (full vectors, one tail), the row steps
+    // row by row; each element sees the same operations as in `row_at_a_time`.
     let plain = matches!(mask, Mask::None) && causal.is_none();
+    let whole = plain && softcap <= 0.0;
+    if whole {
+        // No mask: ONNX adds a zero bias (which turns −0 into +0).
+        for sj in s.iter_mut() {
+            *sj = *sj * scale + 0.0;
+        }
+    }
     for (r, row) in s.chunks_exact_mut(d.kv_len).enumerate() {
-        let allowed = mask_row(row, mask, [b, h, i0 + r], scale, causal, softcap, plain);
+        let allowed = whole || mask_row(row, mask, [b, h, i0 + r], scale, causal, softcap, plain);
         let max = crate::norm::row_max(row);
         if !allowed || max == f32::NEG_INFINITY {
-            row.fill(0.0);
-            continue;
+            // exp(−inf) is exactly 0: the row comes out as zeros.
+            row.fill(f32::NEG_INFINITY);
+        } else {
+            for sj in row.iter_mut() {
+                *sj -= max;
+            }
         }
-        let sum = crate::math::exp_sub_sum(row, max);
-        for sj in row.iter_mut() {
-            *sj /= sum;
+    }
+    for sj in s.iter_mut() {
+        *sj = crate::math::expf(*sj);
+    }
+    for row in s.chunks_exact_mut(d.kv_len) {
+        let sum = crate::norm::lane_sum(row, |v| v);
+        // 0 only for a row of zeros (a real row holds exp(0) = 1); NaN propagates.
+        if sum != 0.0 {
+            for sj in row.iter_mut() {
+                *sj /= sum;
+            }
         }
     }
     // 4. out = p·v for the group.

@@ -337,7 +337,7 @@ pub enum UnOp {
     Sqrt,
     /// `libm::expf` (computed by the bit-identical, vectorisable [`crate::math::expf`]).
     Exp,
-    /// [`crate::math::erf`] (branch-free, vectorises; abs error ≤ 2e-7 vs `libm::erff`).
+    /// [`crate::math::erf`] (branch-free, vectorises; abs error ≤ 5e-7 vs `libm::erff`).
     Erf,
     /// [`crate::math::tanh`] (branch-free, vectorises; abs error ≤ 2e-7 vs `libm::tanhf`).
     Tanh,

@@ -222,10 +222,28 @@ pub fn gemm_packed(
     out: &mut [f32],
 ) {
     contract!(packed_ok(a, m, k, b_packed, n, &ep, out));
-    if k <= KC_SMALL {
-        drive_packed::<MR, KC_SMALL>(a, m, k, b_packed, n, &ep, out);
+    // An activation that nothing follows runs as one pass over the output: applied tile row by
+    // tile row, each call covered only 16 values and cost more than the product.
+    let (tile_ep, act_after) = if ep.residual.is_none() && !ep.accumulate {
+        (
+            Epilogue {
+                act: Act::None,
+                ..ep
+            },
+            ep.act,
+        )
     } else {
-        drive_packed::<MR, KC>(a, m, k, b_packed, n, &ep, out);
+        (ep, Act::None)
+    };
+    if k <= KC_SMALL {
+        drive_packed::<MR, KC_SMALL>(a, m, k, b_packed, n, &tile_ep, out);
+    } else {
+        drive_packed::<MR, KC>(a, m, k, b_packed, n, &tile_ep, out);
+    }
+    if act_after != Act::None
+        && let Some(o) = out.get_mut(..m.saturating_mul(n))
+    {
+        act_after.apply_slice(o);
     }
 }
 

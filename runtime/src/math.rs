@@ -22,7 +22,17 @@ pub fn expf(x: f32) -> f32 {
     // Argument reduction: x = k·ln2 + r. The three cases of libm (|x| > 1.5 ln2, > 0.5 ln2,
     // smaller) give the same formulas with k = 0 in the last one.
     let half = if neg { -0.5 } else { 0.5 };
-    let k_big = (INV_LN2 * x + half) as i32;
+    // `as i32` truncates toward zero like libm's cast, but its saturating semantics keep the
+    // conversion scalar; k_big is only used where |x| < 104, so the value is first brought into
+    // a range where the unchecked (vectorisable) conversion is defined: NaN → 0, clamp ±256.
+    let kv = INV_LN2 * x + half;
+    let kv = if kv.is_nan() {
+        0.0
+    } else {
+        kv.clamp(-256.0, 256.0)
+    };
+    // SAFETY: `kv` is finite and within ±256, so it is representable as i32 after truncation.
+    let k_big: i32 = unsafe { kv.to_int_unchecked() };
     let k_one = if neg { -1 } else { 1 };
     let k = if hx > 0x3f85_1592 {
         k_big
@@ -67,31 +77,32 @@ pub fn expf(x: f32) -> f32 {
 }
 
 /// `erf(x)`, branch-free (vectorises): a rational minimax approximation `x·P(x²)/Q(x²)` on
-/// `|x| ≤ 4` (the argument is clamped there; `1 − erf(4) < 1.6e-8`), result clamped to
-/// `[−1, 1]`. The rational is evaluated in `f64` (in `f32` its rounding reaches 4.8e-7; `f64`
-/// lanes still vectorise). Max abs error vs `libm::erff` ≤ 2e-7 over all `f32` (tested, 1.2e-7
-/// seen); NaN → NaN, ±inf → ±1. Not bit-identical to `libm::erff`.
+/// `|x| ≤ 4` (the argument is clamped there; `1 − erf(4) < 1.6e-8`, so `|x| ≥ 4` gives ±1),
+/// evaluated in `f32`, result clamped to `[−1, 1]`. Max abs error vs `libm::erff` ≤ 5e-7 over
+/// all `f32` (tested, 4.8e-7 seen, the rounding of the `f32` evaluation near ±1; an `f64`
+/// evaluation halves the error at about twice the cost).
+/// NaN → NaN, ±inf → ±1. Not bit-identical to `libm::erff`.
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {
     // `clamp` keeps NaN (`f32::min`/`max` would drop it); its bound check folds away.
     let xc = x.clamp(-4.0, 4.0);
-    let xd = f64::from(xc);
-    let x2 = xd * xd;
+    let x2 = xc * xc;
     // Odd numerator, even denominator (monomial coefficients, Horner form).
-    let mut p = -2.726_142_3e-10f64;
+    let mut p = -2.726_142_3e-10f32;
     p = p * x2 + 2.770_681_4e-8;
     p = p * x2 + -2.101_024e-6;
     p = p * x2 + -5.692_506_4e-5;
     p = p * x2 + -7.349_906_3e-4;
     p = p * x2 + -2.954_600e-3;
     p = p * x2 + -1.609_603_3e-2;
-    let mut q = -1.456_607_2e-5f64;
+    let mut q = -1.456_607_2e-5f32;
     q = q * x2 + -2.133_740_6e-4;
     q = q * x2 + -1.682_827e-3;
     q = q * x2 + -7.373_329e-3;
     q = q * x2 + -1.426_474e-2;
-    let y = (xd * p / q) as f32;
-    y.clamp(-1.0, 1.0)
+    let y = (xc * p / q).clamp(-1.0, 1.0);
+    // At the clamp bound the rational's rounding gives 1 − 6e-8; erf(±4) rounds to ±1.
+    if x2 >= 16.0 { 1.0f32.copysign(xc) } else { y }
 }
 
 /// `tanh(x)`, branch-free (vectorises) with [`expf`]: an odd Taylor polynomial for
@@ -127,14 +138,14 @@ pub fn sigmoid(x: f32) -> f32 {
     num / (1.0 + e)
 }
 
-/// `x[i] = expf(x[i] − sub)` for every element (vectorised), returning `Σ x[i]` summed in
-/// ascending order.
+/// `x[i] = expf(x[i] − sub)` for every element (vectorised), returning `Σ x[i]` summed in the
+/// fixed order of [`crate::norm::lane_sum`] (a serial sum was half the cost of a softmax row).
 #[inline]
 pub(crate) fn exp_sub_sum(x: &mut [f32], sub: f32) -> f32 {
     for v in x.iter_mut() {
         *v = expf(*v - sub);
     }
-    x.iter().fold(0.0f32, |s, &v| s + v)
+    crate::norm::lane_sum(x, |v| v)
 }
 
 #[cfg(test)]
@@ -215,7 +226,7 @@ mod tests {
         let mut x: std::vec::Vec<f32> = (0..37).map(|i| (i as f32 * 0.37).sin() * 9.0).collect();
         let max = 8.5;
         let want: std::vec::Vec<f32> = x.iter().map(|&v| libm::expf(v - max)).collect();
-        let want_sum = want.iter().fold(0.0f32, |s, &v| s + v);
+        let want_sum = crate::norm::lane_sum(&want, |v| v);
         let sum = exp_sub_sum(&mut x, max);
         assert_eq!(x, want);
         assert_eq!(sum.to_bits(), want_sum.to_bits());
@@ -266,7 +277,7 @@ mod tests {
     fn erf_tanh_sigmoid_within_bounds() {
         let (mut we, mut wt, mut ws) = (0.0f32, 0.0f32, 0.0f32);
         sweep(|x| {
-            within("erf", x, erf(x), libm::erff(x), 2e-7, &mut we);
+            within("erf", x, erf(x), libm::erff(x), 5e-7, &mut we);
             within("tanh", x, tanh(x), libm::tanhf(x), 2e-7, &mut wt);
             let want = (1.0 / (1.0 + libm::exp(-f64::from(x)))) as f32;
             within("sigmoid", x, sigmoid(x), want, 1.2e-7, &mut ws);
