@@ -91,23 +91,51 @@ mod tests {
     }
 }
 
-/// Lowering to a `blind-runtime` call.
+/// Lowering to a `blind-runtime` call. A permutation that only moves axes of size 1 keeps the
+/// elements in memory order: the output aliases the input (a copy where the plan cannot alias).
 mod lower {
     use proc_macro2::TokenStream;
     use quote::quote;
-    use crate::codegen::lower::{Lower, LowerCx, usizes};
+    use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, lower_alias, usizes};
+    use crate::ir::TensorType;
     use crate::ops::{OpResult};
     use crate::ops::common::norm_axis;
+
+    impl super::Transpose {
+        fn perm_for(&self, ty: &TensorType) -> OpResult<Vec<usize>> {
+            match &self.perm {
+                Some(p) => p.iter().map(|&a| norm_axis(a, ty.rank())).collect(),
+                None => Ok((0..ty.rank()).rev().collect()),
+            }
+        }
+
+        /// Whether the axes longer than 1 stay in their order (the memory order is unchanged).
+        fn is_relabel(&self, ty: &TensorType) -> bool {
+            let Ok(perm) = self.perm_for(ty) else {
+                return false;
+            };
+            let long: Vec<usize> = perm
+                .into_iter()
+                .filter(|&a| ty.shape.get(a).is_some_and(|&d| d > 1))
+                .collect();
+            long.windows(2).all(|w| w[0] < w[1])
+        }
+    }
+
     impl Lower for super::Transpose {
+        fn rule(&self, n: &NodeView) -> Rule {
+            match n.in_ty(0) {
+                Ok(ty) if self.is_relabel(ty) => Rule::Alias,
+                _ => Rule::Kernel,
+            }
+        }
+
         fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
             let ty = cx.view.in_ty(0)?.clone();
-            let perm: Vec<usize> = match &self.perm {
-                Some(p) => p
-                    .iter()
-                    .map(|&a| norm_axis(a, ty.rank()))
-                    .collect::<OpResult<_>>()?,
-                None => (0..ty.rank()).rev().collect(),
-            };
+            if self.is_relabel(&ty) {
+                return lower_alias(cx);
+            }
+            let perm = self.perm_for(&ty)?;
             let shape = usizes(&ty.shape);
             let perm = usizes(&perm);
             let x = cx.input(0)?;

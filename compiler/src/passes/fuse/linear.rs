@@ -157,6 +157,9 @@ pub fn run(g: &mut Graph) -> Result<usize> {
             vec![Some(x), Some(wv), bv, residual],
             1,
         );
+        // The fused output keeps the type of the value it replaces, so a later product that
+        // reads it (an FFN's second layer) is recognised in this same pass.
+        g.values[outs[0]].ty = g.ty(last).cloned();
         g.replace_uses(last, outs[0]);
         sites += 1;
     }
@@ -214,8 +217,8 @@ mod tests {
 
     #[test]
     fn fuses_the_linear_layers_of_the_shipped_models() {
-        check("models/blind/encoder.onnx", 14);
-        check("models/blind/flow_head.onnx", 22);
+        check("models/blind/encoder.onnx", 18);
+        check("models/blind/flow_head.onnx", 24);
         check("models/fixtures/legacy17/encoder.onnx", 18);
     }
 
