@@ -10,6 +10,7 @@
 //! | [`gru_cell`] | GRUCell: Gemm ×2 → Split ×2 → Sigmoid(r), Sigmoid(z), Tanh(n) → blend → `GRU` (seq 1, linear_before_reset) |
 //! | [`attention`] | MatMul(q·c, kᵀ·c) → Softmax → MatMul v (+ head split/merge layouts) → `Attention` |
 //! | [`linear`] | MatMul/Gemm with a constant weight (+ bias Add, + activation, + residual Add) → `Linear` |
+//! | [`linear_slice`] | `Gather` of one column block of a `Linear`'s output (through layout ops) → a `Linear` on that block of `W` |
 //! | [`broadcast`] | `Linear` of an `Expand` → `Expand` of the `Linear`; `Attention` of `Expand`ed K, V → K, V of batch 1 |
 //! | [`gru_input`] | one-step forward `GRU` → `Linear` (input product) + `GruGates` (the rest of the step) |
 //! | [`gather_linear`] | `Linear` of a `Concat` of table lookups → lookups in tables folded with `W`, summed (+ a smaller `Linear` for the other parts) |
@@ -17,8 +18,8 @@
 //!
 //! The first four turn exporter decompositions back into ONNX ops; they run before `linear`,
 //! which would otherwise take the GRU cell's `Gemm`s, and which can then absorb a `Gelu` as its
-//! activation. The last four are algebra on the fused graph: they remove FLOPs rather than
-//! kernel launches, and `cse` runs last so that it sees every copy the others left.
+//! activation. The last five are algebra on the fused graph: they remove FLOPs and copies
+//! rather than kernel launches, and `cse` runs last so that it sees every copy the others left.
 //! [`pattern`] holds the matching helpers they share.
 //!
 //! Each rewrite is tested equal to the unfused graph by the reference interpreter.
@@ -32,6 +33,7 @@ pub mod gru_cell;
 pub mod gru_input;
 pub mod layer_norm;
 pub mod linear;
+pub mod linear_slice;
 pub mod pattern;
 
 use crate::error::Result;
@@ -65,6 +67,10 @@ pub const REWRITES: &[Rewrite] = &[
     Rewrite {
         name: "linear",
         run: linear::run,
+    },
+    Rewrite {
+        name: "linear_slice",
+        run: linear_slice::run,
     },
     Rewrite {
         name: "broadcast",

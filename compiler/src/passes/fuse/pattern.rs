@@ -331,7 +331,7 @@ pub fn reshape_to(g: &mut Graph, name: &str, x: ValueId, shape: &[usize]) -> Val
 const MAX_TRACE: usize = 1 << 20;
 
 /// Ops whose output is a rearrangement of input 0's elements (the other inputs constant).
-fn is_layout(op: &Op) -> bool {
+pub(crate) fn is_layout(op: &Op) -> bool {
     matches!(
         op,
         Op::Reshape(_) | Op::Transpose(_) | Op::Squeeze(_) | Op::Unsqueeze(_) | Op::Identity(_)
@@ -340,7 +340,7 @@ fn is_layout(op: &Op) -> bool {
 
 /// Runs layout node `n` on `x` in place of its input 0; `None` unless the other inputs are
 /// constant and the result has the node's inferred type (in `i64`).
-fn eval_layout(v: &View, n: usize, x: &Tensor) -> Option<Tensor> {
+pub(crate) fn eval_layout(v: &View, n: usize, x: &Tensor) -> Option<Tensor> {
     let node = v.node(n);
     let mut args: Vec<Option<&Tensor>> = Vec::with_capacity(node.inputs.len());
     for (k, i) in node.inputs.iter().enumerate() {
@@ -361,7 +361,7 @@ fn eval_layout(v: &View, n: usize, x: &Tensor) -> Option<Tensor> {
 }
 
 /// `[0, 1, ..., n-1]` as an `i64` tensor of shape `shape`.
-fn iota(shape: &[usize]) -> Option<Tensor> {
+pub(crate) fn iota(shape: &[usize]) -> Option<Tensor> {
     let n: usize = shape.iter().product();
     if n > MAX_TRACE {
         return None;
