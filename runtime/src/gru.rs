@@ -99,7 +99,7 @@ pub fn pack_gru_r(r: &[f32], hidden: usize, out: &mut [f32]) {
     crate::gemm::pack_bt(rh, hidden, hidden, oh);
 }
 
-#[inline]
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     crate::math::sigmoid(x)
 }
