@@ -35,20 +35,20 @@ const FIXTURES: &[&str] = &[
     "encoder_dynamic",
 ];
 
-/// Against op-by-op onnxruntime. Measured on the committed sets: the heads agree to 3e-8 (the
-/// flow head bit for bit); the encoder differs by up to 3.8e-2 on 41% of its token elements
-/// (2.4e-2, 24% for the dynamic one): a value that lands on a rounding boundary of a
-/// `QuantizeLinear` after a LayerNorm/GELU/softmax (whose f32 results differ from
-/// onnxruntime's by ~1e-7) moves by one activation step, and self-attention spreads that to
-/// every token. The bound leaves room for retrained weights.
+/// Against op-by-op onnxruntime. Measured on the committed sets (trained weights): the AR head
+/// agrees to 1.2e-7; the flow head differs by up to 2.8e-2 on 0.25% of its elements; the
+/// encoder by up to 1.9e-2 on 69% of its token elements (1.6e-3, 13% for the dynamic one): a
+/// value that lands on a rounding boundary of a `QuantizeLinear` after a LayerNorm/GELU/softmax
+/// (whose f32 results differ from onnxruntime's by ~1e-7) moves by one activation step, and
+/// self-attention spreads that to every token. The bound leaves room for retrained weights.
 const UNFUSED: Tolerance = Tolerance {
     atol: 6e-2,
     rtol: 1e-2,
 };
 
 /// Against onnxruntime's fused integer kernels, which requantize with their own rounding:
-/// measured up to 4.7e-2 (encoder) and 2.4e-2 (flow head), the same size as the gap between
-/// the two onnxruntime executions themselves (5.0e-2 and 2.4e-2).
+/// measured up to 2.3e-2 (encoder) and 5.6e-2 (flow head), the same size as the gap between
+/// the two onnxruntime executions themselves (2.2e-2 and 5.6e-2).
 const FUSED: Tolerance = Tolerance {
     atol: 1e-1,
     rtol: 2e-2,
