@@ -15,7 +15,7 @@ use super::lower::{ident, lit};
 use super::{Generated, Options, Report, names};
 use crate::error::{Error, Result};
 use crate::ir::{DType, Graph, ValueId};
-use crate::passes::hoist;
+use crate::passes::{self, hoist};
 
 /// The conditioning input, the state, the time and the velocity of the flow contract.
 const TOKENS: &str = "tokens";
@@ -141,6 +141,21 @@ pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
     .collect();
     let tok_shape = shape_of(p, &p.inputs, TOKENS).map(|c| quote!(pub use prelude::#c;));
 
+    // int8 modules: the integer share of `FLOPS` and `SAMPLE_FLOPS` (as in the parts).
+    let (pre_i8, step_i8) = (passes::int8_ops(p), passes::int8_ops(s));
+    let int8_ops = if pre_i8 + step_i8 == 0 {
+        quote!()
+    } else {
+        let run_i8 = proc_macro2::Literal::u64_unsuffixed(pre_i8 + step_i8);
+        let sample_i8 = proc_macro2::Literal::u64_unsuffixed(pre_i8 + steps as u64 * step_i8);
+        quote! {
+            /// The part of `FLOPS` done in int8 GEMMs (integer multiply-adds, counted 2 each).
+            pub const INT8_OPS: u64 = #run_i8;
+
+            /// The part of `SAMPLE_FLOPS` done in int8 GEMMs.
+            pub const SAMPLE_INT8_OPS: u64 = #sample_i8;
+        }
+    };
     let wrapper = quote! {
         pub use step::{meta, Outputs};
         #(#shapes)*
@@ -161,6 +176,8 @@ pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
 
         /// Floating-point operations per `sample`: the prelude once, the step per Euler step.
         pub const SAMPLE_FLOPS: u64 = prelude::FLOPS + #steps_u64 * step::FLOPS;
+
+        #int8_ops
 
         /// The graph's inputs: the conditioning tokens, the state `x_t` and the time `t`.
         #[derive(Clone, Debug, PartialEq)]

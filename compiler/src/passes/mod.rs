@@ -247,3 +247,30 @@ pub fn flops(g: &Graph) -> u64 {
         })
         .sum()
 }
+
+/// The part of [`flops`] done in int8 GEMMs: `2 · M · N · K` per `QLinear` (the integer
+/// multiply-adds; its dequantising epilogue counts as f32 work).
+pub fn int8_ops(g: &Graph) -> u64 {
+    g.nodes
+        .iter()
+        .filter(|n| matches!(n.op, Op::QLinear(_)))
+        .map(|n| {
+            let k = n
+                .inputs
+                .first()
+                .copied()
+                .flatten()
+                .and_then(|x| g.ty(x))
+                .and_then(|t| t.shape.last().copied())
+                .unwrap_or(0) as u64;
+            let mn = n
+                .outputs
+                .first()
+                .copied()
+                .flatten()
+                .and_then(|o| g.ty(o))
+                .map_or(0, |t| t.numel() as u64);
+            2 * mn * k
+        })
+        .sum()
+}
