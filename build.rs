@@ -1,16 +1,29 @@
-//! Compiles the shipped BLInD graphs (`models/blind/*.onnx`) into Rust modules in `OUT_DIR`.
+//! Compiles the shipped BLInD graphs (`models/blind/*.onnx`) into Rust modules in `OUT_DIR`:
+//! the f32 modules, and int8 ones (`<graph>_int8`) calibrated on `data/calib/<graph>.npz`.
+
+use blind_compiler::Build;
+use blind_compiler::builder::Precision;
+use blind_compiler::quant::Method;
+
+const GRAPHS: [&str; 3] = ["encoder", "ar_head", "flow_head"];
 
 fn main() {
-    let result = blind_compiler::Build::new()
-        .model("models/blind/encoder.onnx")
-        .module("encoder")
-        .model("models/blind/ar_head.onnx")
-        .module("ar_head")
-        .model("models/blind/flow_head.onnx")
-        .module("flow_head")
-        .out_dir_from_env()
-        .run();
-    if let Err(e) = result {
+    let mut build = Build::new();
+    for graph in GRAPHS {
+        build = build
+            .model(format!("models/blind/{graph}.onnx"))
+            .module(graph);
+    }
+    for graph in GRAPHS {
+        build = build
+            .model(format!("models/blind/{graph}.onnx"))
+            .module(&format!("{graph}_int8"))
+            .precision(Precision::Int8 {
+                calib: format!("data/calib/{graph}.npz").into(),
+                method: Method::Mse,
+            });
+    }
+    if let Err(e) = build.out_dir_from_env().run() {
         eprintln!("error: {e}");
         std::process::exit(1);
     }
