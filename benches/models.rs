@@ -1,16 +1,25 @@
-//! Latency of the compiled BLInD graphs and pipelines, and this core's f32 FMA peak.
+//! Latency of the compiled BLInD graphs and pipelines in f32 and int8, of the reference
+//! interpreter on the same graphs, and this core's f32 FMA and int8 dot-product peaks.
 //!
 //! `cargo bench --bench models` (add `-- --quick` for a faster, rougher run);
 //! `scripts/bench-report.sh` runs it next to onnxruntime and turns criterion's JSON
 //! (`target/criterion/<group>/<case>/new/{estimates,benchmark,sample}.json`) into one table.
 //! Each case declares its FLOPs (the generated `FLOPS` consts) as criterion throughput, so the
 //! report reads FLOPs and times from the same files. Inputs are golden test set 0 of each graph.
+//! With `BENCH_WORK_JSON=FILE` the bench also writes each case's FLOPs and the part of them
+//! done in int8 GEMMs (the generated `INT8_OPS` consts), which the report's int8 Orin estimate
+//! needs.
 
 use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use blind::models::{ar_head, encoder, flow_head};
+use blind::models::{ar_head, ar_head_int8, encoder, encoder_int8, flow_head, flow_head_int8};
+use blind_compiler::import::{self, ImportOptions};
+use blind_compiler::interp::Interpreter;
+use blind_compiler::ir::{Graph, Tensor};
+use blind_compiler::passes;
+use blind_compiler::quant::{self, CalibSet, QuantConfig};
 use blind_compiler::testset::{self, TestSet};
 use criterion::measurement::WallTime;
 use criterion::{
@@ -36,89 +45,112 @@ fn i64s<'a>(set: &'a TestSet, name: &str) -> &'a [i64] {
     t.view::<i64>().unwrap()
 }
 
-struct Encoder {
-    arena: Box<encoder::Arena>,
-    inputs: Box<encoder::Inputs>,
-    outputs: Box<encoder::Outputs>,
-}
-
-impl Encoder {
-    fn new() -> Self {
-        let set = golden("encoder");
-        let mut inputs = Box::new(encoder::Inputs::zeroed());
-        inputs.speed.copy_from_slice(f32s(&set, "speed"));
-        inputs.curvature.copy_from_slice(f32s(&set, "curvature"));
-        inputs.indicator.copy_from_slice(i64s(&set, "indicator"));
-        inputs
-            .vehicle_type
-            .copy_from_slice(i64s(&set, "vehicle_type"));
-        Self {
-            arena: Box::new(encoder::Arena::new()),
-            inputs,
-            outputs: Box::new(encoder::Outputs::zeroed()),
+/// The encoder of generated module `$m` on golden set 0.
+macro_rules! encoder_runner {
+    ($name:ident, $m:ident) => {
+        struct $name {
+            arena: Box<$m::Arena>,
+            inputs: Box<$m::Inputs>,
+            outputs: Box<$m::Outputs>,
         }
-    }
 
-    fn run(&mut self) -> &[f32] {
-        encoder::run(&mut self.arena, &self.inputs, &mut self.outputs);
-        &self.outputs.tokens
-    }
-}
+        impl $name {
+            fn new() -> Self {
+                let set = golden("encoder");
+                let mut inputs = Box::new($m::Inputs::zeroed());
+                inputs.speed.copy_from_slice(f32s(&set, "speed"));
+                inputs.curvature.copy_from_slice(f32s(&set, "curvature"));
+                inputs.indicator.copy_from_slice(i64s(&set, "indicator"));
+                inputs
+                    .vehicle_type
+                    .copy_from_slice(i64s(&set, "vehicle_type"));
+                Self {
+                    arena: Box::new($m::Arena::new()),
+                    inputs,
+                    outputs: Box::new($m::Outputs::zeroed()),
+                }
+            }
 
-struct ArHead {
-    arena: Box<ar_head::Arena>,
-    inputs: Box<ar_head::Inputs>,
-    outputs: Box<ar_head::Outputs>,
-}
-
-impl ArHead {
-    fn new() -> Self {
-        let set = golden("ar_head");
-        let mut inputs = Box::new(ar_head::Inputs::zeroed());
-        inputs.tokens.copy_from_slice(f32s(&set, "tokens"));
-        Self {
-            arena: Box::new(ar_head::Arena::new()),
-            inputs,
-            outputs: Box::new(ar_head::Outputs::zeroed()),
+            fn run(&mut self) -> &[f32] {
+                $m::run(&mut self.arena, &self.inputs, &mut self.outputs);
+                &self.outputs.tokens
+            }
         }
-    }
-
-    fn run(&mut self) {
-        ar_head::run(&mut self.arena, &self.inputs, &mut self.outputs);
-    }
+    };
 }
 
-struct FlowHead {
-    arena: Box<flow_head::Arena>,
-    inputs: Box<flow_head::Inputs>,
-    outputs: Box<flow_head::Outputs>,
-}
-
-impl FlowHead {
-    fn new() -> Self {
-        let set = golden("flow_head");
-        let mut inputs = Box::new(flow_head::Inputs::zeroed());
-        inputs.tokens.copy_from_slice(f32s(&set, "tokens"));
-        inputs.x_t.copy_from_slice(f32s(&set, "x_t"));
-        inputs.t.copy_from_slice(f32s(&set, "t"));
-        Self {
-            arena: Box::new(flow_head::Arena::new()),
-            inputs,
-            outputs: Box::new(flow_head::Outputs::zeroed()),
+/// The AR head of generated module `$m` on golden set 0.
+macro_rules! ar_head_runner {
+    ($name:ident, $m:ident) => {
+        struct $name {
+            arena: Box<$m::Arena>,
+            inputs: Box<$m::Inputs>,
+            outputs: Box<$m::Outputs>,
         }
-    }
 
-    fn run(&mut self) {
-        flow_head::run(&mut self.arena, &self.inputs, &mut self.outputs);
-    }
+        impl $name {
+            fn new() -> Self {
+                let set = golden("ar_head");
+                let mut inputs = Box::new($m::Inputs::zeroed());
+                inputs.tokens.copy_from_slice(f32s(&set, "tokens"));
+                Self {
+                    arena: Box::new($m::Arena::new()),
+                    inputs,
+                    outputs: Box::new($m::Outputs::zeroed()),
+                }
+            }
 
-    /// The generated sampler: x ← base, then 10 Euler steps (t = s/10, x ← x + 0.1·v) with the
-    /// token-only part of the graph run once. Leaves the scaled trajectories in `inputs.x_t`.
-    fn sample(&mut self, base: &[f32; K * 20]) {
-        let out = &mut self.inputs.x_t;
-        flow_head::sample(&mut self.arena, &self.inputs.tokens, base, out);
-    }
+            fn run(&mut self) {
+                $m::run(&mut self.arena, &self.inputs, &mut self.outputs);
+            }
+        }
+    };
 }
+
+/// The flow head of generated module `$m` on golden set 0.
+macro_rules! flow_head_runner {
+    ($name:ident, $m:ident) => {
+        struct $name {
+            arena: Box<$m::Arena>,
+            inputs: Box<$m::Inputs>,
+            outputs: Box<$m::Outputs>,
+        }
+
+        impl $name {
+            fn new() -> Self {
+                let set = golden("flow_head");
+                let mut inputs = Box::new($m::Inputs::zeroed());
+                inputs.tokens.copy_from_slice(f32s(&set, "tokens"));
+                inputs.x_t.copy_from_slice(f32s(&set, "x_t"));
+                inputs.t.copy_from_slice(f32s(&set, "t"));
+                Self {
+                    arena: Box::new($m::Arena::new()),
+                    inputs,
+                    outputs: Box::new($m::Outputs::zeroed()),
+                }
+            }
+
+            fn run(&mut self) {
+                $m::run(&mut self.arena, &self.inputs, &mut self.outputs);
+            }
+
+            /// The generated sampler: x ← base, then 10 Euler steps (t = s/10, x ← x + 0.1·v)
+            /// with the token-only part of the graph run once. Leaves the scaled trajectories
+            /// in `inputs.x_t`.
+            fn sample(&mut self, base: &[f32; K * 20]) {
+                let out = &mut self.inputs.x_t;
+                $m::sample(&mut self.arena, &self.inputs.tokens, base, out);
+            }
+        }
+    };
+}
+
+encoder_runner!(Encoder, encoder);
+encoder_runner!(EncoderInt8, encoder_int8);
+ar_head_runner!(ArHead, ar_head);
+ar_head_runner!(ArHeadInt8, ar_head_int8);
+flow_head_runner!(FlowHead, flow_head);
+flow_head_runner!(FlowHeadInt8, flow_head_int8);
 
 /// splitmix64: the same generator as `models/python/bench_ort.py`, so both sides integrate
 /// from the same bases.
@@ -142,55 +174,236 @@ fn flow_bases(seed: u64) -> [f32; K * 20] {
     base
 }
 
+/// graph/{encoder,ar_head,flow_step}: one `run` of each module; `$sfx` names the precision.
+macro_rules! graph_cases {
+    ($g:ident, $sfx:literal, $enc:ident: $em:ident, $ar:ident: $am:ident, $flow:ident: $fm:ident) => {{
+        let mut enc = $enc::new();
+        $g.throughput(Throughput::Elements($em::FLOPS));
+        $g.bench_function(concat!("encoder", $sfx), |b| {
+            b.iter(|| black_box(enc.run()[0]))
+        });
+        let mut ar = $ar::new();
+        $g.throughput(Throughput::Elements($am::FLOPS));
+        $g.bench_function(concat!("ar_head", $sfx), |b| {
+            b.iter(|| {
+                ar.run();
+                black_box(ar.outputs.speed_bin[0])
+            })
+        });
+        let mut flow = $flow::new();
+        $g.throughput(Throughput::Elements($fm::FLOPS));
+        $g.bench_function(concat!("flow_step", $sfx), |b| {
+            b.iter(|| {
+                flow.run();
+                black_box(flow.outputs.velocity[0])
+            })
+        });
+    }};
+}
+
+/// pipeline/{ar,flow}: encoder + AR head; encoder + the generated sampler (10 Euler steps).
+macro_rules! pipeline_cases {
+    ($g:ident, $sfx:literal, $enc:ident: $em:ident, $ar:ident: $am:ident, $flow:ident: $fm:ident) => {{
+        let mut enc = $enc::new();
+        let mut ar = $ar::new();
+        $g.throughput(Throughput::Elements($em::FLOPS + $am::FLOPS));
+        $g.bench_function(concat!("ar", $sfx), |b| {
+            b.iter(|| {
+                ar.inputs.tokens.copy_from_slice(enc.run());
+                ar.run();
+                black_box(ar.outputs.speed_bin[0])
+            })
+        });
+        let mut flow = $flow::new();
+        let base = flow_bases($fm::meta::SEED as u64);
+        $g.throughput(Throughput::Elements($em::FLOPS + $fm::SAMPLE_FLOPS));
+        $g.bench_function(concat!("flow", $sfx), |b| {
+            b.iter(|| {
+                flow.inputs.tokens.copy_from_slice(enc.run());
+                flow.sample(&base);
+                black_box(flow.inputs.x_t[0])
+            })
+        });
+    }};
+}
+
 fn graphs(c: &mut Criterion) {
     let mut g = group(c, "graph");
-    let mut enc = Encoder::new();
-    g.throughput(Throughput::Elements(encoder::FLOPS));
-    g.bench_function("encoder", |b| b.iter(|| black_box(enc.run()[0])));
-    let mut ar = ArHead::new();
-    g.throughput(Throughput::Elements(ar_head::FLOPS));
-    g.bench_function("ar_head", |b| {
-        b.iter(|| {
-            ar.run();
-            black_box(ar.outputs.speed_bin[0])
-        })
-    });
-    let mut flow = FlowHead::new();
-    g.throughput(Throughput::Elements(flow_head::FLOPS));
-    g.bench_function("flow_step", |b| {
-        b.iter(|| {
-            flow.run();
-            black_box(flow.outputs.velocity[0])
-        })
-    });
+    graph_cases!(g, "", Encoder: encoder, ArHead: ar_head, FlowHead: flow_head);
+    graph_cases!(g, "_int8", EncoderInt8: encoder_int8, ArHeadInt8: ar_head_int8,
+        FlowHeadInt8: flow_head_int8);
     g.finish();
 }
 
 fn pipelines(c: &mut Criterion) {
     let mut g = group(c, "pipeline");
-    let mut enc = Encoder::new();
-    let mut ar = ArHead::new();
-    g.throughput(Throughput::Elements(encoder::FLOPS + ar_head::FLOPS));
-    g.bench_function("ar", |b| {
-        b.iter(|| {
-            ar.inputs.tokens.copy_from_slice(enc.run());
-            ar.run();
-            black_box(ar.outputs.speed_bin[0])
-        })
-    });
-    let mut flow = FlowHead::new();
-    let base = flow_bases(flow_head::meta::SEED as u64);
-    g.throughput(Throughput::Elements(
-        encoder::FLOPS + flow_head::SAMPLE_FLOPS,
-    ));
-    g.bench_function("flow", |b| {
-        b.iter(|| {
-            flow.inputs.tokens.copy_from_slice(enc.run());
-            flow.sample(&base);
-            black_box(flow.inputs.x_t[0])
-        })
-    });
+    pipeline_cases!(g, "", Encoder: encoder, ArHead: ar_head, FlowHead: flow_head);
+    pipeline_cases!(g, "_int8", EncoderInt8: encoder_int8, ArHeadInt8: ar_head_int8,
+        FlowHeadInt8: flow_head_int8);
     g.finish();
+}
+
+fn model_path(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
+}
+
+/// The graph the generated f32 module was made from (imported and optimised).
+fn optimized(graph: &str) -> Graph {
+    let path = model_path(&format!("models/blind/{graph}.onnx"));
+    let mut g = import::load(&path, &ImportOptions::default())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    passes::optimize(&mut g).unwrap_or_else(|e| panic!("{graph}: {e}"));
+    g
+}
+
+/// The graph the generated int8 module was made from: `optimized`, then quantised as
+/// `build.rs` does it (calibrated on `data/calib/<graph>.npz`, the default method).
+fn quantized(graph: &str) -> Graph {
+    let mut g = optimized(graph);
+    let calib = model_path(&format!("data/calib/{graph}.npz"));
+    let set = CalibSet::load(&calib, &g).unwrap_or_else(|e| panic!("{}: {e}", calib.display()));
+    quant::quantize_graph(&mut g, &set, &QuantConfig::default(), |_, _| {})
+        .unwrap_or_else(|e| panic!("{graph}: {e}"));
+    g
+}
+
+fn slot(g: &Graph, name: &str) -> usize {
+    g.inputs
+        .iter()
+        .position(|&i| g.values[i].name == name)
+        .unwrap_or_else(|| panic!("{}: no input '{name}'", g.source))
+}
+
+fn run_interp(interp: &Interpreter, inputs: &[Tensor]) -> Vec<Tensor> {
+    interp
+        .run(inputs)
+        .unwrap_or_else(|e| panic!("interpreter: {e}"))
+}
+
+/// The reference interpreter (the compiler's oracle, one op at a time on heap tensors) on the
+/// graphs the modules were generated from: the f32 graphs and the quantised ones. The flow
+/// pipeline runs the whole flow graph per Euler step (the interpreter does not hoist), so its
+/// FLOPs are the encoder's plus 10 × the flow head's.
+fn interpreter(c: &mut Criterion) {
+    let mut g = group(c, "interp");
+    // A flow pipeline takes tenths of a second here: criterion's smallest sample count.
+    g.sample_size(10);
+    let (enc_set, ar_set, flow_set) = (golden("encoder"), golden("ar_head"), golden("flow_head"));
+    for (sfx, make) in [("", optimized as fn(&str) -> Graph), ("_int8", quantized)] {
+        let (enc_g, ar_g, flow_g) = (make("encoder"), make("ar_head"), make("flow_head"));
+        let (enc, ar, flow) = (
+            Interpreter::new(&enc_g).unwrap(),
+            Interpreter::new(&ar_g).unwrap(),
+            Interpreter::new(&flow_g).unwrap(),
+        );
+        let enc_in = testset::inputs_for(&enc_g, &enc_set).unwrap();
+        let ar_in = testset::inputs_for(&ar_g, &ar_set).unwrap();
+        let flow_in = testset::inputs_for(&flow_g, &flow_set).unwrap();
+        let (enc_f, ar_f, flow_f) = (
+            passes::flops(&enc_g),
+            passes::flops(&ar_g),
+            passes::flops(&flow_g),
+        );
+        g.throughput(Throughput::Elements(enc_f));
+        g.bench_function(format!("encoder{sfx}"), |b| {
+            b.iter(|| run_interp(&enc, &enc_in))
+        });
+        g.throughput(Throughput::Elements(ar_f));
+        g.bench_function(format!("ar_head{sfx}"), |b| {
+            b.iter(|| run_interp(&ar, &ar_in))
+        });
+        g.throughput(Throughput::Elements(flow_f));
+        g.bench_function(format!("flow_step{sfx}"), |b| {
+            b.iter(|| run_interp(&flow, &flow_in))
+        });
+
+        let ar_tokens = slot(&ar_g, "tokens");
+        g.throughput(Throughput::Elements(enc_f + ar_f));
+        g.bench_function(format!("pipeline_ar{sfx}"), |b| {
+            b.iter(|| {
+                let tokens = run_interp(&enc, &enc_in).swap_remove(0);
+                let mut ins = ar_in.clone();
+                ins[ar_tokens] = tokens;
+                run_interp(&ar, &ins)
+            })
+        });
+        let (tok, x_t, t) = (
+            slot(&flow_g, "tokens"),
+            slot(&flow_g, "x_t"),
+            slot(&flow_g, "t"),
+        );
+        let base = flow_bases(flow_head::meta::SEED as u64);
+        let steps = flow_head::EULER_STEPS;
+        g.throughput(Throughput::Elements(enc_f + steps as u64 * flow_f));
+        g.bench_function(format!("pipeline_flow{sfx}"), |b| {
+            b.iter(|| {
+                let mut ins = flow_in.clone();
+                ins[tok] = run_interp(&enc, &enc_in).swap_remove(0);
+                let mut x = base.to_vec();
+                for i in 0..steps {
+                    ins[x_t] = Tensor::from_vec(vec![K, 10, 2], x.clone()).unwrap();
+                    ins[t] = Tensor::from_vec(vec![K], vec![i as f32 / steps as f32; K]).unwrap();
+                    let v = run_interp(&flow, &ins);
+                    let v = v[0].view::<f32>().unwrap();
+                    for (x, v) in x.iter_mut().zip(v) {
+                        *x += 0.1 * *v;
+                    }
+                }
+                black_box(x[0])
+            })
+        });
+    }
+    g.finish();
+}
+
+/// With `BENCH_WORK_JSON=FILE`: each module case's FLOPs and the part done in int8 GEMMs
+/// (`graph/<case>` and `pipeline/<case>` as in criterion's folders).
+fn work(_: &mut Criterion) {
+    let Some(path) = std::env::var_os("BENCH_WORK_JSON") else {
+        return;
+    };
+    let cases: [(&str, u64, u64); 10] = [
+        ("graph/encoder", encoder::FLOPS, 0),
+        ("graph/ar_head", ar_head::FLOPS, 0),
+        ("graph/flow_step", flow_head::FLOPS, 0),
+        ("pipeline/ar", encoder::FLOPS + ar_head::FLOPS, 0),
+        ("pipeline/flow", encoder::FLOPS + flow_head::SAMPLE_FLOPS, 0),
+        (
+            "graph/encoder_int8",
+            encoder_int8::FLOPS,
+            encoder_int8::INT8_OPS,
+        ),
+        (
+            "graph/ar_head_int8",
+            ar_head_int8::FLOPS,
+            ar_head_int8::INT8_OPS,
+        ),
+        (
+            "graph/flow_step_int8",
+            flow_head_int8::FLOPS,
+            flow_head_int8::INT8_OPS,
+        ),
+        (
+            "pipeline/ar_int8",
+            encoder_int8::FLOPS + ar_head_int8::FLOPS,
+            encoder_int8::INT8_OPS + ar_head_int8::INT8_OPS,
+        ),
+        (
+            "pipeline/flow_int8",
+            encoder_int8::FLOPS + flow_head_int8::SAMPLE_FLOPS,
+            encoder_int8::INT8_OPS + flow_head_int8::SAMPLE_INT8_OPS,
+        ),
+    ];
+    let rows: Vec<String> = cases
+        .iter()
+        .map(|(case, flops, int8)| {
+            format!("  \"{case}\": {{\"flops\": {flops}, \"int8_ops\": {int8}}}")
+        })
+        .collect();
+    let json = format!("{{\n{}\n}}\n", rows.join(",\n"));
+    if let Err(e) = std::fs::write(&path, json) {
+        eprintln!("BENCH_WORK_JSON: {}: {e}", PathBuf::from(path).display());
+    }
 }
 
 /// Peak probe: 12 independent accumulator vectors of `L` lanes, each updated x ← x·m + c per
@@ -304,6 +517,60 @@ fn peak_flops(lanes: usize) -> u64 {
     (2 * ACCS * lanes * PEAK_ITERS) as u64
 }
 
+/// int8 peak probes: `ACCS` independent i32 accumulator vectors, each taking the dot products
+/// of four u8 × i8 pairs per lane per iteration (what `vpdpbusd` and the qgemm tile compute),
+/// so the loop is bound by the dot-product throughput: 2·4·lanes ops per accumulator.
+fn peak_int8_ops(lanes: usize) -> u64 {
+    (2 * 4 * ACCS * lanes * PEAK_ITERS) as u64
+}
+
+/// Portable int8 probe, for targets without the one below: 16-lane i32 accumulators, each
+/// lane adding the dot product of its own four bytes (as u8) with four i8 weights, in plain
+/// Rust (what LLVM makes of it for the enabled features). The operands come from the
+/// accumulator itself, so nothing is loop-invariant and nothing can be hoisted.
+fn probe_int8_portable(iters: usize) -> i32 {
+    const L: usize = 16;
+    let w: [i8; 4] = black_box([3, -5, 7, -2]);
+    let mut acc: [[i32; L]; ACCS] =
+        std::array::from_fn(|j| std::array::from_fn(|l| (j + l) as i32));
+    for _ in 0..iters {
+        for accj in &mut acc {
+            for x in accj.iter_mut() {
+                let a = x.to_le_bytes();
+                let mut s = 0i32;
+                for q in 0..4 {
+                    s += a[q] as i32 * w[q] as i32;
+                }
+                *x = x.wrapping_add(s);
+            }
+        }
+    }
+    acc.iter().flatten().fold(0i32, |s, &x| s.wrapping_add(x))
+}
+
+/// AVX-512 VNNI: one `vpdpbusd` (64 u8 × i8 multiply-adds into 16 i32) per accumulator and
+/// iteration: the instruction the qgemm tile is built on.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vnni")]
+fn probe_int8_avx512vnni(iters: usize) -> i32 {
+    use std::arch::x86_64::*;
+    let a = _mm512_set1_epi32(black_box(0x0102_0304));
+    let b = _mm512_set1_epi32(black_box(0x01ff_02fe));
+    let mut acc: [__m512i; ACCS] = std::array::from_fn(|i| _mm512_set1_epi32(i as i32));
+    for _ in 0..iters {
+        for x in &mut acc {
+            *x = _mm512_dpbusd_epi32(*x, a, b);
+        }
+    }
+    let total = acc
+        .into_iter()
+        .fold(_mm512_setzero_si512(), |s, x| _mm512_add_epi32(s, x));
+    let mut out = [0i32; 16];
+    // SAFETY: `out` holds exactly one vector of i32.
+    unsafe { _mm512_storeu_si512(out.as_mut_ptr().cast(), total) };
+    out.iter().fold(0i32, |s, &x| s.wrapping_add(x))
+}
+
 /// The x86 probes this CPU can run; false when none.
 #[cfg(target_arch = "x86_64")]
 fn x86_peaks(g: &mut BenchmarkGroup<'_, WallTime>) -> bool {
@@ -327,17 +594,40 @@ fn x86_peaks(g: &mut BenchmarkGroup<'_, WallTime>) -> bool {
     probed
 }
 
-/// `peak/<isa>`: the report takes the fastest as this core's peak.
+/// The x86 int8 probe when this CPU has VNNI; false otherwise. (No AVX2 `vpmaddubsw` probe:
+/// with loop-invariant operands LLVM hoists those products out of the loop, and operands
+/// made loop-dependent make it a latency probe. The portable probe stands in.)
+#[cfg(target_arch = "x86_64")]
+fn x86_int8_peaks(g: &mut BenchmarkGroup<'_, WallTime>) -> bool {
+    if !(is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vnni")) {
+        return false;
+    }
+    g.throughput(Throughput::Elements(peak_int8_ops(16)));
+    // SAFETY: avx512f and avx512vnni were detected on this CPU just above.
+    g.bench_function("int8_avx512vnni", |b| {
+        b.iter(|| unsafe { probe_int8_avx512vnni(black_box(PEAK_ITERS)) })
+    });
+    true
+}
+
+/// `peak/<isa>` (f32) and `peak/int8_<isa>`: the report takes the fastest of each kind as this
+/// core's peak.
 fn peak(c: &mut Criterion) {
     let mut g = group(c, "peak");
     #[cfg(target_arch = "x86_64")]
-    let probed = x86_peaks(&mut g);
+    let (probed, probed_int8) = (x86_peaks(&mut g), x86_int8_peaks(&mut g));
     #[cfg(not(target_arch = "x86_64"))]
-    let probed = false;
+    let (probed, probed_int8) = (false, false);
     if !probed {
         g.throughput(Throughput::Elements(peak_flops(4)));
         g.bench_function("portable", |b| {
             b.iter(|| probe_portable(black_box(PEAK_ITERS)))
+        });
+    }
+    if !probed_int8 {
+        g.throughput(Throughput::Elements(peak_int8_ops(16)));
+        g.bench_function("int8_portable", |b| {
+            b.iter(|| probe_int8_portable(black_box(PEAK_ITERS)))
         });
     }
     g.finish();
@@ -365,6 +655,6 @@ fn config() -> Criterion {
 criterion_group! {
     name = benches;
     config = config();
-    targets = peak, graphs, pipelines
+    targets = work, peak, graphs, pipelines, interpreter
 }
 criterion_main!(benches);

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The bench report: onnxruntime, then our criterion benches, in one run on this machine, then
-# one table (stdout and target/bench/report.md).
+# The bench report: onnxruntime (f32 and its own int8 models), then our criterion benches (f32
+# and int8 modules, the reference interpreter, the peak probes), in one run on this machine,
+# then one table (stdout and target/bench/report.md).
 #
-#   bash scripts/bench-report.sh            # ~1 min once built
+#   bash scripts/bench-report.sh            # ~3 min once built
 #   bash scripts/bench-report.sh --quick    # arguments after the script go to criterion
 #   BENCH_CPU=1 bash scripts/bench-report.sh   # pin both sides to core 1 (taskset)
 #
@@ -35,7 +36,10 @@ fi
 echo "== ours (criterion)"
 # CPU over wall time of the criterion run (one thread): below 1 when others took this core.
 TIMEFORMAT='%R %U %S'
-{ time "${pin[@]}" cargo bench --bench models -q -- "$@" 2>&3; } 3>&2 2>"$out/criterion.time"
+# BENCH_WORK_JSON: the bench writes each case's FLOPs and int8 GEMM ops there (int8 estimates).
+rm -f "$out/work.json"
+{ time BENCH_WORK_JSON="$out/work.json" "${pin[@]}" cargo bench --bench models -q -- "$@" 2>&3; } \
+    3>&2 2>"$out/criterion.time"
 read -r wall user sys <"$out/criterion.time"
 ours_cpu=$(awk -v w="$wall" -v u="$user" -v s="$sys" 'BEGIN { printf "%.3f", (u + s) / w }')
 
@@ -54,4 +58,5 @@ echo "== report"
 py_report=python3
 [ -x "$py" ] && py_report="$py"
 "$py_report" scripts/bench_report.py --criterion "$target/criterion" --ort "$out/ort.json" \
-    --since "$t0" --out "$out/report.md" --context "$context" --ours-cpu-per-wall "$ours_cpu"
+    --work "$out/work.json" --since "$t0" --out "$out/report.md" --context "$context" \
+    --ours-cpu-per-wall "$ours_cpu"

@@ -1,8 +1,9 @@
-"""The bench table: criterion's JSON (ours, and the peak probe) + bench_ort.py's JSON.
+"""The bench table: criterion's JSON (ours, the interpreter, the peak probes) + bench_ort.py's JSON.
 
 Called by scripts/bench-report.sh after both have run; standard library only.
 Reads <criterion>/<group>/<case>/new/{estimates,benchmark}.json: median.point_estimate (ns)
-and the throughput in elements, which benches/models.rs sets to the case's FLOPs.
+and the throughput in elements, which benches/models.rs sets to the case's FLOPs; and the
+bench's work file (BENCH_WORK_JSON): per module case its FLOPs and the part done in int8 GEMMs.
 """
 
 import argparse
@@ -10,17 +11,26 @@ import json
 import sys
 from pathlib import Path
 
+# (criterion case, the interpreter's case, label)
 CASES = [
-    ("graph/encoder", "encoder"),
-    ("graph/ar_head", "AR head"),
-    ("graph/flow_step", "flow head, 1 step (K=10)"),
-    ("pipeline/ar", "AR pipeline (encoder + AR head)"),
-    ("pipeline/flow", "flow pipeline (encoder + 10 flow steps)"),
+    ("graph/encoder", "interp/encoder", "encoder"),
+    ("graph/ar_head", "interp/ar_head", "AR head"),
+    ("graph/flow_step", "interp/flow_step", "flow head, 1 step (K=10)"),
+    ("pipeline/ar", "interp/pipeline_ar", "AR pipeline (encoder + AR head)"),
+    ("pipeline/flow", "interp/pipeline_flow", "flow pipeline (encoder + 10 flow steps)"),
 ]
+# Builds: case suffix in criterion and bench_ort.py.
+BUILDS = [("f32", ""), ("int8", "_int8")]
+# onnxruntime's int8 kinds (bench_ort.py: `<case>_int8_<kind>`): uint8 / int8 activations.
+ORT_INT8_KINDS = ("u8", "s8")
 # The paper's end-to-end latencies on DRIVE Orin.
 BUDGET_NS = {"pipeline/ar": 0.87e6, "pipeline/flow": 2.9e6}
-# One Cortex-A78AE core: 2 x 128-bit NEON FMA pipes = 16 f32 FLOP/cycle at 2.2 GHz.
+# One Cortex-A78AE core at 2.2 GHz: 2 x 128-bit NEON FMA pipes = 16 f32 FLOP/cycle; the same
+# pipes with SDOT = 64 int8 ops/cycle (2 x 16 multiply-adds).
 ORIN_PEAK = 16 * 2.2e9
+ORIN_INT8_PEAK = 64 * 2.2e9
+# The issue's target for the int8 pipelines: at least this much faster than our f32 ones.
+INT8_TARGET = 2.5
 
 
 def criterion_case(root: Path, case: str, since: float):
@@ -52,30 +62,43 @@ def fmt_time(ns) -> str:
     return f"{ns / 1e6:.2f} ms"
 
 
+def ratio(a, b) -> str:
+    return f"{a / b:.2f}" if a and b else "n/a"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--criterion", type=Path, required=True)
     ap.add_argument("--ort", type=Path, required=True)
+    ap.add_argument("--work", type=Path, help="the bench's BENCH_WORK_JSON file")
     ap.add_argument("--since", type=float, default=0.0, help="ignore results older (epoch s)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--context", default="", help="lines printed above the table")
     ap.add_argument("--ours-cpu-per-wall", type=float, help="CPU/wall of the criterion run")
     args = ap.parse_args()
 
-    peaks = {}
+    # peak/<isa> (f32 FMA) and peak/int8_<isa> (int8 dot products), each its fastest sample.
+    peaks, int8_peaks = {}, {}
     peak_root = args.criterion / "peak"
     if peak_root.is_dir():
         for probe in sorted(p.name for p in peak_root.iterdir()):
             got = criterion_case(args.criterion, f"peak/{probe}", args.since)
             if got and got[2]:
-                # FLOP per ns = GFLOP/s
-                peaks[probe] = got[2] / fastest_sample(args.criterion, f"peak/{probe}")
+                # ops per ns = Gops/s
+                rate = got[2] / fastest_sample(args.criterion, f"peak/{probe}")
+                (int8_peaks if probe.startswith("int8_") else peaks)[probe] = rate
     if not peaks:
         print("bench_report: no peak/* results from this run", file=sys.stderr)
         return 1
     peak_probe = max(peaks, key=peaks.get)
     peak = peaks[peak_probe] * 1e9  # FLOP/s
     scale = peak / ORIN_PEAK
+    int8_probe = max(int8_peaks, key=int8_peaks.get) if int8_peaks else None
+    int8_peak = int8_peaks[int8_probe] * 1e9 if int8_probe else None  # int8 op/s
+
+    work = {}
+    if args.work and args.work.exists() and args.work.stat().st_mtime >= args.since:
+        work = json.loads(args.work.read_text())
 
     ort = {}
     ort_meta = None
@@ -83,48 +106,121 @@ def main() -> int:
         ort_meta = json.loads(args.ort.read_text())
         ort = {k: v["median_ns"] for k, v in ort_meta["cases"].items()}
 
+    def ort_int8(case: str):
+        """onnxruntime's faster int8 kind on this case: (ns, kind) or (None, None)."""
+        got = [(ort[f"{case}_int8_{k}"], k) for k in ORT_INT8_KINDS if f"{case}_int8_{k}" in ort]
+        return min(got) if got else (None, None)
+
+    def model_seconds(flops: int, int8_ops: int, f32_peak: float, i8_peak: float) -> float:
+        """The time the case takes at the given peaks: its int8 GEMM ops at the int8 peak,
+        the rest of its FLOPs at the f32 peak."""
+        return int8_ops / i8_peak + (flops - int8_ops) / f32_peak
+
     head = [
-        "| case | ours (median) | MFLOP | GFLOP/s | % peak | onnxruntime (median) "
-        "| ort / ours | Orin A78AE est. | paper budget | verdict |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| case | build | ours (median) | MFLOP | GFLOP/s | % peak | our f32 / ours "
+        "| onnxruntime f32 | ort f32 / ours | onnxruntime int8 | ort int8 / ours "
+        "| interpreter | interp / ours | Orin A78AE est. | paper budget | verdict |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     rows = []
     missing = []
     over_peak = False
-    for case, label in CASES:
-        got = criterion_case(args.criterion, case, args.since)
-        if got is None:
-            missing.append(case)
-            continue
-        ns, mad, flops = got
-        gflops = flops / ns if flops else None
-        ort_ns = ort.get(case)
-        orin_ns = ns * scale
-        budget = BUDGET_NS.get(case)
-        over_peak |= gflops is not None and gflops * 1e9 > peak
-        verdict = ""
-        if budget is not None:
-            verdict = "PASS" if orin_ns <= budget else "MISS"
-        rows.append(
-            f"| {label} | {fmt_time(ns)} ±{100 * mad / ns:.1f} % "
-            f"| {flops / 1e6:.1f} | {gflops:.1f} "
-            f"| {100 * gflops * 1e9 / peak:.1f} % | {fmt_time(ort_ns)} "
-            f"| {f'{ort_ns / ns:.2f}' if ort_ns else 'n/a'} | {fmt_time(orin_ns)} "
-            f"| {f'{budget / 1e6:.2f} ms' if budget else '—'} | {verdict} |"
-        )
+    speedups = {}
+    int8_kinds = set()
+    for case, interp_case, label in CASES:
+        f32_ns = None
+        for build, sfx in BUILDS:
+            got = criterion_case(args.criterion, case + sfx, args.since)
+            if got is None:
+                missing.append(case + sfx)
+                continue
+            ns, mad, flops = got
+            if build == "f32":
+                f32_ns = ns
+            gflops = flops / ns if flops else None
+            ort_ns = ort.get(case)
+            ort8_ns, ort8_kind = ort_int8(case)
+            if ort8_kind:
+                int8_kinds.add(ort8_kind)
+            interp = criterion_case(args.criterion, interp_case + sfx, args.since)
+            if interp is None:
+                missing.append(interp_case + sfx)
+            interp_ns = interp[0] if interp else None
+            # % peak and the Orin estimate: the same fraction of peak there as here; for int8
+            # builds the peak is the mix of the int8 peak (their int8 GEMM ops) and the f32
+            # peak (the rest), see the notes.
+            pct, orin_ns = None, None
+            int8_ops = work.get(case + sfx, {}).get("int8_ops")
+            if build == "f32":
+                pct = gflops * 1e9 / peak if gflops else None
+                orin_ns = ns * scale
+                over_peak |= gflops is not None and gflops * 1e9 > peak
+            elif int8_ops is not None and int8_peak and flops:
+                here = model_seconds(flops, int8_ops, peak, int8_peak)
+                orin = model_seconds(flops, int8_ops, ORIN_PEAK, ORIN_INT8_PEAK)
+                pct = here * 1e9 / ns
+                orin_ns = ns * orin / here
+                over_peak |= pct > 1
+            budget = BUDGET_NS.get(case)
+            verdict = ""
+            if budget is not None and orin_ns is not None:
+                verdict = "PASS" if orin_ns <= budget else "MISS"
+            if build == "int8" and f32_ns:
+                speedups[case] = f32_ns / ns
+            rows.append(
+                f"| {label} | {build} | {fmt_time(ns)} ±{100 * mad / ns:.1f} % "
+                f"| {flops / 1e6:.1f} | {gflops:.1f} "
+                f"| {f'{100 * pct:.1f} %' if pct is not None else 'n/a'} "
+                f"| {ratio(f32_ns, ns)} "
+                f"| {fmt_time(ort_ns)} | {ratio(ort_ns, ns)} "
+                f"| {fmt_time(ort8_ns)}{f' ({ort8_kind})' if ort8_kind else ''} "
+                f"| {ratio(ort8_ns, ns)} "
+                f"| {fmt_time(interp_ns)} | {ratio(interp_ns, ns)} "
+                f"| {fmt_time(orin_ns)} "
+                f"| {f'{budget / 1e6:.2f} ms' if budget else '—'} | {verdict} |"
+            )
 
     notes = [
         f"Peak here: {peak / 1e9:.1f} GFLOP/s f32 on one core "
         f"(FMA probe `peak/{peak_probe}`, its fastest sample; "
         + ", ".join(f"{k} {v:.1f}" for k, v in peaks.items())
-        + " GFLOP/s).",
+        + " GFLOP/s)"
+        + (
+            f"; int8 {int8_peak / 1e9:.1f} Gop/s (dot-product probe `peak/{int8_probe}`, "
+            f"{int8_peak / peak:.1f} × the f32 peak)."
+            if int8_peak
+            else "; no int8 peak probe in this run."
+        ),
         "Ours: criterion median ± median absolute deviation of its samples. MFLOP: the "
-        "generated `FLOPS` consts (pipelines: their sums). ort / ours > 1: we are faster.",
-        "**The Orin column is an estimate, not a measurement**: our time here × (peak here / "
-        f"35.2 GFLOP/s, one Cortex-A78AE core: 16 f32 FLOP/cycle at 2.2 GHz) = × {scale:.2f}; "
-        "it assumes the same fraction of peak on the A78AE as here (memory behaviour and ISA "
-        "differences ignored). The paper's budgets are its measured DRIVE Orin latencies.",
+        "generated `FLOPS` consts (pipelines: their sums; int8 builds count an int8 "
+        "multiply-add as 2 like an f32 one). x / ours > 1: ours is faster than x. "
+        "Interpreter: the compiler's reference interpreter on the same graphs (f32; int8: the "
+        "quantised graph the int8 module was generated from) and inputs; its flow pipeline runs "
+        "the whole flow graph per Euler step.",
+        "% peak, f32 builds: GFLOP/s over the f32 peak. int8 builds: the time the case would "
+        "take at peak (its int8 GEMM ops, the generated `INT8_OPS`, at the int8 peak, the rest "
+        "of its FLOPs at the f32 peak) over the measured time.",
+        "**The Orin column is an estimate, not a measurement**: the same fraction of peak "
+        "there as here (memory behaviour and ISA differences ignored). f32 builds: our time "
+        f"here × (f32 peak here / 35.2 GFLOP/s, one Cortex-A78AE core: 16 f32 FLOP/cycle at "
+        f"2.2 GHz) = × {scale:.2f}. int8 builds: the measured time split in the proportions "
+        "of the at-peak times above, the int8 GEMM share scaled by (int8 peak here / "
+        "140.8 Gop/s: 64 int8 ops/cycle at 2.2 GHz)"
+        + (f" = × {int8_peak / ORIN_INT8_PEAK:.2f}" if int8_peak else "")
+        + f", the rest by × {scale:.2f} as for f32. The paper's budgets are its measured "
+        "DRIVE Orin latencies.",
     ]
+    if speedups:
+        notes.append(
+            f"int8 target (pipelines ≥ {INT8_TARGET} × faster than our f32): "
+            + "; ".join(
+                f"{label.split(' (')[0]} {speedups[case]:.2f} × "
+                + ("(met)" if speedups[case] >= INT8_TARGET else "(not met)")
+                for case, _, label in CASES
+                if case.startswith("pipeline/") and case in speedups
+            )
+            + "."
+        )
     if ort_meta:
         s, t = ort_meta["session"], ort_meta["process_threads"]
         cpu = [v.get("cpu_per_wall") for v in ort_meta["cases"].values()]
@@ -139,8 +235,25 @@ def main() -> int:
             f"{min(cpu)}–{max(cpu)}. Its times include the Python call overhead of "
             "`session.run` (and numpy's Euler update in the flow pipeline)."
         )
+        kinds = {
+            k: ", ".join(
+                f"{c.split('/')[1]} {fmt_time(ort.get(f'{c}_int8_{k}'))}" for c, _, _ in CASES
+            )
+            for k in ORT_INT8_KINDS
+        }
+        notes.append(
+            "onnxruntime int8: its own QDQ models (`models/fixtures/qdq/<graph>_{u8,s8}.onnx`, "
+            "quantize_static, per-channel int8 weights; u8 = uint8, s8 = int8 activations), "
+            "the faster kind per case ("
+            + (", ".join(sorted(int8_kinds)) or "none")
+            + " in this run): "
+            + "; ".join(f"{k}: {v}" for k, v in kinds.items())
+            + "."
+        )
     else:
         notes.append("onnxruntime: not measured in this run (no venv or bench_ort.py failed).")
+    if not work:
+        notes.append("No work file from the bench (BENCH_WORK_JSON): int8 % peak and Orin n/a.")
     shared = []
     if args.ours_cpu_per_wall is not None:
         notes.append(f"CPU/wall of the criterion run: {args.ours_cpu_per_wall}.")
@@ -157,7 +270,7 @@ def main() -> int:
     if missing:
         notes.append("Not measured in this run: " + ", ".join(missing) + ".")
     if over_peak:
-        notes.append("A case above 100 % of peak: the peak probe is wrong; check its assembly.")
+        notes.append("A case above 100 % of peak: a peak probe is wrong; check its assembly.")
 
     lines = ([args.context, ""] if args.context else []) + head + rows + [""]
     text = "\n".join(lines + [f"- {n}" for n in notes])

@@ -8,6 +8,11 @@ One core: CPUExecutionProvider, intra- and inter-op threads 1, sequential execut
 optimisations. Per case: warm-up, then single calls until `--seconds` and `--min-reps` are
 both reached; the median goes to JSON.
 
+onnxruntime's own int8 builds are timed the same way: the QDQ models of models/fixtures/qdq
+(quantize_qdq.py: per-channel int8 weights, uint8 `_u8` or int8 `_s8` activations, which
+onnxruntime fuses into its integer kernels), cases `<case>_int8_u8` and `<case>_int8_s8`
+(pipelines: every graph of one kind); the report takes the faster kind per case.
+
     models/python/.venv/bin/python models/python/bench_ort.py --out target/bench/ort.json
 """
 
@@ -32,6 +37,8 @@ from onnx import numpy_helper  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 MODELS = ROOT / "models" / "blind"
+QDQ = ROOT / "models" / "fixtures" / "qdq"
+INT8_KINDS = ("u8", "s8")
 MASK = (1 << 64) - 1
 
 
@@ -58,15 +65,15 @@ def golden_output(graph: str, name: str) -> np.ndarray:
     raise KeyError(name)
 
 
-def session(graph: str) -> ort.InferenceSession:
+def session(graph: str, kind: str | None = None) -> ort.InferenceSession:
+    """The f32 graph, or with `kind` its onnxruntime-quantized QDQ fixture."""
+    path = MODELS / f"{graph}.onnx" if kind is None else QDQ / f"{graph}_{kind}.onnx"
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(
-        str(MODELS / f"{graph}.onnx"), so, providers=["CPUExecutionProvider"]
-    )
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
 def splitmix64(state: int) -> tuple[int, int]:
@@ -135,26 +142,37 @@ def main() -> None:
     # The same inputs as the goldens, so the same work: the outputs must match them.
     np.testing.assert_allclose(tokens, golden_output("encoder", "tokens"), rtol=1e-4, atol=1e-5)
 
-    def ar_pipeline():
-        tok = enc.run(["tokens"], enc_in)[0]
-        return ar.run(None, {"tokens": tok})
+    def cases_for(enc, ar, flow, suffix: str) -> dict:
+        def ar_pipeline():
+            tok = enc.run(["tokens"], enc_in)[0]
+            return ar.run(None, {"tokens": tok})
 
-    def flow_pipeline():
-        tok = enc.run(["tokens"], enc_in)[0]
-        x = base.copy()
-        for step in range(euler):
-            t = np.full(k, step / euler, dtype=np.float32)
-            v = flow.run(["velocity"], {"tokens": tok, "x_t": x, "t": t})[0]
-            x += dt * v
-        return x
+        def flow_pipeline():
+            tok = enc.run(["tokens"], enc_in)[0]
+            x = base.copy()
+            for step in range(euler):
+                t = np.full(k, step / euler, dtype=np.float32)
+                v = flow.run(["velocity"], {"tokens": tok, "x_t": x, "t": t})[0]
+                x += dt * v
+            return x
 
-    cases = {
-        "graph/encoder": lambda: enc.run(None, enc_in),
-        "graph/ar_head": lambda: ar.run(None, ar_in),
-        "graph/flow_step": lambda: flow.run(None, flow_in),
-        "pipeline/ar": ar_pipeline,
-        "pipeline/flow": flow_pipeline,
-    }
+        return {
+            f"graph/encoder{suffix}": lambda: enc.run(None, enc_in),
+            f"graph/ar_head{suffix}": lambda: ar.run(None, ar_in),
+            f"graph/flow_step{suffix}": lambda: flow.run(None, flow_in),
+            f"pipeline/ar{suffix}": ar_pipeline,
+            f"pipeline/flow{suffix}": flow_pipeline,
+        }
+
+    cases = cases_for(enc, ar, flow, "")
+    for kind in INT8_KINDS:
+        q = [session(g, kind) for g in ("encoder", "ar_head", "flow_head")]
+        # Same work as f32: the quantized encoder's tokens stay near the f32 ones.
+        qt = q[0].run(["tokens"], enc_in)[0]
+        err = float(np.abs(qt - tokens).max())
+        if not err < 0.1:
+            raise SystemExit(f"{kind}: quantized encoder tokens differ from f32 by {err}")
+        cases.update(cases_for(*q, f"_int8_{kind}"))
     results = {}
     peak_threads = threads()
     for name, fn in cases.items():
@@ -162,7 +180,7 @@ def main() -> None:
         peak_threads = max(peak_threads, threads())
         r = results[name]
         print(
-            f"ort {name:16} median {r['median_ns'] / 1e3:9.1f} us"
+            f"ort {name:26} median {r['median_ns'] / 1e3:9.1f} us"
             f"  ({r['reps']} reps, cpu/wall {r['cpu_per_wall']})"
         )
 
