@@ -217,7 +217,10 @@ mod tests {
         }
         let x: Vec<f32> = (0..20).map(|i| (i as f32 * 0.71).cos() * 2.0).collect();
         let x = Tensor::from_vec(vec![5, 4], x).unwrap();
-        let oa = Interpreter::new(&a).unwrap().run(&[x.clone()]).unwrap();
+        let oa = Interpreter::new(&a)
+            .unwrap()
+            .run(std::slice::from_ref(&x))
+            .unwrap();
         let ob = Interpreter::new(&b).unwrap().run(&[x]).unwrap();
         assert_eq!(oa[0].shape(), ob[0].shape());
         let bits = |t: &Tensor| -> Vec<u32> {
