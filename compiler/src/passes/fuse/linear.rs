@@ -157,6 +157,10 @@ pub fn run(g: &mut Graph) -> Result<usize> {
             vec![Some(x), Some(wv), bv, residual],
             1,
         );
+        // The fused output is the value it replaces, so it has that type now: a later product
+        // reading it (the second layer of an FFN after the first absorbed its GELU) is still
+        // seen as f32 by the check above and fused too.
+        g.values[outs[0]].ty = g.values[last].ty.clone();
         g.replace_uses(last, outs[0]);
         sites += 1;
     }
@@ -214,8 +218,8 @@ mod tests {
 
     #[test]
     fn fuses_the_linear_layers_of_the_shipped_models() {
-        check("models/blind/encoder.onnx", 14);
-        check("models/blind/flow_head.onnx", 22);
+        check("models/blind/encoder.onnx", 18);
+        check("models/blind/flow_head.onnx", 24);
         check("models/fixtures/legacy17/encoder.onnx", 18);
     }
 
