@@ -4,7 +4,9 @@
 //! # Numerics (identical on every target)
 //!
 //! 1. Quantisation ([`quantize`]): `q = clamp(round_half_even(clamp(x / x_scale, -256, 256)) +
-//!    zp, -128, 127)`; a NaN becomes `-256` in the inner clamp.
+//!    zp, -128, 127)`; a NaN becomes `-256` in the inner clamp. [`qgemm_channels`] divides
+//!    column `c` by its own `x_scales[c]` instead (per-channel activation scales, the channel
+//!    factors folded into the weight by the compiler); everything after is the same.
 //! 2. The dot products are exact integer sums in i32 (`K ≤` [`MAX_K`]), so tiling, vector width
 //!    and summation order cannot change them. The kernels compute `Σ (q + 128) · w` on `u8 × i8`
 //!    (what AVX-512 VNNI's `vpdpbusd` multiplies) and subtract the correction
@@ -122,6 +124,188 @@ pub fn quantize_row(x: &[f32], scale: f32, zp: i8, out: &mut [u8]) {
     }
 }
 
+/// [`quantize_row`] with one scale per element (`x[i]` with `scales[i]`): per-channel
+/// activation scales. No contract: the shortest of `x` and `scales` bounds what is quantised.
+pub fn quantize_row_channels(x: &[f32], scales: &[f32], zp: i8, out: &mut [u8]) {
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = match (x.get(i), scales.get(i)) {
+            (Some(&v), Some(&s)) => (quantize(v, s, zp) as i32 + 128) as u8,
+            _ => 0,
+        };
+    }
+}
+
+/// The per-column sums `Σ_k w[k][j]` (zero for padding columns) that [`qgemm_dynamic`]
+/// corrects each row's zero point with. Contract: as [`zero_point_correction`].
+pub fn column_sums(w: &[i8], k: usize, n: usize, out: &mut [i32]) {
+    let ok =
+        k <= MAX_K && k.checked_mul(n).is_some_and(|kn| w.len() >= kn) && out.len() >= corr_len(n);
+    contract!(ok);
+    if !ok {
+        return;
+    }
+    for (j, o) in out[..corr_len(n)].iter_mut().enumerate() {
+        let mut s = 0i32;
+        if j < n {
+            for kk in 0..k {
+                s = s.wrapping_add(w[kk * n + j] as i32);
+            }
+        }
+        *o = s;
+    }
+}
+
+/// f32 elements of row parameters [`qgemm_dynamic`] needs: two per row (saturating).
+pub const fn row_params_len(m: usize) -> usize {
+    m.saturating_mul(2)
+}
+
+/// The dynamic quantisation parameters `(scale, zero point)` of one row, from its finite
+/// elements (non-finite ones saturate when quantised):
+///
+/// - symmetric: `scale = max |x| / 127`, zero point 0;
+/// - asymmetric: `lo = min(0, min x)`, `hi = max(0, max x)`, `scale = (hi - lo) / 255`,
+///   `zero point = clamp(round_half_even(-128 - lo / scale), -128, 127)`.
+///
+/// A row of zeros (or a range that is not finite) gets scale 1 and zero point 0.
+pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
+    const MAGIC: f32 = 12_582_912.0;
+    let (mut lo, mut hi) = (0.0f32, 0.0f32);
+    for &v in x {
+        if v.is_finite() {
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+    }
+    if asymmetric {
+        let w = hi - lo;
+        if !(w > 0.0 && w.is_finite()) {
+            return (1.0, 0);
+        }
+        let scale = w / 255.0;
+        // In [-128, 127.5]: lo / scale is in [-255, 0].
+        let z = -128.0 - lo / scale;
+        let r = (z + MAGIC) - MAGIC;
+        (scale, (r as i32).clamp(-128, 127) as i8)
+    } else {
+        let m = hi.max(-lo);
+        if !(m > 0.0 && m.is_finite()) {
+            return (1.0, 0);
+        }
+        (m / 127.0, 0)
+    }
+}
+
+/// [`qgemm`] with dynamic per-row activation quantisation: each row of `x` gets its own scale
+/// and zero point ([`row_params`]), written to `rows` (two f32 per row) and applied in the
+/// epilogue: `(Σ (q - zp_i) · w) · (scale_i · ep.scale[j])`. `sums` are the
+/// [`column_sums`] of the packed weight; `ep.scale[j]` is the weight's scale alone.
+///
+/// Contract: as [`qgemm`] (with `sums` for `corr`), and `rows.len() ≥ row_params_len(m)`.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm_dynamic(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    asymmetric: bool,
+    packed: &[i8],
+    sums: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    rows: &mut [f32],
+    out: &mut [f32],
+) {
+    dynamic(
+        x, m, k, asymmetric, packed, sums, n, ep, scratch, rows, out, tile_fast,
+    );
+}
+
+/// [`qgemm_dynamic`] on the plain reference loops, whatever the target features.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm_dynamic_portable(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    asymmetric: bool,
+    packed: &[i8],
+    sums: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    rows: &mut [f32],
+    out: &mut [f32],
+) {
+    dynamic(
+        x,
+        m,
+        k,
+        asymmetric,
+        packed,
+        sums,
+        n,
+        ep,
+        scratch,
+        rows,
+        out,
+        tile_portable,
+    );
+}
+
+#[allow(clippy::too_many_arguments)]
+fn dynamic(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    asymmetric: bool,
+    packed: &[i8],
+    sums: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    rows: &mut [f32],
+    out: &mut [f32],
+    tile: Tile,
+) {
+    let Some(p) = problem(x, m, k, packed, sums, n, ep, scratch, out)
+        .filter(|_| rows.len() >= row_params_len(m))
+    else {
+        contract!(false);
+        return;
+    };
+    let kp = p.kp;
+    if kp == 0 {
+        // No columns: every row's sum is 0 whatever its parameters.
+        for r in rows[..row_params_len(m)].chunks_exact_mut(2) {
+            r.copy_from_slice(&[1.0, 0.0]);
+        }
+    } else {
+        for (i, (row, dst)) in x
+            .chunks_exact(k.max(1))
+            .zip(scratch.chunks_exact_mut(kp))
+            .take(m)
+            .enumerate()
+        {
+            let (sc, zp) = row_params(row, asymmetric);
+            rows[2 * i] = sc;
+            rows[2 * i + 1] = zp as f32;
+            quantize_row(row, sc, zp, dst);
+        }
+    }
+    let p = Problem {
+        rows: Some(rows),
+        ..p
+    };
+    run(&p, scratch, out, tile);
+}
+
+/// How the activation is quantised on entry: one scale, or one per column of `x`.
+#[derive(Clone, Copy)]
+enum XScale<'a> {
+    Tensor(f32),
+    Channel(&'a [f32]),
+}
+
 /// What [`qgemm`] does with each integer dot product (see the module docs for the order).
 #[derive(Clone, Copy, Debug)]
 pub struct QEpilogue<'a> {
@@ -142,8 +326,11 @@ struct Problem<'a> {
     n: usize,
     kp: usize,
     packed: &'a [i8],
+    /// The zero-point correction per column, or (with `rows`) the column sums `Σ_k w[k][j]`.
     corr: &'a [i32],
     ep: QEpilogue<'a>,
+    /// Dynamic per-row parameters `[scale, zero point]` per row ([`qgemm_dynamic`]).
+    rows: Option<&'a [f32]>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -176,6 +363,7 @@ fn problem<'a>(
         packed,
         corr,
         ep,
+        rows: None,
     })
 }
 
@@ -203,8 +391,63 @@ pub fn qgemm(
         contract!(false);
         return;
     };
-    quantize_rows(x, m, k, p.kp, x_scale, zp, scratch);
+    quantize_rows(x, m, k, p.kp, XScale::Tensor(x_scale), zp, scratch);
     run(&p, scratch, out, tile_fast);
+}
+
+/// [`qgemm`] with per-channel activation scales: `x[i][c]` is quantised with `x_scales[c]`
+/// (`k` of them). The weight, its correction and the epilogue are as for [`qgemm`]; the
+/// caller has folded the channel factors into the weight (`ep.scale[j]` is the common
+/// activation scale times `w_scale[j]`).
+///
+/// Contract: as [`qgemm`], and `x_scales.len() ≥ k`.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm_channels(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    x_scales: &[f32],
+    zp: i8,
+    packed: &[i8],
+    corr: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    out: &mut [f32],
+) {
+    let Some(p) =
+        problem(x, m, k, packed, corr, n, ep, scratch, out).filter(|_| x_scales.len() >= k)
+    else {
+        contract!(false);
+        return;
+    };
+    quantize_rows(x, m, k, p.kp, XScale::Channel(x_scales), zp, scratch);
+    run(&p, scratch, out, tile_fast);
+}
+
+/// [`qgemm_channels`] on the plain reference loops, whatever the target features.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm_channels_portable(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    x_scales: &[f32],
+    zp: i8,
+    packed: &[i8],
+    corr: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    out: &mut [f32],
+) {
+    let Some(p) =
+        problem(x, m, k, packed, corr, n, ep, scratch, out).filter(|_| x_scales.len() >= k)
+    else {
+        contract!(false);
+        return;
+    };
+    quantize_rows(x, m, k, p.kp, XScale::Channel(x_scales), zp, scratch);
+    run(&p, scratch, out, tile_portable);
 }
 
 /// [`qgemm`] on the plain reference loops, whatever the target features.
@@ -226,16 +469,19 @@ pub fn qgemm_portable(
         contract!(false);
         return;
     };
-    quantize_rows(x, m, k, p.kp, x_scale, zp, scratch);
+    quantize_rows(x, m, k, p.kp, XScale::Tensor(x_scale), zp, scratch);
     run(&p, scratch, out, tile_portable);
 }
 
-fn quantize_rows(x: &[f32], m: usize, k: usize, kp: usize, scale: f32, zp: i8, s: &mut [u8]) {
+fn quantize_rows(x: &[f32], m: usize, k: usize, kp: usize, scale: XScale, zp: i8, s: &mut [u8]) {
     if kp == 0 {
         return;
     }
     for (row, dst) in x.chunks_exact(k.max(1)).zip(s.chunks_exact_mut(kp)).take(m) {
-        quantize_row(row, scale, zp, dst);
+        match scale {
+            XScale::Tensor(sc) => quantize_row(row, sc, zp, dst),
+            XScale::Channel(sc) => quantize_row_channels(row, sc, zp, dst),
+        }
     }
 }
 
@@ -278,8 +524,20 @@ fn epilogue(
     };
     for (r, acc_r) in acc.iter().enumerate().take(rows) {
         let mut v = [0.0f32; NR];
-        for c in 0..NR {
-            v[c] = acc_r[c].wrapping_sub(corr[c]) as f32 * scale[c];
+        match p.rows.and_then(|rp| rp.get(2 * (i0 + r)..2 * (i0 + r) + 2)) {
+            // Dynamic rows: this row's zero point times the column sums, its scale times the
+            // column's.
+            Some(&[rs, rz]) => {
+                let f = 128 + rz as i32;
+                for c in 0..NR {
+                    v[c] = acc_r[c].wrapping_sub(f.wrapping_mul(corr[c])) as f32 * (rs * scale[c]);
+                }
+            }
+            _ => {
+                for c in 0..NR {
+                    v[c] = acc_r[c].wrapping_sub(corr[c]) as f32 * scale[c];
+                }
+            }
         }
         if let Some(b) = p.ep.bias.and_then(|b| b.get(c0..c0 + w)) {
             for (x, &bv) in v.iter_mut().zip(b) {
@@ -413,13 +671,15 @@ mod tests {
         scale: &[f32],
         bias: Option<&[f32]>,
         act: Act,
+        channels: Option<&[f32]>,
     ) -> Vec<f32> {
         let mut y = vec![0.0f32; m * n];
         for i in 0..m {
             for j in 0..n {
                 let mut acc = 0i32;
                 for kk in 0..k {
-                    let q = quantize(x[i * k + kk], xs, zp) as i32 - zp as i32;
+                    let sc = channels.map_or(xs, |c| c[kk]);
+                    let q = quantize(x[i * k + kk], sc, zp) as i32 - zp as i32;
                     acc += q * w[kk * n + j] as i32;
                 }
                 let mut v = acc as f32 * scale[j];
@@ -427,6 +687,35 @@ mod tests {
                     v += b[j];
                 }
                 y[i * n + j] = v;
+            }
+            act.apply_slice(&mut y[i * n..(i + 1) * n]);
+        }
+        y
+    }
+
+    /// The reference of [`qgemm_dynamic`]: per-row parameters, `acc · (s_i · w_scale[j])`.
+    #[allow(clippy::too_many_arguments)]
+    fn naive_dynamic(
+        x: &[f32],
+        m: usize,
+        k: usize,
+        asym: bool,
+        w: &[i8],
+        n: usize,
+        w_scale: &[f32],
+        bias: &[f32],
+        act: Act,
+    ) -> Vec<f32> {
+        let mut y = vec![0.0f32; m * n];
+        for i in 0..m {
+            let row = &x[i * k..(i + 1) * k];
+            let (s, zp) = row_params(row, asym);
+            for j in 0..n {
+                let mut acc = 0i32;
+                for kk in 0..k {
+                    acc += (quantize(row[kk], s, zp) as i32 - zp as i32) * w[kk * n + j] as i32;
+                }
+                y[i * n + j] = acc as f32 * (s * w_scale[j]) + bias[j];
             }
             act.apply_slice(&mut y[i * n..(i + 1) * n]);
         }
@@ -458,7 +747,7 @@ mod tests {
         ok(|| pack_b(&w, k, n, &mut packed));
         let mut corr = vec![0i32; corr_len(n)];
         ok(|| zero_point_correction(&w, k, n, zp, &mut corr));
-        let mut want = naive(&x, m, k, xs, zp, &w, n, &scale, Some(&bias), act);
+        let mut want = naive(&x, m, k, xs, zp, &w, n, &scale, Some(&bias), act, None);
         for (y, r) in want.iter_mut().zip(&residual) {
             *y += r;
         }
@@ -508,6 +797,88 @@ mod tests {
             )
         });
         assert_eq!(bits(&acc_out), bits(&want), "accumulate, m={m} k={k} n={n}");
+        // Per-channel activation scales: each column its own (some far apart).
+        let xsc: Vec<f32> = (0..k).map(|c| xs * (0.25 + (c % 7) as f32)).collect();
+        let mut want = naive(
+            &x,
+            m,
+            k,
+            xs,
+            zp,
+            &w,
+            n,
+            &scale,
+            Some(&bias),
+            act,
+            Some(&xsc),
+        );
+        for (y, r) in want.iter_mut().zip(&residual) {
+            *y += r;
+        }
+        let ep = QEpilogue {
+            residual: Some(&residual),
+            accumulate: false,
+            ..ep
+        };
+        let mut fast = vec![f32::NAN; m * n];
+        ok(|| qgemm_channels(&x, m, k, &xsc, zp, &packed, &corr, n, ep, &mut s, &mut fast));
+        let mut port = vec![f32::NAN; m * n];
+        ok(|| {
+            qgemm_channels_portable(&x, m, k, &xsc, zp, &packed, &corr, n, ep, &mut s, &mut port)
+        });
+        assert_eq!(
+            bits(&fast),
+            bits(&port),
+            "channels: fast vs portable, m={m} k={k} n={n}"
+        );
+        assert_eq!(
+            bits(&port),
+            bits(&want),
+            "channels: portable vs naive, m={m} k={k} n={n}"
+        );
+        // Dynamic rows, symmetric and asymmetric; some rows one-sided.
+        let xd: Vec<f32> = x
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| if (i / k.max(1)) % 3 == 1 { v.abs() } else { v })
+            .collect();
+        let mut sums = vec![0i32; corr_len(n)];
+        ok(|| column_sums(&w, k, n, &mut sums));
+        for asym in [false, true] {
+            let mut want = naive_dynamic(&xd, m, k, asym, &w, n, &scale, &bias, act);
+            for (y, r) in want.iter_mut().zip(&residual) {
+                *y += r;
+            }
+            let mut rows = vec![0.0f32; row_params_len(m)];
+            let mut fast = vec![f32::NAN; m * n];
+            ok(|| {
+                qgemm_dynamic(
+                    &xd, m, k, asym, &packed, &sums, n, ep, &mut s, &mut rows, &mut fast,
+                )
+            });
+            let mut port = vec![f32::NAN; m * n];
+            ok(|| {
+                qgemm_dynamic_portable(
+                    &xd, m, k, asym, &packed, &sums, n, ep, &mut s, &mut rows, &mut port,
+                )
+            });
+            assert_eq!(
+                bits(&fast),
+                bits(&port),
+                "dynamic {asym}: fast vs portable, m={m} k={k} n={n}"
+            );
+            assert_eq!(
+                bits(&port),
+                bits(&want),
+                "dynamic {asym}: portable vs naive, m={m} k={k} n={n}"
+            );
+        }
+        if k > 1 {
+            // The per-channel scales matter: one tensor scale gives other sums.
+            let mut one = vec![f32::NAN; m * n];
+            ok(|| qgemm(&x, m, k, xs, zp, &packed, &corr, n, ep, &mut s, &mut one));
+            assert_ne!(bits(&one), bits(&port), "m={m} k={k} n={n}");
+        }
     }
 
     #[test]
@@ -553,8 +924,28 @@ mod tests {
         let mut s = vec![0u8; scratch_len(m, k)];
         let mut out = vec![0.0f32; m * n];
         ok(|| qgemm(&x, m, k, 1.0, 0, &packed, &corr, n, ep, &mut s, &mut out));
-        let want = naive(&x, m, k, 1.0, 0, &w, n, &scale, None, Act::None);
+        let want = naive(&x, m, k, 1.0, 0, &w, n, &scale, None, Act::None, None);
         assert_eq!(out, want);
+    }
+
+    #[test]
+    fn row_params_cover_each_row() {
+        // Symmetric: the largest magnitude maps to ±127.
+        let (s, z) = row_params(&[0.5, -2.54, 1.0], false);
+        assert_eq!((s, z), (2.54 / 127.0, 0));
+        assert_eq!(quantize(-2.54, s, z), -127);
+        // Asymmetric: [lo, hi] onto -128..=127, 0 exactly representable.
+        let (s, z) = row_params(&[-0.17, 3.0, 1.0], true);
+        assert_eq!(quantize(-0.17, s, z), -128);
+        assert_eq!(quantize(3.0, s, z), 127);
+        assert_eq!(quantize(0.0, s, z), z);
+        // One-sided rows include 0; zeros and non-finite rows get scale 1.
+        assert_eq!(row_params(&[1.0, 2.0], true).1, -128);
+        assert_eq!(row_params(&[-1.0, -2.0], true).1, 127);
+        assert_eq!(row_params(&[0.0; 3], true), (1.0, 0));
+        assert_eq!(row_params(&[f32::NAN, f32::INFINITY], false), (1.0, 0));
+        assert_eq!(row_params(&[f32::NAN, 2.0], false), (2.0 / 127.0, 0));
+        assert_eq!(row_params(&[f32::MAX, -f32::MAX], true), (1.0, 0));
     }
 
     #[test]
@@ -587,6 +978,22 @@ mod tests {
         violates(|| {
             qgemm(
                 &[1.0; 3], 2, 4, 1.0, 0, &packed, &corr, 1, ep, &mut s, &mut out,
+            )
+        });
+        assert_eq!(out, [7.0; 2]);
+        // Dynamic rows without room for their parameters (everything else in bounds).
+        let mut s8 = [0u8; 8];
+        let mut rows = [0.0f32; 3];
+        violates(|| {
+            qgemm_dynamic(
+                &[1.0; 8], 2, 4, true, &packed, &corr, 1, ep, &mut s8, &mut rows, &mut out,
+            )
+        });
+        assert_eq!(out, [7.0; 2]);
+        // Per-channel scales shorter than k (everything else in bounds).
+        violates(|| {
+            qgemm_channels(
+                &[1.0; 8], 2, 4, &[1.0; 3], 0, &packed, &corr, 1, ep, &mut s8, &mut out,
             )
         });
         assert_eq!(out, [7.0; 2]);
