@@ -19,7 +19,7 @@ use crate::codegen::{self, Generated, Options, Report};
 use crate::error::{Error, Result};
 use crate::import::{self, ImportOptions};
 use crate::passes;
-use crate::quant::{self, CalibSet, Method, QuantConfig, QuantReport};
+use crate::quant::{self, CalibSet, QuantConfig, QuantReport};
 
 /// The arithmetic of a compiled model.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -29,8 +29,19 @@ pub enum Precision {
     F32,
     /// int8 post-training quantisation of every `Linear` (see [`crate::quant`]), calibrated on
     /// `calib`: an `.npz` with one array per graph input (leading axis = samples) or an ONNX
-    /// test-set folder.
-    Int8 { calib: PathBuf, method: Method },
+    /// test-set folder. [`Precision::int8`] takes the default configuration (the one
+    /// `blindc compile --precision int8` uses).
+    Int8 { calib: PathBuf, config: QuantConfig },
+}
+
+impl Precision {
+    /// int8 with the default [`QuantConfig`], calibrated on `calib`.
+    pub fn int8(calib: impl AsRef<Path>) -> Precision {
+        Precision::Int8 {
+            calib: calib.as_ref().to_path_buf(),
+            config: QuantConfig::default(),
+        }
+    }
 }
 
 struct ModelSpec {
@@ -146,12 +157,9 @@ impl Build {
             };
             let generated = match &m.precision {
                 Precision::F32 => compile(&m.path, &module, &opts)?,
-                Precision::Int8 { calib, method } => {
-                    let cfg = QuantConfig {
-                        method: *method,
-                        keep_f32: m.keep_f32.clone(),
-                        ..QuantConfig::default()
-                    };
+                Precision::Int8 { calib, config } => {
+                    let mut cfg = config.clone();
+                    cfg.keep_f32.extend(m.keep_f32.iter().cloned());
                     compile_int8(&m.path, &module, &opts, calib, &cfg, |_, _| {})?.0
                 }
             };

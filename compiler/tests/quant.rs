@@ -11,7 +11,10 @@ use blind_compiler::ir::{Graph, Tensor};
 use blind_compiler::onnx;
 use blind_compiler::ops::Op;
 use blind_compiler::passes;
-use blind_compiler::quant::{self, CalibSet, Method, QuantConfig, calib_set, npz};
+use blind_compiler::quant::{
+    self, ActScheme, CalibSet, Granularity, KeepPolicy, Method, QuantConfig, WeightRounding,
+    calib_set, npz,
+};
 use blind_compiler::testset::{self, Tolerance};
 use blind_compiler::verify::{self, Bench, Subject};
 
@@ -219,7 +222,7 @@ fn int8_codegen_is_deterministic() {
         .0;
     assert_eq!(a.source, b.source);
     assert_eq!(a.weights, b.weights);
-    assert!(a.source.contains("rt::qgemm::qgemm("));
+    assert!(a.source.contains("rt::qgemm::qgemm_dynamic("));
 }
 
 /// Test sets whose expected outputs are the interpreter's outputs of `q` on the model's golden
@@ -250,101 +253,74 @@ fn interpreter_sets(model: &str, q: &Graph, dir: &Path) -> Vec<PathBuf> {
     sets
 }
 
-/// Every QLinear of the quantised fixtures, on the inputs it meets in the interpreter: the
-/// runtime kernel, called with what the lowering passes it, equals the reference evaluation
-/// bit for bit.
-#[test]
-fn qgemm_kernel_equals_the_qlinear_reference_bit_for_bit() {
-    use blind_compiler::ops::Operator;
-    use blind_compiler::ops::qlinear::{self, out_scales};
+/// The runtime kernel's output for one `QLinear` node's arguments, called with what the
+/// lowering passes it (`qgemm`, `qgemm_channels` or `qgemm_dynamic`).
+fn kernel_output(op: &blind_compiler::ops::qlinear::QLinear, args: &[Option<Tensor>]) -> Vec<f32> {
+    use blind_compiler::ops::qlinear::{self, RowQuant, channel_divisors, out_scales};
     use blind_runtime::qgemm;
-    for model in [
-        "models/fixtures/legacy17/encoder.onnx",
-        "models/fixtures/legacy17/flow_head.onnx",
-    ] {
-        let (_, q, _) = quantized(model, &QuantConfig::default());
-        let set = goldens(model, &q);
-        let mut env: std::collections::HashMap<usize, Tensor> = Default::default();
-        Interpreter::new(&q)
-            .unwrap()
-            .run_traced(&set.samples[0], |id, t| {
-                env.insert(id, t.clone());
-            })
-            .unwrap();
-        for (&id, t) in q.inputs.iter().zip(&set.samples[0]) {
-            env.insert(id, t.clone());
-        }
-        let mut checked = 0;
-        for n in &q.nodes {
-            let Op::QLinear(op) = &n.op else { continue };
-            let val = |i: usize| -> Option<Tensor> {
-                let v = n.inputs.get(i).copied().flatten()?;
-                q.values[v]
-                    .konst
-                    .as_deref()
-                    .cloned()
-                    .or_else(|| env.get(&v).cloned())
-            };
-            let args: Vec<Option<Tensor>> = (0..n.inputs.len()).map(val).collect();
-            let refs: Vec<Option<&Tensor>> = args.iter().map(|a| a.as_ref()).collect();
-            let want = op.eval(&refs, &Default::default()).unwrap().remove(0);
-            let w = args[qlinear::W].as_ref().unwrap();
-            let (k, nn) = (w.shape()[0], w.shape()[1]);
-            let x = args[qlinear::X]
-                .as_ref()
-                .unwrap()
-                .view::<f32>()
-                .unwrap()
-                .to_vec();
-            let m = x.len() / k;
-            let xs = args[qlinear::X_SCALE]
-                .as_ref()
-                .unwrap()
-                .view::<f32>()
-                .unwrap()[0];
-            let mut packed = vec![0i8; qgemm::packed_len(k, nn)];
-            qgemm::pack_b(w.view::<i8>().unwrap(), k, nn, &mut packed);
-            let mut corr = vec![0i32; qgemm::corr_len(nn)];
-            qgemm::zero_point_correction(w.view::<i8>().unwrap(), k, nn, 0, &mut corr);
-            let ws = args[qlinear::W_SCALE]
-                .as_ref()
-                .unwrap()
-                .view::<f32>()
-                .unwrap();
-            let mut scale = out_scales(xs, ws, nn);
-            scale.resize(qgemm::corr_len(nn), 0.0);
-            let bias = args[qlinear::BIAS]
-                .as_ref()
-                .map(|b| b.view::<f32>().unwrap());
-            let residual = args.get(qlinear::RESIDUAL).cloned().flatten();
-            let ep = qgemm::QEpilogue {
-                scale: &scale,
-                bias,
-                act: blind_runtime::gemm::Act::None,
-                residual: residual.as_ref().map(|r| r.view::<f32>().unwrap()),
-                accumulate: false,
-            };
-            let ep = qgemm::QEpilogue {
-                act: match op.act {
-                    blind_compiler::ops::linear::Act::None => blind_runtime::gemm::Act::None,
-                    blind_compiler::ops::linear::Act::Relu => blind_runtime::gemm::Act::Relu,
-                    blind_compiler::ops::linear::Act::Gelu => blind_runtime::gemm::Act::Gelu,
-                    blind_compiler::ops::linear::Act::GeluTanh => {
-                        blind_runtime::gemm::Act::GeluTanh
-                    }
-                    blind_compiler::ops::linear::Act::Sigmoid => blind_runtime::gemm::Act::Sigmoid,
-                    blind_compiler::ops::linear::Act::Tanh => blind_runtime::gemm::Act::Tanh,
-                },
-                ..ep
-            };
-            let mut scratch = vec![0u8; qgemm::scratch_len(m, k)];
-            let mut out = vec![f32::NAN; m * nn];
-            qgemm::qgemm(
+    let arg = |i: usize| args.get(i).cloned().flatten();
+    let w = arg(qlinear::W).unwrap();
+    let (k, nn) = (w.shape()[0], w.shape()[1]);
+    let wv = w.view::<i8>().unwrap();
+    let x = arg(qlinear::X).unwrap().view::<f32>().unwrap().to_vec();
+    let m = x.len() / k;
+    let xs = arg(qlinear::X_SCALE).map_or(1.0, |t| t.view::<f32>().unwrap()[0]);
+    let zp = arg(qlinear::X_ZERO_POINT).map_or(0, |z| z.view::<i8>().unwrap()[0]);
+    let mut packed = vec![0i8; qgemm::packed_len(k, nn)];
+    qgemm::pack_b(wv, k, nn, &mut packed);
+    let mut corr = vec![0i32; qgemm::corr_len(nn)];
+    match op.rows {
+        RowQuant::Static => qgemm::zero_point_correction(wv, k, nn, zp, &mut corr),
+        RowQuant::Dynamic { .. } => qgemm::column_sums(wv, k, nn, &mut corr),
+    }
+    let ws = arg(qlinear::W_SCALE).unwrap();
+    let mut scale = out_scales(xs, ws.view::<f32>().unwrap(), nn);
+    scale.resize(qgemm::corr_len(nn), 0.0);
+    let bias = arg(qlinear::BIAS);
+    let residual = arg(qlinear::RESIDUAL);
+    use blind_compiler::ops::linear::Act as A;
+    use blind_runtime::gemm::Act as R;
+    let ep = qgemm::QEpilogue {
+        scale: &scale,
+        bias: bias.as_ref().map(|b| b.view::<f32>().unwrap()),
+        act: match op.act {
+            A::None => R::None,
+            A::Relu => R::Relu,
+            A::Gelu => R::Gelu,
+            A::GeluTanh => R::GeluTanh,
+            A::Sigmoid => R::Sigmoid,
+            A::Tanh => R::Tanh,
+        },
+        residual: residual.as_ref().map(|r| r.view::<f32>().unwrap()),
+        accumulate: false,
+    };
+    let mut scratch = vec![0u8; qgemm::scratch_len(m, k)];
+    let mut out = vec![f32::NAN; m * nn];
+    match (op.rows, arg(qlinear::X_CHANNEL_SCALE)) {
+        (RowQuant::Dynamic { asymmetric }, _) => {
+            let mut rows = vec![0.0f32; qgemm::row_params_len(m)];
+            qgemm::qgemm_dynamic(
                 &x,
                 m,
                 k,
-                xs,
-                0,
+                asymmetric,
+                &packed,
+                &corr,
+                nn,
+                ep,
+                &mut scratch,
+                &mut rows,
+                &mut out,
+            );
+        }
+        (RowQuant::Static, Some(c)) => {
+            let d = channel_divisors(xs, c.view::<f32>().unwrap());
+            qgemm::qgemm_channels(
+                &x,
+                m,
+                k,
+                &d,
+                zp,
                 &packed,
                 &corr,
                 nn,
@@ -352,17 +328,115 @@ fn qgemm_kernel_equals_the_qlinear_reference_bit_for_bit() {
                 &mut scratch,
                 &mut out,
             );
-            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-            assert_eq!(
-                bits(&out),
-                bits(want.view::<f32>().unwrap()),
-                "{model}: {}",
-                n.name
-            );
-            checked += 1;
         }
-        assert!(checked > 0, "{model}");
+        (RowQuant::Static, None) => {
+            qgemm::qgemm(
+                &x,
+                m,
+                k,
+                xs,
+                zp,
+                &packed,
+                &corr,
+                nn,
+                ep,
+                &mut scratch,
+                &mut out,
+            );
+        }
     }
+    out
+}
+
+/// Every QLinear of the quantised fixtures, in every form the quantiser makes (symmetric and
+/// asymmetric per tensor, per channel, dynamic rows), on the inputs it meets in the
+/// interpreter: the runtime kernel, called with what the lowering passes it, equals the
+/// reference evaluation bit for bit.
+#[test]
+fn qgemm_kernel_equals_the_qlinear_reference_bit_for_bit() {
+    use blind_compiler::ops::Operator;
+    use blind_compiler::ops::qlinear::{self, RowQuant};
+    let configs = [
+        QuantConfig {
+            act: ActScheme::Symmetric,
+            granularity: Granularity::Tensor,
+            ..QuantConfig::default()
+        },
+        QuantConfig {
+            act: ActScheme::Asymmetric,
+            granularity: Granularity::Tensor,
+            ..QuantConfig::default()
+        },
+        QuantConfig {
+            act: ActScheme::Auto,
+            granularity: Granularity::Channel(0.5),
+            ..QuantConfig::default()
+        },
+        QuantConfig {
+            act: ActScheme::Symmetric,
+            granularity: Granularity::Row,
+            ..QuantConfig::default()
+        },
+        QuantConfig {
+            act: ActScheme::Asymmetric,
+            granularity: Granularity::Row,
+            ..QuantConfig::default()
+        },
+    ];
+    // Which forms were seen: zero point ≠ 0, channel scales, dynamic symmetric / asymmetric.
+    let mut seen = [false; 4];
+    for model in [
+        "models/fixtures/legacy17/encoder.onnx",
+        "models/fixtures/legacy17/flow_head.onnx",
+    ] {
+        for cfg in &configs {
+            let (_, q, _) = quantized(model, cfg);
+            let set = goldens(model, &q);
+            let mut env: std::collections::HashMap<usize, Tensor> = Default::default();
+            Interpreter::new(&q)
+                .unwrap()
+                .run_traced(&set.samples[0], |id, t| {
+                    env.insert(id, t.clone());
+                })
+                .unwrap();
+            for (&id, t) in q.inputs.iter().zip(&set.samples[0]) {
+                env.insert(id, t.clone());
+            }
+            let mut checked = 0;
+            for n in &q.nodes {
+                let Op::QLinear(op) = &n.op else { continue };
+                let val = |i: usize| -> Option<Tensor> {
+                    let v = n.inputs.get(i).copied().flatten()?;
+                    q.values[v]
+                        .konst
+                        .as_deref()
+                        .cloned()
+                        .or_else(|| env.get(&v).cloned())
+                };
+                let args: Vec<Option<Tensor>> = (0..n.inputs.len()).map(val).collect();
+                let refs: Vec<Option<&Tensor>> = args.iter().map(|a| a.as_ref()).collect();
+                let want = op.eval(&refs, &Default::default()).unwrap().remove(0);
+                let got = kernel_output(op, &args);
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&got),
+                    bits(want.view::<f32>().unwrap()),
+                    "{model} {cfg:?}: {}",
+                    n.name
+                );
+                let zp = args.get(qlinear::X_ZERO_POINT).cloned().flatten();
+                seen[0] |= zp.is_some_and(|z| z.view::<i8>().unwrap()[0] != 0);
+                seen[1] |= args
+                    .get(qlinear::X_CHANNEL_SCALE)
+                    .is_some_and(|c| c.is_some());
+                seen[2] |= op.rows == RowQuant::Dynamic { asymmetric: false };
+                seen[3] |= op.rows == RowQuant::Dynamic { asymmetric: true };
+                checked += 1;
+            }
+            assert!(checked > 0, "{model}");
+        }
+    }
+    assert_eq!(seen, [true; 4], "not every form was exercised");
 }
 
 /// The generated int8 code of each fixture graph, built and run, matches the interpreter of the
@@ -374,12 +448,48 @@ fn qgemm_kernel_equals_the_qlinear_reference_bit_for_bit() {
 fn generated_int8_code_matches_the_interpreter() {
     let work = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("quant-bench");
     let mut subjects = Vec::new();
-    for (model, module) in [
-        ("models/fixtures/legacy17/encoder.onnx", "encoder_int8"),
-        ("models/fixtures/legacy17/ar_head.onnx", "ar_head_int8"),
-        ("models/fixtures/legacy17/flow_head.onnx", "flow_head_int8"),
+    // The default configuration on every graph, and the static forms (per channel with zero
+    // points; per tensor with every layer int8) on one each.
+    let channel = QuantConfig {
+        act: ActScheme::Asymmetric,
+        granularity: Granularity::Channel(0.5),
+        ..QuantConfig::default()
+    };
+    let tensor = QuantConfig {
+        act: ActScheme::Symmetric,
+        granularity: Granularity::Tensor,
+        policy: KeepPolicy::None,
+        ..QuantConfig::default()
+    };
+    let default = QuantConfig::default();
+    for (model, module, cfg) in [
+        (
+            "models/fixtures/legacy17/encoder.onnx",
+            "encoder_int8",
+            &default,
+        ),
+        (
+            "models/fixtures/legacy17/ar_head.onnx",
+            "ar_head_int8",
+            &default,
+        ),
+        (
+            "models/fixtures/legacy17/flow_head.onnx",
+            "flow_head_int8",
+            &default,
+        ),
+        (
+            "models/fixtures/legacy17/encoder.onnx",
+            "encoder_int8_channel",
+            &channel,
+        ),
+        (
+            "models/fixtures/legacy17/ar_head.onnx",
+            "ar_head_int8_tensor",
+            &tensor,
+        ),
     ] {
-        let (_, q, _) = quantized(model, &QuantConfig::default());
+        let (_, q, _) = quantized(model, cfg);
         let generated = builder::generate(&q, module).unwrap();
         let sets = interpreter_sets(model, &q, &work.join("sets").join(module));
         subjects.push(Subject {
@@ -414,4 +524,395 @@ fn generated_int8_code_matches_the_interpreter() {
             );
         }
     }
+}
+
+/// `auto` activations: asymmetric (a zero point) exactly where calibration saw a one-sided
+/// input, e.g. the FFN's second layer after GELU; symmetric elsewhere.
+#[test]
+fn auto_activations_are_asymmetric_where_the_input_is_one_sided() {
+    let cfg = QuantConfig {
+        act: ActScheme::Auto,
+        granularity: Granularity::Tensor,
+        ..QuantConfig::default()
+    };
+    let (_, _, r) = quantized("models/fixtures/legacy17/encoder.onnx", &cfg);
+    let mut asym = 0;
+    for l in r.layers.iter().filter(|l| l.x_scale.is_some()) {
+        let one_sided = l.min >= -quant::ONE_SIDED * l.max;
+        assert_eq!(l.zero_point != 0, one_sided, "{l:?}");
+        assert_eq!(l.clip_lo == -l.clip, !one_sided, "{l:?}");
+        asym += one_sided as usize;
+    }
+    assert!(asym > 0, "no one-sided input in {:?}", r.layers);
+}
+
+/// The head policy keeps exactly the layers whose outputs are decisions or graph outputs.
+#[test]
+fn head_policy_keeps_the_decision_layers() {
+    let heads = |m: &str| {
+        let g = optimized(m);
+        quant::head_layers(&g)
+            .into_iter()
+            .map(|ni| {
+                let w = g.nodes[ni].inputs[1].unwrap();
+                (g.nodes[ni].name.clone(), g.ty(w).unwrap().shape.clone())
+            })
+            .collect::<Vec<_>>()
+    };
+    assert!(heads("models/blind/encoder.onnx").is_empty());
+    // The flow head's last layer (64 → 2, the velocity).
+    let flow = heads("models/blind/flow_head.onnx");
+    assert_eq!(flow.len(), 1, "{flow:?}");
+    assert_eq!(flow[0].1, vec![64, 2]);
+    // The AR head: the mode logits (64 → 16), and per decode step the speed (64 → 64) and
+    // curvature (64 → 256) logits.
+    let ar = heads("models/blind/ar_head.onnx");
+    let n = |shape: &[usize]| ar.iter().filter(|(_, s)| s == shape).count();
+    assert_eq!(
+        (n(&[64, 16]), n(&[64, 64]), n(&[64, 256])),
+        (1, 10, 10),
+        "{ar:?}"
+    );
+    assert_eq!(ar.len(), 21);
+    // The recurrent inputs: the decoder's initial state and the context part of its input
+    // gates (both 64 → ..., one row), and the input gates' product of a constant (which
+    // stays f32 anyway).
+    let g = optimized("models/blind/ar_head.onnx");
+    let rec: Vec<(String, bool)> = quant::recurrent_layers(&g)
+        .into_iter()
+        .map(|ni| {
+            let x = g.nodes[ni].inputs[0].unwrap();
+            (g.nodes[ni].name.clone(), g.values[x].konst.is_some())
+        })
+        .collect();
+    assert_eq!(rec.len(), 3, "{rec:?}");
+    assert_eq!(rec.iter().filter(|(_, konst)| *konst).count(), 1, "{rec:?}");
+    assert!(
+        rec.iter()
+            .any(|(n, _)| n.ends_with("gru_input/gates+gather_linear/part0")),
+        "{rec:?}"
+    );
+    assert!(quant::recurrent_layers(&optimized("models/blind/encoder.onnx")).is_empty());
+    // With heads+gru the AR head keeps only the context projection int8.
+    let (_, _, r) = quantized(
+        "models/fixtures/legacy17/ar_head.onnx",
+        &QuantConfig {
+            policy: KeepPolicy::HeadsAndRecurrent,
+            ..QuantConfig::default()
+        },
+    );
+    let int8: Vec<_> = r.layers.iter().filter(|l| l.x_scale.is_some()).collect();
+    assert_eq!(int8.len(), 1, "{:?}", r.layers);
+    assert!(
+        r.layers
+            .iter()
+            .any(|l| l.reason == "kept f32 (recurrent input)")
+    );
+    // Kept f32 by the policy, and the others still int8.
+    let cfg = QuantConfig {
+        policy: KeepPolicy::Heads,
+        ..QuantConfig::default()
+    };
+    let (_, _, r) = quantized("models/fixtures/legacy17/flow_head.onnx", &cfg);
+    let kept: Vec<_> = r
+        .layers
+        .iter()
+        .filter(|l| l.reason == "kept f32 (output head)")
+        .collect();
+    assert_eq!(kept.len(), 1, "{:?}", r.layers);
+    assert!(r.layers.iter().filter(|l| l.x_scale.is_some()).count() > 10);
+}
+
+fn eval_set(model_graph: &Graph, every: usize) -> quant::compare::EvalSet {
+    quant::compare::EvalSet::load(&root().join("data/eval/synth-urban.npz"), model_graph)
+        .unwrap()
+        .subsample(every)
+}
+
+/// The evaluation set's ground truth loads with the inputs; a malformed `future` is named.
+#[test]
+fn eval_sets_carry_the_ground_truth() {
+    let enc = optimized("models/blind/encoder.onnx");
+    let set = eval_set(&enc, 100);
+    assert_eq!(set.len(), 5);
+    assert!(
+        set.future
+            .iter()
+            .all(|f| f.as_ref().is_some_and(|f| f.len() == 20))
+    );
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("quant-eval");
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut arrays = npz::read(&root().join("data/eval/synth-urban.npz")).unwrap();
+    for (name, t) in arrays.iter_mut() {
+        if name == "future" {
+            *t = Tensor::from_vec(vec![3], vec![0.0f32; 3]).unwrap();
+        }
+    }
+    let p = dir.join("bad-future.npz");
+    npz::write(&p, &arrays).unwrap();
+    let err = quant::compare::EvalSet::load(&p, &enc)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("bad-future.npz") && err.contains("array 'future'"),
+        "{err}"
+    );
+}
+
+/// The AR head alone, calibrated on a few of its calibration samples.
+fn ar_pipeline(
+    cfg: QuantConfig,
+    samples: usize,
+) -> (quant::sensitivity::Pipeline, quant::compare::EvalSet) {
+    use quant::sensitivity::{Pipeline, Stage};
+    let g = optimized("models/blind/ar_head.onnx");
+    let all = CalibSet::load(&root().join("data/calib/ar_head.npz"), &g).unwrap();
+    let set = calib_set::subsample(&all, all.samples.len() / samples, samples);
+    let cal = quant::calibrate_graph(&g, &all, |_, _| {}).unwrap();
+    let n = set.samples.len();
+    let eval = quant::compare::EvalSet {
+        inputs: set,
+        future: vec![None; n],
+    };
+    let p = Pipeline {
+        stages: [None, Some(Stage { f32: g, cal }), None],
+        cfg,
+    };
+    (p, eval)
+}
+
+/// Sensitivity rows reuse what a configuration did not change: each one-int8 and one-f32 row
+/// equals the same configuration evaluated from scratch; groups gather the unrolled decoder's
+/// shared weights.
+#[test]
+fn sensitivity_rows_equal_their_configurations_run_from_scratch() {
+    use quant::sensitivity::Mode;
+    use std::collections::HashSet;
+    let all_int8 = QuantConfig {
+        policy: KeepPolicy::None,
+        ..QuantConfig::default()
+    };
+    let (p, eval) = ar_pipeline(all_int8, 6);
+    let groups = p.groups().unwrap();
+    // The speed and curvature heads are ten Linears each (one per step) of one weight.
+    assert!(
+        groups.iter().filter(|g| g.nodes.len() == 10).count() >= 2,
+        "{groups:?}"
+    );
+    let nodes: Vec<&String> = groups.iter().flat_map(|g| &g.nodes).collect();
+    let unique: HashSet<&String> = nodes.iter().copied().collect();
+    assert_eq!(nodes.len(), unique.len(), "a node in two groups");
+    let reference = p.reference(&eval, 1, |_, _| {}).unwrap();
+    let linears: HashSet<String> = quant::linears(&p.stages[1].as_ref().unwrap().f32)
+        .into_iter()
+        .map(|(ni, _)| p.stages[1].as_ref().unwrap().f32.nodes[ni].name.clone())
+        .collect();
+    for mode in [Mode::OneInt8, Mode::OneF32] {
+        let rows = p
+            .sweep(mode, &groups, &reference, &eval, 1, |_, _, _| {})
+            .unwrap();
+        assert_eq!(rows.len(), groups.len());
+        for r in &rows {
+            let mine: HashSet<String> = r.group.nodes.iter().cloned().collect();
+            let keep = match mode {
+                Mode::OneInt8 => linears.difference(&mine).cloned().collect(),
+                Mode::OneF32 => mine,
+            };
+            let (t, _) = p
+                .evaluate(
+                    &[HashSet::new(), keep, HashSet::new()],
+                    &reference,
+                    &eval,
+                    1,
+                )
+                .unwrap();
+            assert_eq!(r.task, t, "{mode:?} {}", r.group.label());
+        }
+    }
+    // Everything f32 is the reference itself.
+    let (t, _) = p
+        .evaluate(
+            &[HashSet::new(), linears, HashSet::new()],
+            &reference,
+            &eval,
+            1,
+        )
+        .unwrap();
+    assert_eq!((t.ar_mode_set, t.ar_bins_sample), (Some(1.0), Some(1.0)));
+}
+
+/// The mixed-precision search: loose targets keep nothing in f32; targets that only f32 meets
+/// end with configurations that meet them (every group tried, the unneeded ones returned).
+#[test]
+fn auto_keeps_layers_until_the_targets_hold() {
+    use quant::compare::Targets;
+    use quant::sensitivity::{Mode, auto};
+    let all_int8 = QuantConfig {
+        policy: KeepPolicy::None,
+        ..QuantConfig::default()
+    };
+    let (p, eval) = ar_pipeline(all_int8, 6);
+    let groups = p.groups().unwrap();
+    let reference = p.reference(&eval, 1, |_, _| {}).unwrap();
+    let ranking = p
+        .sweep(Mode::OneInt8, &groups, &reference, &eval, 1, |_, _, _| {})
+        .unwrap();
+    let loose = Targets {
+        ar_bins_sample: 0.0,
+        flow_final_mean_m: 1e9,
+        min_fde_rel: 1e9,
+    };
+    let a = auto(&p, &ranking, &reference, &eval, 1, &loose, |_, _| {}).unwrap();
+    assert!(a.kept.is_empty() && a.trail.len() == 1, "{:?}", a.trail);
+    let strict = Targets {
+        ar_bins_sample: 1.0,
+        flow_final_mean_m: 0.0,
+        min_fde_rel: 0.0,
+    };
+    let a = auto(&p, &ranking, &reference, &eval, 1, &strict, |_, _| {}).unwrap();
+    assert!(a.task.meets(&strict), "{:?}", a.task);
+    assert_eq!(a.task.ar_bins_sample, Some(1.0));
+    // The kept groups, evaluated on their own, give what the search reported.
+    let (t, _) = p.evaluate(&a.keep_sets(), &reference, &eval, 1).unwrap();
+    assert_eq!(t, a.task);
+}
+
+fn blindc(args: &[&str]) -> (i32, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_blindc"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.code().unwrap_or(-1), text)
+}
+
+/// `blindc compare` on the AR head alone: a table per configuration, the sensitivity table (one
+/// row per weight group) with the mixed-precision search, and its usage errors.
+#[test]
+fn compare_prints_configurations_sensitivity_and_mixed_precision() {
+    let base = [
+        "compare",
+        "models/blind/ar_head.onnx",
+        "--calib",
+        "data/calib/ar_head.npz",
+        "--eval",
+        "data/calib/ar_head.npz",
+        "--every",
+        "8",
+    ];
+    let run = |extra: &[&str]| blindc(&[&base[..], extra].concat());
+    let (code, text) = run(&[
+        "--calib-method",
+        "minmax",
+        "mse",
+        "--act",
+        "symmetric",
+        "auto",
+    ]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("4 evaluation samples"), "{text}");
+    for label in [
+        "minmax, symmetric,",
+        "minmax, auto,",
+        "mse, symmetric,",
+        "mse, auto,",
+    ] {
+        assert!(
+            text.contains(&format!("| {label}")),
+            "missing {label}: {text}"
+        );
+    }
+    let (code, text) = run(&[
+        "--keep-policy",
+        "none",
+        "--sensitivity",
+        "--keep-f32",
+        "auto",
+    ]);
+    assert_eq!(code, 0, "{text}");
+    assert!(
+        text.contains("## Sensitivity (one group int8, the rest f32"),
+        "{text}"
+    );
+    // One row per group: the speed and curvature heads appear once, as groups of ten.
+    let sens = text.split("## Mixed precision").next().unwrap_or("");
+    assert_eq!(sens.matches(" (×10) |").count(), 2, "{text}");
+    assert!(text.contains("| all int8 |"), "{text}");
+    assert!(
+        text.contains("## Mixed precision (--keep-f32 auto"),
+        "{text}"
+    );
+    assert!(text.contains("group(s) kept f32"), "{text}");
+    let (code, text) = run(&["--keep-f32", "auto", "node_linear"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(
+        text.contains("--keep-f32 auto takes no node names"),
+        "{text}"
+    );
+    let (code, text) = run(&["--sensitivity", "--act", "symmetric", "auto"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(
+        text.contains("--sensitivity and --keep-f32 auto measure one configuration"),
+        "{text}"
+    );
+    let (code, text) = run(&["--sensitivity", "everything"]);
+    assert_eq!(code, 2, "{text}");
+    assert!(
+        text.contains("unknown sensitivity mode 'everything'"),
+        "{text}"
+    );
+}
+
+/// GPTQ rounding keeps the nearest rounding's grid (same scales, values in -127..=127) and
+/// lowers the output error on the calibration inputs it was made with.
+#[test]
+fn gptq_lowers_the_output_error_on_its_calibration_set() {
+    let model = "models/fixtures/legacy17/encoder.onnx";
+    let cfg = |weights| QuantConfig {
+        weights,
+        act: ActScheme::Symmetric,
+        granularity: Granularity::Tensor,
+        ..QuantConfig::default()
+    };
+    let (g, near, _) = quantized(model, &cfg(WeightRounding::Nearest));
+    let (_, gptq, _) = quantized(model, &cfg(WeightRounding::Gptq));
+    let consts = |q: &Graph, suffix: &str| -> Vec<Tensor> {
+        q.values
+            .iter()
+            .filter(|v| v.name.ends_with(suffix))
+            .filter_map(|v| v.konst.as_deref().cloned())
+            .collect()
+    };
+    assert_eq!(consts(&near, "/w_scale"), consts(&gptq, "/w_scale"));
+    let (wn, wg) = (consts(&near, "/w_int8"), consts(&gptq, "/w_int8"));
+    assert_eq!(wn.len(), wg.len());
+    assert!(
+        wn.iter().zip(&wg).any(|(a, b)| a != b),
+        "gptq changed nothing"
+    );
+    for w in &wg {
+        assert!(w.view::<i8>().unwrap().iter().all(|&v| v >= -127));
+    }
+    let set = goldens(model, &g);
+    let err = |q: &Graph| -> f64 {
+        let (a, b) = (Interpreter::new(&g).unwrap(), Interpreter::new(q).unwrap());
+        set.samples
+            .iter()
+            .map(|s| {
+                let (x, y) = (a.run(s).unwrap(), b.run(s).unwrap());
+                let (x, y) = (x[0].to_f64_vec(), y[0].to_f64_vec());
+                x.iter()
+                    .zip(&y)
+                    .map(|(p, q)| (p - q) * (p - q))
+                    .sum::<f64>()
+            })
+            .sum()
+    };
+    let (en, eg) = (err(&near), err(&gptq));
+    assert!(eg < en, "gptq {eg} vs nearest {en}");
 }

@@ -1,6 +1,7 @@
 //! `blindc`: the BLInD model compiler's command line.
 
 use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -23,6 +24,7 @@ use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::interp::Interpreter;
 use blind_compiler::ir::Graph;
 use blind_compiler::passes;
+use blind_compiler::quant::QuantConfig;
 use blind_compiler::testset::{self, Comparison, Tolerance};
 use blind_compiler::verify::{self, Bench, Subject};
 
@@ -92,44 +94,18 @@ enum Cmd {
     },
     /// What int8 costs: run the f32 and int8 builds (optimised and quantised graphs through the
     /// reference interpreter) on an evaluation set; print a report (outputs, task-level
-    /// agreement, the layers where divergence starts) and write it as markdown / JSON.
+    /// agreement with f32 and minFDE/minADE against the ground truth, the layers where
+    /// divergence starts) and write it as markdown / JSON.
     ///
     /// MODEL is a pipeline: the encoder and/or the AR and flow heads (recognised by their
     /// `blind.graph` metadata, else by their inputs). With the encoder, --eval holds encoder
-    /// inputs (histories) and each build's heads read its own tokens; without, the head's
-    /// inputs.
-    Compare {
-        /// ONNX models (encoder, ar_head, flow_head; any subset).
-        #[arg(required = true)]
-        models: Vec<PathBuf>,
-        /// Calibration data, one per model in order.
-        #[arg(long, required = true, num_args = 1..)]
-        calib: Vec<PathBuf>,
-        /// Evaluation data (.npz or test-set folders; concatenated).
-        #[arg(long, required = true, num_args = 1..)]
-        eval: Vec<PathBuf>,
-        /// Use every N-th evaluation sample.
-        #[arg(long, default_value_t = 1)]
-        every: usize,
-        /// onnxruntime-quantised (QDQ) models, one per model in order: compared against f32
-        /// the same way (outputs and task level; no per-layer matching).
-        #[arg(long, num_args = 1..)]
-        ort_quantized: Vec<PathBuf>,
-        /// Seed of the flow sampler's Gaussian bases.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Write the report as markdown.
-        #[arg(long)]
-        md: Option<PathBuf>,
-        /// Write the report as JSON (every layer included).
-        #[arg(long)]
-        json: Option<PathBuf>,
-        #[arg(long, default_value = "mse", value_parser = blind_compiler::quant::Method::parse)]
-        calib_method: blind_compiler::quant::Method,
-        /// Keep the Linear layers whose node name contains NODE in f32 (repeatable).
-        #[arg(long = "keep-f32", value_name = "NODE", num_args = 1..)]
-        keep_f32: Vec<String>,
-    },
+    /// inputs (histories, and the ground truth `future` when the .npz has it) and each build's
+    /// heads read its own tokens; without, the head's inputs.
+    ///
+    /// Several --calib-method or --act values give one table of the task metrics per
+    /// combination instead; --sensitivity gives one row per layer; --keep-f32 auto searches the
+    /// layers to keep in f32 until the targets hold.
+    Compare(CompareArgs),
     /// Make calibration sets: the encoder's (histories, subsampled) and the heads' (the
     /// encoder's tokens on those histories; for the flow head also the states and times of its
     /// sampler's trajectory from a zero base and seeded Gaussian bases).
@@ -193,6 +169,76 @@ enum Cmd {
 }
 
 #[derive(Args)]
+struct CompareArgs {
+    /// ONNX models (encoder, ar_head, flow_head; any subset).
+    #[arg(required = true)]
+    models: Vec<PathBuf>,
+    /// Calibration data, one per model in order.
+    #[arg(long, required = true, num_args = 1..)]
+    calib: Vec<PathBuf>,
+    /// Evaluation data (.npz or test-set folders; concatenated).
+    #[arg(long, required = true, num_args = 1..)]
+    eval: Vec<PathBuf>,
+    /// Use every N-th evaluation sample.
+    #[arg(long, default_value_t = 1)]
+    every: usize,
+    /// onnxruntime-quantised (QDQ) models, one per model in order: compared against f32
+    /// the same way (outputs and task level; no per-layer matching).
+    #[arg(long, num_args = 1..)]
+    ort_quantized: Vec<PathBuf>,
+    /// Seed of the flow sampler's Gaussian bases.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Write the report as markdown.
+    #[arg(long)]
+    md: Option<PathBuf>,
+    /// Write the report as JSON (every layer, or every row, included).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// How the activation clipping range is chosen: minmax, percentile (99.99), percentile:P
+    /// or mse; several give a table. Default: the `compile --precision int8` default.
+    #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::Method::parse)]
+    calib_method: Vec<blind_compiler::quant::Method>,
+    /// Activation scheme: symmetric, asymmetric (zero point) or auto (asymmetric where the
+    /// input is one-sided); several give a table. Default: the `compile` default.
+    #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::ActScheme::parse)]
+    act: Vec<blind_compiler::quant::ActScheme>,
+    /// Activation scale granularity: tensor, or channel[:ALPHA] (per-input-channel scales by
+    /// SmoothQuant smoothing, ALPHA default 0.5); several give a table. Default: the `compile`
+    /// default.
+    #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::Granularity::parse)]
+    granularity: Vec<blind_compiler::quant::Granularity>,
+    /// Weight rounding: nearest, or gptq (error-compensating against the calibration
+    /// inputs); several give a table. Default: the `compile` default.
+    #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::WeightRounding::parse)]
+    weight_rounding: Vec<blind_compiler::quant::WeightRounding>,
+    /// Layers kept f32 by their role: none, heads (every Linear feeding an ArgMax/TopK or a
+    /// graph output) or heads+gru (and every Linear feeding a GRU cell); several give a table.
+    /// Default: the `compile` default.
+    #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::KeepPolicy::parse)]
+    keep_policy: Vec<blind_compiler::quant::KeepPolicy>,
+    /// Keep the Linear layers whose node name contains NODE in f32 (repeatable), or `auto`:
+    /// rank the layers by their one-int8 sensitivity and keep them in f32, most damaging
+    /// first, until the targets hold (then drop the ones not needed).
+    #[arg(long = "keep-f32", value_name = "NODE|auto", num_args = 1..)]
+    keep_f32: Vec<String>,
+    /// Per-layer sensitivity: one-int8 (each group of layers sharing a weight int8 alone, the
+    /// rest f32) or one-f32 (everything int8 but that group).
+    #[arg(long, num_args = 0..=1, default_missing_value = "one-int8", value_name = "MODE",
+          value_parser = blind_compiler::quant::sensitivity::Mode::parse)]
+    sensitivity: Option<blind_compiler::quant::sensitivity::Mode>,
+    /// Target: AR samples with identical bins, at least (fraction).
+    #[arg(long, default_value_t = 0.95)]
+    target_ar_bins: f64,
+    /// Target: flow mean final-waypoint shift, at most (metres).
+    #[arg(long, default_value_t = 0.05)]
+    target_flow_shift: f64,
+    /// Target: minFDE increase over f32, at most (fraction).
+    #[arg(long, default_value_t = 0.03)]
+    target_min_fde: f64,
+}
+
+#[derive(Args)]
 struct TolArgs {
     /// Absolute tolerance for float outputs.
     #[arg(long, default_value_t = 1e-5)]
@@ -214,17 +260,38 @@ struct QuantArgs {
     calib: Vec<PathBuf>,
     /// How the activation clipping range is chosen: minmax, percentile (99.99), percentile:P
     /// or mse.
-    #[arg(long, default_value = "mse", value_parser = blind_compiler::quant::Method::parse)]
+    #[arg(long, default_value_t = QuantConfig::default().method, value_parser = blind_compiler::quant::Method::parse)]
     calib_method: blind_compiler::quant::Method,
+    /// Activation scheme: symmetric, asymmetric (uint8-style, with a zero point) or auto
+    /// (asymmetric where calibration saw a one-sided input, e.g. after GELU).
+    #[arg(long, default_value_t = QuantConfig::default().act, value_parser = blind_compiler::quant::ActScheme::parse)]
+    act: blind_compiler::quant::ActScheme,
+    /// Activation scale granularity: tensor, or channel[:ALPHA] (per-input-channel scales by
+    /// SmoothQuant smoothing; ALPHA, default 0.5, is the share moved to the weights).
+    #[arg(long, default_value_t = QuantConfig::default().granularity, value_parser = blind_compiler::quant::Granularity::parse)]
+    granularity: blind_compiler::quant::Granularity,
+    /// Weight rounding: nearest, or gptq (error-compensating against the calibration inputs'
+    /// second moments).
+    #[arg(long, default_value_t = QuantConfig::default().weights, value_parser = blind_compiler::quant::WeightRounding::parse)]
+    weight_rounding: blind_compiler::quant::WeightRounding,
+    /// Layers kept f32 by their role: none, heads (every Linear feeding an ArgMax/TopK or a
+    /// graph output) or heads+gru (and every Linear feeding a GRU cell: its initial state and
+    /// input gates).
+    #[arg(long, default_value_t = QuantConfig::default().policy, value_parser = blind_compiler::quant::KeepPolicy::parse)]
+    keep_policy: blind_compiler::quant::KeepPolicy,
     /// Keep the Linear layers whose node name contains NODE in f32 (repeatable).
     #[arg(long = "keep-f32", value_name = "NODE", num_args = 1..)]
     keep_f32: Vec<String>,
 }
 
 impl QuantArgs {
-    fn config(&self) -> blind_compiler::quant::QuantConfig {
-        blind_compiler::quant::QuantConfig {
+    fn config(&self) -> QuantConfig {
+        QuantConfig {
             method: self.calib_method,
+            act: self.act,
+            granularity: self.granularity,
+            weights: self.weight_rounding,
+            policy: self.keep_policy,
             keep_f32: self.keep_f32.clone(),
             ..Default::default()
         }
@@ -275,32 +342,7 @@ fn main() -> ExitCode {
             quant,
             shapes,
         } => compile(&models, &out, module, &quant, &shapes.options()),
-        Cmd::Compare {
-            models,
-            calib,
-            eval,
-            every,
-            ort_quantized,
-            seed,
-            md,
-            json,
-            calib_method,
-            keep_f32,
-        } => compare(
-            &models,
-            &calib,
-            &eval,
-            every,
-            &ort_quantized,
-            seed,
-            md.as_deref(),
-            json.as_deref(),
-            &blind_compiler::quant::QuantConfig {
-                method: calib_method,
-                keep_f32,
-                ..Default::default()
-            },
-        ),
+        Cmd::Compare(args) => compare(&args),
         Cmd::CalibSet {
             encoder,
             ar_head,
@@ -628,22 +670,43 @@ fn compile(
                 pb.finish_and_clear();
             }
             let q = report.layers.iter().filter(|l| l.x_scale.is_some()).count();
+            let (mi, mt) = report.macs();
             say!(
-                "{}: int8, {} calibration samples, method {}: {q} of {} Linear layers quantised",
+                "{}: int8, {} calibration samples, method {}, activations {}, granularity {}, weights {}, kept f32 {}: {q} of {} Linear layers quantised ({:.1} % of their multiply-adds)",
                 model.display(),
                 report.samples,
                 report.method,
-                report.layers.len()
+                report.act,
+                report.granularity,
+                report.weights,
+                report.policy,
+                report.layers.len(),
+                100.0 * mi as f64 / mt.max(1) as f64
             );
             for l in &report.layers {
+                let how = match l.rows {
+                    blind_compiler::ops::qlinear::RowQuant::Dynamic { asymmetric: true } => {
+                        "int8 (dynamic rows, asymmetric)".to_string()
+                    }
+                    blind_compiler::ops::qlinear::RowQuant::Dynamic { asymmetric: false } => {
+                        "int8 (dynamic rows, symmetric)".to_string()
+                    }
+                    _ if l.zero_point != 0 => format!("int8 (zero point {})", l.zero_point),
+                    _ => l.reason.to_string(),
+                };
+                let clip = match l.rows {
+                    blind_compiler::ops::qlinear::RowQuant::Dynamic { .. } => {
+                        "clip per row".to_string()
+                    }
+                    _ => format!("clip [{:>8.4}, {:>8.4}]", l.clip_lo, l.clip),
+                };
                 say!(
-                    "  {:<56} K {:>4} N {:>4}  max|x| {:>9.4}  clip {:>9.4}  {}",
+                    "  {:<56} K {:>4} N {:>4}  x in [{:>8.4}, {:>8.4}]  {clip}  {how}",
                     shorten(&l.node, 56),
                     l.k,
                     l.n,
-                    l.max_abs,
-                    l.clip,
-                    l.reason
+                    l.min,
+                    l.max,
                 );
             }
             generated
@@ -699,129 +762,437 @@ fn role(g: &Graph) -> &'static str {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn compare(
-    models: &[PathBuf],
-    calib: &[PathBuf],
-    eval: &[PathBuf],
-    every: usize,
-    ort: &[PathBuf],
-    seed: u64,
-    md: Option<&Path>,
-    json: Option<&Path>,
-    cfg: &blind_compiler::quant::QuantConfig,
-) -> Result<bool> {
-    use blind_compiler::quant::{self, CalibSet, calib_set as cs, compare as cmp};
-    if calib.len() != models.len() {
+/// One graph of a `compare` pipeline, calibrated.
+struct Calibrated {
+    role: &'static str,
+    graph: Graph,
+    cal: blind_compiler::quant::Calibration,
+    /// The --keep-f32 patterns that match this graph.
+    patterns: Vec<String>,
+}
+
+fn compare(a: &CompareArgs) -> Result<bool> {
+    use blind_compiler::quant::compare::{self as cmp, EvalSet, Targets};
+    use blind_compiler::quant::sensitivity::{self as sens, Pipeline, ROLES, Stage};
+    use blind_compiler::quant::{self, CalibSet};
+    use std::collections::HashSet;
+    let models = &a.models;
+    if a.calib.len() != models.len() {
         bail!(
             "--calib needs one calibration set per model ({} models, {} sets)",
             models.len(),
-            calib.len()
+            a.calib.len()
         );
     }
-    if !ort.is_empty() && ort.len() != models.len() {
+    if !a.ort_quantized.is_empty() && a.ort_quantized.len() != models.len() {
         bail!(
             "--ort-quantized needs one model per MODEL ({} models, {} given)",
             models.len(),
-            ort.len()
+            a.ort_quantized.len()
         );
     }
+    let auto = a.keep_f32.iter().any(|k| k == "auto");
+    if auto && a.keep_f32.len() > 1 {
+        bail!("--keep-f32 auto takes no node names beside it");
+    }
+    let patterns: Vec<String> = if auto { Vec::new() } else { a.keep_f32.clone() };
+    let d = QuantConfig::default();
+    let methods = or_default(&a.calib_method, d.method);
+    let acts = or_default(&a.act, d.act);
+    let grans = or_default(&a.granularity, d.granularity);
+    let rounds = or_default(&a.weight_rounding, d.weights);
+    let policies = or_default(&a.keep_policy, d.policy);
+    let grid = methods.len() * acts.len() * grans.len() * rounds.len() * policies.len() > 1;
+    if (grid || a.sensitivity.is_some() || auto) && !a.ort_quantized.is_empty() {
+        bail!(
+            "--ort-quantized compares one configuration: not with several --calib-method/--act/--granularity/--weight-rounding/--keep-policy values, --sensitivity or --keep-f32 auto"
+        );
+    }
+    if (a.sensitivity.is_some() || auto) && grid {
+        bail!(
+            "--sensitivity and --keep-f32 auto measure one configuration: give one --calib-method, --act, --granularity, --weight-rounding and --keep-policy"
+        );
+    }
+    let targets = Targets {
+        ar_bins_sample: a.target_ar_bins,
+        flow_final_mean_m: a.target_flow_shift,
+        min_fde_rel: a.target_min_fde,
+    };
     let opts = ImportOptions::default();
-    let mut pairs: Vec<(&'static str, cmp::Pair)> = Vec::new();
-    let mut ort_pairs: Vec<(&'static str, cmp::Pair)> = Vec::new();
+    let mut stages: Vec<Calibrated> = Vec::new();
     for (i, m) in models.iter().enumerate() {
         let g = load_optimized(m, &opts)?;
         let r = role(&g);
-        if pairs.iter().any(|(x, _)| *x == r) {
+        if stages.iter().any(|s| s.role == r) {
             bail!("{}: a second {r}", m.display());
         }
-        let set = CalibSet::load(&calib[i], &g)?;
-        let mut q = g.clone();
+        let set = CalibSet::load(&a.calib[i], &g)?;
         let pb = progress_bar(set.samples.len(), &format!("calibrating {r}"));
-        let rep = quant::quantize_graph(&mut q, &set, cfg, |d, _| pb.set_position(d as u64))?;
+        let cal = quant::calibrate_graph(&g, &set, |d, _| pb.set_position(d as u64))?;
         pb.finish_and_clear();
-        say!(
-            "{r}: {} of {} Linear layers int8 ({} calibration samples, {})",
-            rep.layers.iter().filter(|l| l.x_scale.is_some()).count(),
-            rep.layers.len(),
-            rep.samples,
-            rep.method
+        stages.push(Calibrated {
+            role: r,
+            patterns: quant::patterns_for(&g, &patterns),
+            graph: g,
+            cal,
+        });
+    }
+    let graphs: Vec<&Graph> = stages.iter().map(|s| &s.graph).collect();
+    quant::unmatched_patterns(&graphs, &patterns)?;
+    let get = |r: &str| stages.iter().find(|s| s.role == r);
+    let lead = get("encoder").unwrap_or(&stages[0]);
+    let mut sets = Vec::new();
+    for e in &a.eval {
+        sets.push(EvalSet::load(e, &lead.graph)?.subsample(a.every));
+    }
+    let set = EvalSet::concat(sets);
+    if set.is_empty() {
+        bail!("the evaluation set has no samples");
+    }
+    let cfg_of = |method, act, granularity, weights, policy| -> QuantConfig {
+        QuantConfig {
+            method,
+            act,
+            granularity,
+            weights,
+            policy,
+            ..QuantConfig::default()
+        }
+    };
+    let mut text = String::new();
+    let json: String;
+    if grid || a.sensitivity.is_some() || auto {
+        // Pipeline runs: the f32 reference once, then each configuration of the int8 build.
+        let pipeline = |cfg: QuantConfig| Pipeline {
+            stages: ROLES.map(|r| {
+                get(r).map(|s| Stage {
+                    f32: s.graph.clone(),
+                    cal: s.cal.clone(),
+                })
+            }),
+            cfg,
+        };
+        let keep_patterns: [HashSet<String>; 3] = ROLES.map(|r| {
+            get(r).map_or_else(HashSet::new, |s| {
+                quant::linears(&s.graph)
+                    .into_iter()
+                    .map(|(ni, _)| s.graph.nodes[ni].name.clone())
+                    .filter(|n| s.patterns.iter().any(|p| n.contains(p.as_str())))
+                    .collect()
+            })
+        });
+        let p0 = pipeline(cfg_of(
+            methods[0],
+            acts[0],
+            grans[0],
+            rounds[0],
+            policies[0],
+        ));
+        let pb = progress_bar(set.len(), "f32 reference");
+        let reference = p0.reference(&set, a.seed, |d, _| pb.set_position(d as u64))?;
+        pb.finish_and_clear();
+        let _ = writeln!(
+            text,
+            "# int8 against f32: task metrics\n\n{} evaluation samples, seed {}.\n",
+            set.len(),
+            a.seed
         );
-        if let Some(o) = ort.get(i) {
-            let og = load_optimized(o, &opts)?;
-            ort_pairs.push((
-                r,
+        let mut rows_json = Vec::new();
+        if grid {
+            let _ = writeln!(
+                text,
+                "## Configurations\n\n{}",
+                sens_header("calibration, activations, granularity, weights, kept f32")
+            );
+            let mut combos = Vec::new();
+            for &m in &methods {
+                for &ac in &acts {
+                    for &gr in &grans {
+                        for &wr in &rounds {
+                            for &po in &policies {
+                                combos.push(cfg_of(m, ac, gr, wr, po));
+                            }
+                        }
+                    }
+                }
+            }
+            let pb = progress_bar(combos.len(), "configurations");
+            for c in combos {
+                let label = format!(
+                    "{}, {}, {}, {}, {}",
+                    c.method, c.act, c.granularity, c.weights, c.policy
+                );
+                rows_json.push(format!(
+                    "{{\"method\":{},\"act\":{},\"granularity\":{},\"weights\":{},\"policy\":{},\"task\":{{}}}}",
+                    cmp::json_str(&c.method.to_string()),
+                    cmp::json_str(&c.act.to_string()),
+                    cmp::json_str(&c.granularity.to_string()),
+                    cmp::json_str(&c.weights.to_string()),
+                    cmp::json_str(&c.policy.to_string()),
+                ));
+                let p = pipeline(c);
+                let (t, _) = p.evaluate(&keep_patterns, &reference, &set, a.seed)?;
+                let _ = writeln!(text, "{}", sens_row(&label, "", &t, &targets));
+                if let Some(last) = rows_json.last_mut() {
+                    *last = last.replacen("\"task\":{}", &format!("\"task\":{}", t.json()), 1);
+                }
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+        }
+        let p = p0;
+        let groups = p.groups()?;
+        let mut ranking = None;
+        if let Some(mode) = a.sensitivity {
+            let (all, _) = p.evaluate(&keep_patterns, &reference, &set, a.seed)?;
+            let what = match mode {
+                sens::Mode::OneInt8 => "one group int8, the rest f32",
+                sens::Mode::OneF32 => "one group f32, the rest int8",
+            };
+            let _ = writeln!(
+                text,
+                "## Sensitivity ({what}; {}, {}, {}, {})\n\nGroups: the Linear layers sharing a weight. Budget: the largest share of a target's allowance used (> 100 %: missed).\n\n{}",
+                p.cfg.method,
+                p.cfg.act,
+                p.cfg.granularity,
+                p.cfg.policy,
+                sens_header("group")
+            );
+            let _ = writeln!(text, "{}", sens_row("all int8", "", &all, &targets));
+            let pb = progress_bar(groups.len(), "sensitivity");
+            let rows = p.sweep(mode, &groups, &reference, &set, a.seed, |d, _, l| {
+                pb.set_position(d as u64);
+                pb.set_message(shorten(l, 40));
+            })?;
+            pb.finish_and_clear();
+            for r in &rows {
+                let _ = writeln!(
+                    text,
+                    "{}",
+                    sens_row(
+                        &r.group.label(),
+                        &format!("{}×{}", r.group.k, r.group.n),
+                        &r.task,
+                        &targets
+                    )
+                );
+                rows_json.push(format!(
+                    "{{\"group\":{},\"nodes\":[{}],\"k\":{},\"n\":{},\"task\":{}}}",
+                    cmp::json_str(&r.group.label()),
+                    r.group
+                        .nodes
+                        .iter()
+                        .map(|n| cmp::json_str(n))
+                        .collect::<Vec<_>>()
+                        .join(","),
+                    r.group.k,
+                    r.group.n,
+                    r.task.json()
+                ));
+            }
+            if mode == sens::Mode::OneInt8 {
+                ranking = Some(rows);
+            }
+        }
+        if auto {
+            let ranking = match ranking {
+                Some(r) => r,
+                None => {
+                    let pb = progress_bar(groups.len(), "ranking layers");
+                    let r = p.sweep(
+                        sens::Mode::OneInt8,
+                        &groups,
+                        &reference,
+                        &set,
+                        a.seed,
+                        |d, _, l| {
+                            pb.set_position(d as u64);
+                            pb.set_message(shorten(l, 40));
+                        },
+                    )?;
+                    pb.finish_and_clear();
+                    r
+                }
+            };
+            let pb = indicatif::ProgressBar::new_spinner();
+            let found = sens::auto(&p, &ranking, &reference, &set, a.seed, &targets, |i, l| {
+                pb.set_message(format!("mixed precision, try {i}: {}", shorten(l, 50)));
+                pb.tick();
+            })?;
+            pb.finish_and_clear();
+            let _ = writeln!(
+                text,
+                "\n## Mixed precision (--keep-f32 auto; {}, {}, {}, {})\n\n{}",
+                p.cfg.method,
+                p.cfg.act,
+                p.cfg.granularity,
+                p.cfg.policy,
+                sens_header("configuration tried")
+            );
+            for (label, t, kept) in &found.trail {
+                let l = if *kept {
+                    label.clone()
+                } else {
+                    format!("{label} (reverted)")
+                };
+                let _ = writeln!(text, "{}", sens_row(&l, "", t, &targets));
+            }
+            let names: Vec<&str> = found
+                .kept
+                .iter()
+                .flat_map(|g| g.nodes.iter().map(String::as_str))
+                .collect();
+            let _ = writeln!(
+                text,
+                "\n{} group(s) kept f32 ({} Linear nodes); the targets are {}.\n\n{}",
+                found.kept.len(),
+                names.len(),
+                if found.task.meets(&targets) {
+                    "met"
+                } else {
+                    "NOT met even so"
+                },
+                found.task.markdown(&targets)
+            );
+            if !names.is_empty() {
+                let _ = writeln!(
+                    text,
+                    "To compile it: `--keep-f32 {}`",
+                    names
+                        .iter()
+                        .map(|n| format!("'{n}'"))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                );
+            }
+            rows_json.push(format!(
+                "{{\"auto_keep_f32\":[{}],\"task\":{}}}",
+                names
+                    .iter()
+                    .map(|n| cmp::json_str(n))
+                    .collect::<Vec<_>>()
+                    .join(","),
+                found.task.json()
+            ));
+        }
+        json = format!(
+            "{{\"samples\":{},\"rows\":[{}]}}\n",
+            set.len(),
+            rows_json.join(",")
+        );
+    } else {
+        let cfg = cfg_of(methods[0], acts[0], grans[0], rounds[0], policies[0]);
+        let mut pairs: Vec<(&'static str, cmp::Pair)> = Vec::new();
+        let mut ort_pairs: Vec<(&'static str, cmp::Pair)> = Vec::new();
+        for (i, st) in stages.iter().enumerate() {
+            let mut q = st.graph.clone();
+            let c = QuantConfig {
+                keep_f32: st.patterns.clone(),
+                ..cfg.clone()
+            };
+            let rep = quant::apply(&mut q, &st.cal, &c, |_| false)?;
+            say!(
+                "{}: {} of {} Linear layers int8 ({} calibration samples, {}, {}, {}, {}, kept f32: {})",
+                st.role,
+                rep.layers.iter().filter(|l| l.x_scale.is_some()).count(),
+                rep.layers.len(),
+                rep.samples,
+                rep.method,
+                rep.act,
+                rep.granularity,
+                rep.weights,
+                rep.policy
+            );
+            if let Some(o) = a.ort_quantized.get(i) {
+                ort_pairs.push((
+                    st.role,
+                    cmp::Pair {
+                        name: st.role.into(),
+                        f32: st.graph.clone(),
+                        int8: load_optimized(o, &opts)?,
+                        match_layers: false,
+                    },
+                ));
+            }
+            pairs.push((
+                st.role,
                 cmp::Pair {
-                    name: r.into(),
-                    f32: g.clone(),
-                    int8: og,
-                    match_layers: false,
+                    name: st.role.into(),
+                    f32: st.graph.clone(),
+                    int8: q,
+                    match_layers: true,
                 },
             ));
         }
-        pairs.push((
-            r,
-            cmp::Pair {
-                name: r.into(),
-                f32: g,
-                int8: q,
-                match_layers: true,
-            },
-        ));
-    }
-    let get = |v: &'_ [(&'static str, cmp::Pair)], r: &str| -> Option<usize> {
-        v.iter().position(|(x, _)| *x == r)
-    };
-    let first = &pairs[0].1.f32;
-    let lead = if get(&pairs, "encoder").is_some() {
-        "encoder"
-    } else {
-        role(first)
-    };
-    let lead_g = &pairs[get(&pairs, lead).unwrap_or(0)].1.f32;
-    let mut sets = Vec::new();
-    for e in eval {
-        sets.push(cs::subsample(
-            &CalibSet::load(e, lead_g)?,
-            every,
-            usize::MAX,
-        ));
-    }
-    let set = cs::concat(sets);
-    let run = |v: &[(&'static str, cmp::Pair)], what: &str| -> Result<cmp::Report> {
-        let pick = |r: &str| get(v, r).map(|i| &v[i].1);
-        let pb = progress_bar(set.samples.len(), what);
-        let rep = cmp::compare(
-            pick("encoder"),
-            pick("ar_head"),
-            pick("flow_head"),
-            &set,
-            seed,
-            |d, _| pb.set_position(d as u64),
-        )?;
-        pb.finish_and_clear();
-        Ok(rep)
-    };
-    let ours = run(&pairs, "comparing int8")?;
-    let mut text = ours.markdown("int8 against f32");
-    if !ort_pairs.is_empty() {
-        let theirs = run(&ort_pairs, "comparing onnxruntime QDQ")?;
-        text.push('\n');
-        text.push_str(
-            &theirs
-                .markdown("onnxruntime QDQ against f32")
-                .replacen("# ", "## ", 1)
-                .replace("\n## ", "\n### "),
-        );
+        let run = |v: &[(&'static str, cmp::Pair)], what: &str| -> Result<cmp::Report> {
+            let pick = |r: &str| v.iter().find(|(x, _)| *x == r).map(|(_, p)| p);
+            let pb = progress_bar(set.len(), what);
+            let rep = cmp::compare(
+                pick("encoder"),
+                pick("ar_head"),
+                pick("flow_head"),
+                &set,
+                a.seed,
+                |d, _| pb.set_position(d as u64),
+            )?;
+            pb.finish_and_clear();
+            Ok(rep)
+        };
+        let ours = run(&pairs, "comparing int8")?;
+        text = ours.markdown("int8 against f32", &targets);
+        if !ort_pairs.is_empty() {
+            let theirs = run(&ort_pairs, "comparing onnxruntime QDQ")?;
+            text.push('\n');
+            text.push_str(
+                &theirs
+                    .markdown("onnxruntime QDQ against f32", &targets)
+                    .replacen("# ", "## ", 1)
+                    .replace("\n## ", "\n### "),
+            );
+        }
+        json = ours.json();
     }
     say!("{text}");
-    if let Some(p) = md {
+    if let Some(p) = &a.md {
         std::fs::write(p, &text).with_context(|| p.display().to_string())?;
     }
-    if let Some(p) = json {
-        std::fs::write(p, ours.json()).with_context(|| p.display().to_string())?;
+    if let Some(p) = &a.json {
+        std::fs::write(p, json).with_context(|| p.display().to_string())?;
     }
     Ok(true)
+}
+
+/// `v`, or `[d]` when `v` is empty.
+fn or_default<T: Clone>(v: &[T], d: T) -> Vec<T> {
+    if v.is_empty() { vec![d] } else { v.to_vec() }
+}
+
+/// The header of a task-metrics table whose first column is `what`.
+fn sens_header(what: &str) -> String {
+    format!(
+        "| {what} | K×N | AR modes | AR bins | flow shift | AR minFDE | flow minFDE | budget |\n|---|---|---:|---:|---:|---:|---:|---:|"
+    )
+}
+
+/// One row of a task-metrics table.
+fn sens_row(
+    label: &str,
+    kn: &str,
+    t: &blind_compiler::quant::compare::Task,
+    targets: &blind_compiler::quant::compare::Targets,
+) -> String {
+    use blind_compiler::quant::compare::{Task, metres, pct};
+    let rel = |p| Task::rel(p).map_or("–".to_string(), |r| format!("{:+.2} %", r * 100.0));
+    format!(
+        "| {} | {kn} | {} | {} | {} | {} | {} | {:.0} % |",
+        label.replace('|', "\\|"),
+        pct(t.ar_mode_set),
+        pct(t.ar_bins_sample),
+        metres(t.flow_final_mean_m),
+        rel(t.ar_min_fde),
+        rel(t.flow_min_fde),
+        t.worst(targets) * 100.0
+    )
 }
 
 fn calib_set(

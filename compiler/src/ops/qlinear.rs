@@ -10,9 +10,10 @@
 //! | 1 | `w` | i8 `[K, N]`, constant | the weight, symmetric per output channel (values in -127..=127 from our quantizer; -128 is accepted) |
 //! | 2 | `w_scale` | f32 `[N]` (or `[1]`: one scale for all channels), constant | `W ≈ w · w_scale[n]` |
 //! | 3 | `x_scale` | f32 `[]` or `[1]`, constant, > 0 | `x ≈ (q - x_zero_point) · x_scale` |
-//! | 4 | `x_zero_point` | i8 `[]` or `[1]`, constant, optional (absent = 0) | our quantizer is symmetric (always 0); a uint8 QDQ activation maps to this by subtracting 128 from both `q` and the zero point |
+//! | 4 | `x_zero_point` | i8 `[]` or `[1]`, constant, optional (absent = 0) | set by our quantizer for asymmetric activations (absent when symmetric); a uint8 QDQ activation maps to this by subtracting 128 from both `q` and the zero point |
 //! | 5 | `b` | f32 `[N]`, constant, optional | bias, added after dequantisation |
 //! | 6 | `r` | f32, the output's shape, optional | residual, added after the activation |
+//! | 7 | `x_channel_scale` | f32 `[K]`, constant, > 0, optional | per-channel activation scales: column `k` of `x` is quantised with `x_scale · x_channel_scale[k]` (the f32 product); `w` then holds the weight with row `k` multiplied by `x_channel_scale[k]` (SmoothQuant-style smoothing, made by our quantizer) |
 //!
 //! The attribute [`QLinear::act`] is the epilogue activation (applied after the bias).
 //!
@@ -20,7 +21,8 @@
 //! reference bit for bit):
 //!
 //! 1. `q = clamp(round_half_even(clamp(x / x_scale, -256, 256)) + zp, -128, 127)` (a NaN
-//!    becomes `-256` in the inner clamp);
+//!    becomes `-256` in the inner clamp); with `x_channel_scale`, column `k` divides by
+//!    `x_scale · x_channel_scale[k]` instead;
 //! 2. `acc[m, n] = Σ_k (q[m, k] - zp) · w[k, n]` in i32 (exact: `K` ≤ [`MAX_K`]);
 //! 3. `y = (acc as f32) · s[n]` with `s[n] = x_scale · w_scale[n]` (one f32 product);
 //! 4. `y = y + b[n]`, then `y = act(y)` (the runtime's activation functions), then `y = y + r`.
@@ -41,11 +43,29 @@ pub const X_SCALE: usize = 3;
 pub const X_ZERO_POINT: usize = 4;
 pub const BIAS: usize = 5;
 pub const RESIDUAL: usize = 6;
+pub const X_CHANNEL_SCALE: usize = 7;
+/// The number of input slots.
+pub const SLOTS: usize = 8;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct QLinear {
     /// The epilogue activation, applied after the bias.
     pub act: Act,
+    /// How the activation's quantisation parameters are found.
+    pub rows: RowQuant,
+}
+
+/// Static (calibrated) or dynamic per-row activation quantisation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum RowQuant {
+    /// The constant `x_scale` (and zero point, channel scales) for every row.
+    #[default]
+    Static,
+    /// Each row of `x` gets its own scale and zero point at run time from its own range
+    /// ([`blind_runtime::qgemm::row_params`]); `x_scale`, `x_zero_point` and
+    /// `x_channel_scale` are absent, and step 3 is `y = (acc as f32) · (s_row · w_scale[n])`
+    /// with `acc = Σ_k (q[m, k] - zp_row) · w[k, n]`.
+    Dynamic { asymmetric: bool },
 }
 
 /// The activation's runtime counterpart (the reference applies the same functions).
@@ -84,6 +104,12 @@ fn scalar_of<T: crate::ir::Elem>(t: &Tensor, what: &str) -> OpResult<T> {
     }
 }
 
+/// The quantisation divisor of each input column `x_scale · x_channel_scale[k]` (step 1 with
+/// per-channel scales), as the lowering stores them.
+pub fn channel_divisors(x_scale: f32, channel: &[f32]) -> Vec<f32> {
+    channel.iter().map(|&c| x_scale * c).collect()
+}
+
 /// The per-channel output scales `x_scale · w_scale[n]` (step 3), as the lowering stores them.
 pub fn out_scales(x_scale: f32, w_scale: &[f32], n: usize) -> Vec<f32> {
     (0..n)
@@ -96,7 +122,19 @@ impl Operator for QLinear {
         let x = fact(inputs, X, "x")?;
         let w = fact(inputs, W, "w")?;
         let ws = fact(inputs, W_SCALE, "w_scale")?;
-        let xs = fact(inputs, X_SCALE, "x_scale")?;
+        if let RowQuant::Dynamic { .. } = self.rows {
+            for (slot, what) in [
+                (X_SCALE, "x_scale"),
+                (X_ZERO_POINT, "x_zero_point"),
+                (X_CHANNEL_SCALE, "x_channel_scale"),
+            ] {
+                if opt_fact(inputs, slot).is_some() {
+                    return Err(OpError::new(format!(
+                        "{what} must be absent with dynamic per-row quantisation"
+                    )));
+                }
+            }
+        }
         if x.ty.dtype != DType::F32 {
             return Err(OpError::new(format!("x must be f32, found {}", x.ty)));
         }
@@ -123,16 +161,19 @@ impl Operator for QLinear {
                 ws.ty
             )));
         }
-        if xs.ty.dtype != DType::F32 || xs.ty.numel() != 1 {
-            return Err(OpError::new(format!(
-                "x_scale must be one f32, found {}",
-                xs.ty
-            )));
-        }
-        if let Some(v) = xs.value
-            && !scalar_of::<f32>(v, "x_scale").is_ok_and(|s| s > 0.0 && s.is_finite())
-        {
-            return Err(OpError::new("x_scale must be finite and > 0"));
+        if self.rows == RowQuant::Static {
+            let xs = fact(inputs, X_SCALE, "x_scale")?;
+            if xs.ty.dtype != DType::F32 || xs.ty.numel() != 1 {
+                return Err(OpError::new(format!(
+                    "x_scale must be one f32, found {}",
+                    xs.ty
+                )));
+            }
+            if let Some(v) = xs.value
+                && !scalar_of::<f32>(v, "x_scale").is_ok_and(|s| s > 0.0 && s.is_finite())
+            {
+                return Err(OpError::new("x_scale must be finite and > 0"));
+            }
         }
         if let Some(z) = opt_fact(inputs, X_ZERO_POINT)
             && (z.ty.dtype != DType::I8 || z.ty.numel() != 1)
@@ -141,6 +182,21 @@ impl Operator for QLinear {
                 "x_zero_point must be one i8, found {}",
                 z.ty
             )));
+        }
+        if let Some(c) = opt_fact(inputs, X_CHANNEL_SCALE) {
+            if c.ty.dtype != DType::F32 || c.ty.numel() != k {
+                return Err(OpError::new(format!(
+                    "x_channel_scale must be f32 [K = {k}], found {}",
+                    c.ty
+                )));
+            }
+            if let Some(v) = c.value
+                && !v
+                    .view::<f32>()
+                    .is_ok_and(|v| v.iter().all(|s| *s > 0.0 && s.is_finite()))
+            {
+                return Err(OpError::new("x_channel_scale must be finite and > 0"));
+            }
         }
         if let Some(b) = opt_fact(inputs, BIAS)
             && (b.ty.dtype != DType::F32 || b.ty.numel() != n)
@@ -164,7 +220,10 @@ impl Operator for QLinear {
     fn eval(&self, inputs: &[Option<&Tensor>], _ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
         let x = tensor(inputs, X, "x")?;
         let w = tensor(inputs, W, "w")?;
-        let xs: f32 = scalar_of(tensor(inputs, X_SCALE, "x_scale")?, "x_scale")?;
+        let xs: f32 = match self.rows {
+            RowQuant::Static => scalar_of(tensor(inputs, X_SCALE, "x_scale")?, "x_scale")?,
+            RowQuant::Dynamic { .. } => 1.0,
+        };
         let zp: i8 = match opt_tensor(inputs, X_ZERO_POINT) {
             Some(z) => scalar_of(z, "x_zero_point")?,
             None => 0,
@@ -184,19 +243,57 @@ impl Operator for QLinear {
         let residual = opt_tensor(inputs, RESIDUAL)
             .map(|r| r.view::<f32>())
             .transpose()?;
-        let q: Vec<i32> = xv
-            .iter()
-            .map(|&v| quantize_value(v, xs, zp) as i32 - zp as i32)
-            .collect();
+        let div = match opt_tensor(inputs, X_CHANNEL_SCALE) {
+            Some(c) => {
+                let c = c.view::<f32>()?;
+                if c.len() != k {
+                    return Err(OpError::new("x_channel_scale does not match K"));
+                }
+                channel_divisors(xs, c)
+            }
+            None => vec![xs; k],
+        };
+        // Per row: the quantised row (minus its zero point) and the row's scale (1 when
+        // static: `scales` then holds x_scale · w_scale).
+        let mut q = vec![0i32; m * k];
+        let mut row_scale = vec![1.0f32; m];
+        for (i, (row, qr)) in xv.chunks_exact(k).zip(q.chunks_exact_mut(k)).enumerate() {
+            let zp = match self.rows {
+                RowQuant::Static => zp,
+                RowQuant::Dynamic { asymmetric } => {
+                    let (s, z) = blind_runtime::qgemm::row_params(row, asymmetric);
+                    row_scale[i] = s;
+                    z
+                }
+            };
+            for (kk, (o, &v)) in qr.iter_mut().zip(row).enumerate() {
+                let d = match self.rows {
+                    RowQuant::Static => div[kk],
+                    RowQuant::Dynamic { .. } => row_scale[i],
+                };
+                *o = quantize_value(v, d, zp) as i32 - zp as i32;
+            }
+        }
+        let scales = match self.rows {
+            RowQuant::Static => scales,
+            RowQuant::Dynamic { .. } => out_scales(1.0, ws, n),
+        };
         let mut y = vec![0.0f32; m * n];
+        let mut acc = vec![0i32; n];
         for i in 0..m {
+            // Row by row over k: wrapping i32 sums do not depend on the order.
+            acc.fill(0);
+            for (kk, &qv) in q[i * k..(i + 1) * k].iter().enumerate() {
+                for (a, &wj) in acc.iter_mut().zip(&wv[kk * n..(kk + 1) * n]) {
+                    *a = a.wrapping_add(qv.wrapping_mul(wj as i32));
+                }
+            }
             let row = &mut y[i * n..(i + 1) * n];
             for (j, out) in row.iter_mut().enumerate() {
-                let mut acc = 0i32;
-                for kk in 0..k {
-                    acc = acc.wrapping_add(q[i * k + kk].wrapping_mul(wv[kk * n + j] as i32));
-                }
-                let mut v = acc as f32 * scales[j];
+                let mut v = match self.rows {
+                    RowQuant::Static => acc[j] as f32 * scales[j],
+                    RowQuant::Dynamic { .. } => acc[j] as f32 * (row_scale[i] * scales[j]),
+                };
                 if let Some(b) = bias {
                     v += b[j];
                 }
@@ -230,14 +327,19 @@ impl Operator for QLinear {
     }
 }
 
-/// Lowering: one `rt::qgemm::qgemm` call. The weight is packed at compile time
-/// (`rt::qgemm::pack_b`), with its zero-point correction and the combined output scales stored
-/// next to it; the activation's quantised rows go to a u8 scratch buffer.
+/// Lowering: one `rt::qgemm::qgemm` call (`qgemm_channels` with per-channel scales,
+/// `qgemm_dynamic` with dynamic rows). The weight is packed at compile time
+/// (`rt::qgemm::pack_b`), with its zero-point correction (dynamic: its column sums) and the
+/// combined output scales (dynamic: the weight's) stored next to it; the activation's quantised
+/// rows go to a u8 scratch buffer (dynamic: each row's parameters to an f32 one).
 mod lower {
     use proc_macro2::TokenStream;
     use quote::quote;
 
-    use super::{Act, BIAS, RESIDUAL, W, W_SCALE, X, X_SCALE, X_ZERO_POINT, out_scales, scalar_of};
+    use super::{
+        Act, BIAS, RESIDUAL, RowQuant, W, W_SCALE, X, X_CHANNEL_SCALE, X_SCALE, X_ZERO_POINT,
+        channel_divisors, out_scales, scalar_of,
+    };
     use crate::codegen::lower::{Lower, LowerCx, NodeView, Rule, f32_lit, lit};
     use crate::ir::{DType, Tensor};
     use crate::ops::{OpError, OpResult};
@@ -260,9 +362,13 @@ mod lower {
         }
 
         fn scratch(&self, n: &NodeView) -> Vec<(DType, usize)> {
-            match dims(n) {
-                Ok((m, k, _)) => vec![(DType::U8, qgemm::scratch_len(m, k))],
-                Err(_) => Vec::new(),
+            match (dims(n), self.rows) {
+                (Ok((m, k, _)), RowQuant::Static) => vec![(DType::U8, qgemm::scratch_len(m, k))],
+                (Ok((m, k, _)), RowQuant::Dynamic { .. }) => vec![
+                    (DType::U8, qgemm::scratch_len(m, k)),
+                    (DType::F32, qgemm::row_params_len(m)),
+                ],
+                (Err(_), _) => Vec::new(),
             }
         }
 
@@ -275,7 +381,10 @@ mod lower {
             };
             let w = konst(cx, W, "w")?;
             let ws = konst(cx, W_SCALE, "w_scale")?;
-            let xs: f32 = scalar_of(&konst(cx, X_SCALE, "x_scale")?, "x_scale")?;
+            let xs: f32 = match self.rows {
+                RowQuant::Static => scalar_of(&konst(cx, X_SCALE, "x_scale")?, "x_scale")?,
+                RowQuant::Dynamic { .. } => 1.0,
+            };
             let zp: i8 = match cx.view.has_input(X_ZERO_POINT) {
                 true => scalar_of(&konst(cx, X_ZERO_POINT, "x_zero_point")?, "x_zero_point")?,
                 false => 0,
@@ -287,7 +396,12 @@ mod lower {
             let mut packed = vec![0i8; qgemm::packed_len(k, n)];
             qgemm::pack_b(w.view::<i8>()?, k, n, &mut packed);
             let mut corr = vec![0i32; qgemm::corr_len(n)];
-            qgemm::zero_point_correction(w.view::<i8>()?, k, n, zp, &mut corr);
+            match self.rows {
+                RowQuant::Static => {
+                    qgemm::zero_point_correction(w.view::<i8>()?, k, n, zp, &mut corr)
+                }
+                RowQuant::Dynamic { .. } => qgemm::column_sums(w.view::<i8>()?, k, n, &mut corr),
+            }
             let mut scales = out_scales(xs, ws.view::<f32>()?, n);
             scales.resize(qgemm::corr_len(n), 0.0);
             let packed = Tensor::from_vec(vec![packed.len()], packed)?;
@@ -310,12 +424,40 @@ mod lower {
                 Some(RESIDUAL) => (quote!(None), true),
                 _ => (cx.opt_input(RESIDUAL)?, false),
             };
+            if let RowQuant::Dynamic { asymmetric } = self.rows {
+                let s = cx.scratch(0)?;
+                let rows = cx.scratch(1)?;
+                let o = cx.output(0)?;
+                let (ml, kl, nl) = (lit(m), lit(k), lit(n));
+                return Ok(quote!(rt::qgemm::qgemm_dynamic(
+                    #x, #ml, #kl, #asymmetric, #wp, #wc, #nl,
+                    rt::qgemm::QEpilogue {
+                        scale: #sc,
+                        bias: #bias,
+                        act: rt::gemm::Act::#act,
+                        residual: #residual,
+                        accumulate: #accumulate,
+                    },
+                    #s,
+                    #rows,
+                    #o
+                )));
+            }
+            // Per-channel divisors go to the weight blob; one scale is a literal.
+            let (kernel, xsl) = match cx.view.has_input(X_CHANNEL_SCALE) {
+                true => {
+                    let c = konst(cx, X_CHANNEL_SCALE, "x_channel_scale")?;
+                    let d = channel_divisors(xs, c.view::<f32>()?);
+                    let d = Tensor::from_vec(vec![d.len()], d)?;
+                    (quote!(qgemm_channels), cx.weight(&d))
+                }
+                false => (quote!(qgemm), f32_lit(xs)),
+            };
             let s = cx.scratch(0)?;
             let o = cx.output(0)?;
             let (ml, kl, nl) = (lit(m), lit(k), lit(n));
-            let xsl = f32_lit(xs);
             let zpl = proc_macro2::Literal::i8_suffixed(zp);
-            Ok(quote!(rt::qgemm::qgemm(
+            Ok(quote!(rt::qgemm::#kernel(
                 #x, #ml, #kl, #xsl, #zpl, #wp, #wc, #nl,
                 rt::qgemm::QEpilogue {
                     scale: #sc,

@@ -1,8 +1,18 @@
 //! int8 post-training quantisation, run after [`passes::optimize`](crate::passes::optimize):
 //! every `Linear` (fused GEMM: FFN, attention projections, output heads) becomes a
-//! [`QLinear`](crate::ops::qlinear): weights int8 symmetric per output channel, the input
-//! activation int8 symmetric per tensor with a scale calibrated on data, int32 accumulation,
-//! dequantisation with bias, activation and residual in the epilogue, output f32.
+//! [`QLinear`](crate::ops::qlinear): weights int8 symmetric per output channel, int32
+//! accumulation, dequantisation with bias, activation and residual in the epilogue, output f32.
+//! What [`QuantConfig`] chooses:
+//!
+//! - the activation's parameters ([`Granularity`]): static per tensor (a clipping range from
+//!   calibration, [`Method`]), static per input channel (SmoothQuant smoothing), or dynamic per
+//!   row (each row's own range at run time); symmetric or asymmetric ([`ActScheme`]);
+//! - the weights' rounding ([`WeightRounding`]): to nearest, or GPTQ against the calibration
+//!   inputs;
+//! - which layers stay f32 by their role ([`KeepPolicy`]) or name (`keep_f32`).
+//!
+//! The default is the configuration that met issue D's targets (see the README's int8
+//! section for the measurements).
 //!
 //! Everything else stays f32: LayerNorm, softmax, GELU, sigmoid/tanh, the attention score path,
 //! the table lookups the `gather_linear` rewrite made of the AR head's GRU input products, and
@@ -10,27 +20,33 @@
 //!
 //! | module | |
 //! |---|---|
-//! | [`calibrate`] | runs the reference interpreter over a calibration set, collects per-tensor statistics of every quantised GEMM input, picks the clipping range ([`Method`]) |
+//! | [`calibrate`] | runs the reference interpreter over a calibration set, collects the statistics of every quantised GEMM input (range, per-channel extremes, sampled values, `Σ xᵀx`), picks the clipping range ([`Method`]) |
 //! | [`quantize`] | the `Linear → QLinear` rewrite and the weight quantiser |
+//! | [`gptq`] | error-compensating weight rounding against the calibration inputs |
 //! | [`npz`] | `.npz` reading and writing (numpy arrays in a zip) |
 //! | [`calib_set`] | makes the heads' calibration sets (encoder outputs, flow trajectories) |
+//! | [`compare`] | what int8 costs: outputs, layers and task metrics against f32 and the ground truth |
+//! | [`sensitivity`] | per-layer sensitivity sweeps and the mixed-precision search |
 //!
-//! Layers stay f32 when their name matches a `keep_f32` pattern, or when their reduction
-//! length `K` is below [`QuantConfig::min_k`] (default 16): those are the embeddings of raw
-//! inputs (e.g. the flow head's 2-d waypoint state), cheap in f32 and where one int8 step of a
-//! per-tensor range is a large error.
+//! Layers stay f32 when their name matches a `keep_f32` pattern, when [`KeepPolicy`] keeps
+//! their role, or when their reduction length `K` is below [`QuantConfig::min_k`] (default
+//! 16): those are the embeddings of raw inputs (e.g. the flow head's 2-d waypoint state), cheap
+//! in f32 and where one int8 step of a per-tensor range is a large error.
 
 pub mod calib_set;
 pub mod calibrate;
 pub mod compare;
+pub mod gptq;
 pub mod npz;
 pub mod quantize;
+pub mod sensitivity;
 
 use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::ir::{DType, Graph, Tensor, ValueId};
 use crate::ops::Op;
+use crate::ops::qlinear::RowQuant;
 use crate::testset;
 
 /// How the activation clipping range is chosen from the calibration statistics.
@@ -72,10 +88,287 @@ impl std::fmt::Display for Method {
     }
 }
 
+/// How activations are mapped to int8.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ActScheme {
+    /// Symmetric about 0 (zero point 0): `scale = c / 127` for the clipping range `c`.
+    Symmetric,
+    /// The 256 levels over the calibrated `[lo, hi]`, with a zero point (uint8-style).
+    Asymmetric,
+    /// Asymmetric where calibration saw a one-sided input (`min ≥ -ONE_SIDED · max` or the
+    /// mirror image; e.g. after GELU or SiLU), symmetric elsewhere.
+    Auto,
+}
+
+/// An input counts as one-sided for [`ActScheme::Auto`] when the smaller tail is at most
+/// this fraction of the larger: a symmetric grid would then leave almost half its levels unused.
+pub const ONE_SIDED: f32 = 0.25;
+
+impl ActScheme {
+    /// Parses `symmetric`, `asymmetric` or `auto`.
+    pub fn parse(s: &str) -> std::result::Result<ActScheme, String> {
+        match s {
+            "symmetric" => Ok(ActScheme::Symmetric),
+            "asymmetric" => Ok(ActScheme::Asymmetric),
+            "auto" => Ok(ActScheme::Auto),
+            _ => Err(format!(
+                "unknown activation scheme '{s}' (symmetric, asymmetric, auto)"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for ActScheme {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ActScheme::Symmetric => "symmetric",
+            ActScheme::Asymmetric => "asymmetric",
+            ActScheme::Auto => "auto",
+        })
+    }
+}
+
+/// How finely activation scales are resolved.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Granularity {
+    /// One scale (and zero point) per input tensor.
+    Tensor,
+    /// One scale per input channel (the last axis), made integer-friendly by smoothing
+    /// (SmoothQuant): channel `k` is divided by `s[k] = max|x_k|^α / max_j |W_kj|^(1-α)` and the
+    /// weight's row `k` multiplied by it, so that the activation's per-channel ranges even out
+    /// while the weight absorbs the difference, then the smoothed tensor gets one range as
+    /// `Method` picks. `α` (0..=1) is the share of the difficulty moved to the weight.
+    Channel(f32),
+    /// One scale (and zero point) per row (token), found at run time from the row's own range
+    /// (`blind_runtime::qgemm::row_params`); calibration only decides symmetric or asymmetric
+    /// (with [`ActScheme::Auto`]) and the layer needs no activation constants.
+    Row,
+}
+
+impl Granularity {
+    /// Parses `tensor`, `channel` (α = 0.5), `channel:A` or `row`.
+    pub fn parse(s: &str) -> std::result::Result<Granularity, String> {
+        match s {
+            "tensor" => Ok(Granularity::Tensor),
+            "row" => Ok(Granularity::Row),
+            "channel" => Ok(Granularity::Channel(0.5)),
+            _ => match s.strip_prefix("channel:").map(str::parse::<f32>) {
+                Some(Ok(a)) if (0.0..=1.0).contains(&a) => Ok(Granularity::Channel(a)),
+                _ => Err(format!(
+                    "unknown granularity '{s}' (tensor, channel, channel:A with A in 0..=1, row)"
+                )),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for Granularity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Granularity::Tensor => f.write_str("tensor"),
+            Granularity::Channel(a) => write!(f, "channel:{a}"),
+            Granularity::Row => f.write_str("row"),
+        }
+    }
+}
+
+/// The smoothing factors of [`Granularity::Channel`] for input statistics `st` and weight
+/// `w [K, N]`; 1 for a channel whose activation or weight row is all zero.
+pub fn smoothing(st: &calibrate::TensorStats, w: &Tensor, alpha: f32) -> Vec<f32> {
+    let xs = st.chan_max_abs();
+    let [k, n] = w.shape()[..] else {
+        return Vec::new();
+    };
+    let Ok(wv) = w.view::<f32>() else {
+        return vec![1.0; k];
+    };
+    (0..k)
+        .map(|c| {
+            let wm = wv[c * n..(c + 1) * n]
+                .iter()
+                .fold(0.0f32, |m, v| m.max(v.abs()));
+            let xm = xs.get(c).copied().unwrap_or(0.0);
+            let s = (f64::from(xm).powf(f64::from(alpha))
+                / f64::from(wm).powf(f64::from(1.0 - alpha))) as f32;
+            if xm > 0.0 && wm > 0.0 && s.is_finite() && s > 0.0 {
+                s
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// How weights are rounded to their int8 grid (per output channel, symmetric, scale
+/// `max |W| / 127` either way).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightRounding {
+    /// Each weight to its nearest level.
+    Nearest,
+    /// Error-compensating ([`gptq`]): input rows in order, each rounding error spread over the
+    /// rows not yet rounded so that the layer's output error on the calibration inputs is
+    /// small. Layers without calibration second moments fall back to nearest.
+    Gptq,
+}
+
+impl WeightRounding {
+    /// Parses `nearest` or `gptq`.
+    pub fn parse(s: &str) -> std::result::Result<WeightRounding, String> {
+        match s {
+            "nearest" => Ok(WeightRounding::Nearest),
+            "gptq" => Ok(WeightRounding::Gptq),
+            _ => Err(format!("unknown weight rounding '{s}' (nearest, gptq)")),
+        }
+    }
+}
+
+impl std::fmt::Display for WeightRounding {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            WeightRounding::Nearest => "nearest",
+            WeightRounding::Gptq => "gptq",
+        })
+    }
+}
+
+/// Which layers stay f32 by their place in the graph (on top of `keep_f32` and `min_k`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KeepPolicy {
+    /// Every eligible layer int8.
+    None,
+    /// The output heads stay f32: every `Linear` whose output reaches an `ArgMax` or `TopK`
+    /// (a logits layer: speed, curvature and mode heads) or a graph output (a regression head:
+    /// the flow velocity) through data movement and element-wise ops only ([`head_layers`]).
+    Heads,
+    /// [`KeepPolicy::Heads`], and the products that feed a recurrent cell: every `Linear` whose
+    /// output reaches a `GRU` or `GruGates` that way ([`recurrent_layers`]: the AR decoder's
+    /// initial state and its input gates' context part). Their error is fed back at every
+    /// decode step.
+    HeadsAndRecurrent,
+}
+
+impl KeepPolicy {
+    /// Parses `none`, `heads` or `heads+gru`.
+    pub fn parse(s: &str) -> std::result::Result<KeepPolicy, String> {
+        match s {
+            "none" => Ok(KeepPolicy::None),
+            "heads" => Ok(KeepPolicy::Heads),
+            "heads+gru" => Ok(KeepPolicy::HeadsAndRecurrent),
+            _ => Err(format!(
+                "unknown keep policy '{s}' (none, heads, heads+gru)"
+            )),
+        }
+    }
+
+    /// The `Linear` nodes (indices) of `g` the policy keeps f32.
+    pub fn layers(self, g: &Graph) -> Vec<usize> {
+        match self {
+            KeepPolicy::None => Vec::new(),
+            KeepPolicy::Heads => head_layers(g),
+            KeepPolicy::HeadsAndRecurrent => {
+                let mut v = head_layers(g);
+                v.extend(recurrent_layers(g));
+                v.sort_unstable();
+                v.dedup();
+                v
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for KeepPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            KeepPolicy::None => "none",
+            KeepPolicy::Heads => "heads",
+            KeepPolicy::HeadsAndRecurrent => "heads+gru",
+        })
+    }
+}
+
+/// Ops a layer's output may pass through on its way to a decision, a graph output or a
+/// recurrent cell: they move values or act element-wise, so the layer's error reaches it
+/// undiluted by another product.
+const PASS_THROUGH: &[&str] = &[
+    "Tanh",
+    "Sigmoid",
+    "Relu",
+    "Gelu",
+    "Reshape",
+    "Squeeze",
+    "Unsqueeze",
+    "Transpose",
+    "Concat",
+    "Slice",
+    "Split",
+    "Gather",
+    "Expand",
+    "Identity",
+    "Cast",
+    "Add",
+    "Sub",
+    "Mul",
+    "Div",
+    "Neg",
+    "Softmax",
+];
+
+/// The `Linear` nodes (indices) of [`KeepPolicy::Heads`]: those from which an `ArgMax`,
+/// a `TopK` or a graph output is reached through [`PASS_THROUGH`] ops only.
+pub fn head_layers(g: &Graph) -> Vec<usize> {
+    layers_reaching(g, &["ArgMax", "TopK"], true)
+}
+
+/// The `Linear` nodes (indices) from which a `GRU` or `GruGates` is reached through
+/// [`PASS_THROUGH`] ops only (see [`KeepPolicy::HeadsAndRecurrent`]).
+pub fn recurrent_layers(g: &Graph) -> Vec<usize> {
+    layers_reaching(g, &["GRU", "GruGates"], false)
+}
+
+/// The `Linear` nodes from whose output a node of one of `ops` (or, with `outputs`, a graph
+/// output) is reached through [`PASS_THROUGH`] ops only.
+fn layers_reaching(g: &Graph, ops: &[&str], outputs: bool) -> Vec<usize> {
+    let consumers = g.consumers();
+    let mut out = Vec::new();
+    for (ni, _) in linears(g) {
+        let mut stack: Vec<ValueId> = g.nodes[ni].outputs.iter().flatten().copied().collect();
+        let mut seen = std::collections::HashSet::new();
+        let mut found = false;
+        while let Some(v) = stack.pop() {
+            if found {
+                break;
+            }
+            if !seen.insert(v) {
+                continue;
+            }
+            if outputs && g.outputs.contains(&v) {
+                found = true;
+                break;
+            }
+            for &c in &consumers[v] {
+                let op = g.nodes[c].op_type();
+                if ops.contains(&op) {
+                    found = true;
+                } else if PASS_THROUGH.contains(&op) {
+                    stack.extend(g.nodes[c].outputs.iter().flatten().copied());
+                }
+            }
+        }
+        if found {
+            out.push(ni);
+        }
+    }
+    out
+}
+
 /// What to quantise and how.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct QuantConfig {
     pub method: Method,
+    pub act: ActScheme,
+    pub granularity: Granularity,
+    pub weights: WeightRounding,
+    pub policy: KeepPolicy,
     /// Layers whose (fused) node name contains one of these stay f32. A pattern that matches
     /// no `Linear` is an error (it is probably a typo).
     pub keep_f32: Vec<String>,
@@ -83,10 +376,18 @@ pub struct QuantConfig {
     pub min_k: usize,
 }
 
+/// The default is the configuration that met the accuracy targets on the committed
+/// evaluation sets (README, "int8": the measured table): dynamic asymmetric per-row
+/// activations, GPTQ weights, output heads and recurrent inputs in f32. `method` applies to
+/// static activation ranges only (min-max did best there).
 impl Default for QuantConfig {
     fn default() -> Self {
         QuantConfig {
-            method: Method::Mse,
+            method: Method::MinMax,
+            act: ActScheme::Asymmetric,
+            granularity: Granularity::Row,
+            weights: WeightRounding::Gptq,
+            policy: KeepPolicy::HeadsAndRecurrent,
             keep_f32: Vec::new(),
             min_k: 16,
         }
@@ -252,13 +553,25 @@ pub struct Layer {
     pub node: String,
     /// The name of its input tensor.
     pub input: String,
+    /// Rows (`x`'s elements / `K`), reduction length and output channels.
+    pub m: usize,
     pub k: usize,
     pub n: usize,
-    /// `None` when the layer stays f32 (see `reason`).
+    /// `None` when the layer stays f32 (see `reason`); with dynamic rows the scale a static
+    /// range would have had (the kernel finds each row's own).
     pub x_scale: Option<f32>,
-    /// `max |x|` seen in calibration, and the clipping range chosen.
+    /// The input's zero point (0 when symmetric, dynamic or f32).
+    pub zero_point: i8,
+    /// Static or dynamic per-row activation parameters (static when f32).
+    pub rows: RowQuant,
+    /// `max |x|` seen in calibration, and the clipping range chosen (`clip_lo = -clip` when
+    /// symmetric).
     pub max_abs: f32,
     pub clip: f32,
+    pub clip_lo: f32,
+    /// The smallest and largest value seen in calibration.
+    pub min: f32,
+    pub max: f32,
     pub reason: &'static str,
 }
 
@@ -266,8 +579,26 @@ pub struct Layer {
 #[derive(Clone, Debug)]
 pub struct QuantReport {
     pub method: Method,
+    pub act: ActScheme,
+    pub granularity: Granularity,
+    pub weights: WeightRounding,
+    pub policy: KeepPolicy,
     pub samples: usize,
     pub layers: Vec<Layer>,
+}
+
+impl QuantReport {
+    /// Multiply-adds of the int8 layers and of all `Linear` layers, per run of the graph.
+    pub fn macs(&self) -> (u64, u64) {
+        let mac = |l: &Layer| (l.m * l.k * l.n) as u64;
+        let int8 = self
+            .layers
+            .iter()
+            .filter(|l| l.x_scale.is_some())
+            .map(mac)
+            .sum();
+        (int8, self.layers.iter().map(mac).sum())
+    }
 }
 
 /// The `Linear` nodes of `g` and their input values, in execution order.
@@ -280,14 +611,101 @@ pub fn linears(g: &Graph) -> Vec<(usize, ValueId)> {
         .collect()
 }
 
+/// The statistics of every `Linear` input of one graph over a calibration set: what
+/// [`apply`] needs, computed once (a sensitivity sweep applies many configurations).
+#[derive(Clone, Debug)]
+pub struct Calibration {
+    pub samples: usize,
+    targets: Vec<ValueId>,
+    stats: Vec<calibrate::TensorStats>,
+}
+
+impl Calibration {
+    fn stats(&self, x: ValueId) -> Option<&calibrate::TensorStats> {
+        self.targets.binary_search(&x).ok().map(|i| &self.stats[i])
+    }
+}
+
+/// Runs `g` (optimised) over `set` and collects the statistics of every `Linear` input.
+/// `progress(done, total)` is called after each calibration sample.
+pub fn calibrate_graph(
+    g: &Graph,
+    set: &CalibSet,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Calibration> {
+    if set.samples.is_empty() {
+        return Err(Error::Model {
+            model: set.source.clone(),
+            msg: "the calibration set has no samples".into(),
+        });
+    }
+    let mut targets: Vec<ValueId> = linears(g).iter().map(|&(_, x)| x).collect();
+    targets.sort_unstable();
+    targets.dedup();
+    let total = set.samples.len();
+    let stats = calibrate::collect(g, set, &targets, |d| progress(d, total))?;
+    Ok(Calibration {
+        samples: total,
+        targets,
+        stats,
+    })
+}
+
 /// Calibrates `g` (optimised) on `set` and rewrites its `Linear`s into `QLinear`s.
 /// `progress(done, total)` is called after each calibration sample.
 pub fn quantize_graph(
     g: &mut Graph,
     set: &CalibSet,
     cfg: &QuantConfig,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<QuantReport> {
+    check_patterns(g, cfg)?;
+    let cal = calibrate_graph(g, set, progress)?;
+    apply(g, &cal, cfg, |_| false)
+}
+
+/// The `keep_f32` patterns that match a `Linear` of `g` (a pipeline passes one list to all
+/// its graphs; each must match somewhere, see [`unmatched_patterns`]).
+pub fn patterns_for(g: &Graph, patterns: &[String]) -> Vec<String> {
+    let lin = linears(g);
+    patterns
+        .iter()
+        .filter(|p| {
+            lin.iter()
+                .any(|&(ni, _)| g.nodes[ni].name.contains(p.as_str()))
+        })
+        .cloned()
+        .collect()
+}
+
+/// The patterns that match no `Linear` of any of `graphs`, as an error listing the nodes.
+pub fn unmatched_patterns(graphs: &[&Graph], patterns: &[String]) -> Result<()> {
+    for pat in patterns {
+        if graphs
+            .iter()
+            .all(|g| patterns_for(g, std::slice::from_ref(pat)).is_empty())
+        {
+            let names: Vec<String> = graphs
+                .iter()
+                .flat_map(|g| {
+                    linears(g)
+                        .into_iter()
+                        .map(|(ni, _)| g.nodes[ni].name.clone())
+                })
+                .collect();
+            return Err(Error::Model {
+                model: graphs.first().map_or(String::new(), |g| g.source.clone()),
+                msg: format!(
+                    "--keep-f32 '{pat}' matches no Linear node; the Linear nodes are:\n  {}",
+                    names.join("\n  ")
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+fn check_patterns(g: &Graph, cfg: &QuantConfig) -> Result<()> {
     let lin = linears(g);
     for pat in &cfg.keep_f32 {
         if !lin
@@ -307,17 +725,47 @@ pub fn quantize_graph(
             });
         }
     }
-    if set.samples.is_empty() {
-        return Err(Error::Model {
-            model: set.source.clone(),
-            msg: "the calibration set has no samples".into(),
-        });
+    Ok(())
+}
+
+/// Whether `cfg` quantises an input with these statistics asymmetrically.
+fn asymmetric(st: &calibrate::TensorStats, cfg: &QuantConfig) -> bool {
+    let one_sided = st.min >= -ONE_SIDED * st.max || st.max <= -ONE_SIDED * st.min;
+    match cfg.act {
+        ActScheme::Symmetric => false,
+        ActScheme::Asymmetric => true,
+        ActScheme::Auto => one_sided,
     }
-    let mut targets: Vec<ValueId> = lin.iter().map(|&(_, x)| x).collect();
-    targets.sort_unstable();
-    targets.dedup();
-    let total = set.samples.len();
-    let stats = calibrate::collect(g, set, &targets, |d| progress(d, total))?;
+}
+
+/// The static activation parameters `cfg` picks from one input's statistics.
+pub fn act_quant(st: &calibrate::TensorStats, cfg: &QuantConfig) -> calibrate::ActQuant {
+    if asymmetric(st, cfg) {
+        let (lo, hi) = st.range(cfg.method);
+        calibrate::ActQuant::asymmetric(lo, hi)
+    } else {
+        calibrate::ActQuant::symmetric(st.clip(cfg.method))
+    }
+}
+
+/// Rewrites the `Linear`s of `g` (the graph `cal` was made on) into `QLinear`s as `cfg` says;
+/// a layer whose node name `keep` accepts also stays f32 (mixed precision chosen by the
+/// caller, e.g. a sensitivity sweep).
+pub fn apply(
+    g: &mut Graph,
+    cal: &Calibration,
+    cfg: &QuantConfig,
+    keep: impl Fn(&str) -> bool,
+) -> Result<QuantReport> {
+    check_patterns(g, cfg)?;
+    let lin = linears(g);
+    let by_role = cfg.policy.layers(g);
+    let heads = if by_role.is_empty() {
+        Vec::new()
+    } else {
+        head_layers(g)
+    };
+    let empty = calibrate::TensorStats::default();
     let mut layers = Vec::new();
     for &(ni, x) in &lin {
         let name = g.nodes[ni].name.clone();
@@ -326,8 +774,17 @@ pub fn quantize_graph(
             Some(&[k, n]) => (k, n),
             _ => (0, 0),
         };
-        let st = &stats[targets.binary_search(&x).unwrap_or(0)];
-        let clip = st.clip(cfg.method);
+        let st = cal.stats(x).unwrap_or(&empty);
+        let wt = w.and_then(|w| g.values[w].konst.clone());
+        // Per-channel smoothing (static scales only).
+        let channel = match (cfg.granularity, &wt) {
+            (Granularity::Channel(alpha), Some(wt)) if st.chan_min.len() == k && k > 0 => {
+                Some(smoothing(st, wt, alpha))
+            }
+            _ => None,
+        };
+        let smoothed = channel.as_ref().map(|c| st.smoothed(c));
+        let aq = act_quant(smoothed.as_ref().unwrap_or(st), cfg);
         let reason = if cfg.keep_f32.iter().any(|p| name.contains(p.as_str())) {
             "kept f32 (--keep-f32)"
         } else if k < cfg.min_k {
@@ -336,27 +793,66 @@ pub fn quantize_graph(
             "kept f32 (constant input)"
         } else if st.count == 0 {
             "kept f32 (no finite calibration values)"
+        } else if keep(&name) {
+            "kept f32 (mixed precision)"
+        } else if heads.contains(&ni) {
+            "kept f32 (output head)"
+        } else if by_role.contains(&ni) {
+            "kept f32 (recurrent input)"
         } else {
             "int8"
         };
-        let x_scale = (reason == "int8").then(|| if clip > 0.0 { clip / 127.0 } else { 1.0 });
-        if let Some(s) = x_scale {
-            quantize::rewrite(g, ni, s)?;
+        let int8 = reason == "int8";
+        let rows = match cfg.granularity {
+            Granularity::Row if int8 => RowQuant::Dynamic {
+                asymmetric: asymmetric(st, cfg),
+            },
+            _ => RowQuant::Static,
+        };
+        if int8 {
+            let gram = match cfg.weights {
+                WeightRounding::Nearest => None,
+                WeightRounding::Gptq => st.gram_full(),
+            };
+            quantize::rewrite(
+                g,
+                ni,
+                aq.scale,
+                aq.zero_point,
+                channel.as_deref(),
+                gram.as_deref(),
+                rows,
+            )?;
         }
+        let m = g.ty(x).map_or(0, |t| t.numel() / k.max(1));
         layers.push(Layer {
             node: name,
             input: g.values[x].name.clone(),
+            m,
             k,
             n,
-            x_scale,
+            x_scale: int8.then_some(aq.scale),
+            zero_point: if int8 && rows == RowQuant::Static {
+                aq.zero_point
+            } else {
+                0
+            },
+            rows,
             max_abs: st.max_abs(),
-            clip,
+            clip: aq.hi,
+            clip_lo: aq.lo,
+            min: if st.count == 0 { 0.0 } else { st.min },
+            max: if st.count == 0 { 0.0 } else { st.max },
             reason,
         });
     }
     Ok(QuantReport {
         method: cfg.method,
-        samples: total,
+        act: cfg.act,
+        granularity: cfg.granularity,
+        weights: cfg.weights,
+        policy: cfg.policy,
+        samples: cal.samples,
         layers,
     })
 }
