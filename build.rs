@@ -1,9 +1,9 @@
 //! Compiles the shipped BLInD graphs (`models/blind/*.onnx`) into Rust modules in `OUT_DIR`:
-//! the f32 modules, and int8 ones (`<graph>_int8`) calibrated on `data/calib/<graph>.npz`.
+//! the f32 modules, and int8 ones (`<graph>_int8`) calibrated on `data/calib/<graph>.npz` with the
+//! default quantisation configuration (the one `blindc compile --precision int8` uses).
 
 use blind_compiler::Build;
 use blind_compiler::builder::Precision;
-use blind_compiler::quant::Method;
 
 const GRAPHS: [&str; 3] = ["encoder", "ar_head", "flow_head"];
 
@@ -18,10 +18,7 @@ fn main() {
         build = build
             .model(format!("models/blind/{graph}.onnx"))
             .module(&format!("{graph}_int8"))
-            .precision(Precision::Int8 {
-                calib: format!("data/calib/{graph}.npz").into(),
-                method: Method::Mse,
-            });
+            .precision(Precision::int8(format!("data/calib/{graph}.npz")));
     }
     if let Err(e) = build.out_dir_from_env().run() {
         eprintln!("error: {e}");

@@ -176,7 +176,7 @@ fn int8_modules_are_the_quantized_graphs() {
             );
         }
         assert!(
-            source.contains("rt::qgemm::qgemm("),
+            source.contains("rt::qgemm::qgemm"),
             "{module}: no int8 GEMM"
         );
     }
