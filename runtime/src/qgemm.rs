@@ -102,26 +102,30 @@ pub fn zero_point_correction(w: &[i8], k: usize, n: usize, zp: i8, out: &mut [i3
 }
 
 /// Quantises one value (step 1 of the module docs).
-#[inline]
+#[inline(always)]
 pub fn quantize(x: f32, scale: f32, zp: i8) -> i8 {
     // 1.5 · 2^23: adding and subtracting it rounds |v| ≤ 2^22 to an integer, ties to even.
     const MAGIC: f32 = 12_582_912.0;
-    // Not `clamp`: that keeps a NaN, this maps it to -256.
-    #[allow(clippy::manual_clamp)]
-    let v = (x / scale).max(-256.0).min(256.0);
+    let v = x / scale;
+    // Comparisons, not `max`/`min`: a NaN fails both and becomes -256, and each is one vector
+    // max/min instruction.
+    let v = if v > -256.0 { v } else { -256.0 };
+    let v = if v < 256.0 { v } else { 256.0 };
     let r = (v + MAGIC) - MAGIC;
-    (r as i32 + zp as i32).clamp(-128, 127) as i8
+    // SAFETY: `r` is an integer in [-256, 256], so the conversion is exact and in range.
+    let q = unsafe { r.to_int_unchecked::<i32>() };
+    (q + zp as i32).clamp(-128, 127) as i8
 }
 
 /// Quantises `x` into `out` as `q + 128` (u8), zero-filling `out` past `x`. No contract: the
 /// shorter of the two bounds what is quantised.
 pub fn quantize_row(x: &[f32], scale: f32, zp: i8, out: &mut [u8]) {
-    for (i, o) in out.iter_mut().enumerate() {
-        *o = match x.get(i) {
-            Some(&v) => (quantize(v, scale, zp) as i32 + 128) as u8,
-            None => 0,
-        };
+    let n = x.len().min(out.len());
+    let (head, tail) = out.split_at_mut(n);
+    for (o, &v) in head.iter_mut().zip(&x[..n]) {
+        *o = (quantize(v, scale, zp) as i32 + 128) as u8;
     }
+    tail.fill(0);
 }
 
 /// [`quantize_row`] with one scale per element (`x[i]` with `scales[i]`): per-channel
@@ -170,13 +174,10 @@ pub const fn row_params_len(m: usize) -> usize {
 /// A row of zeros (or a range that is not finite) gets scale 1 and zero point 0.
 pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
     const MAGIC: f32 = 12_582_912.0;
-    let (mut lo, mut hi) = (0.0f32, 0.0f32);
-    for &v in x {
-        if v.is_finite() {
-            lo = lo.min(v);
-            hi = hi.max(v);
-        }
-    }
+    // Min and max are exact, so the lane order cannot change them; the range always includes 0.
+    let (lo, hi) = lanes_min_max(x);
+    let lo = tree(lo, |a, b| if a < b { a } else { b });
+    let hi = tree(hi, |a, b| if a > b { a } else { b });
     if asymmetric {
         let w = hi - lo;
         if !(w > 0.0 && w.is_finite()) {
@@ -194,6 +195,42 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
         }
         (m / 127.0, 0)
     }
+}
+
+/// Lane-wise minima and maxima of `x` over 16 lanes that start at 0, non-finite elements read
+/// as 0. Each step is written `a < b ? a : b`, the operand order of one `minps` (likewise
+/// `maxps`). Not inlined: merged with [`tree`] LLVM shuffles the lanes of the main loop.
+#[inline(never)]
+fn lanes_min_max(x: &[f32]) -> ([f32; 16], [f32; 16]) {
+    let finite = |v: f32| if v.abs() <= f32::MAX { v } else { 0.0 };
+    let (mut lo, mut hi) = ([0.0f32; 16], [0.0f32; 16]);
+    let mut chunks = x.chunks_exact(16);
+    for c in &mut chunks {
+        for j in 0..16 {
+            let v = finite(c[j]);
+            lo[j] = if lo[j] < v { lo[j] } else { v };
+            hi[j] = if hi[j] > v { hi[j] } else { v };
+        }
+    }
+    for (j, &v) in chunks.remainder().iter().enumerate() {
+        let v = finite(v);
+        lo[j] = if lo[j] < v { lo[j] } else { v };
+        hi[j] = if hi[j] > v { hi[j] } else { v };
+    }
+    (lo, hi)
+}
+
+/// `f` over 16 lanes pairwise (8, 4, 2, 1 apart).
+#[inline(always)]
+fn tree(mut l: [f32; 16], f: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut w = 8;
+    while w > 0 {
+        for i in 0..w {
+            l[i] = f(l[i], l[i + w]);
+        }
+        w /= 2;
+    }
+    l[0]
 }
 
 /// [`qgemm`] with dynamic per-row activation quantisation: each row of `x` gets its own scale
@@ -492,6 +529,9 @@ type Tile = fn(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; 
 fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
     let panel_len = p.kp * NR;
     let panels = p.n.div_ceil(NR);
+    // Without a residual after it, the activation runs once over the whole output (one call
+    // that vectorises) instead of once per tile row.
+    let late_act = p.ep.residual.is_none() && !p.ep.accumulate;
     let mut i0 = 0;
     while i0 < p.m {
         let rows = (p.m - i0).min(MR);
@@ -504,63 +544,100 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
             };
             let mut acc = [[0i32; NR]; MR];
             tile(a_tile, rows, p.kp, panel, &mut acc);
-            epilogue(p, &acc, i0, rows, pi * NR, out);
+            epilogue(p, &acc, i0, rows, pi * NR, !late_act, out);
         }
         i0 += rows;
     }
+    if late_act && let Some(o) = out.get_mut(..p.m * p.n) {
+        p.ep.act.apply_slice(o);
+    }
 }
 
+/// Steps 3 of the module docs for one tile; the activation only if `act`.
+#[inline(always)]
 fn epilogue(
     p: &Problem,
     acc: &[[i32; NR]; MR],
     i0: usize,
     rows: usize,
     c0: usize,
+    act: bool,
     out: &mut [f32],
 ) {
     let w = (p.n - c0).min(NR);
-    let (Some(corr), Some(scale)) = (p.corr.get(c0..c0 + NR), p.ep.scale.get(c0..c0 + NR)) else {
+    let (Some(corr), Some(scale)) = (
+        p.corr
+            .get(c0..c0 + NR)
+            .and_then(|c| <&[i32; NR]>::try_from(c).ok()),
+        p.ep.scale
+            .get(c0..c0 + NR)
+            .and_then(|c| <&[f32; NR]>::try_from(c).ok()),
+    ) else {
         return;
     };
-    for (r, acc_r) in acc.iter().enumerate().take(rows) {
-        let mut v = [0.0f32; NR];
-        match p.rows.and_then(|rp| rp.get(2 * (i0 + r)..2 * (i0 + r) + 2)) {
-            // Dynamic rows: this row's zero point times the column sums, its scale times the
-            // column's.
-            Some(&[rs, rz]) => {
-                let f = 128 + rz as i32;
-                for c in 0..NR {
-                    v[c] = acc_r[c].wrapping_sub(f.wrapping_mul(corr[c])) as f32 * (rs * scale[c]);
-                }
-            }
-            _ => {
-                for c in 0..NR {
-                    v[c] = acc_r[c].wrapping_sub(corr[c]) as f32 * scale[c];
-                }
-            }
-        }
-        if let Some(b) = p.ep.bias.and_then(|b| b.get(c0..c0 + w)) {
-            for (x, &bv) in v.iter_mut().zip(b) {
-                *x += bv;
-            }
-        }
-        p.ep.act.apply_slice(&mut v[..w]);
-        let at = (i0 + r) * p.n + c0;
-        if let Some(res) = p.ep.residual.and_then(|res| res.get(at..at + w)) {
-            for (x, &rv) in v.iter_mut().zip(res) {
-                *x += rv;
-            }
-        }
-        let Some(o) = out.get_mut(at..at + w) else {
-            return;
-        };
-        if p.ep.accumulate {
-            for (o, &x) in o.iter_mut().zip(&v) {
-                *o += x;
-            }
+    let bias: Option<[f32; NR]> = p.ep.bias.and_then(|b| {
+        // A full panel copies a fixed 16 values (no `memcpy` call for a variable length).
+        if w == NR {
+            b.get(c0..c0 + NR)?.try_into().ok()
         } else {
-            o.copy_from_slice(&v[..w]);
+            let mut t = [0.0f32; NR];
+            t[..w].copy_from_slice(b.get(c0..c0 + w)?);
+            Some(t)
         }
+    });
+    for (r, acc_r) in acc.iter().enumerate().take(rows) {
+        let i = i0 + r;
+        // Dynamic rows: this row's zero point times the column sums, its scale times the
+        // column's. Static: the correction as it is (`1 ·`) and the column's scale (`1.0 ·`),
+        // both exact.
+        let (f, rs) = match p.rows.and_then(|rp| rp.get(2 * i..2 * i + 2)) {
+            Some(&[rs, rz]) => (128 + rz as i32, rs),
+            _ => (1, 1.0),
+        };
+        let mut v = dequant(acc_r, f, corr, rs, scale);
+        if let Some(b) = &bias {
+            for c in 0..NR {
+                v[c] += b[c];
+            }
+        }
+        if act {
+            p.ep.act.apply_slice(&mut v[..w]);
+        }
+        let at = i * p.n + c0;
+        if w == NR {
+            let Some(o) = out.get_mut(at..at + NR) else {
+                return;
+            };
+            store(p, &mut v, at, o);
+        } else {
+            let Some(o) = out.get_mut(at..at + w) else {
+                return;
+            };
+            store(p, &mut v[..w], at, o);
+        }
+    }
+}
+
+/// `(acc - f · corr) · (rs · scale)` lane by lane.
+#[inline(always)]
+fn dequant(acc: &[i32; NR], f: i32, corr: &[i32; NR], rs: f32, scale: &[f32; NR]) -> [f32; NR] {
+    core::array::from_fn(|c| acc[c].wrapping_sub(f.wrapping_mul(corr[c])) as f32 * (rs * scale[c]))
+}
+
+/// The residual and the store of one tile row (`v` and `o` of the same length).
+#[inline(always)]
+fn store(p: &Problem, v: &mut [f32], at: usize, o: &mut [f32]) {
+    if let Some(res) = p.ep.residual.and_then(|res| res.get(at..at + v.len())) {
+        for (x, &rv) in v.iter_mut().zip(res) {
+            *x += rv;
+        }
+    }
+    if p.ep.accumulate {
+        for (o, &x) in o.iter_mut().zip(v.iter()) {
+            *o += x;
+        }
+    } else {
+        o.copy_from_slice(v);
     }
 }
 
@@ -946,6 +1023,33 @@ mod tests {
         assert_eq!(row_params(&[f32::NAN, f32::INFINITY], false), (1.0, 0));
         assert_eq!(row_params(&[f32::NAN, 2.0], false), (2.0 / 127.0, 0));
         assert_eq!(row_params(&[f32::MAX, -f32::MAX], true), (1.0, 0));
+    }
+
+    /// The lane-wise range equals a plain scan at every length (full lanes, tail, both), with
+    /// non-finite values anywhere.
+    #[test]
+    fn row_params_equal_a_plain_scan() {
+        let plain = |x: &[f32], asym: bool| {
+            let (mut lo, mut hi) = (0.0f32, 0.0f32);
+            for &v in x.iter().filter(|v| v.is_finite()) {
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+            // A two-element row has no full lane: only the tail path reads it.
+            row_params(&[lo, hi], asym)
+        };
+        let mut rng = Rng::new(41);
+        for n in [0, 1, 15, 16, 17, 31, 32, 33, 64, 70] {
+            for (t, asym) in [(0, false), (1, true), (2, true)] {
+                let mut x: Vec<f32> = rng.vec(n).iter().map(|v| v * 5.0 - 1.0).collect();
+                if t == 2 && n > 0 {
+                    x[n - 1] = f32::NAN;
+                    x[n / 2] = f32::NEG_INFINITY;
+                    x[n / 3] = f32::INFINITY;
+                }
+                assert_eq!(row_params(&x, asym), plain(&x, asym), "n = {n}, case {t}");
+            }
+        }
     }
 
     #[test]
