@@ -135,30 +135,54 @@ fn max_step(m: f32, v: f32) -> f32 {
     if v > m || v.is_nan() { v } else { m }
 }
 
-/// `x.iter().fold(−inf, max_step)`, vectorised: sixteen lane maxima and a NaN flag, the scalar
-/// fold only for a row that holds a NaN. Without NaN the two agree except possibly for the sign
-/// of a zero maximum, which no use of it can tell apart (`x − (±0)` and `exp` of it are equal).
+/// `x.iter().fold(−inf, max_step)`, vectorised: sixteen lane maxima and NaN flags over the
+/// full chunks, a scalar step for the tail, the scalar fold only for a row that holds a NaN.
+/// Without NaN the two agree except possibly for the sign of a zero maximum, which no use of it
+/// can tell apart (`x − (±0)` and `exp` of it are equal).
 #[inline]
 pub(crate) fn row_max(x: &[f32]) -> f32 {
-    let mut lanes = [f32::NEG_INFINITY; 16];
-    let mut nan = false;
     let (chunks, tail) = x.as_chunks::<16>();
-    for c in chunks {
-        for (l, &v) in lanes.iter_mut().zip(c) {
-            nan |= v.is_nan();
-            *l = if v > *l { v } else { *l };
-        }
-    }
-    for (l, &v) in lanes.iter_mut().zip(tail) {
+    let (lanes, nan_lanes) = chunk_max(chunks);
+    let mut m = tree16(lanes, |a, b| if a > b { a } else { b });
+    let mut nan = tree16(nan_lanes, |a, b| if a > b { a } else { b }) != 0.0;
+    for &v in tail {
         nan |= v.is_nan();
-        *l = if v > *l { v } else { *l };
+        m = if m > v { m } else { v };
     }
     if nan {
         return x.iter().fold(f32::NEG_INFINITY, |m, &v| max_step(m, v));
     }
-    lanes
-        .iter()
-        .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m })
+    m
+}
+
+/// Lane-wise maxima of `chunks` (−inf without any) and a flag per lane (1 where a NaN was
+/// seen). Each step is written `a > b ? a : b`, the operand order of one `maxps`. Not inlined:
+/// inlined next to the reduction, LLVM regroups the lanes into narrow vectors.
+#[inline(never)]
+fn chunk_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
+    let (mut m, mut nan) = ([f32::NEG_INFINITY; 16], [0.0f32; 16]);
+    for c in chunks {
+        for j in 0..16 {
+            let v = c[j];
+            nan[j] = if v.is_nan() { 1.0 } else { nan[j] };
+            m[j] = if m[j] > v { m[j] } else { v };
+        }
+    }
+    (m, nan)
+}
+
+/// `f` over 16 lanes pairwise (8, 4, 2, 1 apart): the fixed order [`row_max`] and
+/// [`crate::qgemm::row_params`] reduce their lanes in.
+#[inline(always)]
+pub(crate) fn tree16(mut l: [f32; 16], f: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut w = 8;
+    while w > 0 {
+        for i in 0..w {
+            l[i] = f(l[i], l[i + w]);
+        }
+        w /= 2;
+    }
+    l[0]
 }
 
 fn softmax_body(x: &mut [f32], outer: usize, axis: usize, inner: usize) {
@@ -226,6 +250,35 @@ mod tests {
             }
         }
         out
+    }
+
+    /// The lane-wise maximum equals the scalar fold at every length, with NaN and infinities in
+    /// the full lanes or the tail.
+    #[test]
+    fn row_max_equals_the_scalar_fold() {
+        let mut rng = Rng::new(23);
+        for n in [0, 1, 15, 16, 17, 37, 64, 70] {
+            for case in 0..4 {
+                let mut x: Vec<f32> = rng.vec(n).iter().map(|v| v * 8.0 - 4.0).collect();
+                if n > 0 {
+                    match case {
+                        1 => x[n / 2] = f32::NAN,
+                        2 => x[n - 1] = f32::NAN,
+                        3 => {
+                            x[0] = f32::NEG_INFINITY;
+                            x[n - 1] = f32::INFINITY;
+                        }
+                        _ => {}
+                    }
+                }
+                let want = x.iter().fold(f32::NEG_INFINITY, |m, &v| max_step(m, v));
+                let got = row_max(&x);
+                assert!(
+                    got == want || (got.is_nan() && want.is_nan()),
+                    "n = {n}, case {case}: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -34,6 +34,7 @@
 //! same i32 sums; [`qgemm_portable`] is always compiled and the tests compare against it.
 
 use crate::gemm::Act;
+use crate::norm::tree16;
 
 /// Columns per packed panel.
 pub const NR: usize = 16;
@@ -175,9 +176,15 @@ pub const fn row_params_len(m: usize) -> usize {
 pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
     const MAGIC: f32 = 12_582_912.0;
     // Min and max are exact, so the lane order cannot change them; the range always includes 0.
-    let (lo, hi) = lanes_min_max(x);
-    let lo = tree(lo, |a, b| if a < b { a } else { b });
-    let hi = tree(hi, |a, b| if a > b { a } else { b });
+    let (chunks, tail) = x.as_chunks::<16>();
+    let (lo_l, hi_l) = chunk_min_max(chunks);
+    let mut lo = tree16(lo_l, |a, b| if a < b { a } else { b });
+    let mut hi = tree16(hi_l, |a, b| if a > b { a } else { b });
+    for &v in tail {
+        let v = finite(v);
+        lo = if lo < v { lo } else { v };
+        hi = if hi > v { hi } else { v };
+    }
     if asymmetric {
         let w = hi - lo;
         if !(w > 0.0 && w.is_finite()) {
@@ -197,40 +204,27 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
     }
 }
 
-/// Lane-wise minima and maxima of `x` over 16 lanes that start at 0, non-finite elements read
-/// as 0. Each step is written `a < b ? a : b`, the operand order of one `minps` (likewise
-/// `maxps`). Not inlined: merged with [`tree`] LLVM shuffles the lanes of the main loop.
+/// Lane-wise minima and maxima of `chunks` over 16 lanes that start at 0, non-finite elements
+/// read as 0. Each step is written `a < b ? a : b`, the operand order of one `minps` (likewise
+/// `maxps`). Not inlined: inlined next to the reduction, LLVM regroups the lanes into narrow
+/// vectors.
 #[inline(never)]
-fn lanes_min_max(x: &[f32]) -> ([f32; 16], [f32; 16]) {
-    let finite = |v: f32| if v.abs() <= f32::MAX { v } else { 0.0 };
+fn chunk_min_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
     let (mut lo, mut hi) = ([0.0f32; 16], [0.0f32; 16]);
-    let mut chunks = x.chunks_exact(16);
-    for c in &mut chunks {
+    for c in chunks {
         for j in 0..16 {
             let v = finite(c[j]);
             lo[j] = if lo[j] < v { lo[j] } else { v };
             hi[j] = if hi[j] > v { hi[j] } else { v };
         }
     }
-    for (j, &v) in chunks.remainder().iter().enumerate() {
-        let v = finite(v);
-        lo[j] = if lo[j] < v { lo[j] } else { v };
-        hi[j] = if hi[j] > v { hi[j] } else { v };
-    }
     (lo, hi)
 }
 
-/// `f` over 16 lanes pairwise (8, 4, 2, 1 apart).
+/// `v`, or 0 for a non-finite `v`.
 #[inline(always)]
-fn tree(mut l: [f32; 16], f: impl Fn(f32, f32) -> f32) -> f32 {
-    let mut w = 8;
-    while w > 0 {
-        for i in 0..w {
-            l[i] = f(l[i], l[i + w]);
-        }
-        w /= 2;
-    }
-    l[0]
+fn finite(v: f32) -> f32 {
+    if v.abs() <= f32::MAX { v } else { 0.0 }
 }
 
 /// [`qgemm`] with dynamic per-row activation quantisation: each row of `x` gets its own scale
