@@ -54,6 +54,10 @@ pub struct Attention {
     pub right_window_size: i64,
     /// Opset >= 25 forbids the head-count attributes with 4-D inputs.
     pub strict_heads: bool,
+    /// Not ONNX (set by the `qkv` rewrite): Q, K and V are the column blocks `[Eq | Ek | Ev]`
+    /// of input 0, a 3-D `[B, L, Eq + Ek + Ev]` tensor (one merged projection); inputs 1 and 2
+    /// are absent. Every rule below reads the three blocks as the Q, K and V it describes.
+    pub packed_qkv: Option<[usize; 3]>,
 }
 
 fn positive(ctx: &ParseCtx, name: &str) -> OpResult<Option<usize>> {
@@ -140,6 +144,7 @@ impl ParseOp for Attention {
             left_window_size: left,
             right_window_size: right,
             strict_heads: ctx.opset >= 25,
+            packed_qkv: None,
         })
     }
 }
@@ -595,8 +600,63 @@ fn softmax_row<T: Float, P: Float>(x: &[T], out: &mut [T], wide: bool) {
     }
 }
 
+impl Attention {
+    /// The Q, K, V types of a packed input `[B, L, Eq + Ek + Ev]` (see [`Attention::packed_qkv`]).
+    fn unpacked_types(widths: [usize; 3], t: &TensorType) -> OpResult<[TensorType; 3]> {
+        match t.shape[..] {
+            [b, l, w] if widths.iter().sum::<usize>() == w => {
+                let ty = |e: usize| TensorType::new(t.dtype, vec![b, l, e]);
+                Ok([ty(widths[0])?, ty(widths[1])?, ty(widths[2])?])
+            }
+            _ => Err(OpError::new(format!(
+                "packed Q|K|V input {t} is not [B, L, {}]",
+                widths.iter().sum::<usize>()
+            ))),
+        }
+    }
+
+    /// Columns `[o, o + e)` of every row of a 3-D tensor `[B, L, W]`.
+    fn columns(t: &Tensor, o: usize, e: usize) -> OpResult<Tensor> {
+        let &[b, l, w] = t.shape() else {
+            return Err(OpError::new("packed Q|K|V input must be 3-D"));
+        };
+        match t.dtype() {
+            DType::F32 => {
+                let x = t.view::<f32>().map_err(|e| OpError::new(e.to_string()))?;
+                let out: Vec<f32> = x.chunks_exact(w.max(1)).flat_map(|r| &r[o..o + e]).copied().collect();
+                Tensor::from_vec(vec![b, l, e], out).map_err(|e| OpError::new(e.to_string()))
+            }
+            DType::F64 => {
+                let x = t.view::<f64>().map_err(|e| OpError::new(e.to_string()))?;
+                let out: Vec<f64> = x.chunks_exact(w.max(1)).flat_map(|r| &r[o..o + e]).copied().collect();
+                Tensor::from_vec(vec![b, l, e], out).map_err(|e| OpError::new(e.to_string()))
+            }
+            d => Err(OpError::new(format!("input 'Q' has type {d}; supported: f32, f64"))),
+        }
+    }
+
+    fn unpacked(&self) -> Attention {
+        Attention {
+            packed_qkv: None,
+            ..self.clone()
+        }
+    }
+}
+
 impl Operator for Attention {
     fn infer(&self, inputs: &[Option<Fact>]) -> OpResult<Vec<TensorType>> {
+        if let Some(widths) = self.packed_qkv {
+            let p = fact(inputs, 0, "Q|K|V")?;
+            if inputs.get(1).is_some_and(Option::is_some) || inputs.get(2).is_some_and(Option::is_some) {
+                return Err(OpError::new("packed Q|K|V: inputs 'K' and 'V' must be absent"));
+            }
+            let tys = Self::unpacked_types(widths, p.ty)?;
+            let mut args: Vec<Option<Fact>> = inputs.to_vec();
+            for (i, ty) in tys.iter().enumerate() {
+                args[i] = Some(Fact { ty, value: None });
+            }
+            return self.unpacked().infer(&args);
+        }
         let q = fact(inputs, 0, "Q")?;
         let k = fact(inputs, 1, "K")?;
         let v = fact(inputs, 2, "V")?;
@@ -645,6 +705,20 @@ impl Operator for Attention {
     }
 
     fn eval(&self, inputs: &[Option<&Tensor>], ctx: &EvalCtx) -> OpResult<Vec<Tensor>> {
+        if let Some([eq, ek, ev]) = self.packed_qkv {
+            let p = tensor(inputs, 0, "Q|K|V")?;
+            let (q, k, v) = (
+                Self::columns(p, 0, eq)?,
+                Self::columns(p, eq, ek)?,
+                Self::columns(p, eq + ek, ev)?,
+            );
+            let mut args = inputs.to_vec();
+            args.resize(args.len().max(3), None);
+            args[0] = Some(&q);
+            args[1] = Some(&k);
+            args[2] = Some(&v);
+            return self.unpacked().eval(&args, ctx);
+        }
         let q = tensor(inputs, 0, "Q")?;
         let (k, v) = (tensor(inputs, 1, "K")?, tensor(inputs, 2, "V")?);
         let batch = q.shape().first().copied().unwrap_or(1);
@@ -669,7 +743,18 @@ impl Operator for Attention {
     /// softmax).
     /// From the operand shapes: scores = batch · heads · q_len · kv_len (past included), each
     /// costing 2·d (q·k), 2·dv (p·v) and about 5 for scale, softmax and mask.
-    fn flops(&self, inputs: &[Option<&TensorType>], _outputs: &[TensorType]) -> u64 {
+    fn flops(&self, inputs: &[Option<&TensorType>], outputs: &[TensorType]) -> u64 {
+        if let Some(widths) = self.packed_qkv {
+            let Some(Ok(tys)) = inputs.first().copied().flatten().map(|t| Self::unpacked_types(widths, t)) else {
+                return 0;
+            };
+            let mut args = inputs.to_vec();
+            args.resize(args.len().max(3), None);
+            for (i, t) in tys.iter().enumerate() {
+                args[i] = Some(t);
+            }
+            return self.unpacked().flops(&args, outputs);
+        }
         let get = |i: usize| inputs.get(i).copied().flatten();
         let (Some(q), Some(k), Some(v)) = (get(0), get(1), get(2)) else {
             return 0;
@@ -780,7 +865,8 @@ mod lower {
             // Rows of scores: `attention_scratch_len` of the call's dimensions.
             let dims = (|| {
                 let q = n.in_ty(0).ok()?;
-                let k = n.in_ty(1).ok()?;
+                // Packed Q|K|V: K has Q's rows.
+                let k = if self.packed_qkv.is_some() { q } else { n.in_ty(1).ok()? };
                 let rank = q.rank();
                 let mut q_len = q.shape[rank.checked_sub(2)?];
                 let kv_len = k.shape[k.rank().checked_sub(2)?];
@@ -821,9 +907,14 @@ mod lower {
             if matches!(self.softmax_precision, Some(d) if d != DType::F32) {
                 return Err(OpError::new("only an f32 softmax is lowered"));
             }
-            let q = cx.view.in_ty(0)?.clone();
-            let k = cx.view.in_ty(1)?.clone();
-            let v = cx.view.in_ty(2)?.clone();
+            let [q, k, v] = match self.packed_qkv {
+                Some(w) => super::Attention::unpacked_types(w, cx.view.in_ty(0)?)?,
+                None => [
+                    cx.view.in_ty(0)?.clone(),
+                    cx.view.in_ty(1)?.clone(),
+                    cx.view.in_ty(2)?.clone(),
+                ],
+            };
             let out = cx.view.out_ty(0)?.clone();
             if q.dtype != DType::F32 {
                 return Err(OpError::new("only f32 operands are lowered"));
@@ -833,9 +924,21 @@ mod lower {
             } else {
                 (self.q_num_heads.unwrap_or(0), self.kv_num_heads.unwrap_or(0))
             };
-            let (ql, batch, q_len, head_dim) = attn_layout(&q, qh)?;
+            let (mut ql, batch, q_len, head_dim) = attn_layout(&q, qh)?;
             let (mut kl, kb, kv_len, _) = attn_layout(&k, kvh)?;
             let (mut vl, _, _, v_dim) = attn_layout(&v, kvh)?;
+            if let Some(w) = self.packed_qkv {
+                // Rows of the packed tensor are `Eq + Ek + Ev` wide; each block's heads sit
+                // side by side in its columns.
+                let (row, len) = (w.iter().sum::<usize>(), q_len);
+                let layout = |d: usize| {
+                    let (b, r, d) = (lit(len * row), lit(row), lit(d));
+                    quote!(rt::attention::Layout { batch: #b, head: #d, row: #r })
+                };
+                ql = layout(head_dim);
+                kl = layout(head_dim);
+                vl = layout(v_dim);
+            }
             if kb != batch {
                 // K and V of batch 1, read by every query batch entry.
                 kl = quote!(#kl.broadcast());
@@ -877,8 +980,13 @@ mod lower {
                 })
             };
             let qi = cx.input(0)?;
-            let ki = cx.input(1)?;
-            let vi = cx.input(2)?;
+            let (ki, vi) = match self.packed_qkv {
+                Some([eq, ek, _]) => {
+                    let (k0, v0) = (lit(eq), lit(eq + ek));
+                    (quote!(&#qi[#k0..]), quote!(&#qi[#v0..]))
+                }
+                None => (cx.input(1)?, cx.input(2)?),
+            };
             let o = cx.output(0)?;
             let s = cx.scratch(0)?;
             Ok(quote!(rt::attention::attention(

@@ -81,6 +81,7 @@ fn attention(scale: f32, heads: Option<usize>) -> Op {
         left_window_size: -1,
         right_window_size: -1,
         strict_heads: false,
+        packed_qkv: None,
     })
 }
 

@@ -14,11 +14,12 @@
 //! | [`broadcast`] | `Linear` of an `Expand` → `Expand` of the `Linear`; `Attention` of `Expand`ed K, V → K, V of batch 1 |
 //! | [`gru_input`] | one-step forward `GRU` → `Linear` (input product) + `GruGates` (the rest of the step) |
 //! | [`gather_linear`] | `Linear` of a `Concat` of table lookups → lookups in tables folded with `W`, summed (+ a smaller `Linear` for the other parts) |
+//! | [`qkv`] | `Attention` of three `Linear`s of one input (through order-keeping layout ops) → one `Linear` on `[Wq \| Wk \| Wv]`, the attention reading its column blocks |
 //! | [`cse`] | nodes with the same op and inputs (constants compared by value) → one |
 //!
 //! The first four turn exporter decompositions back into ONNX ops; they run before `linear`,
 //! which would otherwise take the GRU cell's `Gemm`s, and which can then absorb a `Gelu` as its
-//! activation. The last five are algebra on the fused graph: they remove FLOPs and copies
+//! activation. The last six are algebra on the fused graph: they remove FLOPs and copies
 //! rather than kernel launches, and `cse` runs last so that it sees every copy the others left.
 //! [`pattern`] holds the matching helpers they share.
 //!
@@ -35,6 +36,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod linear_slice;
 pub mod pattern;
+pub mod qkv;
 
 use crate::error::Result;
 use crate::ir::{Graph, Node, ValueId};
@@ -83,6 +85,10 @@ pub const REWRITES: &[Rewrite] = &[
     Rewrite {
         name: "gather_linear",
         run: gather_linear::run,
+    },
+    Rewrite {
+        name: "qkv",
+        run: qkv::run,
     },
     Rewrite {
         name: "cse",

@@ -1,0 +1,275 @@
+//! `qkv`: the Q, K and V projections of one input become one product, and the attention reads
+//! its three column blocks.
+//!
+//! ```text
+//! Attention(layout(Linear(x, Wq, bq)), layout(Linear(x, Wk, bk)), layout(Linear(x, Wv, bv)))
+//!   →  Attention[packed](Reshape(Linear(x, [Wq | Wk | Wv], [bq | bk | bv])))
+//! ```
+//!
+//! Self-attention projects one input three times. One product over the concatenated weight
+//! reads the input once (and quantises it once in int8) and fills wider register tiles; the
+//! attention kernel addresses Q, K and V as column blocks of its rows (`Layout` strides), so
+//! nothing is copied. Applies when the layout ops between each product and the attention keep
+//! the element order (traced by index propagation) and the three products share their input,
+//! activation and `K`. Each output element is computed by exactly the operations it was before,
+//! so results are bit-identical. Runs after `linear_slice`, which splits the exporters' packed
+//! projections into one product per block.
+
+use super::pattern::{
+    Site, View, constant, fused_name, iota, layout_source, push_typed, reshape_to,
+};
+use crate::error::Result;
+use crate::ir::{DType, Graph, Tensor, ValueId};
+use crate::ops::Op;
+use crate::ops::attention::Attention;
+
+struct Match {
+    nodes: Vec<usize>,
+    attention: usize,
+    /// The Q, K, V products.
+    linears: [usize; 3],
+    widths: [usize; 3],
+    /// The attention's Q shape `[B, L, Eq]`.
+    rows: [usize; 2],
+}
+
+impl Site for Match {
+    fn nodes(&self) -> &[usize] {
+        &self.nodes
+    }
+}
+
+fn find(v: &View, at: usize) -> Option<Match> {
+    let Op::Attention(a) = v.op(at) else {
+        return None;
+    };
+    let node = v.node(at);
+    // Past key/value and the extra outputs are left alone.
+    if a.packed_qkv.is_some()
+        || node.inputs.iter().skip(4).any(Option::is_some)
+        || node.outputs.iter().skip(1).any(Option::is_some)
+    {
+        return None;
+    }
+    let mut linears = [0usize; 3];
+    let mut widths = [0usize; 3];
+    let mut rows = [0usize; 2];
+    for i in 0..3 {
+        let input = v.input(at, i)?;
+        let ty = v.ty(input)?;
+        let &[b, l, e] = ty.shape.as_slice() else {
+            return None;
+        };
+        if ty.dtype != DType::F32 || (i > 0 && [b, l] != rows) {
+            return None;
+        }
+        rows = [b, l];
+        // The product whose output, element for element, is this input.
+        let want = iota(&ty.shape)?;
+        let src = layout_source(v, input, want.view::<i64>().ok()?)?;
+        let lin = v.def_if(src, |op| matches!(op, Op::Linear(_)))?;
+        v.sole_reader(src)?;
+        if v.ty(src)?.shape.last() != Some(&e) {
+            return None;
+        }
+        linears[i] = lin;
+        widths[i] = e;
+    }
+    let [q, k, w] = linears;
+    if q == k || k == w || q == w {
+        return None;
+    }
+    let first = v.node(q);
+    let act = |n: usize| match v.op(n) {
+        Op::Linear(l) => Some(l.act),
+        _ => None,
+    };
+    for &n in &linears {
+        let node = v.node(n);
+        // One input, one activation, constant weights of one `K`, no residual.
+        if act(n) != act(q)
+            || v.input(n, 0) != v.input(q, 0)
+            || node.inputs.get(3).copied().flatten().is_some()
+        {
+            return None;
+        }
+        let wt = v.konst(v.input(n, 1)?)?;
+        if wt.dtype() != DType::F32 || wt.shape().len() != 2 {
+            return None;
+        }
+        if wt.shape()[0] != v.konst(v.input(q, 1)?)?.shape()[0] {
+            return None;
+        }
+        // Biases: all three or none (a zero bias added to a product without one could turn
+        // a −0 into +0).
+        let b = node.inputs.get(2).copied().flatten();
+        if b.is_some() != first.inputs.get(2).copied().flatten().is_some() {
+            return None;
+        }
+        if let Some(b) = b {
+            v.konst(b)?;
+        }
+    }
+    let mut nodes = vec![at];
+    nodes.extend(linears);
+    Some(Match {
+        nodes,
+        attention: at,
+        linears,
+        widths,
+        rows,
+    })
+}
+
+/// `[K, Σ e]`: the weights side by side.
+fn concat_columns(ws: &[&Tensor]) -> Option<Tensor> {
+    let k = ws.first()?.shape()[0];
+    let n: usize = ws.iter().map(|w| w.shape()[1]).sum();
+    let views: Vec<&[f32]> = ws
+        .iter()
+        .map(|w| w.view::<f32>().ok())
+        .collect::<Option<_>>()?;
+    let mut out = Vec::with_capacity(k * n);
+    for r in 0..k {
+        for (w, x) in ws.iter().zip(&views) {
+            let e = w.shape()[1];
+            out.extend_from_slice(x.get(r * e..(r + 1) * e)?);
+        }
+    }
+    Tensor::from_vec(vec![k, n], out).ok()
+}
+
+pub fn run(g: &mut Graph) -> Result<usize> {
+    Ok(super::pattern::rewrite_all(g, find, |g, m| {
+        let name = fused_name(g, &m.nodes, "qkv");
+        let lin = m.linears.map(|n| g.nodes[n].clone());
+        let konst = |g: &Graph, id: Option<ValueId>| id.and_then(|i| g.values[i].konst.clone());
+        let ws: Option<Vec<_>> = lin.iter().map(|n| konst(g, n.inputs[1])).collect();
+        let Some(w) =
+            ws.and_then(|ws| concat_columns(&ws.iter().map(|w| &**w).collect::<Vec<_>>()))
+        else {
+            return;
+        };
+        // The biases side by side (all three have one, or none has: `find` checked).
+        let bias = if lin[0].inputs.get(2).copied().flatten().is_some() {
+            let bs: Option<Vec<_>> = lin
+                .iter()
+                .map(|n| konst(g, n.inputs.get(2).copied().flatten()))
+                .collect();
+            let Some(b) = bs.and_then(|bs| {
+                let v: Option<Vec<&[f32]>> = bs.iter().map(|b| b.view::<f32>().ok()).collect();
+                v.map(|v| v.concat())
+            }) else {
+                return;
+            };
+            let n = b.len();
+            let Ok(t) = Tensor::from_vec(vec![n], b) else {
+                return;
+            };
+            Some(constant(g, format!("{name}:b"), t))
+        } else {
+            None
+        };
+        let w = constant(g, format!("{name}:W"), w);
+        let y = push_typed(
+            g,
+            &format!("{name}/linear"),
+            lin[0].op.clone(),
+            vec![lin[0].inputs[0], Some(w), bias, None],
+            1,
+        )[0];
+        let total: usize = m.widths.iter().sum();
+        let p = reshape_to(
+            g,
+            &format!("{name}/rows"),
+            y,
+            &[m.rows[0], m.rows[1], total],
+        );
+        let node = g.nodes[m.attention].clone();
+        let Op::Attention(a) = &node.op else {
+            return;
+        };
+        let op = Op::Attention(Attention {
+            packed_qkv: Some(m.widths),
+            ..a.clone()
+        });
+        let mut inputs = node.inputs.clone();
+        inputs[0] = Some(p);
+        inputs[1] = None;
+        inputs[2] = None;
+        let out = push_typed(g, &name, op, inputs, 1)[0];
+        if let Some(old) = node.outputs[0] {
+            g.replace_uses(old, out);
+        }
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::PathBuf;
+
+    use crate::import::{self, ImportOptions};
+    use crate::interp::Interpreter;
+    use crate::ir::Graph;
+    use crate::ops::Op;
+    use crate::testset::{self, Tolerance};
+
+    /// A shipped model with every rewrite before `qkv` applied.
+    fn before_qkv(rel: &str) -> Graph {
+        let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join(rel);
+        let mut g = import::load(&p, &ImportOptions::default()).unwrap();
+        crate::passes::simplify(&mut g).unwrap();
+        for r in super::super::REWRITES
+            .iter()
+            .take_while(|r| r.name != "qkv")
+        {
+            if (r.run)(&mut g).unwrap() > 0 {
+                crate::passes::simplify(&mut g).unwrap();
+            }
+        }
+        g
+    }
+
+    /// Sites on a real model; the rewritten graph is bit-identical to the original on its
+    /// golden sets and has `sites` fewer products per merge (three become one).
+    fn check(rel: &str, sites: usize) {
+        let a = before_qkv(rel);
+        let mut b = a.clone();
+        assert_eq!(super::run(&mut b).unwrap(), sites, "{rel}");
+        crate::passes::simplify(&mut b).unwrap();
+        let linears = |g: &Graph| {
+            g.nodes
+                .iter()
+                .filter(|n| matches!(n.op, Op::Linear(_)))
+                .count()
+        };
+        assert_eq!(linears(&a) - linears(&b), 2 * sites, "{rel}");
+        let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join(rel);
+        for dir in testset::default_dirs(&p) {
+            let set = testset::load(&dir).unwrap();
+            let ins = testset::inputs_for(&a, &set).unwrap();
+            let oa = Interpreter::new(&a).unwrap().run(&ins).unwrap();
+            let ob = Interpreter::new(&b).unwrap().run(&ins).unwrap();
+            let exact = Tolerance {
+                atol: 0.0,
+                rtol: 0.0,
+            };
+            for (x, y) in oa.iter().zip(&ob) {
+                assert!(testset::compare(x, y, exact).ok(), "{rel}");
+            }
+        }
+    }
+
+    #[test]
+    fn merges_self_attention_projections_of_the_shipped_models() {
+        // Every encoder layer; the flow head's self-attention layers, not its cross-attention
+        // (queries and keys/values come from different inputs there).
+        check("models/blind/encoder.onnx", 4);
+        check("models/blind/flow_head.onnx", 2);
+        check("models/fixtures/legacy17/encoder.onnx", 4);
+    }
+}
