@@ -743,7 +743,7 @@ impl Operator for Attention {
     /// softmax).
     /// From the operand shapes: scores = batch · heads · q_len · kv_len (past included), each
     /// costing 2·d (q·k), 2·dv (p·v) and about 5 for scale, softmax and mask.
-    fn flops(&self, inputs: &[Option<&TensorType>], outputs: &[TensorType]) -> u64 {
+    fn flops(&self, inputs: &[Option<&TensorType>], _outputs: &[TensorType]) -> u64 {
         if let Some(widths) = self.packed_qkv {
             let Some(Ok(tys)) = inputs.first().copied().flatten().map(|t| Self::unpacked_types(widths, t)) else {
                 return 0;
@@ -753,7 +753,7 @@ impl Operator for Attention {
             for (i, t) in tys.iter().enumerate() {
                 args[i] = Some(t);
             }
-            return self.unpacked().flops(&args, outputs);
+            return self.unpacked().flops(&args, &[]);
         }
         let get = |i: usize| inputs.get(i).copied().flatten();
         let (Some(q), Some(k), Some(v)) = (get(0), get(1), get(2)) else {
