@@ -1,29 +1,32 @@
 //! Normalisations: layer norm and softmax.
 
-/// `Σ f(x[i])` in a fixed order that vectorises: sixteen lane sums, lane `l` adding `f(x[i])` for
-/// `i ≡ l (mod 16)` in ascending `i` (from `+0`), then folded in halves: lane `l` plus lane
-/// `l + 8`, then `+ 4`, `+ 2`, `+ 1`. The same on every target.
+/// `Σ f(x[i])` in a fixed order that vectorises: over the full chunks of sixteen, sixteen lane
+/// sums, lane `l` adding `f(x[i])` for `i ≡ l (mod 16)` in ascending `i` (from `+0`), folded in
+/// halves (lane `l` plus lane `l + 8`, then `+ 4`, `+ 2`, `+ 1`); then the remaining
+/// `len % 16` elements added one by one in ascending `i`. The same on every target.
 #[inline]
 pub fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut lanes = [0.0f32; 16];
     let (chunks, tail) = x.as_chunks::<16>();
+    // The tail is a serial sum, not more lanes: folded into the lanes, LLVM vectorises it as a
+    // masked store that the reduction's loads must wait for.
+    let mut s = tree16(chunk_sums(chunks, &f), |a, b| a + b);
+    for &v in tail {
+        s += f(v);
+    }
+    s
+}
+
+/// Lane-wise sums of `f` over `chunks`. Not inlined: inlined next to the reduction, LLVM
+/// regroups the lanes into narrow vectors.
+#[inline(never)]
+fn chunk_sums(chunks: &[[f32; 16]], f: impl Fn(f32) -> f32) -> [f32; 16] {
+    let mut lanes = [0.0f32; 16];
     for c in chunks {
-        for (l, &v) in lanes.iter_mut().zip(c) {
-            *l += f(v);
+        for j in 0..16 {
+            lanes[j] += f(c[j]);
         }
     }
-    for (l, &v) in lanes.iter_mut().zip(tail) {
-        *l += f(v);
-    }
-    let mut w = 8;
-    while w > 0 {
-        let (lo, hi) = lanes.split_at_mut(w);
-        for (a, &b) in lo.iter_mut().zip(hi.iter()) {
-            *a += b;
-        }
-        w /= 2;
-    }
-    lanes[0]
+    lanes
 }
 
 /// ONNX `LayerNormalization` over the last `cols` elements of each of `rows` rows.
@@ -286,14 +289,18 @@ mod tests {
         let mut rng = Rng::new(22);
         for n in [0, 1, 2, 15, 16, 17, 37, 64, 100, 256, 1000] {
             let x: Vec<f32> = rng.vec(n).iter().map(|v| v * 1e3).collect();
+            let full = n / 16 * 16;
             let mut lanes = [0.0f32; 16];
-            for (i, &v) in x.iter().enumerate() {
+            for (i, &v) in x[..full].iter().enumerate() {
                 lanes[i % 16] += v * 2.0;
             }
             for w in [8, 4, 2, 1] {
                 for l in 0..w {
                     lanes[l] += lanes[l + w];
                 }
+            }
+            for &v in &x[full..] {
+                lanes[0] += v * 2.0;
             }
             let got = lane_sum(&x, |v| v * 2.0);
             assert_eq!(got.to_bits(), lanes[0].to_bits(), "n = {n}");
