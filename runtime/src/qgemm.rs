@@ -27,7 +27,7 @@
 //! # Kernels
 //!
 //! The rows are quantised once into the caller's `u8` scratch (`m · ⌈k/4⌉ · 4` bytes), then
-//! tiles of up to [`MR`] rows × one panel are accumulated in registers over the whole `k`.
+//! tiles of up to [`MR`] = 8 rows × one panel are accumulated in registers over the whole `k`.
 //! With `avx512f` and `avx512vnni` enabled at compile time (e.g. `-C target-cpu=native` on a
 //! machine that has them) the tile uses `vpdpbusd`; otherwise portable loops that LLVM
 //! vectorises for the enabled features (`pmaddwd`-style widening on SSE2/AVX2). Both give the
@@ -41,7 +41,7 @@ pub const NR: usize = 16;
 /// `k` steps per packed group.
 pub const KG: usize = 4;
 /// Rows per register tile.
-pub const MR: usize = 4;
+pub const MR: usize = 8;
 /// The largest `k`: `255 · 128 · MAX_K` fits in i32.
 pub const MAX_K: usize = 65_536;
 
@@ -517,7 +517,7 @@ fn quantize_rows(x: &[f32], m: usize, k: usize, kp: usize, scale: XScale, zp: i8
 }
 
 /// A tile kernel: `rows` (1..=MR) quantised rows of `kp` bytes each (row `r` at `r · kp`) times
-/// one packed panel, into `acc[r][c]`.
+/// one packed panel, into `acc[r][c]` (every element of rows `0..rows` written).
 type Tile = fn(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]);
 
 fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
@@ -526,6 +526,8 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
     // Without a residual after it, the activation runs once over the whole output (one call
     // that vectorises) instead of once per tile row.
     let late_act = p.ep.residual.is_none() && !p.ep.accumulate;
+    // Each tile call writes the accumulators of all its rows: no zeroing per tile.
+    let mut acc = [[0i32; NR]; MR];
     let mut i0 = 0;
     while i0 < p.m {
         let rows = (p.m - i0).min(MR);
@@ -536,7 +538,6 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
             let Some(panel) = p.packed.get(pi * panel_len..(pi + 1) * panel_len) else {
                 return;
             };
-            let mut acc = [[0i32; NR]; MR];
             tile(a_tile, rows, p.kp, panel, &mut acc);
             epilogue(p, &acc, i0, rows, pi * NR, !late_act, out);
         }
@@ -637,6 +638,10 @@ fn store(p: &Problem, v: &mut [f32], at: usize, o: &mut [f32]) {
 
 fn tile_portable(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
     match rows {
+        8 => tile_rows::<8>(a, kp, panel, acc),
+        7 => tile_rows::<7>(a, kp, panel, acc),
+        6 => tile_rows::<6>(a, kp, panel, acc),
+        5 => tile_rows::<5>(a, kp, panel, acc),
         4 => tile_rows::<4>(a, kp, panel, acc),
         3 => tile_rows::<3>(a, kp, panel, acc),
         2 => tile_rows::<2>(a, kp, panel, acc),
@@ -694,6 +699,10 @@ mod vnni {
         // SAFETY: this module is compiled only when the build enables avx512f and avx512vnni.
         unsafe {
             match rows {
+                8 => rows_n::<8>(a, kp, panel, acc),
+                7 => rows_n::<7>(a, kp, panel, acc),
+                6 => rows_n::<6>(a, kp, panel, acc),
+                5 => rows_n::<5>(a, kp, panel, acc),
                 4 => rows_n::<4>(a, kp, panel, acc),
                 3 => rows_n::<3>(a, kp, panel, acc),
                 2 => rows_n::<2>(a, kp, panel, acc),
@@ -962,6 +971,11 @@ mod tests {
             (5, 7, 17),
             (9, 130, 33),
             (4, 4, 16),
+            // Every tile height 1..=MR appears above or here.
+            (2, 9, 31),
+            (3, 64, 48),
+            (6, 33, 20),
+            (7, 16, 16),
         ];
         for (i, &(m, k, n)) in shapes.iter().enumerate() {
             for (zp, act) in [(0, Act::None), (-3, Act::Gelu), (17, Act::Relu)] {
