@@ -176,7 +176,19 @@ fn first_extreme(xs: &[f32], replaces: &impl Fn(f32, f32) -> bool) -> Option<usi
             best = v;
         }
     }
-    xs.iter().position(|&v| v == best)
+    // The first chunk holding it (a whole-chunk compare, no early exit inside), then its place.
+    let mut chunks = xs.chunks_exact(L);
+    for (ci, c) in (&mut chunks).enumerate() {
+        let mut hit = false;
+        for &v in c {
+            hit |= v == best;
+        }
+        if hit {
+            return c.iter().position(|&v| v == best).map(|p| ci * L + p);
+        }
+    }
+    let done = xs.len() - chunks.remainder().len();
+    chunks.remainder().iter().position(|&v| v == best).map(|p| done + p)
 }
 
 /// Value order used by [`topk`]: NaN above every number (NaNs equal), −0 equal to +0.
