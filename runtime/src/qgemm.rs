@@ -418,12 +418,20 @@ pub fn qgemm(
     scratch: &mut [u8],
     out: &mut [f32],
 ) {
-    let Some(p) = problem(x, m, k, packed, corr, n, ep, scratch, out) else {
-        contract!(false);
-        return;
-    };
-    quantize_rows(x, m, k, p.kp, XScale::Tensor(x_scale), zp, scratch);
-    run(&p, scratch, out, tile_fast);
+    fixed(
+        x,
+        m,
+        k,
+        XScale::Tensor(x_scale),
+        zp,
+        packed,
+        corr,
+        n,
+        ep,
+        scratch,
+        out,
+        tile_fast,
+    );
 }
 
 /// [`qgemm`] with per-channel activation scales: `x[i][c]` is quantised with `x_scales[c]`
@@ -446,14 +454,20 @@ pub fn qgemm_channels(
     scratch: &mut [u8],
     out: &mut [f32],
 ) {
-    let Some(p) =
-        problem(x, m, k, packed, corr, n, ep, scratch, out).filter(|_| x_scales.len() >= k)
-    else {
-        contract!(false);
-        return;
-    };
-    quantize_rows(x, m, k, p.kp, XScale::Channel(x_scales), zp, scratch);
-    run(&p, scratch, out, tile_fast);
+    fixed(
+        x,
+        m,
+        k,
+        XScale::Channel(x_scales),
+        zp,
+        packed,
+        corr,
+        n,
+        ep,
+        scratch,
+        out,
+        tile_fast,
+    );
 }
 
 /// [`qgemm_channels`] on the plain reference loops, whatever the target features.
@@ -471,14 +485,20 @@ pub fn qgemm_channels_portable(
     scratch: &mut [u8],
     out: &mut [f32],
 ) {
-    let Some(p) =
-        problem(x, m, k, packed, corr, n, ep, scratch, out).filter(|_| x_scales.len() >= k)
-    else {
-        contract!(false);
-        return;
-    };
-    quantize_rows(x, m, k, p.kp, XScale::Channel(x_scales), zp, scratch);
-    run(&p, scratch, out, tile_portable);
+    fixed(
+        x,
+        m,
+        k,
+        XScale::Channel(x_scales),
+        zp,
+        packed,
+        corr,
+        n,
+        ep,
+        scratch,
+        out,
+        tile_portable,
+    );
 }
 
 /// [`qgemm`] on the plain reference loops, whatever the target features.
@@ -496,12 +516,49 @@ pub fn qgemm_portable(
     scratch: &mut [u8],
     out: &mut [f32],
 ) {
-    let Some(p) = problem(x, m, k, packed, corr, n, ep, scratch, out) else {
+    fixed(
+        x,
+        m,
+        k,
+        XScale::Tensor(x_scale),
+        zp,
+        packed,
+        corr,
+        n,
+        ep,
+        scratch,
+        out,
+        tile_portable,
+    );
+}
+
+/// The products with static activation parameters: the contract check, the quantisation of the
+/// rows, the tiles.
+#[allow(clippy::too_many_arguments)]
+fn fixed(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    scale: XScale,
+    zp: i8,
+    packed: &[i8],
+    corr: &[i32],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    out: &mut [f32],
+    tile: Tile,
+) {
+    let scales_ok = match scale {
+        XScale::Tensor(_) => true,
+        XScale::Channel(c) => c.len() >= k,
+    };
+    let Some(p) = problem(x, m, k, packed, corr, n, ep, scratch, out).filter(|_| scales_ok) else {
         contract!(false);
         return;
     };
-    quantize_rows(x, m, k, p.kp, XScale::Tensor(x_scale), zp, scratch);
-    run(&p, scratch, out, tile_portable);
+    quantize_rows(x, m, k, p.kp, scale, zp, scratch);
+    run(&p, scratch, out, tile);
 }
 
 fn quantize_rows(x: &[f32], m: usize, k: usize, kp: usize, scale: XScale, zp: i8, s: &mut [u8]) {

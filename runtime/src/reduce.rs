@@ -188,7 +188,11 @@ fn first_extreme(xs: &[f32], replaces: &impl Fn(f32, f32) -> bool) -> Option<usi
         }
     }
     let done = xs.len() - chunks.remainder().len();
-    chunks.remainder().iter().position(|&v| v == best).map(|p| done + p)
+    chunks
+        .remainder()
+        .iter()
+        .position(|&v| v == best)
+        .map(|p| done + p)
 }
 
 /// Value order used by [`topk`]: NaN above every number (NaNs equal), −0 equal to +0.

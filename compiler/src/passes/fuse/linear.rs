@@ -171,9 +171,7 @@ mod tests {
     use std::path::PathBuf;
 
     use crate::import::{self, ImportOptions};
-    use crate::interp::Interpreter;
     use crate::ir::Graph;
-    use crate::testset::{self, Tolerance};
 
     fn model(rel: &str) -> Graph {
         let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -190,29 +188,7 @@ mod tests {
         let mut b = a.clone();
         assert_eq!(super::run(&mut b).unwrap(), sites, "{rel}");
         crate::passes::simplify(&mut b).unwrap();
-        let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("..")
-            .join(rel);
-        for dir in testset::default_dirs(&p) {
-            let set = testset::load(&dir).unwrap();
-            let ins = testset::inputs_for(&a, &set).unwrap();
-            let oa = Interpreter::new(&a).unwrap().run(&ins).unwrap();
-            let ob = Interpreter::new(&b).unwrap().run(&ins).unwrap();
-            for (x, y) in oa.iter().zip(&ob) {
-                assert!(
-                    testset::compare(
-                        x,
-                        y,
-                        Tolerance {
-                            atol: 0.0,
-                            rtol: 0.0
-                        }
-                    )
-                    .ok(),
-                    "{rel}"
-                );
-            }
-        }
+        crate::passes::fuse::pattern::testing::same_on_goldens(rel, &a, &b);
     }
 
     #[test]

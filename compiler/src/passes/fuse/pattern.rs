@@ -620,6 +620,32 @@ pub(crate) mod testing {
         f
     }
 
+    /// `b` (a rewrite of `a`) gives bit-identical outputs on every golden test set of the
+    /// shipped model `rel` (a path from the workspace root).
+    pub fn same_on_goldens(rel: &str, a: &Graph, b: &Graph) {
+        use crate::testset::{self, Tolerance};
+        let p = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join(rel);
+        let exact = Tolerance {
+            atol: 0.0,
+            rtol: 0.0,
+        };
+        for dir in testset::default_dirs(&p) {
+            let set = testset::load(&dir).unwrap();
+            let ins = testset::inputs_for(a, &set).unwrap();
+            let oa = Interpreter::new(a).unwrap().run(&ins).unwrap();
+            let ob = Interpreter::new(b).unwrap().run(&ins).unwrap();
+            for (x, y) in oa.iter().zip(&ob) {
+                assert!(
+                    testset::compare(x, y, exact).ok(),
+                    "{rel} on {}",
+                    dir.display()
+                );
+            }
+        }
+    }
+
     /// How many nodes of `op_type` the graph has.
     pub fn count(g: &Graph, op_type: &str) -> usize {
         g.nodes.iter().filter(|n| n.op_type() == op_type).count()

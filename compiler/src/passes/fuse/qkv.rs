@@ -209,10 +209,8 @@ mod tests {
     use std::path::PathBuf;
 
     use crate::import::{self, ImportOptions};
-    use crate::interp::Interpreter;
     use crate::ir::Graph;
     use crate::ops::Op;
-    use crate::testset::{self, Tolerance};
 
     /// A shipped model with every rewrite before `qkv` applied.
     fn before_qkv(rel: &str) -> Graph {
@@ -246,22 +244,7 @@ mod tests {
                 .count()
         };
         assert_eq!(linears(&a) - linears(&b), 2 * sites, "{rel}");
-        let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("..")
-            .join(rel);
-        for dir in testset::default_dirs(&p) {
-            let set = testset::load(&dir).unwrap();
-            let ins = testset::inputs_for(&a, &set).unwrap();
-            let oa = Interpreter::new(&a).unwrap().run(&ins).unwrap();
-            let ob = Interpreter::new(&b).unwrap().run(&ins).unwrap();
-            let exact = Tolerance {
-                atol: 0.0,
-                rtol: 0.0,
-            };
-            for (x, y) in oa.iter().zip(&ob) {
-                assert!(testset::compare(x, y, exact).ok(), "{rel}");
-            }
-        }
+        super::super::pattern::testing::same_on_goldens(rel, &a, &b);
     }
 
     #[test]
