@@ -228,21 +228,35 @@ pub fn gru_gates_packed(
             && rb.is_none_or(|b| b.len() == h3)
             && scratch.len() >= gru_cell_scratch_len(hidden)
     );
-    // `cell` reads one 6H bias (Wb then Rb); Wb is inside `gates`, so that half reads zero.
-    cell_with(
-        gates,
-        h,
-        Weights::Gates { r: r_packed },
-        |i: usize| match i.checked_sub(h3) {
-            Some(k) => rb.and_then(|b| b.get(k)).copied().unwrap_or(0.0),
-            None => 0.0,
-        },
-        h_out,
-        scratch,
-        [batch, h3, hidden],
-        linear_before_reset,
-        None,
-    );
+    // `Wb` is inside `gates`: that half of the bias reads zero.
+    let wts = Weights::Gates { r: r_packed };
+    let dims = [batch, h3, hidden];
+    match rb {
+        Some(r) => cell_with(
+            gates,
+            h,
+            wts,
+            Zero,
+            r,
+            h_out,
+            scratch,
+            dims,
+            linear_before_reset,
+            None,
+        ),
+        None => cell_with(
+            gates,
+            h,
+            wts,
+            Zero,
+            Zero,
+            h_out,
+            scratch,
+            dims,
+            linear_before_reset,
+            None,
+        ),
+    }
 }
 
 fn packed_ok(w: &[f32], r: &[f32], b: Option<&[f32]>, input: usize, hidden: usize) -> bool {
@@ -353,27 +367,84 @@ fn cell(
     linear_before_reset: bool,
     clip: Option<f32>,
 ) {
-    let bias = |i: usize| b.and_then(|b| b.get(i)).copied().unwrap_or(0.0);
-    cell_with(
-        x,
-        h,
-        wts,
-        bias,
-        h_out,
-        scratch,
-        dims,
-        linear_before_reset,
-        clip,
-    );
+    let h3 = dims[2].saturating_mul(3);
+    match b.and_then(|b| b.split_at_checked(h3)) {
+        Some((w, r)) => cell_with(
+            x,
+            h,
+            wts,
+            w,
+            r,
+            h_out,
+            scratch,
+            dims,
+            linear_before_reset,
+            clip,
+        ),
+        None => cell_with(
+            x,
+            h,
+            wts,
+            Zero,
+            Zero,
+            h_out,
+            scratch,
+            dims,
+            linear_before_reset,
+            clip,
+        ),
+    }
 }
 
-/// [`cell`] with the 6H bias (`Wb` then `Rb`) read through `bias`.
+/// One half of a GRU bias (`Wb` or `Rb`, `3·hidden` in the gate order `z, r, h`) as
+/// [`cell_with`] reads it: a slice, or zeros. A type per kind, so that each loop that adds a
+/// bias is compiled for it and vectorises (reading an optional bias element by element does
+/// not).
+trait Part: Copy {
+    /// The elements in order, for zipping with the rows they are added to.
+    type Lanes: Iterator<Item = f32>;
+    /// `n` elements (a slice gives at most its own).
+    fn lanes(self, n: usize) -> Self::Lanes;
+    /// Elements `lo..hi` (empty when out of range).
+    fn range(self, lo: usize, hi: usize) -> Self;
+}
+
+/// An absent bias.
+#[derive(Clone, Copy)]
+struct Zero;
+
+impl Part for Zero {
+    type Lanes = core::iter::RepeatN<f32>;
+    #[inline(always)]
+    fn lanes(self, n: usize) -> Self::Lanes {
+        core::iter::repeat_n(0.0, n)
+    }
+    #[inline(always)]
+    fn range(self, _: usize, _: usize) -> Self {
+        Zero
+    }
+}
+
+impl<'a> Part for &'a [f32] {
+    type Lanes = core::iter::Copied<core::iter::Take<core::slice::Iter<'a, f32>>>;
+    #[inline(always)]
+    fn lanes(self, n: usize) -> Self::Lanes {
+        self.iter().take(n).copied()
+    }
+    #[inline(always)]
+    fn range(self, lo: usize, hi: usize) -> Self {
+        self.get(lo..hi).unwrap_or_default()
+    }
+}
+
+/// [`cell`] with the bias in its two halves, `Wb` and `Rb` (absent parts read as zeros).
 #[allow(clippy::too_many_arguments)]
 fn cell_with(
     x: &[f32],
     h: &[f32],
     wts: Weights,
-    bias: impl Fn(usize) -> f32,
+    wb: impl Part,
+    rb: impl Part,
     h_out: &mut [f32],
     scratch: &mut [f32],
     [batch, input, hidden]: [usize; 3],
@@ -393,6 +464,9 @@ fn cell_with(
     if group == 0 {
         return;
     }
+    // The bias of the z and r gates, and of the candidate.
+    let (w_zr, r_zr) = (wb.range(0, h2), rb.range(0, h2));
+    let (w_h, r_h) = (wb.range(h2, h3), rb.range(h2, h3));
     let mut b0 = 0;
     while b0 < batch {
         let g = group.min(batch - b0);
@@ -417,8 +491,9 @@ fn cell_with(
         wts.h_gates(hs, g, hidden, false, hg);
         // z and r (in place of their h·Rᵀ).
         for (xrow, hrow) in xg.chunks_exact(h3).zip(hg.chunks_exact_mut(h3)) {
-            for (gi, (a, &xv)) in hrow.iter_mut().zip(xrow).take(h2).enumerate() {
-                let pre = (xv + *a) + (bias(gi) + bias(h3 + gi));
+            let bias = w_zr.lanes(h2).zip(r_zr.lanes(h2));
+            for ((a, &xv), (bw, br)) in hrow.iter_mut().zip(xrow).take(h2).zip(bias) {
+                let pre = (xv + *a) + (bw + br);
                 *a = clip_to(pre, clip);
             }
             // The activation in a pass of its own, so that it vectorises.
@@ -460,11 +535,13 @@ fn cell_with(
             let (z, rest) = grow.split_at(hidden);
             let (rg, hh) = rest.split_at(hidden);
             let xh = xrow.get(h2..).unwrap_or_default();
-            for (j, (((o, &xv), &rj), &hd)) in o.iter_mut().zip(xh).zip(rg).zip(hh).enumerate() {
+            let bias = w_h.lanes(hidden).zip(r_h.lanes(hidden));
+            for ((((o, &xv), &rj), &hd), (bw, br)) in o.iter_mut().zip(xh).zip(rg).zip(hh).zip(bias)
+            {
                 let pre = if linear_before_reset {
-                    (xv + rj * (hd + bias(h3 + h2 + j))) + bias(h2 + j)
+                    (xv + rj * (hd + br)) + bw
                 } else {
-                    ((xv + hd) + bias(h2 + j)) + bias(h3 + h2 + j)
+                    ((xv + hd) + bw) + br
                 };
                 *o = clip_to(pre, clip);
             }
