@@ -79,8 +79,7 @@ pub fn expf(x: f32) -> f32 {
 /// `erf(x)`, branch-free (vectorises): a rational minimax approximation `x·P(x²)/Q(x²)` on
 /// `|x| ≤ 4` (the argument is clamped there; `1 − erf(4) < 1.6e-8`, so `|x| ≥ 4` gives ±1),
 /// evaluated in `f32`, result clamped to `[−1, 1]`. Max abs error vs `libm::erff` ≤ 5e-7 over
-/// all `f32` (tested, 4.8e-7 seen, the rounding of the `f32` evaluation near ±1; an `f64`
-/// evaluation halves the error at about twice the cost).
+/// all `f32` (tested, 4.8e-7 seen: the rounding of the `f32` evaluation near ±1).
 /// NaN → NaN, ±inf → ±1. Not bit-identical to `libm::erff`.
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {

@@ -151,15 +151,15 @@ pub fn run(g: &mut Graph) -> Result<usize> {
         let name = format!("{}+linear", g.nodes[ni].name);
         let wv = g.add_const(&format!("{name}:W"), w);
         let bv = bias.map(|b| g.add_const(&format!("{name}:b"), b));
-        let outs = g.push_node(
+        // Typed at once (the replaced value's type), so a later product that reads it (an
+        // FFN's second layer) is recognised in this same pass.
+        let outs = super::pattern::push_typed(
+            g,
             &name,
             Op::Linear(Linear { act }),
             vec![Some(x), Some(wv), bv, residual],
             1,
         );
-        // The fused output keeps the type of the value it replaces, so a later product that
-        // reads it (an FFN's second layer) is recognised in this same pass.
-        g.values[outs[0]].ty = g.ty(last).cloned();
         g.replace_uses(last, outs[0]);
         sites += 1;
     }
