@@ -170,8 +170,9 @@ fn first_extreme(xs: &[f32], replaces: &impl Fn(f32, f32) -> bool) -> Option<usi
             *m = if replaces(v, *m) { v } else { *m };
         }
     }
-    let mut best = x0;
-    for &v in lanes.iter().chain(chunks.remainder()) {
+    // The lanes hold no NaN: a pairwise tree, then the tail.
+    let mut best = crate::norm::tree16(lanes, |a, b| if replaces(b, a) { b } else { a });
+    for &v in chunks.remainder() {
         if replaces(v, best) {
             best = v;
         }
