@@ -2,8 +2,8 @@
 //!
 //! All matrices are row-major `f32`. Each output element is `Σ_k a[i][k]·b[k][j]` accumulated
 //! from 0 in ascending `k`, each term added by [`crate::gemm::mul_acc`] (fused where the build
-//! has FMA), then `+ bias[j]` where there is a bias, i.e. the same order as an unfused `MatMul` followed by `Add`. They run on the
-//! register-blocked engine of [`crate::gemm`] (`B` panels packed on the stack per call); for
+//! has FMA), then `+ bias[j]` where there is a bias, i.e. the same order as an unfused `MatMul`
+//! followed by `Add`. They run on the register-blocked engine of [`crate::gemm`] (`B` panels packed on the stack per call); for
 //! constant weights prefer [`crate::gemm::gemm_packed`], which packs once at compile time.
 
 use crate::gemm::{BSrc, Strided, gemm_strided};

@@ -174,8 +174,8 @@ fn chunk_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
     (m, nan)
 }
 
-/// `f` over 16 lanes pairwise (8, 4, 2, 1 apart): the fixed order [`row_max`] and
-/// [`crate::qgemm::row_params`] reduce their lanes in.
+/// `f` over 16 lanes pairwise (8, 4, 2, 1 apart): the fixed order in which [`lane_sum`],
+/// [`row_max`], [`crate::qgemm::row_params`] and `argmax` reduce their lanes.
 #[inline(always)]
 pub(crate) fn tree16(mut l: [f32; 16], f: impl Fn(f32, f32) -> f32) -> f32 {
     let mut w = 8;

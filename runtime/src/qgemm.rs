@@ -132,12 +132,12 @@ pub fn quantize_row(x: &[f32], scale: f32, zp: i8, out: &mut [u8]) {
 /// [`quantize_row`] with one scale per element (`x[i]` with `scales[i]`): per-channel
 /// activation scales. No contract: the shortest of `x` and `scales` bounds what is quantised.
 pub fn quantize_row_channels(x: &[f32], scales: &[f32], zp: i8, out: &mut [u8]) {
-    for (i, o) in out.iter_mut().enumerate() {
-        *o = match (x.get(i), scales.get(i)) {
-            (Some(&v), Some(&s)) => (quantize(v, s, zp) as i32 + 128) as u8,
-            _ => 0,
-        };
+    let n = x.len().min(scales.len()).min(out.len());
+    let (head, tail) = out.split_at_mut(n);
+    for ((o, &v), &s) in head.iter_mut().zip(x).zip(scales) {
+        *o = (quantize(v, s, zp) as i32 + 128) as u8;
     }
+    tail.fill(0);
 }
 
 /// The per-column sums `Σ_k w[k][j]` (zero for padding columns) that [`qgemm_dynamic`]
@@ -605,7 +605,7 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
     }
 }
 
-/// Steps 3 of the module docs for one tile; the activation only if `act`.
+/// Step 3 of the module docs for one tile; the activation only if `act`.
 #[inline(always)]
 fn epilogue(
     p: &Problem,

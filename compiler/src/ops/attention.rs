@@ -21,7 +21,7 @@ use super::common::{FLOATS, broadcast_index, check_dtype, fact, opt_fact, opt_te
 use super::matmul::Float;
 use super::softmax::nan_max;
 use super::{EvalCtx, Fact, OpError, OpResult, Operator, ParseCtx, ParseOp};
-use crate::ir::{DType, ShapeDisplay, Tensor, TensorType, numel};
+use crate::ir::{DType, Elem, ShapeDisplay, Tensor, TensorType, numel};
 
 /// K and V match Q's batch, or (the compiler's extension, which the `broadcast` rewrite makes;
 /// ONNX models never have it) both have a batch of 1 that every query batch entry reads, when
@@ -617,21 +617,25 @@ impl Attention {
 
     /// Columns `[o, o + e)` of every row of a 3-D tensor `[B, L, W]`.
     fn columns(t: &Tensor, o: usize, e: usize) -> OpResult<Tensor> {
-        let &[b, l, w] = t.shape() else {
-            return Err(OpError::new("packed Q|K|V input must be 3-D"));
-        };
+        fn cols<T: Elem>(t: &Tensor, o: usize, e: usize) -> OpResult<Tensor> {
+            let err = |e: String| OpError::new(e);
+            let &[b, l, w] = t.shape() else {
+                return Err(OpError::new("packed Q|K|V input must be 3-D"));
+            };
+            let x = t.view::<T>().map_err(err)?;
+            let out: Vec<T> = x
+                .chunks_exact(w.max(1))
+                .flat_map(|r| r.get(o..o + e).unwrap_or_default())
+                .copied()
+                .collect();
+            Tensor::from_vec(vec![b, l, e], out).map_err(err)
+        }
         match t.dtype() {
-            DType::F32 => {
-                let x = t.view::<f32>().map_err(|e| OpError::new(e.to_string()))?;
-                let out: Vec<f32> = x.chunks_exact(w.max(1)).flat_map(|r| &r[o..o + e]).copied().collect();
-                Tensor::from_vec(vec![b, l, e], out).map_err(|e| OpError::new(e.to_string()))
-            }
-            DType::F64 => {
-                let x = t.view::<f64>().map_err(|e| OpError::new(e.to_string()))?;
-                let out: Vec<f64> = x.chunks_exact(w.max(1)).flat_map(|r| &r[o..o + e]).copied().collect();
-                Tensor::from_vec(vec![b, l, e], out).map_err(|e| OpError::new(e.to_string()))
-            }
-            d => Err(OpError::new(format!("input 'Q' has type {d}; supported: f32, f64"))),
+            DType::F32 => cols::<f32>(t, o, e),
+            DType::F64 => cols::<f64>(t, o, e),
+            d => Err(OpError::new(format!(
+                "input 'Q' has type {d}; supported: f32, f64"
+            ))),
         }
     }
 
@@ -982,8 +986,15 @@ mod lower {
             let qi = cx.input(0)?;
             let (ki, vi) = match self.packed_qkv {
                 Some([eq, ek, _]) => {
-                    let (k0, v0) = (lit(eq), lit(eq + ek));
-                    (quote!(&#qi[#k0..]), quote!(&#qi[#v0..]))
+                    // K and V: the packed tensor from their first column on.
+                    let total = cx.view.in_ty(0)?.numel();
+                    let (k0, v0) = (eq, eq + ek);
+                    let (kl0, kn) = (lit(k0), lit(total.saturating_sub(k0)));
+                    let (vl0, vn) = (lit(v0), lit(total.saturating_sub(v0)));
+                    (
+                        quote!(rt::arena::view(#qi, #kl0, #kn)),
+                        quote!(rt::arena::view(#qi, #vl0, #vn)),
+                    )
                 }
                 None => (cx.input(1)?, cx.input(2)?),
             };

@@ -424,6 +424,13 @@ mod lower {
                 Some(RESIDUAL) => (quote!(None), true),
                 _ => (cx.opt_input(RESIDUAL)?, false),
             };
+            let ep = quote!(rt::qgemm::QEpilogue {
+                scale: #sc,
+                bias: #bias,
+                act: rt::gemm::Act::#act,
+                residual: #residual,
+                accumulate: #accumulate,
+            });
             if let RowQuant::Dynamic { asymmetric } = self.rows {
                 let s = cx.scratch(0)?;
                 let rows = cx.scratch(1)?;
@@ -431,13 +438,7 @@ mod lower {
                 let (ml, kl, nl) = (lit(m), lit(k), lit(n));
                 return Ok(quote!(rt::qgemm::qgemm_dynamic(
                     #x, #ml, #kl, #asymmetric, #wp, #wc, #nl,
-                    rt::qgemm::QEpilogue {
-                        scale: #sc,
-                        bias: #bias,
-                        act: rt::gemm::Act::#act,
-                        residual: #residual,
-                        accumulate: #accumulate,
-                    },
+                    #ep,
                     #s,
                     #rows,
                     #o
@@ -459,13 +460,7 @@ mod lower {
             let zpl = proc_macro2::Literal::i8_suffixed(zp);
             Ok(quote!(rt::qgemm::#kernel(
                 #x, #ml, #kl, #xsl, #zpl, #wp, #wc, #nl,
-                rt::qgemm::QEpilogue {
-                    scale: #sc,
-                    bias: #bias,
-                    act: rt::gemm::Act::#act,
-                    residual: #residual,
-                    accumulate: #accumulate,
-                },
+                #ep,
                 #s,
                 #o
             )))

@@ -19,9 +19,12 @@ use super::pattern::{
     Site, View, constant, fused_name, iota, layout_source, push_typed, reshape_to,
 };
 use crate::error::Result;
-use crate::ir::{DType, Graph, Tensor, ValueId};
-use crate::ops::Op;
+use std::sync::Arc;
+
+use crate::ir::{DType, Graph, Tensor};
 use crate::ops::attention::Attention;
+use crate::ops::concat::Concat;
+use crate::ops::{EvalCtx, Op, Operator};
 
 struct Match {
     nodes: Vec<usize>,
@@ -121,54 +124,41 @@ fn find(v: &View, at: usize) -> Option<Match> {
     })
 }
 
-/// `[K, Σ e]`: the weights side by side.
-fn concat_columns(ws: &[&Tensor]) -> Option<Tensor> {
-    let k = ws.first()?.shape()[0];
-    let n: usize = ws.iter().map(|w| w.shape()[1]).sum();
-    let views: Vec<&[f32]> = ws
-        .iter()
-        .map(|w| w.view::<f32>().ok())
-        .collect::<Option<_>>()?;
-    let mut out = Vec::with_capacity(k * n);
-    for r in 0..k {
-        for (w, x) in ws.iter().zip(&views) {
-            let e = w.shape()[1];
-            out.extend_from_slice(x.get(r * e..(r + 1) * e)?);
-        }
-    }
-    Tensor::from_vec(vec![k, n], out).ok()
+/// The tensors side by side along their last axis (`[K, e]` → `[K, Σ e]`, `[e]` → `[Σ e]`),
+/// by the `Concat` op's own evaluation.
+fn side_by_side(ts: &[Arc<Tensor>]) -> Option<Tensor> {
+    let axis = ts.first()?.shape().len() as i64 - 1;
+    let args: Vec<Option<&Tensor>> = ts.iter().map(|t| Some(&**t)).collect();
+    Op::Concat(Concat { axis })
+        .eval(&args, &EvalCtx::default())
+        .ok()?
+        .into_iter()
+        .next()
 }
 
 pub fn run(g: &mut Graph) -> Result<usize> {
     Ok(super::pattern::rewrite_all(g, find, |g, m| {
         let name = fused_name(g, &m.nodes, "qkv");
         let lin = m.linears.map(|n| g.nodes[n].clone());
-        let konst = |g: &Graph, id: Option<ValueId>| id.and_then(|i| g.values[i].konst.clone());
-        let ws: Option<Vec<_>> = lin.iter().map(|n| konst(g, n.inputs[1])).collect();
-        let Some(w) =
-            ws.and_then(|ws| concat_columns(&ws.iter().map(|w| &**w).collect::<Vec<_>>()))
-        else {
+        // The three weights (and biases: all three have one, or none has, `find` checked)
+        // side by side.
+        let joined = |g: &Graph, k: usize| -> Option<Tensor> {
+            let ts: Option<Vec<Arc<Tensor>>> = lin
+                .iter()
+                .map(|n| n.inputs.get(k).copied().flatten())
+                .map(|id| id.and_then(|i| g.values[i].konst.clone()))
+                .collect();
+            side_by_side(&ts?)
+        };
+        let Some(w) = joined(g, 1) else {
             return;
         };
-        // The biases side by side (all three have one, or none has: `find` checked).
-        let bias = if lin[0].inputs.get(2).copied().flatten().is_some() {
-            let bs: Option<Vec<_>> = lin
-                .iter()
-                .map(|n| konst(g, n.inputs.get(2).copied().flatten()))
-                .collect();
-            let Some(b) = bs.and_then(|bs| {
-                let v: Option<Vec<&[f32]>> = bs.iter().map(|b| b.view::<f32>().ok()).collect();
-                v.map(|v| v.concat())
-            }) else {
-                return;
-            };
-            let n = b.len();
-            let Ok(t) = Tensor::from_vec(vec![n], b) else {
-                return;
-            };
-            Some(constant(g, format!("{name}:b"), t))
-        } else {
-            None
+        let bias = match lin[0].inputs.get(2).copied().flatten() {
+            None => None,
+            Some(_) => match joined(g, 2) {
+                Some(b) => Some(constant(g, format!("{name}:b"), b)),
+                None => return,
+            },
         };
         let w = constant(g, format!("{name}:W"), w);
         let y = push_typed(
