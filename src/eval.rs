@@ -12,6 +12,7 @@
 //!   minADE and minFDE in metres and the miss rate as a fraction in [0, 1] (see
 //!   [`crate::metrics`] for the definitions). [`write_json`] writes them as a JSON list.
 //!
+//! `precision` picks the f32 or the int8 build of the models for the AR and flow heads.
 //! `indicator_off` replaces every history's indicator by `Off` before any method sees it, to
 //! measure what the indicator input changes.
 
@@ -22,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::baselines::{Ctrv, KCtrv};
 use crate::data::Dataset;
 use crate::metrics::{Accumulator, top_k};
-use crate::predictor::{ArPredictor, FlowPredictor};
+use crate::predictor::Precision;
 use crate::types::{Distribution, HISTORY_LEN, History, Indicator, IntentModel, MAX_K, Trajectory};
 
 /// The k of Table I.
@@ -56,13 +57,14 @@ impl Method {
         Self::ALL.into_iter().find(|m| m.name() == name)
     }
 
-    /// A fresh model; `seed` is the flow sampler's.
-    pub fn model(self, seed: u64) -> Box<dyn IntentModel> {
+    /// A fresh model; the learned heads run the `precision` build of the models, `seed` is
+    /// the flow sampler's.
+    pub fn model(self, precision: Precision, seed: u64) -> Box<dyn IntentModel> {
         match self {
             Self::Ctrv => Box::new(Ctrv),
             Self::KCtrv => Box::new(KCtrv),
-            Self::Ar => Box::new(ArPredictor::new()),
-            Self::Flow => Box::new(FlowPredictor::new(seed)),
+            Self::Ar => precision.ar(),
+            Self::Flow => precision.flow(seed),
         }
     }
 
@@ -109,6 +111,8 @@ pub struct EvalOptions {
     pub limit: Option<usize>,
     /// The flow sampler's seed.
     pub seed: u64,
+    /// Which build of the models the AR and flow heads run.
+    pub precision: Precision,
     /// Force every indicator sample to `Off`.
     pub indicator_off: bool,
 }
@@ -121,6 +125,7 @@ impl Default for EvalOptions {
             stride: 1,
             limit: None,
             seed: 0,
+            precision: Precision::F32,
             indicator_off: false,
         }
     }
@@ -268,8 +273,11 @@ pub fn evaluate_with(
 
 /// [`evaluate_with`] on fresh models.
 pub fn evaluate(set: &EvalSet, opts: &EvalOptions, on_window: impl FnMut()) -> Vec<Row> {
-    let mut models: Vec<Box<dyn IntentModel>> =
-        opts.methods.iter().map(|m| m.model(opts.seed)).collect();
+    let mut models: Vec<Box<dyn IntentModel>> = opts
+        .methods
+        .iter()
+        .map(|m| m.model(opts.precision, opts.seed))
+        .collect();
     evaluate_with(set, opts, &mut models, on_window)
 }
 
@@ -375,7 +383,9 @@ mod tests {
     fn method_names_round_trip() {
         for m in Method::ALL {
             assert_eq!(Method::from_name(m.name()), Some(m));
-            assert_eq!(m.model(0).name(), m.name());
+            for p in Precision::ALL {
+                assert_eq!(m.model(p, 0).name(), m.name());
+            }
         }
     }
 }

@@ -36,9 +36,10 @@ pub mod models {
         include!(concat!(env!("OUT_DIR"), "/flow_head.rs"));
     }
 
-    // The int8 builds of the same graphs (post-training quantisation of every Linear,
-    // calibrated on `data/calib/<graph>.npz` with the MSE method; see the README's int8
-    // section). Same `Inputs`, `Outputs`, `run` (and `sample`) as the f32 modules, plus
+    // The int8 builds of the same graphs (post-training quantisation of the Linears with
+    // `QuantConfig::default()`: per-row activations quantised at run time, GPTQ weights
+    // from `data/calib/<graph>.npz`, the decision heads and GRU inputs in f32; see the
+    // README's int8 section). Same `Inputs`, `Outputs`, `run` (and `sample`) as the f32 modules, plus
     // `INT8_OPS`: the part of `FLOPS` done in int8 GEMMs.
 
     /// `encoder.onnx` in int8.

@@ -37,7 +37,7 @@ use rand_pcg::Pcg64;
 use rand_pcg::rand_core::SeedableRng;
 
 use crate::kinematics;
-use crate::models::{ar_head, encoder, flow_head};
+use crate::models::{ar_head, ar_head_int8, encoder, encoder_int8, flow_head, flow_head_int8};
 use crate::types::{
     Distribution, HISTORY_LEN, History, Indicator, IntentModel, MAX_K, STEPS, Trajectory,
     VehicleType,
@@ -153,34 +153,117 @@ pub fn sanitize(h: &History) -> (History, InputIssues) {
     (out, issues)
 }
 
-/// The encoder with its arena and IO, boxed once.
-struct Encoder {
-    arena: Box<encoder::Arena>,
-    inputs: Box<encoder::Inputs>,
-    outputs: Box<encoder::Outputs>,
+/// The raw AR head outputs of one prediction, whichever build made them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArModes {
+    /// Top-10 mode probabilities, descending.
+    pub mode_prob: [f32; ar_head::meta::K],
+    /// Speed bin per mode and step, `[K, STEPS]` row-major.
+    pub speed_bin: [i64; ar_head::meta::K * STEPS],
+    /// Curvature bin per mode and step, `[K, STEPS]` row-major.
+    pub curvature_bin: [i64; ar_head::meta::K * STEPS],
 }
 
-impl Encoder {
-    fn new() -> Self {
+impl Default for ArModes {
+    fn default() -> Self {
         Self {
-            arena: Box::new(encoder::Arena::new()),
-            inputs: Box::new(encoder::Inputs::zeroed()),
-            outputs: Box::new(encoder::Outputs::zeroed()),
+            mode_prob: [0.0; ar_head::meta::K],
+            speed_bin: [0; ar_head::meta::K * STEPS],
+            curvature_bin: [0; ar_head::meta::K * STEPS],
         }
-    }
-
-    /// Sanitizes and encodes `history`; the tokens are in `self.outputs.tokens`.
-    fn encode(&mut self, history: &History) {
-        let (h, _) = sanitize(history);
-        self.inputs.speed = h.speed;
-        self.inputs.curvature = h.curvature;
-        for (code, ind) in self.inputs.indicator.iter_mut().zip(h.indicator.iter()) {
-            *code = ind.code();
-        }
-        self.inputs.vehicle_type = [h.vehicle_type.code()];
-        encoder::run(&mut self.arena, &self.inputs, &mut self.outputs);
     }
 }
+
+/// One build of the three generated graphs: [`F32`] (the models as trained) or [`Int8`]
+/// (their post-training quantisation, `<graph>_int8`). The predictors are generic over it;
+/// everything around the graphs (sanitising, bases, integration) is shared.
+pub trait Build: 'static {
+    /// `"f32"` or `"int8"`.
+    const NAME: &'static str;
+    /// The encoder's arena and IO.
+    type Encoder;
+    /// The AR head's arena and IO.
+    type ArHead;
+    /// The flow head's arena.
+    type FlowHead;
+    fn encoder() -> Self::Encoder;
+    fn ar_head() -> Self::ArHead;
+    fn flow_head() -> Self::FlowHead;
+    /// Encodes a (sanitised) history into `tokens`.
+    fn encode(e: &mut Self::Encoder, h: &History, tokens: &mut Tokens);
+    /// The AR head's top-10 decode of `tokens`.
+    fn decode(a: &mut Self::ArHead, tokens: &Tokens, out: &mut ArModes);
+    /// The flow sampler from `bases` (see [`flow_euler`]).
+    fn sample(f: &mut Self::FlowHead, tokens: &Tokens, bases: &FlowState, out: &mut FlowState);
+}
+
+/// The f32 modules.
+pub enum F32 {}
+/// The int8 modules.
+pub enum Int8 {}
+
+/// Implements [`Build`] for `$build` on the generated modules `$enc`, `$ar`, `$flow`.
+macro_rules! build {
+    ($build:ty, $name:literal, $enc:ident, $ar:ident, $flow:ident) => {
+        impl Build for $build {
+            const NAME: &'static str = $name;
+            type Encoder = (Box<$enc::Arena>, Box<$enc::Inputs>, Box<$enc::Outputs>);
+            type ArHead = (Box<$ar::Arena>, Box<$ar::Inputs>, Box<$ar::Outputs>);
+            type FlowHead = Box<$flow::Arena>;
+
+            fn encoder() -> Self::Encoder {
+                (
+                    Box::new($enc::Arena::new()),
+                    Box::new($enc::Inputs::zeroed()),
+                    Box::new($enc::Outputs::zeroed()),
+                )
+            }
+
+            fn ar_head() -> Self::ArHead {
+                (
+                    Box::new($ar::Arena::new()),
+                    Box::new($ar::Inputs::zeroed()),
+                    Box::new($ar::Outputs::zeroed()),
+                )
+            }
+
+            fn flow_head() -> Self::FlowHead {
+                Box::new($flow::Arena::new())
+            }
+
+            fn encode(e: &mut Self::Encoder, h: &History, tokens: &mut Tokens) {
+                let (arena, inputs, outputs) = e;
+                inputs.speed = h.speed;
+                inputs.curvature = h.curvature;
+                inputs.indicator = h.indicator.map(Indicator::code);
+                inputs.vehicle_type = [h.vehicle_type.code()];
+                $enc::run(arena, inputs, outputs);
+                *tokens = outputs.tokens;
+            }
+
+            fn decode(a: &mut Self::ArHead, tokens: &Tokens, out: &mut ArModes) {
+                let (arena, inputs, outputs) = a;
+                inputs.tokens = *tokens;
+                $ar::run(arena, inputs, outputs);
+                out.mode_prob = outputs.mode_prob;
+                out.speed_bin = outputs.speed_bin;
+                out.curvature_bin = outputs.curvature_bin;
+            }
+
+            fn sample(
+                f: &mut Self::FlowHead,
+                tokens: &Tokens,
+                bases: &FlowState,
+                out: &mut FlowState,
+            ) {
+                $flow::sample(f, tokens, bases, out);
+            }
+        }
+    };
+}
+
+build!(F32, "f32", encoder, ar_head, flow_head);
+build!(Int8, "int8", encoder_int8, ar_head_int8, flow_head_int8);
 
 /// The speed (m/s) of a speed-bin index: its centre in `ar_head::meta`. An index outside the
 /// table (which a well-formed head never emits) takes the nearest end.
@@ -196,8 +279,8 @@ pub fn curvature_of_bin(bin: i64) -> f32 {
     c[bin.clamp(0, c.len() as i64 - 1) as usize]
 }
 
-/// The AR head's mode `m` of `out`: per-step speeds and curvatures from its bins.
-pub fn ar_mode_values(out: &ar_head::Outputs, m: usize) -> ([f32; STEPS], [f32; STEPS]) {
+/// Mode `m` of an AR decode: per-step speeds and curvatures from its bins.
+pub fn ar_mode_values(out: &ArModes, m: usize) -> ([f32; STEPS], [f32; STEPS]) {
     let (mut speed, mut curvature) = ([0.0; STEPS], [0.0; STEPS]);
     for j in 0..STEPS {
         speed[j] = speed_of_bin(out.speed_bin[m * STEPS + j]);
@@ -207,96 +290,91 @@ pub fn ar_mode_values(out: &ar_head::Outputs, m: usize) -> ([f32; STEPS], [f32; 
 }
 
 /// The autoregressive head: top-k intent modes with their probabilities as weights.
-pub struct ArPredictor {
-    encoder: Encoder,
-    arena: Box<ar_head::Arena>,
-    inputs: Box<ar_head::Inputs>,
-    outputs: Box<ar_head::Outputs>,
+/// `ArPredictor` runs the f32 modules, `ArPredictor<Int8>` the int8 ones.
+pub struct ArPredictor<B: Build = F32> {
+    encoder: B::Encoder,
+    head: B::ArHead,
+    tokens: Box<Tokens>,
+    modes: ArModes,
 }
 
-impl Default for ArPredictor {
+impl<B: Build> Default for ArPredictor<B> {
     fn default() -> Self {
-        Self::new()
+        Self {
+            encoder: B::encoder(),
+            head: B::ar_head(),
+            tokens: Box::new([0.0; TOKENS_LEN]),
+            modes: ArModes::default(),
+        }
     }
 }
 
 impl ArPredictor {
+    /// The f32 build (`ArPredictor::<Int8>::default()` for the int8 one).
     pub fn new() -> Self {
-        Self {
-            encoder: Encoder::new(),
-            arena: Box::new(ar_head::Arena::new()),
-            inputs: Box::new(ar_head::Inputs::zeroed()),
-            outputs: Box::new(ar_head::Outputs::zeroed()),
-        }
-    }
-
-    /// The raw head outputs of the last [`IntentModel::predict`] (all 10 modes).
-    pub fn outputs(&self) -> &ar_head::Outputs {
-        &self.outputs
+        Self::default()
     }
 }
 
-impl IntentModel for ArPredictor {
+impl<B: Build> ArPredictor<B> {
+    /// The raw head outputs of the last [`IntentModel::predict`] (all 10 modes).
+    pub fn outputs(&self) -> &ArModes {
+        &self.modes
+    }
+}
+
+impl<B: Build> IntentModel for ArPredictor<B> {
     fn name(&self) -> &'static str {
         "ar"
     }
 
     fn predict(&mut self, history: &History, k: usize, out: &mut Distribution) {
-        self.encoder.encode(history);
-        self.inputs.tokens = self.encoder.outputs.tokens;
-        ar_head::run(&mut self.arena, &self.inputs, &mut self.outputs);
+        let (h, _) = sanitize(history);
+        B::encode(&mut self.encoder, &h, &mut self.tokens);
+        B::decode(&mut self.head, &self.tokens, &mut self.modes);
         let k = k.min(MAX_K).min(ar_head::meta::K);
         out.len = k;
         for m in 0..k {
-            let (speed, curvature) = ar_mode_values(&self.outputs, m);
+            let (speed, curvature) = ar_mode_values(&self.modes, m);
             kinematics::integrate(&speed, &curvature, &mut out.trajectories[m]);
-            out.weights[m] = self.outputs.mode_prob[m];
+            out.weights[m] = self.modes.mode_prob[m];
         }
     }
 }
 
-/// Flow state: K candidates × 10 waypoints × (x, y), in `traj_scale` units.
-/// The encoder's output as the heads read it.
-pub type Tokens =
-    [f32; flow_head::TOKENS_SHAPE[0] * flow_head::TOKENS_SHAPE[1] * flow_head::TOKENS_SHAPE[2]];
+const TOKENS_LEN: usize =
+    flow_head::TOKENS_SHAPE[0] * flow_head::TOKENS_SHAPE[1] * flow_head::TOKENS_SHAPE[2];
 
+/// The encoder's output as the heads read it.
+pub type Tokens = [f32; TOKENS_LEN];
+
+/// Flow state: K candidates × 10 waypoints × (x, y), in `traj_scale` units.
 pub type FlowState = [f32; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2];
 
 /// Integrates the flow from the bases in `x` (overwritten with the samples, still in
-/// `traj_scale` units) with the generated sampler: `EULER_STEPS` Euler steps, x ← x + dt·velocity
-/// at t = 0, dt, …, 1 − dt, the token-only part of the head run once.
+/// `traj_scale` units) with the generated f32 sampler: `EULER_STEPS` Euler steps,
+/// x ← x + dt·velocity at t = 0, dt, …, 1 − dt, the token-only part of the head run once.
 pub fn flow_euler(arena: &mut flow_head::Arena, tokens: &Tokens, x: &mut FlowState) {
     let bases = *x;
     flow_head::sample(arena, tokens, &bases, x);
 }
 
 /// The rectified-flow head: candidate 0 deterministic, 1..9 from seeded Gaussian bases;
-/// uniform weights.
-pub struct FlowPredictor {
+/// uniform weights. `FlowPredictor` runs the f32 modules, `FlowPredictor<Int8>` the int8 ones.
+pub struct FlowPredictor<B: Build = F32> {
     seed: u64,
-    encoder: Encoder,
-    arena: Box<flow_head::Arena>,
+    encoder: B::Encoder,
+    head: B::FlowHead,
+    tokens: Box<Tokens>,
+    bases: Box<FlowState>,
     state: Box<FlowState>,
 }
 
 impl FlowPredictor {
-    /// A sampler whose Gaussian bases come from `seed`: the same history and seed give
+    /// The f32 sampler whose Gaussian bases come from `seed`: the same history and seed give
     /// bit-identical candidates.
     pub fn new(seed: u64) -> Self {
-        Self {
-            seed,
-            encoder: Encoder::new(),
-            arena: Box::new(flow_head::Arena::new()),
-            state: Box::new([0.0; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2]),
-        }
-    }
-
-    pub fn seed(&self) -> u64 {
-        self.seed
-    }
-
-    pub fn set_seed(&mut self, seed: u64) {
-        self.seed = seed;
+        Self::with_seed(seed)
     }
 
     /// Fills `x` with the bases: zeros for candidate 0, N(0,1) for the others, drawn in
@@ -311,19 +389,38 @@ impl FlowPredictor {
     }
 }
 
-impl IntentModel for FlowPredictor {
+impl<B: Build> FlowPredictor<B> {
+    /// This build's sampler with Gaussian bases from `seed`.
+    pub fn with_seed(seed: u64) -> Self {
+        Self {
+            seed,
+            encoder: B::encoder(),
+            head: B::flow_head(),
+            tokens: Box::new([0.0; TOKENS_LEN]),
+            bases: Box::new([0.0; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2]),
+            state: Box::new([0.0; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2]),
+        }
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    pub fn set_seed(&mut self, seed: u64) {
+        self.seed = seed;
+    }
+}
+
+impl<B: Build> IntentModel for FlowPredictor<B> {
     fn name(&self) -> &'static str {
         "flow"
     }
 
     fn predict(&mut self, history: &History, k: usize, out: &mut Distribution) {
-        self.encoder.encode(history);
-        Self::bases(self.seed, &mut self.state);
-        flow_euler(
-            &mut self.arena,
-            &self.encoder.outputs.tokens,
-            &mut self.state,
-        );
+        let (h, _) = sanitize(history);
+        B::encode(&mut self.encoder, &h, &mut self.tokens);
+        FlowPredictor::bases(self.seed, &mut self.bases);
+        B::sample(&mut self.head, &self.tokens, &self.bases, &mut self.state);
         let k = k.min(MAX_K).min(flow_head::meta::K);
         let scale = flow_head::meta::TRAJ_SCALE;
         out.len = k;
@@ -334,6 +431,46 @@ impl IntentModel for FlowPredictor {
                 *p = [self.state[i] * scale[0], self.state[i + 1] * scale[1]];
             }
             out.weights[c] = 1.0 / k as f32;
+        }
+    }
+}
+
+/// Which build of the models a predictor runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Precision {
+    F32,
+    Int8,
+}
+
+impl Precision {
+    pub const ALL: [Self; 2] = [Self::F32, Self::Int8];
+
+    /// `"f32"` or `"int8"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => F32::NAME,
+            Self::Int8 => Int8::NAME,
+        }
+    }
+
+    /// The precision of a name as [`Precision::name`] writes it.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
+    }
+
+    /// A fresh AR predictor of this build.
+    pub fn ar(self) -> Box<dyn IntentModel> {
+        match self {
+            Self::F32 => Box::new(ArPredictor::<F32>::default()),
+            Self::Int8 => Box::new(ArPredictor::<Int8>::default()),
+        }
+    }
+
+    /// A fresh flow predictor of this build, bases from `seed`.
+    pub fn flow(self, seed: u64) -> Box<dyn IntentModel> {
+        match self {
+            Self::F32 => Box::new(FlowPredictor::<F32>::with_seed(seed)),
+            Self::Int8 => Box::new(FlowPredictor::<Int8>::with_seed(seed)),
         }
     }
 }

@@ -7,7 +7,7 @@ use std::process::Command;
 
 use blind::aeb::collision::{Footprint, OBS_TIMES, OrientedBox, trajectory_collides};
 use blind::aeb::scenario::ctrv_of;
-use blind::aeb::{AebSet, Kind, Policy, evaluate, generate_fp, generate_tp, io, tp_score};
+use blind::aeb::{AebSet, Flips, Kind, Policy, evaluate, generate_fp, generate_tp, io, tp_score};
 use blind::baselines::{Ctrv, KCtrv};
 use blind::types::{Distribution, History, IntentModel, STEPS, Trajectory, VehicleType};
 
@@ -156,6 +156,29 @@ fn ctrv_triggers_on_tp_and_on_most_fp() {
         out10[1].fp_rate_pct() >= out10[0].fp_rate_pct(),
         "any ⊇ all"
     );
+
+    // The per-sample decisions behind the counts, and the flips between two evaluations.
+    let (a, b) = (&out[0], &out10[0]);
+    assert_eq!(a.fired.len(), tp.samples.len() + fp.samples.len());
+    assert_eq!(
+        a.fired[tp.samples.len()..].iter().filter(|&&f| f).count(),
+        a.fp_triggers
+    );
+    assert_eq!(a.first_trigger.len(), tp.scenarios.len());
+    assert_eq!(Flips::between(a, a), Some(Flips::default()));
+    let f = Flips::between(a, b).unwrap();
+    // CTRV fires on every sample k-CTRV fires on, so every difference is a CTRV-only trigger.
+    assert_eq!(f.fp_samples, a.fp_triggers - b.fp_triggers);
+    assert!(f.tp_timestamps > 0 && f.tp_scenarios > 0, "{f:?}");
+    let fewer = evaluate(
+        &mut KCtrv,
+        10,
+        &tp,
+        &generate_fp(3, 9),
+        &[Policy::All],
+        None,
+    );
+    assert_eq!(Flips::between(a, &fewer[0]), None, "different sets");
 }
 
 #[test]

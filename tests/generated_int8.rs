@@ -39,7 +39,7 @@ fn sets(graph: &str) -> Vec<TestSet> {
 }
 
 /// What `build.rs` compiles into `<graph>_int8`: imported, optimised, calibrated on
-/// `data/calib/<graph>.npz` with the default method (MSE) and quantised.
+/// `data/calib/<graph>.npz` with the default configuration and quantised.
 fn quantized(graph: &str) -> Graph {
     let mut g = import::load(
         &root().join(format!("models/blind/{graph}.onnx")),

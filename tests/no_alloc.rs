@@ -6,7 +6,7 @@ use std::cell::Cell;
 
 use blind::baselines::{Ctrv, KCtrv};
 use blind::models::{ar_head, encoder, flow_head};
-use blind::predictor::{ArPredictor, FlowPredictor};
+use blind::predictor::{ArPredictor, FlowPredictor, Precision};
 use blind::types::{Distribution, History, IntentModel};
 
 struct Counting;
@@ -90,6 +90,8 @@ fn predict_does_not_allocate() {
     let mut models: Vec<Box<dyn IntentModel>> = vec![
         Box::new(ArPredictor::new()),
         Box::new(FlowPredictor::new(42)),
+        Precision::Int8.ar(),
+        Precision::Int8.flow(42),
         Box::new(Ctrv),
         Box::new(KCtrv),
     ];

@@ -1,14 +1,14 @@
 //! The predictors on the generated models: determinism, the AR decode, the flow sampler's
 //! seeding and input sanitizing (`tests/no_alloc.rs` shows `predict` allocates nothing).
 //!
-//! The shipped weights are random-init, so nothing here asserts accuracy.
+//! Nothing here asserts accuracy: `blind eval` and the README report it.
 
 use blind::baselines::{Ctrv, KCtrv};
 use blind::kinematics;
-use blind::models::{ar_head, encoder};
+use blind::models::{ar_head, encoder, encoder_int8, flow_head_int8};
 use blind::predictor::{
-    ArPredictor, FlowPredictor, InputError, InputIssues, MAX_CURVATURE, MAX_SPEED_MPS,
-    ar_mode_values, curvature_of_bin, sanitize, speed_of_bin,
+    ArModes, ArPredictor, FlowPredictor, InputError, InputIssues, Int8, MAX_CURVATURE,
+    MAX_SPEED_MPS, Precision, Tokens, ar_mode_values, curvature_of_bin, sanitize, speed_of_bin,
 };
 use blind::types::{Distribution, History, Indicator, IntentModel, MAX_K, STEPS, VehicleType};
 
@@ -86,9 +86,16 @@ fn ar_bins_become_waypoints_through_integrate() {
     ai.tokens = eo.tokens;
     ar_head::run(&mut aa, &ai, &mut ao);
 
-    let d = predict(&mut ArPredictor::new(), &h, 10);
+    let modes = ArModes {
+        mode_prob: ao.mode_prob,
+        speed_bin: ao.speed_bin,
+        curvature_bin: ao.curvature_bin,
+    };
+    let mut a = ArPredictor::new();
+    let d = predict(&mut a, &h, 10);
+    assert_eq!(*a.outputs(), modes);
     for m in 0..10 {
-        let (speed, curvature) = ar_mode_values(&ao, m);
+        let (speed, curvature) = ar_mode_values(&modes, m);
         for j in 0..STEPS {
             let (sb, cb) = (ao.speed_bin[m * STEPS + j], ao.curvature_bin[m * STEPS + j]);
             assert!((0..64).contains(&sb) && (0..256).contains(&cb));
@@ -217,6 +224,7 @@ fn predictors_see_the_sanitized_history() {
     for m in [
         &mut ArPredictor::new() as &mut dyn IntentModel,
         &mut FlowPredictor::new(1),
+        &mut ArPredictor::<Int8>::default(),
         &mut Ctrv,
         &mut KCtrv,
     ] {
@@ -247,4 +255,78 @@ fn from_codes_rejects_out_of_range_codes() {
     let e = History::from_codes(h.speed, h.curvature, ind, -1).unwrap_err();
     assert_eq!(e, InputError::VehicleType { code: -1 });
     assert!(e.to_string().contains("vehicle_type = -1"));
+}
+
+/// The int8 predictors run the int8 modules: the flow candidates are `flow_head_int8::sample`
+/// of `encoder_int8`'s tokens, scaled, bit for bit; both builds are deterministic and stay
+/// close to each other.
+#[test]
+fn int8_predictors_run_the_int8_modules() {
+    let h = history();
+    let mut ea = Box::new(encoder_int8::Arena::new());
+    let mut ei = Box::new(encoder_int8::Inputs::zeroed());
+    let mut eo = Box::new(encoder_int8::Outputs::zeroed());
+    ei.speed = h.speed;
+    ei.curvature = h.curvature;
+    ei.indicator = h.indicator.map(Indicator::code);
+    ei.vehicle_type = [h.vehicle_type.code()];
+    encoder_int8::run(&mut ea, &ei, &mut eo);
+    let tokens: Box<Tokens> = Box::new(eo.tokens);
+    let mut bases = [0.0; 200];
+    FlowPredictor::bases(5, &mut bases);
+    let mut x = [0.0; 200];
+    flow_head_int8::sample(
+        &mut Box::new(flow_head_int8::Arena::new()),
+        &tokens,
+        &bases,
+        &mut x,
+    );
+
+    let mut f8 = Precision::Int8.flow(5);
+    let d8 = predict(f8.as_mut(), &h, 10);
+    let scale = flow_head_int8::meta::TRAJ_SCALE;
+    for c in 0..10 {
+        for j in 0..STEPS {
+            let i = (c * STEPS + j) * 2;
+            assert_eq!(
+                d8.trajectories[c][j],
+                [x[i] * scale[0], x[i + 1] * scale[1]]
+            );
+        }
+    }
+    assert_eq!(bits(&d8), bits(&predict(f8.as_mut(), &h, 10)));
+    let d32 = predict(&mut FlowPredictor::new(5), &h, 10);
+    assert_ne!(
+        bits(&d8),
+        bits(&d32),
+        "the int8 build is a different computation"
+    );
+    let shift = (0..10)
+        .map(|c| {
+            let (a, b) = (
+                d8.trajectories[c][STEPS - 1],
+                d32.trajectories[c][STEPS - 1],
+            );
+            (a[0] - b[0]).hypot(a[1] - b[1])
+        })
+        .fold(0.0f32, f32::max);
+    assert!(shift < 0.5, "int8 vs f32 final waypoint: {shift} m");
+
+    let mut a8 = ArPredictor::<Int8>::default();
+    let d = predict(&mut a8, &h, 10);
+    assert_eq!(
+        bits(&d),
+        bits(&predict(Precision::Int8.ar().as_mut(), &h, 10))
+    );
+    assert_eq!(d.weights, a8.outputs().mode_prob);
+    let p32 = predict(&mut ArPredictor::new(), &h, 10).weights;
+    for (p8, p32) in d.weights.iter().zip(p32) {
+        assert!(
+            (p8 - p32).abs() < 0.05,
+            "mode probabilities {:?} vs {p32:?}",
+            d.weights
+        );
+    }
+    assert_eq!(Precision::from_name("int8"), Some(Precision::Int8));
+    assert_eq!(Precision::F32.name(), "f32");
 }

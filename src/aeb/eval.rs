@@ -53,6 +53,47 @@ pub struct Outcome {
     pub fp_samples: usize,
     /// Per kind: (kind, score sum or trigger count, scenarios or samples).
     pub by_kind: Vec<(Kind, f64, usize)>,
+    /// Per sample, whether the policy fired: the TP set's timestamps in file order, then the
+    /// FP samples.
+    pub fired: Vec<bool>,
+    /// Per TP scenario, the time of its first trigger (`None`: never).
+    pub first_trigger: Vec<Option<f32>>,
+}
+
+/// Where two evaluations of the same sets (e.g. the f32 and int8 builds) decide differently.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Flips {
+    /// TP timestamps on which one fired and the other did not.
+    pub tp_timestamps: usize,
+    /// TP scenarios whose first trigger moved (or appeared, or vanished).
+    pub tp_scenarios: usize,
+    /// FP samples on which one fired and the other did not.
+    pub fp_samples: usize,
+}
+
+impl Flips {
+    /// Compares two outcomes of one policy on the same sets. `None` when they are not
+    /// comparable (different sets).
+    pub fn between(a: &Outcome, b: &Outcome) -> Option<Self> {
+        if a.fired.len() != b.fired.len()
+            || a.first_trigger.len() != b.first_trigger.len()
+            || a.fp_samples != b.fp_samples
+        {
+            return None;
+        }
+        let n_tp = a.fired.len() - a.fp_samples;
+        let differ = |x: &[bool], y: &[bool]| x.iter().zip(y).filter(|(p, q)| p != q).count();
+        Some(Self {
+            tp_timestamps: differ(&a.fired[..n_tp], &b.fired[..n_tp]),
+            tp_scenarios: a
+                .first_trigger
+                .iter()
+                .zip(&b.first_trigger)
+                .filter(|(p, q)| p != q)
+                .count(),
+            fp_samples: differ(&a.fired[n_tp..], &b.fired[n_tp..]),
+        })
+    }
 }
 
 impl Outcome {
@@ -125,6 +166,8 @@ pub fn evaluate(
             fp_triggers: 0,
             fp_samples: fp.samples.len(),
             by_kind: vec![],
+            fired: Vec::with_capacity(tp.samples.len() + fp.samples.len()),
+            first_trigger: vec![],
         })
         .collect();
     let mut dist = Distribution::default();
@@ -134,11 +177,14 @@ pub fn evaluate(
     let mut first = vec![vec![None::<f32>; policies.len()]; tp.scenarios.len()];
     for s in &tp.samples {
         let Some(row) = first.get_mut(s.scenario as usize) else {
+            out.iter_mut().for_each(|o| o.fired.push(false));
             continue;
         };
         query(model, k, s, &mut dist, &mut collides, &mut weights);
-        for (p, slot) in policies.iter().zip(row.iter_mut()) {
-            if p.fires(&collides, &weights) && slot.is_none_or(|t| s.time < t) {
+        for ((p, slot), o) in policies.iter().zip(row.iter_mut()).zip(out.iter_mut()) {
+            let fired = p.fires(&collides, &weights);
+            o.fired.push(fired);
+            if fired && slot.is_none_or(|t| s.time < t) {
                 *slot = Some(s.time);
             }
         }
@@ -148,6 +194,7 @@ pub fn evaluate(
     }
     for (sc, row) in tp.scenarios.iter().zip(&first) {
         for (o, &trigger) in out.iter_mut().zip(row) {
+            o.first_trigger.push(trigger);
             let score = tp_score(trigger, sc.expert_time, sc.collision_time);
             o.tp_score_sum += f64::from(score);
             if trigger.is_some_and(|t| t < sc.collision_time) {
@@ -160,6 +207,7 @@ pub fn evaluate(
         query(model, k, s, &mut dist, &mut collides, &mut weights);
         for (p, o) in policies.iter().zip(out.iter_mut()) {
             let fired = p.fires(&collides, &weights);
+            o.fired.push(fired);
             o.fp_triggers += usize::from(fired);
             bump(&mut o.by_kind, s.kind, f64::from(u8::from(fired)));
         }

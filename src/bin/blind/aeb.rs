@@ -3,9 +3,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use blind::aeb::{self, AebSet, Outcome, Policy, io};
+use blind::aeb::{self, AebSet, Flips, Outcome, Policy, io};
 use blind::baselines::KCtrv;
-use blind::predictor::{ArPredictor, FlowPredictor};
+use blind::predictor::Precision;
 use blind::types::IntentModel;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -57,6 +57,10 @@ struct EvalArgs {
     /// Seed of the flow sampler's Gaussian bases.
     #[arg(long, default_value_t = 0)]
     flow_seed: u64,
+    /// Builds of the models for AR and flow, comma separated: f32, int8. With both, the
+    /// decisions that flip between them are counted.
+    #[arg(long, value_delimiter = ',', default_value = "f32", value_parser = ["f32", "int8"])]
+    precision: Vec<String>,
     /// Write every result (all policies, per-kind breakdown) as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -89,21 +93,26 @@ fn generate(a: GenerateArgs) -> Result<()> {
     Ok(())
 }
 
-fn model(name: &str, flow_seed: u64) -> Result<Box<dyn IntentModel>> {
+fn model(name: &str, precision: Precision, flow_seed: u64) -> Result<Box<dyn IntentModel>> {
     Ok(match name {
         "ctrv" => Box::new(KCtrv),
-        "ar" => Box::new(ArPredictor::new()),
-        "flow" => Box::new(FlowPredictor::new(flow_seed)),
+        "ar" => precision.ar(),
+        "flow" => precision.flow(flow_seed),
         other => bail!("unknown method `{other}` (expected ctrv, ar or flow)"),
     })
 }
 
-fn label(name: &str) -> &str {
-    match name {
+/// The table's row label of a method in a build (CTRV has none).
+fn label(method: &str, precision: Option<Precision>) -> String {
+    let name = match method {
         "ctrv" => "CTRV top-k",
         "ar" => "AR",
         "flow" => "Flow",
         other => other,
+    };
+    match precision {
+        Some(Precision::Int8) => format!("{name} int8"),
+        _ => name.to_string(),
     }
 }
 
@@ -119,8 +128,16 @@ fn load(dir: &Path) -> Result<(AebSet, AebSet)> {
 /// One method at one k: outcomes for every policy of [`Policy::sweep`].
 struct Run {
     method: String,
+    /// The models' build; `None` for CTRV, which has no model.
+    precision: Option<Precision>,
     k: usize,
     outcomes: Vec<Outcome>,
+}
+
+impl Run {
+    fn label(&self) -> String {
+        label(&self.method, self.precision)
+    }
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
@@ -138,9 +155,21 @@ fn eval(a: EvalArgs) -> Result<()> {
     if !policies.contains(&table_policy) {
         policies.push(table_policy);
     }
+    let precisions: Vec<Precision> = a
+        .precision
+        .iter()
+        .map(|p| Precision::from_name(p).context("--precision: f32 or int8"))
+        .collect::<Result<_>>()?;
+    // (method, build, model): CTRV once, each learned head once per build.
     let mut models = Vec::new();
     for m in &a.methods {
-        models.push((m.clone(), model(m, a.flow_seed)?));
+        if m == "ctrv" {
+            models.push((m.clone(), None, model(m, Precision::F32, a.flow_seed)?));
+            continue;
+        }
+        for &p in &precisions {
+            models.push((m.clone(), Some(p), model(m, p, a.flow_seed)?));
+        }
     }
     let per_run = (tp.samples.len() + fp.samples.len()) as u64;
     let pb = ProgressBar::new(per_run * (models.len() * a.k.len()) as u64);
@@ -150,12 +179,13 @@ fn eval(a: EvalArgs) -> Result<()> {
             .progress_chars("=> "),
     );
     let mut runs = Vec::new();
-    for (name, m) in &mut models {
+    for (name, precision, m) in &mut models {
         for &k in &a.k {
-            pb.set_message(format!("{name} k={k}"));
+            pb.set_message(format!("{} k={k}", label(name, *precision)));
             let outcomes = aeb::evaluate(m.as_mut(), k, &tp, &fp, &policies, Some(&pb));
             runs.push(Run {
                 method: name.clone(),
+                precision: *precision,
                 k,
                 outcomes,
             });
@@ -173,9 +203,12 @@ fn eval(a: EvalArgs) -> Result<()> {
         print!(" {:>15}", format!("k={k}"));
     }
     println!();
-    for (name, _) in &models {
-        print!("{:<12}", label(name));
-        for run in runs.iter().filter(|r| &r.method == name) {
+    for (name, precision, _) in &models {
+        print!("{:<12}", label(name, *precision));
+        for run in runs
+            .iter()
+            .filter(|r| &r.method == name && r.precision == *precision)
+        {
             let o = pick(&run.outcomes, table_policy);
             print!(
                 " {:>15}",
@@ -191,7 +224,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     }
     println!();
     for run in &runs {
-        print!("{:<16}", format!("{} k={}", run.method, run.k));
+        print!("{:<16}", format!("{} k={}", run.label(), run.k));
         for p in &policies {
             let o = pick(&run.outcomes, *p);
             print!(
@@ -202,6 +235,30 @@ fn eval(a: EvalArgs) -> Result<()> {
         println!();
     }
 
+    let flips = flip_counts(&runs, table_policy);
+    if !flips.is_empty() {
+        println!(
+            "\nDecisions that flip between f32 and int8, policy `{table_policy}` ({} TP timestamps, {} TP scenarios, {} FP samples):",
+            tp.samples.len(),
+            tp.scenarios.len(),
+            fp.samples.len()
+        );
+        println!(
+            "{:<12} {:>4} {:>14} {:>18} {:>10}",
+            "Method", "k", "TP timestamps", "TP first trigger", "FP samples"
+        );
+        for (method, k, f) in &flips {
+            println!(
+                "{:<12} {:>4} {:>14} {:>18} {:>10}",
+                label(method, None),
+                k,
+                f.tp_timestamps,
+                f.tp_scenarios,
+                f.fp_samples
+            );
+        }
+    }
+
     if let Some(path) = &a.json {
         let doc = json!({
             "sets": a.sets.display().to_string(),
@@ -209,8 +266,17 @@ fn eval(a: EvalArgs) -> Result<()> {
             "tp_timestamps": tp.samples.len(),
             "fp_samples": fp.samples.len(),
             "table_policy": table_policy.to_string(),
+            "flips": flips.iter().map(|(method, k, f)| json!({
+                "method": method,
+                "k": k,
+                "policy": table_policy.to_string(),
+                "tp_timestamps": f.tp_timestamps,
+                "tp_scenarios": f.tp_scenarios,
+                "fp_samples": f.fp_samples,
+            })).collect::<Vec<_>>(),
             "runs": runs.iter().map(|r| json!({
                 "method": r.method,
+                "precision": r.precision.map(Precision::name),
                 "k": r.k,
                 "policies": r.outcomes.iter().map(|o| json!({
                     "policy": o.policy.to_string(),
@@ -236,7 +302,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         let curves: Vec<aeb::plot::Curve> = runs
             .iter()
             .map(|r| aeb::plot::Curve {
-                label: format!("{} k={}", label(&r.method), r.k),
+                label: format!("{} k={}", r.label(), r.k),
                 points: Policy::sweep()
                     .iter()
                     .map(|&p| {
@@ -249,6 +315,22 @@ fn eval(a: EvalArgs) -> Result<()> {
         aeb::plot::operating_curve(path, &curves)?;
     }
     Ok(())
+}
+
+/// Per learned method and k evaluated in both builds, where their `policy` decisions differ.
+fn flip_counts(runs: &[Run], policy: Policy) -> Vec<(String, usize, Flips)> {
+    let mut out = Vec::new();
+    for a in runs.iter().filter(|r| r.precision == Some(Precision::F32)) {
+        let int8 = runs
+            .iter()
+            .find(|b| b.precision == Some(Precision::Int8) && b.method == a.method && b.k == a.k);
+        if let Some(b) = int8 {
+            let flips = Flips::between(pick(&a.outcomes, policy), pick(&b.outcomes, policy))
+                .expect("both builds ran on the same sets");
+            out.push((a.method.clone(), a.k, flips));
+        }
+    }
+    out
 }
 
 fn pick(outcomes: &[Outcome], p: Policy) -> &Outcome {

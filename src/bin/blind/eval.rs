@@ -11,6 +11,7 @@ use blind::data::Dataset;
 use blind::data::ngsim::{self, NgsimOptions, Split};
 use blind::eval::{self, EvalOptions, EvalSet, Method, Row, Subset};
 use blind::plot::{self, Panel};
+use blind::predictor::Precision;
 use blind::types::{Distribution, MAX_K};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -49,6 +50,9 @@ pub struct Args {
     /// Seed of the flow sampler's Gaussian bases.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Which build of the models the AR and flow heads run: f32, or the int8 quantisation.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "int8"])]
+    precision: String,
     /// Force the turn indicator to Off in every history (to measure its effect).
     #[arg(long)]
     indicator_off: bool,
@@ -127,6 +131,7 @@ fn options(args: &Args) -> Result<EvalOptions> {
         stride: usize::try_from(args.stride).unwrap_or(usize::MAX),
         limit: args.limit,
         seed: args.seed,
+        precision: Precision::from_name(&args.precision).context("--precision: f32 or int8")?,
         indicator_off: args.indicator_off,
     };
     opts.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -173,9 +178,9 @@ fn plot_windows(set: &EvalSet, opts: &EvalOptions, count: usize) -> Vec<usize> {
 
 fn plot_examples(set: &EvalSet, opts: &EvalOptions, dir: &Path, count: usize) -> Result<usize> {
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
-    let mut ar = Method::Ar.model(opts.seed);
-    let mut flow = Method::Flow.model(opts.seed);
-    let mut ctrv = Method::Ctrv.model(opts.seed);
+    let mut ar = Method::Ar.model(opts.precision, opts.seed);
+    let mut flow = Method::Flow.model(opts.precision, opts.seed);
+    let mut ctrv = Method::Ctrv.model(opts.precision, opts.seed);
     let (mut da, mut df, mut dc) = (
         Box::new(Distribution::default()),
         Box::new(Distribution::default()),
@@ -248,6 +253,12 @@ pub fn run(args: Args) -> Result<()> {
             let n = plot_examples(set, &opts, dir, args.plot_count)?;
             eprintln!("{}: {n} figures in {}", set.name, dir.display());
         }
+    }
+    if opts.precision != Precision::F32 {
+        println!(
+            "AR and flow run the {} build of the models\n",
+            opts.precision.name()
+        );
     }
     if opts.indicator_off {
         println!("indicator forced off in every history\n");
