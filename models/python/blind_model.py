@@ -441,10 +441,18 @@ def ar_teacher_forced(
 def ar_greedy_batched(ar: ARHead, tokens: torch.Tensor, k: int = K) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """ARHead.forward for a batch: tokens [B,37,64] -> mode_prob [B,k],
     speed_bin [B,k,T], curvature_bin [B,k,T]."""
-    b = tokens.shape[0]
     ctx = F.gelu(ar.ctx_proj(tokens.mean(dim=1)))
     probs = torch.softmax(ar.mode_head(ctx), dim=-1)
     mode_prob, mode_idx = torch.topk(probs, k, dim=-1)
+    speed_bin, curvature_bin = ar_greedy_modes(ar, ctx, mode_idx)
+    return mode_prob, speed_bin, curvature_bin
+
+
+@torch.no_grad()
+def ar_greedy_modes(ar: ARHead, ctx: torch.Tensor, mode_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The greedy decode of ARHead.forward for given modes: ctx [B,64] (ar_context),
+    mode_idx [B,M'] -> speed_bin, curvature_bin [B,M',T]."""
+    b, k = mode_idx.shape
     mode = ar.mode_emb(mode_idx.reshape(b * k))
     ctx_k = ctx.unsqueeze(1).expand(b, k, D_MODEL).reshape(b * k, D_MODEL)
     h = torch.tanh(ar.h0_proj(torch.cat((ctx_k, mode), dim=-1)))
@@ -459,7 +467,7 @@ def ar_greedy_batched(ar: ARHead, tokens: torch.Tensor, k: int = K) -> tuple[tor
         speeds.append(s)
         curvs.append(c)
         prev_s, prev_c = s, c
-    return mode_prob, torch.stack(speeds, 1).reshape(b, k, STEPS), torch.stack(curvs, 1).reshape(b, k, STEPS)
+    return torch.stack(speeds, 1).reshape(b, k, STEPS), torch.stack(curvs, 1).reshape(b, k, STEPS)
 
 
 def _attend(att: Attention, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:

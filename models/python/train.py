@@ -3,14 +3,18 @@
 One shared Encoder, trained jointly with the AR head and the flow head:
 loss = AR loss + flow_weight * flow loss.
 
-AR head (teacher forced): all 16 modes are decoded with the previous
-ground-truth speed / curvature bins as inputs (start rows at step 0); the
-curvature logits are conditioned on the ground-truth speed bin of the step.
-Each mode's trajectory reconstruction error is the mean waypoint distance
-(ADE) of the integrated soft-expected speeds and curvatures (softmax-weighted
-bin centres) against the ground truth; only the best mode's speed and
-curvature cross-entropies propagate, and the best mode is the label of a
-mode-classification cross-entropy.
+AR head: each of the 16 modes reconstructs the window's future without
+gradients, and the mode with the lowest reconstruction error (mean waypoint
+distance, ADE, of the integrated trajectory against the ground truth) is the
+window's best mode. With --select free (the default) a mode's reconstruction
+is its greedy decode, what it predicts at inference; with --select teacher it
+is the teacher-forced decode's soft-expected speeds and curvatures
+(softmax-weighted bin centres), which follow the ground truth whatever the
+mode and so barely tell the modes apart. The best mode is then decoded teacher
+forced (previous ground-truth speed / curvature bins as inputs, start rows at
+step 0, curvature logits conditioned on the step's ground-truth speed bin);
+only its speed and curvature cross-entropies propagate, and it is the label
+of a mode-classification cross-entropy.
 
 Flow head: rectified flow on x1 = future / TRAJ_SCALE: x0 ~ N(0, 1),
 t ~ U(0, 1), x_t = (1 - t) x0 + t x1, target velocity x1 - x0, MSE;
@@ -62,6 +66,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--warmup", type=float, default=0.03, help="linear warm-up share of the steps, then cosine to 1%% of the peak")
+    p.add_argument("--select", choices=("free", "teacher"), default="free",
+                   help="how the AR loss picks each window's best mode: by the ADE of every mode's greedy decode "
+                        "(free, default: what the mode predicts at inference) or of its teacher-forced soft-expected "
+                        "decode (teacher)")
     p.add_argument("--flow-pairs", type=int, default=4, help="(t, noise) pairs per window for the flow loss (default 4)")
     p.add_argument("--flow-weight", type=float, default=1.0)
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
@@ -89,18 +97,23 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tup
     tokens = enc(b.speed, b.curvature, b.indicator, b.vehicle_type)
     n = tokens.shape[0]
 
-    # AR head: all modes teacher forced without gradients to pick the best
-    # mode, then the best mode again with gradients (the same computation).
+    # AR head: every mode's reconstruction without gradients picks the best
+    # mode, then the best mode is decoded teacher forced with gradients.
     ctx, mode_logits = bm.ar_context(ar, tokens)
     with torch.no_grad():
         all_modes = torch.arange(bm.MODES).expand(n, bm.MODES)
-        s_all, c_all = bm.ar_teacher_forced(ar, ctx, all_modes, b.speed_bin, b.curvature_bin)
-        v = torch.softmax(s_all, -1) @ SPEED_CENTERS  # [B,M,T] soft-expected speed
-        k = torch.softmax(c_all, -1) @ CURV_CENTERS  # soft-expected curvature
+        if args.select == "free":
+            # What the mode predicts at inference: its greedy decode's bin centres.
+            sb, cb = bm.ar_greedy_modes(ar, ctx, all_modes)
+            v, k = SPEED_CENTERS[sb], CURV_CENTERS[cb]  # [B,M,T]
+        else:
+            s_all, c_all = bm.ar_teacher_forced(ar, ctx, all_modes, b.speed_bin, b.curvature_bin)
+            v = torch.softmax(s_all, -1) @ SPEED_CENTERS  # [B,M,T] soft-expected speed
+            k = torch.softmax(c_all, -1) @ CURV_CENTERS  # soft-expected curvature
+            del s_all, c_all
         wp = bm.integrate_arcs(v, k)  # [B,M,T,2]
         err = (wp - b.future.unsqueeze(1)).norm(dim=-1).mean(-1)  # [B,M] ADE
         best = err.argmin(dim=1)  # [B]
-        del s_all, c_all
     rows = torch.arange(n)
     s_sel, c_sel = bm.ar_teacher_forced(ar, ctx, best.unsqueeze(1), b.speed_bin, b.curvature_bin)
     speed_ce = F.cross_entropy(s_sel.reshape(-1, bm.N_SPEED_BINS), b.speed_bin.reshape(-1))
