@@ -57,7 +57,8 @@ pub const FONT_PATHS: &[&str] = &[
 ];
 
 /// Font family every text style here uses (registered under this name).
-const FAMILY: &str = "sans-serif";
+/// The font family [`text_available`] registers; draw text in it.
+pub const FAMILY: &str = "sans-serif";
 
 /// Why a figure could not be written.
 #[derive(Debug, thiserror::Error)]

@@ -80,6 +80,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--final-val-max", type=int, default=1000, help="windows per dataset for the final validation")
     p.add_argument("--ckpt-dir", default="target/train-ckpt")
     p.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
+    p.add_argument("--stop-after", type=int, default=0, metavar="N",
+                   help="end after the validation checkpoint of step N (a multiple of --eval-every), "
+                        "to --resume with other settings")
     p.add_argument("--out", default="models/training/blind_weights.pt", help="trained weights (for export.py --weights)")
     p.add_argument("--report-dir", default="models/training", help="metrics.json, log.jsonl and curves.png go here")
     return p.parse_args(argv)
@@ -356,6 +359,9 @@ def main(argv: list[str] | None = None) -> int:
             log.append({"kind": "val", "step": step, "metrics": res})
             print(f"  val @ {step}: " + summary_line(res), flush=True)
             save_ckpt()
+            if args.stop_after and step >= args.stop_after:
+                print(f"stopped after the checkpoint of step {step} (--stop-after); continue with --resume", flush=True)
+                return 0
             t_last = time.time()
 
     save_ckpt()

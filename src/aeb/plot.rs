@@ -1,43 +1,23 @@
 //! The TP/FP operating-curve PNG of `blind aeb eval --curve`.
 //!
-//! Text (axis labels, legend) needs a TrueType font; DejaVu Sans or Liberation Sans is looked
-//! up at the usual system paths and the chart is drawn without text when none is found.
+//! Text (axis labels, legend) needs a TrueType font, found as for every figure of the crate
+//! ([`crate::plot::text_available`]: `BLIND_PLOT_FONT`, else the usual system paths); the
+//! chart is drawn without text when there is none.
 
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
-use std::sync::OnceLock;
 
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::*;
-use plotters::style::FontStyle;
+
+use crate::plot::{FAMILY, text_available};
 
 /// One method at one k: (FP rate %, TP score %) per policy.
 #[derive(Clone, Debug)]
 pub struct Curve {
     pub label: String,
     pub points: Vec<(f64, f64)>,
-}
-
-const FAMILY: &str = "aeb-sans";
-const FONTS: &[&str] = &[
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-];
-
-fn text_available() -> bool {
-    static OK: OnceLock<bool> = OnceLock::new();
-    *OK.get_or_init(|| {
-        FONTS.iter().any(|p| {
-            std::fs::read(p).is_ok_and(|bytes| {
-                // plotters keeps registered fonts for the life of the process.
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                plotters::style::register_font(FAMILY, FontStyle::Normal, bytes).is_ok()
-            })
-        })
-    })
 }
 
 const COLORS: [RGBColor; 6] = [
