@@ -46,13 +46,11 @@ const UNFUSED: Tolerance = Tolerance {
     rtol: 1e-2,
 };
 
-/// Against onnxruntime's fused integer kernels, which requantize with their own rounding:
-/// measured up to 2.3e-2 (encoder) and 5.6e-2 (flow head), the same size as the gap between
-/// the two onnxruntime executions themselves (2.2e-2 and 5.6e-2).
-const FUSED: Tolerance = Tolerance {
-    atol: 1e-1,
-    rtol: 2e-2,
-};
+/// Against onnxruntime's fused integer kernels, which requantize with their own rounding, the
+/// interpreter may be as far off as onnxruntime's two executions are from each other (its
+/// fused vs its unfused outputs, measured per fixture from the committed sets: 7.2e-2 for the
+/// encoders, 1.3e-1 for the flow heads, 0 for the AR heads), plus this much.
+const FUSED_MARGIN: f64 = 1e-2;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -117,6 +115,23 @@ fn run(g: &Graph, dir: &Path, tol: Tolerance) -> (f64, f64, bool, bool) {
     (max_abs, far as f64 / total.max(1) as f64, ok, ints)
 }
 
+/// The largest difference between onnxruntime's fused and unfused float outputs on the same
+/// inputs (the sets in `dir` and `dir/unfused`).
+fn ort_gap(g: &Graph, dir: &Path) -> f64 {
+    let mut gap = 0f64;
+    for (f, u) in sets(dir).iter().zip(sets(&dir.join("unfused"))) {
+        let (f, u) = (testset::load(f).unwrap(), testset::load(&u).unwrap());
+        let (fo, uo) = (
+            testset::outputs_for(g, &f).unwrap(),
+            testset::outputs_for(g, &u).unwrap(),
+        );
+        for (a, b) in fo.iter().zip(&uo).filter(|(a, _)| a.dtype().is_float()) {
+            gap = gap.max(testset::compare(a, b, CLOSE).max_abs);
+        }
+    }
+    gap
+}
+
 #[test]
 fn interpreter_matches_onnxruntime_on_every_qdq_fixture() {
     let mut failures = Vec::new();
@@ -126,16 +141,21 @@ fn interpreter_matches_onnxruntime_on_every_qdq_fixture() {
         let g = simplified(&model, &source);
         let dir = path.with_extension("");
         let (u, u_far, u_ok, u_ints) = run(&g, &dir.join("unfused"), UNFUSED);
-        let (f, f_far, f_ok, f_ints) = run(&g, &dir, FUSED);
+        let gap = ort_gap(&g, &dir);
+        let fused = Tolerance {
+            atol: gap + FUSED_MARGIN,
+            rtol: 0.0,
+        };
+        let (f, f_far, f_ok, f_ints) = run(&g, &dir, fused);
         println!(
-            "{name}: vs unfused onnxruntime max abs {u:.3e}, {:.2}% of elements off by > 1e-4; vs fused {f:.3e}, {:.2}%; integers identical: {}",
+            "{name}: vs unfused onnxruntime max abs {u:.3e}, {:.2}% of elements off by > 1e-4; vs fused {f:.3e}, {:.2}% (onnxruntime fused vs unfused {gap:.3e}); integers identical: {}",
             100.0 * u_far,
             100.0 * f_far,
             u_ints && f_ints
         );
         if !(u_ok && f_ok && u_ints && f_ints) {
             failures.push(format!(
-                "{name}: unfused {u:.3e} (ok {u_ok}, ints {u_ints}), fused {f:.3e} (ok {f_ok}, ints {f_ints})"
+                "{name}: unfused {u:.3e} (ok {u_ok}, ints {u_ints}), fused {f:.3e} (ok {f_ok}, ints {f_ints}, onnxruntime's own gap {gap:.3e})"
             ));
         }
     }

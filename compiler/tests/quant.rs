@@ -868,8 +868,35 @@ fn compare_prints_configurations_sensitivity_and_mixed_precision() {
     );
 }
 
+/// `blindc compile --calib` pairs sets with models by position; a swapped pair is an error
+/// naming the model, the set, the missing array and the pairing.
+#[test]
+fn compile_names_the_model_a_calibration_set_was_paired_with() {
+    let out = std::env::temp_dir().join(format!("blindc-calib-pair-{}", std::process::id()));
+    let (code, text) = blindc(&[
+        "compile",
+        "models/blind/ar_head.onnx",
+        "--precision",
+        "int8",
+        "--calib",
+        "data/calib/encoder.npz",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_ne!(code, 0, "{text}");
+    for want in [
+        "models/blind/ar_head.onnx calibrated on data/calib/encoder.npz",
+        "--calib #1 pairs with model #1",
+        "tokens",
+    ] {
+        assert!(text.contains(want), "missing {want:?} in:\n{text}");
+    }
+    assert!(!text.contains("panicked"), "{text}");
+}
+
 /// GPTQ rounding keeps the nearest rounding's grid (same scales, values in -127..=127) and
-/// lowers the output error on the calibration inputs it was made with.
+/// lowers the output error on the calibration inputs it was made with (`data/calib`'s 32
+/// histories: enough rows for the FFN's 256-input `Σ xᵀx`, which the 4 golden sets are not).
 #[test]
 fn gptq_lowers_the_output_error_on_its_calibration_set() {
     let model = "models/fixtures/legacy17/encoder.onnx";
@@ -879,8 +906,17 @@ fn gptq_lowers_the_output_error_on_its_calibration_set() {
         granularity: Granularity::Tensor,
         ..QuantConfig::default()
     };
-    let (g, near, _) = quantized(model, &cfg(WeightRounding::Nearest));
-    let (_, gptq, _) = quantized(model, &cfg(WeightRounding::Gptq));
+    let g = optimized(model);
+    let set = CalibSet::load(&root().join("data/calib/encoder.npz"), &g).unwrap();
+    let quantize = |weights| {
+        let mut q = g.clone();
+        quant::quantize_graph(&mut q, &set, &cfg(weights), |_, _| {}).unwrap();
+        q
+    };
+    let (near, gptq) = (
+        quantize(WeightRounding::Nearest),
+        quantize(WeightRounding::Gptq),
+    );
     let consts = |q: &Graph, suffix: &str| -> Vec<Tensor> {
         q.values
             .iter()
@@ -898,7 +934,6 @@ fn gptq_lowers_the_output_error_on_its_calibration_set() {
     for w in &wg {
         assert!(w.view::<i8>().unwrap().iter().all(|&v| v >= -127));
     }
-    let set = goldens(model, &g);
     let err = |q: &Graph| -> f64 {
         let (a, b) = (Interpreter::new(&g).unwrap(), Interpreter::new(q).unwrap());
         set.samples

@@ -665,6 +665,16 @@ fn compile(
                 builder::compile_int8(model, &module, opts, calib, &quant.config(), |d, n| {
                     pb.get_or_insert_with(|| progress_bar(n, "calibrating"))
                         .set_position(d as u64)
+                })
+                // --calib pairs with the models by position; say which pair failed.
+                .with_context(|| {
+                    format!(
+                        "{} calibrated on {} (--calib #{} pairs with model #{})",
+                        model.display(),
+                        calib.display(),
+                        mi + 1,
+                        mi + 1
+                    )
                 })?;
             if let Some(pb) = pb {
                 pb.finish_and_clear();
