@@ -35,12 +35,12 @@ const FIXTURES: &[&str] = &[
     "encoder_dynamic",
 ];
 
-/// Against op-by-op onnxruntime. Measured on the committed sets (trained weights): the AR head
-/// agrees to 1.2e-7; the flow head differs by up to 2.8e-2 on 0.25% of its elements; the
-/// encoder by up to 1.9e-2 on 69% of its token elements (1.6e-3, 13% for the dynamic one): a
-/// value that lands on a rounding boundary of a `QuantizeLinear` after a LayerNorm/GELU/softmax
-/// (whose f32 results differ from onnxruntime's by ~1e-7) moves by one activation step, and
-/// self-attention spreads that to every token. The bound leaves room for retrained weights.
+/// Against op-by-op onnxruntime. Measured on the committed sets (trained weights): 7.2e-7 or
+/// better on every fixture, no element off by more than 1e-4. On earlier weights the encoder
+/// differed by up to 1.9e-2 on most token elements: a value that lands on a rounding boundary
+/// of a `QuantizeLinear` after a LayerNorm/GELU/softmax (whose f32 results differ from
+/// onnxruntime's by ~1e-7) moves by one activation step, and self-attention spreads that to
+/// every token. The bound leaves room for such weights.
 const UNFUSED: Tolerance = Tolerance {
     atol: 6e-2,
     rtol: 1e-2,
