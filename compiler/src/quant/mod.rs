@@ -376,10 +376,11 @@ pub struct QuantConfig {
     pub min_k: usize,
 }
 
-/// The default is the configuration that met the accuracy targets on the committed
-/// evaluation sets (README, "int8": the measured table): dynamic asymmetric per-row
-/// activations, GPTQ weights, output heads and recurrent inputs in f32. `method` applies to
-/// static activation ranges only (min-max did best there).
+/// The default is the configuration that did best in the README's int8 sweeps (measured on
+/// an earlier, barely trained checkpoint, where it met every accuracy target; on the
+/// retrained models it misses the AR decision targets, see the README): dynamic asymmetric
+/// per-row activations, GPTQ weights, output heads and recurrent inputs in f32. `method`
+/// applies to static activation ranges only (min-max did best there).
 impl Default for QuantConfig {
     fn default() -> Self {
         QuantConfig {
