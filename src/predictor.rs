@@ -16,6 +16,11 @@
 //! For both, the candidates for `k` are the first `k` of those for [`MAX_K`]: the evaluation
 //! may predict once and score every k on prefixes.
 //!
+//! Both are generic over the [`Build`] of the models they run: [`F32`] (the default,
+//! `ArPredictor::new()`, `FlowPredictor::new(seed)`) or [`Int8`], the post-training
+//! quantisation (`ArPredictor::<Int8>::default()`, `FlowPredictor::<Int8>::with_seed(seed)`;
+//! [`Precision`] picks one at run time).
+//!
 //! # Input validation
 //!
 //! Predictors never trust a history: [`sanitize`] runs first, and its result is what the
