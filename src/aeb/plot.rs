@@ -18,15 +18,24 @@ use crate::plot::{FAMILY, text_available};
 pub struct Curve {
     pub label: String,
     pub points: Vec<(f64, f64)>,
+    /// Curves of one group (a method at one k) share a colour ...
+    pub group: usize,
+    /// ... and are told apart by a dashed line (e.g. the int8 build).
+    pub dashed: bool,
 }
 
-const COLORS: [RGBColor; 6] = [
+/// The tab10 palette: one colour per group, 10 before they repeat.
+const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
 ];
 
 /// Writes the operating curves (x: FP rate %, y: TP score %) to `path`.
@@ -62,19 +71,23 @@ pub fn operating_curve(path: &Path, curves: &[Curve]) -> Result<()> {
             mesh.x_labels(0).y_labels(0);
         }
         mesh.draw().map_err(|e| err(&e))?;
-        for (i, c) in curves.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
+        for c in curves {
+            let color = COLORS[c.group % COLORS.len()];
             let mut pts = c.points.clone();
             pts.retain(|p| p.0.is_finite() && p.1.is_finite());
             pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
-            let dash = i / COLORS.len() % 2 == 1;
-            let style = color.stroke_width(if dash { 1 } else { 2 });
-            let series = chart
-                .draw_series(LineSeries::new(pts.iter().copied(), style))
-                .map_err(|e| err(&e))?;
+            let style = color.stroke_width(2);
+            let series = if c.dashed {
+                chart.draw_series(DashedLineSeries::new(pts.iter().copied(), 6, 4, style))
+            } else {
+                chart.draw_series(LineSeries::new(pts.iter().copied(), style))
+            }
+            .map_err(|e| err(&e))?;
             if text {
+                let dashed = c.dashed;
                 series.label(c.label.clone()).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                    let end = if dashed { x + 8 } else { x + 18 };
+                    PathElement::new(vec![(x, y), (end, y)], color.stroke_width(2))
                 });
             }
             chart

@@ -299,9 +299,16 @@ fn eval(a: EvalArgs) -> Result<()> {
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &a.curve {
-        let curves: Vec<aeb::plot::Curve> = runs
-            .iter()
-            .map(|r| aeb::plot::Curve {
+        // One colour per method and k; the int8 build of it dashed.
+        let mut groups: Vec<(&str, usize)> = Vec::new();
+        let mut curves = Vec::new();
+        for r in &runs {
+            let key = (r.method.as_str(), r.k);
+            let group = groups.iter().position(|&g| g == key).unwrap_or_else(|| {
+                groups.push(key);
+                groups.len() - 1
+            });
+            curves.push(aeb::plot::Curve {
                 label: format!("{} k={}", r.label(), r.k),
                 points: Policy::sweep()
                     .iter()
@@ -310,8 +317,10 @@ fn eval(a: EvalArgs) -> Result<()> {
                         (o.fp_rate_pct(), o.tp_score_pct())
                     })
                     .collect(),
-            })
-            .collect();
+                group,
+                dashed: r.precision == Some(Precision::Int8),
+            });
+        }
         aeb::plot::operating_curve(path, &curves)?;
     }
     Ok(())
