@@ -198,7 +198,8 @@ pub trait Build: 'static {
     fn encode(e: &mut Self::Encoder, h: &History, tokens: &mut Tokens);
     /// The AR head's top-10 decode of `tokens`.
     fn decode(a: &mut Self::ArHead, tokens: &Tokens, out: &mut ArModes);
-    /// The flow sampler from `bases` (see [`flow_euler`]).
+    /// The generated flow sampler (`flow_head::sample`): `EULER_STEPS` Euler steps from
+    /// `bases`, the token-only part of the head run once; `out` in `traj_scale` units.
     fn sample(f: &mut Self::FlowHead, tokens: &Tokens, bases: &FlowState, out: &mut FlowState);
 }
 
@@ -355,14 +356,6 @@ pub type Tokens = [f32; TOKENS_LEN];
 
 /// Flow state: K candidates × 10 waypoints × (x, y), in `traj_scale` units.
 pub type FlowState = [f32; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2];
-
-/// Integrates the flow from the bases in `x` (overwritten with the samples, still in
-/// `traj_scale` units) with the generated f32 sampler: `EULER_STEPS` Euler steps,
-/// x ← x + dt·velocity at t = 0, dt, …, 1 − dt, the token-only part of the head run once.
-pub fn flow_euler(arena: &mut flow_head::Arena, tokens: &Tokens, x: &mut FlowState) {
-    let bases = *x;
-    flow_head::sample(arena, tokens, &bases, x);
-}
 
 /// The rectified-flow head: candidate 0 deterministic, 1..9 from seeded Gaussian bases;
 /// uniform weights. `FlowPredictor` runs the f32 modules, `FlowPredictor<Int8>` the int8 ones.

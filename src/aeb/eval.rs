@@ -167,23 +167,24 @@ pub fn evaluate(
             fp_samples: fp.samples.len(),
             by_kind: vec![],
             fired: Vec::with_capacity(tp.samples.len() + fp.samples.len()),
-            first_trigger: vec![],
+            first_trigger: vec![None; tp.scenarios.len()],
         })
         .collect();
     let mut dist = Distribution::default();
     let (mut collides, mut weights) = (vec![], vec![]);
 
-    // First firing time per scenario and policy.
-    let mut first = vec![vec![None::<f32>; policies.len()]; tp.scenarios.len()];
+    // Each policy's first firing time per scenario goes straight into its outcome.
     for s in &tp.samples {
-        let Some(row) = first.get_mut(s.scenario as usize) else {
+        let sc = s.scenario as usize;
+        if sc >= tp.scenarios.len() {
             out.iter_mut().for_each(|o| o.fired.push(false));
             continue;
-        };
+        }
         query(model, k, s, &mut dist, &mut collides, &mut weights);
-        for ((p, slot), o) in policies.iter().zip(row.iter_mut()).zip(out.iter_mut()) {
+        for (p, o) in policies.iter().zip(out.iter_mut()) {
             let fired = p.fires(&collides, &weights);
             o.fired.push(fired);
+            let slot = &mut o.first_trigger[sc];
             if fired && slot.is_none_or(|t| s.time < t) {
                 *slot = Some(s.time);
             }
@@ -192,9 +193,8 @@ pub fn evaluate(
             pb.inc(1);
         }
     }
-    for (sc, row) in tp.scenarios.iter().zip(&first) {
-        for (o, &trigger) in out.iter_mut().zip(row) {
-            o.first_trigger.push(trigger);
+    for o in out.iter_mut() {
+        for (sc, &trigger) in tp.scenarios.iter().zip(&o.first_trigger) {
             let score = tp_score(trigger, sc.expert_time, sc.collision_time);
             o.tp_score_sum += f64::from(score);
             if trigger.is_some_and(|t| t < sc.collision_time) {
