@@ -167,11 +167,14 @@ def main() -> None:
     cases = cases_for(enc, ar, flow, "")
     for kind in INT8_KINDS:
         q = [session(g, kind) for g in ("encoder", "ar_head", "flow_head")]
-        # Same work as f32: the quantized encoder's tokens stay near the f32 ones.
+        # Same work as f32: the quantized encoder's tokens stay near the f32 ones (a broken
+        # quantized model, not int8 rounding, would fail this).
         qt = q[0].run(["tokens"], enc_in)[0]
-        err = float(np.abs(qt - tokens).max())
-        if not err < 0.1:
-            raise SystemExit(f"{kind}: quantized encoder tokens differ from f32 by {err}")
+        cos = float(np.sum(qt * tokens) / (np.linalg.norm(qt) * np.linalg.norm(tokens)))
+        if not cos > 0.99:
+            raise SystemExit(
+                f"{kind}: quantized encoder tokens far from f32 (cosine similarity {cos:.4f})"
+            )
         cases.update(cases_for(*q, f"_int8_{kind}"))
     results = {}
     peak_threads = threads()
