@@ -198,6 +198,29 @@ fn kernels_speed(filter: Option<&str>) {
             norm::softmax_inplace(black_box(&mut s), 4 * 37, 37, 1);
         }),
     );
+    let xs: Vec<f32> = rng.vec(4 * 37 * 37).iter().map(|v| v * 8.0 - 8.0).collect();
+    let mut ys = vec![0.0; xs.len()];
+    // One loop per function (a function pointer would keep every call scalar).
+    macro_rules! per_element {
+        ($($name:literal: $f:path;)*) => {$(
+            report(
+                $name,
+                time(|| {
+                    for (y, &x) in ys.iter_mut().zip(black_box(&xs)) {
+                        *y = $f(x);
+                    }
+                    black_box(&ys);
+                }),
+            );
+        )*};
+    }
+    per_element! {
+        "expf ×5476 (libm's bits)": blind_runtime::math::expf;
+        "exp_fast ×5476": blind_runtime::math::exp_fast;
+        "sigmoid ×5476": blind_runtime::math::sigmoid;
+        "tanh ×5476": blind_runtime::math::tanh;
+        "erf ×5476": blind_runtime::math::erf;
+    }
     let mut acc = rng.vec(37 * 192);
     let bias = rng.vec(192);
     report(

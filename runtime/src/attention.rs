@@ -427,7 +427,7 @@ fn rows_pass(
         }
     }
     for sj in s.iter_mut() {
-        *sj = crate::math::expf(*sj);
+        *sj = crate::math::exp_fast(*sj);
     }
     for row in s.chunks_exact_mut(d.kv_len) {
         let sum = crate::norm::lane_sum(row, |v| v);

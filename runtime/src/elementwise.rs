@@ -341,8 +341,8 @@ pub enum UnOp {
     Erf,
     /// [`crate::math::tanh`] (branch-free, vectorises; abs error ≤ 2e-7 vs `libm::tanhf`).
     Tanh,
-    /// `1 / (1 + exp(-x))`, evaluated as `exp(x) / (1 + exp(x))` for negative x so it stays
-    /// accurate and NaN-free for large |x|.
+    /// `1 / (1 + exp(-x))` ([`crate::math::sigmoid`]; abs error ≤ 1.2e-7, exactly 0 and 1 at
+    /// the far ends, never NaN for a non-NaN x).
     Sigmoid,
     /// `max(x, 0)`; NaN stays NaN and −0 stays −0 (as onnxruntime).
     Relu,
