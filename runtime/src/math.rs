@@ -104,7 +104,7 @@ pub fn exp_fast(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 0.5;
     let y = p * (r * r) + r + 1.0;
     // 2^k = 2^k1 · 2^k2 with both factors normal floats for k in [-150, 128]. NaN lanes give
     // k = 0 after the unchecked conversion is kept in range; their y is NaN already.
