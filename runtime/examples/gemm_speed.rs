@@ -155,15 +155,25 @@ fn main() {
             gemm::gemm_packed_portable(black_box(&a), m, k, &bp, n, ep, &mut out);
             black_box(&out);
         });
+        // As in a model, where every layer has its own weights: 12 copies of B used in turn
+        // (together beyond L1 and most of L2), so B streams from L2 or further.
+        let copies: Vec<Vec<f32>> = (0..12).map(|_| bp.clone()).collect();
+        let mut turn = 0;
+        let tc = time(|| {
+            turn = (turn + 1) % copies.len();
+            gemm::gemm_packed(black_box(&a), m, k, &copies[turn], n, ep, &mut out);
+            black_box(&out);
+        });
         let g = flops / t / 1e9;
         println!(
-            "{:<34} {:>9.2} {:>8.1} {:>6.0}% {:>8.1}G {:>8.1}G",
+            "{:<34} {:>9.2} {:>8.1} {:>6.0}% {:>8.1}G {:>8.1}G {:>8.1}G",
             format!("{name} {m}×{k}·{k}×{n}"),
             t * 1e6,
             g,
             100.0 * g / peak,
             flops / ts / 1e9,
-            flops / tp / 1e9
+            flops / tp / 1e9,
+            flops / tc / 1e9
         );
     }
     attention_speed(filter.as_deref());

@@ -1,8 +1,12 @@
 //! Fused scaled-dot-product attention (ONNX `Attention`, or the MatMul–Softmax–MatMul pattern
-//! the compiler fuses): per head, `Q·Kᵀ` and `P·V` as register-blocked products over a group of
-//! query rows held in the scratch, the masked softmax row by row in between.
+//! the compiler fuses). Short heads (every BLInD attention: 16-wide heads, at most 64 keys) run
+//! a kernel that transposes each head's keys once and then, per group of up to eight query rows,
+//! keeps the scores in registers from `Q·Kᵀ` through the softmax to `P·V`. Longer heads run
+//! `Q·Kᵀ` and `P·V` as register-blocked products over a group of query rows held in the
+//! scratch, the masked softmax row by row in between. Both give the bits of the plain
+//! row-at-a-time loop (the tests compare them).
 
-use crate::gemm::{BSrc, Strided, gemm_strided, mul_acc};
+use crate::gemm::{BSrc, MR, NR, Strided, gemm_strided, madd, mul_acc, row_tiles, transpose_rows};
 use crate::strided::{sub, sub_mut};
 
 /// Sizes of one attention call.
@@ -118,13 +122,41 @@ impl Mask<'_> {
     }
 }
 
-/// Scratch elements for [`attention`] at full speed: the scores of every query row of one head,
-/// `q_len·kv_len`. Less works too, down to one row (`kv_len`): the rows of a head are then
-/// processed `⌊scratch / kv_len⌋` at a time, with identical results (but the keys are
-/// re-packed for every group of rows).
+/// Scratch elements for [`attention`] at full speed. For short heads (`kv_len`, `head_dim` ≤ 64,
+/// `v_head_dim` a multiple of 16 up to 64: every BLInD attention) the transposed keys of one
+/// head, `head_dim·⌈kv_len / 16⌉·16`, for the fused kernel that keeps each group of query rows'
+/// scores in registers; otherwise the scores of every query row of one head, `q_len·kv_len`.
+/// Less works too, down to one row (`kv_len`): the rows of a head are then processed
+/// `⌊scratch / kv_len⌋` at a time, with identical results (but the keys are re-packed for every
+/// group of rows).
 pub const fn attention_scratch_len(dims: &AttnDims) -> usize {
+    if fused_fits(dims) {
+        return fused_scratch_len(dims);
+    }
     let rows = if dims.q_len == 0 { 1 } else { dims.q_len };
     dims.kv_len.saturating_mul(rows)
+}
+
+/// Longest key row, key count and value row of the fused kernel.
+const FUSED_MAX: usize = 64;
+
+/// Panels of 16 keys (or value columns) the fused kernel holds per query row.
+const FUSED_PANELS: usize = FUSED_MAX / NR;
+
+const fn fused_fits(d: &AttnDims) -> bool {
+    d.kv_len > 0
+        && d.kv_len <= FUSED_MAX
+        && d.head_dim > 0
+        && d.head_dim <= FUSED_MAX
+        && d.v_head_dim > 0
+        && d.v_head_dim <= FUSED_MAX
+        && d.v_head_dim.is_multiple_of(NR)
+}
+
+const fn fused_scratch_len(d: &AttnDims) -> usize {
+    d.head_dim
+        .saturating_mul(d.kv_len.div_ceil(NR))
+        .saturating_mul(NR)
 }
 
 /// Scaled-dot-product attention with optional mask, causal masking, grouped-query heads and
@@ -213,6 +245,42 @@ pub fn attention(
         attention(
             q, ql, k, kl, v, vl, out, ol, mask, scores, merged, scale, causal, softcap,
         );
+        return;
+    }
+    if fused_fits(&d) && scores.len() >= fused_scratch_len(&d) {
+        let Some(kt) = scores.get_mut(..fused_scratch_len(&d)) else {
+            return;
+        };
+        let (kt, _) = kt.as_chunks_mut::<NR>();
+        for b in 0..d.batch {
+            for h in 0..d.q_heads {
+                let kvh = h / group;
+                let (Some(kh), Some(vh)) = (k.get(kl.at(b, kvh, 0)..), v.get(vl.at(b, kvh, 0)..))
+                else {
+                    return;
+                };
+                let head = Head {
+                    b,
+                    h,
+                    kh,
+                    vh,
+                    kl,
+                    vl,
+                };
+                let args = FusedArgs {
+                    q,
+                    ql,
+                    mask: &mask,
+                    d: &d,
+                    scale,
+                    causal,
+                    softcap,
+                };
+                if !head_fused(&head, &args, kt, out, ol) {
+                    return;
+                }
+            }
+        }
         return;
     }
     if rows_per_pass < 4 && rows_per_pass < d.q_len {
@@ -460,6 +528,239 @@ fn rows_pass(
         }
     }
     true
+}
+
+/// What every query row of a head shares in the fused kernel.
+struct FusedArgs<'a, 'm> {
+    q: &'a [f32],
+    ql: Layout,
+    mask: &'a Mask<'m>,
+    d: &'a AttnDims,
+    scale: f32,
+    causal: Option<usize>,
+    softcap: f32,
+}
+
+/// Query rows per group of the fused kernel: `rows × ⌈kv_len / 16⌉` score accumulators stay in
+/// registers while `q·kᵀ` runs (24 of the 32 AVX-512 registers at 8 rows and 37 keys).
+const FUSED_ROWS: usize = if MR >= 8 { 8 } else { 4 };
+
+/// One head of the fused kernel (short heads, see [`attention_scratch_len`]): the keys are
+/// transposed once into `kt` (`kt[p·head_dim + c][lane]` = key `16p + lane`, column `c`; zeros
+/// past `kv_len`), then each group of up to [`FUSED_ROWS`] query rows gets its scores in registers
+/// (`Σ_c q[i][c]·kᵀ[c][j]`, ascending `c`), the softmax of [`rows_pass`] on a stack copy, and
+/// `Σ_j p[j]·v[j]` (ascending `j`) with the value rows read in place. Every element sees the
+/// operations of [`row_at_a_time`] in the same order, so the results are bit-identical to it.
+fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], ol: Layout) -> bool {
+    let d = a.d;
+    let panels = d.kv_len.div_ceil(NR);
+    for (p, dst) in kt.chunks_exact_mut(d.head_dim).take(panels).enumerate() {
+        // Keys 16p .. 16p + 16 (rows past `kv_len` stay empty and transpose to zeros).
+        let mut rows: [&[f32]; NR] = [&[]; NR];
+        for (lane, row) in rows.iter_mut().enumerate() {
+            let j = p * NR + lane;
+            if j < d.kv_len {
+                let Some(x) = sub(hd.kh, j.wrapping_mul(hd.kl.row), d.head_dim) else {
+                    return false;
+                };
+                *row = x;
+            }
+        }
+        transpose_rows(&rows, d.head_dim, dst);
+    }
+    let kt = &*kt;
+    let mut ok = true;
+    for (i0, rows) in row_tiles(d.q_len, FUSED_ROWS) {
+        ok = match rows {
+            8 => group::<8>(hd, a, kt, i0, out, ol),
+            7 => group::<7>(hd, a, kt, i0, out, ol),
+            6 => group::<6>(hd, a, kt, i0, out, ol),
+            5 => group::<5>(hd, a, kt, i0, out, ol),
+            4 => group::<4>(hd, a, kt, i0, out, ol),
+            3 => group::<3>(hd, a, kt, i0, out, ol),
+            2 => group::<2>(hd, a, kt, i0, out, ol),
+            _ => (i0..i0 + rows).all(|i| group::<1>(hd, a, kt, i, out, ol)),
+        };
+        if !ok {
+            break;
+        }
+    }
+    ok
+}
+
+/// Query rows `i0..i0 + R` of one head; `false` when an operand is too short.
+fn group<const R: usize>(
+    hd: &Head,
+    a: &FusedArgs,
+    kt: &[[f32; NR]],
+    i0: usize,
+    out: &mut [f32],
+    ol: Layout,
+) -> bool {
+    let d = a.d;
+    let (b, h) = (hd.b, hd.h);
+    let panels = d.kv_len.div_ceil(NR);
+    let mut qrows: [&[f32]; R] = [&[]; R];
+    for (r, row) in qrows.iter_mut().enumerate() {
+        let Some(x) = sub(a.q, a.ql.at(b, h, i0 + r), d.head_dim) else {
+            return false;
+        };
+        *row = x;
+    }
+    // 1. Raw dot products: per panel of 16 keys, an `R × 16` tile held in registers over the
+    // whole `c` loop (the register-blocked product of `crate::gemm` with `k = head_dim`).
+    let mut s = [[[0.0f32; NR]; FUSED_PANELS]; R];
+    for p in 0..panels {
+        let mut t = [[0.0f32; NR]; R];
+        for c in 0..d.head_dim {
+            let Some(kp) = kt.get(p * d.head_dim + c) else {
+                return false;
+            };
+            for (tr, qr) in t.iter_mut().zip(&qrows) {
+                madd(tr, qr.get(c).copied().unwrap_or(0.0), kp);
+            }
+        }
+        for (sr, tr) in s.iter_mut().zip(&t) {
+            if let Some(x) = sr.get_mut(p) {
+                *x = *tr;
+            }
+        }
+    }
+    // 2–3. Scale, mask and softmax each row (as `rows_pass`, on the row's `kv_len` scores).
+    let plain = matches!(a.mask, Mask::None) && a.causal.is_none();
+    let whole = plain && a.softcap <= 0.0;
+    let mut zero_row = [false; R];
+    if whole {
+        zero_row = softmax_panels(&mut s, panels, d.kv_len, a.scale);
+    }
+    for (r, sr) in s.iter_mut().enumerate() {
+        if whole {
+            break;
+        }
+        let Some(row) = sr.as_flattened_mut().get_mut(..d.kv_len) else {
+            return false;
+        };
+        let allowed = if whole {
+            for sj in row.iter_mut() {
+                *sj = *sj * a.scale + 0.0;
+            }
+            true
+        } else {
+            mask_row(
+                row,
+                a.mask,
+                [b, h, i0 + r],
+                a.scale,
+                a.causal,
+                a.softcap,
+                plain,
+            )
+        };
+        let max = crate::norm::row_max(row);
+        if !allowed || max == f32::NEG_INFINITY {
+            row.fill(0.0);
+            zero_row[r] = true;
+            continue;
+        }
+        for sj in row.iter_mut() {
+            *sj = crate::math::exp_fast(*sj - max);
+        }
+        let sum = crate::norm::lane_sum(row, |v| v);
+        if sum != 0.0 {
+            for sj in row.iter_mut() {
+                *sj /= sum;
+            }
+        }
+        zero_row[r] = row.iter().all(|&p| p == 0.0);
+    }
+    // 4. out = p·v per 16 value columns, an `R × 16` tile in registers over the `j` loop, the
+    // value rows read in place.
+    for vc in 0..d.v_head_dim / NR {
+        let mut t = [[0.0f32; NR]; R];
+        for j in 0..d.kv_len {
+            let Some(vv) = sub(hd.vh, j.wrapping_mul(hd.vl.row) + vc * NR, NR)
+                .and_then(|x| x.first_chunk::<NR>())
+            else {
+                return false;
+            };
+            for (tr, sr) in t.iter_mut().zip(&s) {
+                let p = sr.as_flattened().get(j).copied().unwrap_or(0.0);
+                madd(tr, p, vv);
+            }
+        }
+        for (r, tr) in t.iter().enumerate() {
+            let Some(dst) = sub_mut(out, ol.at(b, h, i0 + r) + vc * NR, NR) else {
+                return false;
+            };
+            if zero_row[r] {
+                dst.fill(0.0);
+            } else {
+                dst.copy_from_slice(tr);
+            }
+        }
+    }
+    true
+}
+
+/// The unmasked softmax of `R` rows of raw scores held as `panels` panels of 16 (`n` valid
+/// scores per row, the lanes past them ignored and left 0), whole vectors at a time and each
+/// step for every row before the next (the rows' latency chains overlap): `s·scale + 0`, the
+/// maximum, `exp_fast(s − max)`, the sum in the order of [`crate::norm::lane_sum`] (lanes over
+/// the full panels, folded, then the tail one by one), the division. The same values as
+/// [`row_at_a_time`] (a row holding a NaN comes out all NaN in both, possibly with other NaN
+/// payloads). Returns which rows are all zeros (their maximum is −inf).
+#[inline(always)]
+fn softmax_panels<const R: usize>(
+    s: &mut [[[f32; NR]; FUSED_PANELS]; R],
+    panels: usize,
+    n: usize,
+    scale: f32,
+) -> [bool; R] {
+    let panels = panels.min(FUSED_PANELS);
+    let mut max = [f32::NEG_INFINITY; R];
+    for (sr, mr) in s.iter_mut().zip(max.iter_mut()) {
+        let mut m = [f32::NEG_INFINITY; NR];
+        for (p, sp) in sr.iter_mut().take(panels).enumerate() {
+            for (l, (v, ml)) in sp.iter_mut().zip(m.iter_mut()).enumerate() {
+                let x = *v * scale + 0.0;
+                *v = if p * NR + l < n { x } else { f32::NEG_INFINITY };
+                *ml = if *ml > *v { *ml } else { *v };
+            }
+        }
+        *mr = crate::norm::tree16(m, |a, b| if a > b { a } else { b });
+    }
+    let full = n / NR;
+    let mut sum = [0.0f32; R];
+    for ((sr, &mr), sum) in s.iter_mut().zip(&max).zip(sum.iter_mut()) {
+        let mut lanes = [0.0f32; NR];
+        for (p, sp) in sr.iter_mut().take(panels).enumerate() {
+            for (v, ll) in sp.iter_mut().zip(lanes.iter_mut()) {
+                *v = crate::math::exp_fast(*v - mr);
+                if p < full {
+                    *ll += *v;
+                }
+            }
+        }
+        *sum = crate::norm::tree16(lanes, |a, b| a + b);
+    }
+    for (sr, sum) in s.iter().zip(sum.iter_mut()) {
+        if let Some(tail) = sr.get(full) {
+            for &v in tail.iter().take(n % NR) {
+                *sum += v;
+            }
+        }
+    }
+    let mut zero = [false; R];
+    for ((sr, &sum), (&mr, z)) in s.iter_mut().zip(&sum).zip(max.iter().zip(zero.iter_mut())) {
+        // exp(−inf − (−inf)) is NaN: a row whose maximum is −inf is zeros, as in `rows_pass`.
+        *z = mr == f32::NEG_INFINITY;
+        for sp in sr.iter_mut().take(panels) {
+            for v in sp.iter_mut() {
+                *v = if *z { 0.0 } else { *v / sum };
+            }
+        }
+    }
+    zero
 }
 
 /// Scales (and softcaps) one row of raw scores and applies the mask and causal limit: excluded
@@ -817,6 +1118,29 @@ mod tests {
         assert_close(&out, &want, 2e-6);
     }
 
+    /// The BLInD heads (and the other short shapes of the test below) take the fused kernel:
+    /// its scratch is the transposed keys, not the scores.
+    #[test]
+    fn short_heads_take_the_fused_kernel() {
+        for (d, fused) in [
+            (dims(1, 4, 4, 37, 37, 16, 16), true),
+            (dims(10, 4, 4, 10, 37, 16, 16), true),
+            (dims(10, 4, 4, 10, 10, 16, 16), true),
+            (dims(2, 2, 1, 9, 64, 64, 32), true),
+            (dims(1, 1, 1, 3, 65, 16, 16), false),
+            (dims(2, 4, 2, 3, 7, 8, 5), false),
+            (dims(1, 2, 2, 3, 0, 4, 4), false),
+        ] {
+            assert_eq!(fused_fits(&d), fused, "{d:?}");
+            let want = if fused {
+                d.head_dim * d.kv_len.div_ceil(16) * 16
+            } else {
+                d.q_len * d.kv_len
+            };
+            assert_eq!(attention_scratch_len(&d), want, "{d:?}");
+        }
+    }
+
     #[test]
     fn matches_naive_with_masks_causal_gqa_softcap() {
         let mut rng = Rng::new(40);
@@ -828,6 +1152,9 @@ mod tests {
             dims(1, 2, 2, 10, 37, 16, 16),
             dims(1, 2, 1, 37, 37, 16, 16),
             dims(2, 1, 1, 10, 300, 20, 17),
+            dims(2, 2, 1, 9, 64, 64, 32),
+            dims(1, 1, 1, 11, 17, 7, 48),
+            dims(1, 1, 1, 3, 65, 16, 16),
             dims(1, 2, 2, 3, 0, 4, 4),
         ];
         for d in cases {

@@ -343,7 +343,7 @@ pub fn mul_acc(acc: f32, a: f32, b: f32) -> f32 {
 /// `acc[j] = mul_acc(acc[j], a, b[j])` for one row of a tile: the only arithmetic of the
 /// product.
 #[inline(always)]
-fn madd(acc: &mut [f32; NR], a: f32, b: &[f32; NR]) {
+pub(crate) fn madd(acc: &mut [f32; NR], a: f32, b: &[f32; NR]) {
     #[cfg(all(
         target_arch = "x86_64",
         target_feature = "fma",
@@ -475,7 +475,7 @@ macro_rules! with_rows {
 }
 
 /// Balanced row tiles: `(first row, rows)` with at most `mr` rows each.
-fn row_tiles(m: usize, mr: usize) -> impl Iterator<Item = (usize, usize)> {
+pub(crate) fn row_tiles(m: usize, mr: usize) -> impl Iterator<Item = (usize, usize)> {
     let mr = mr.clamp(1, MAX_MR);
     let tiles = m.div_ceil(mr);
     let base = m.checked_div(tiles).unwrap_or(0);
@@ -489,7 +489,7 @@ fn row_tiles(m: usize, mr: usize) -> impl Iterator<Item = (usize, usize)> {
 /// `dst[kk][r] = rows[r][kk]` for `kk < kc` (a row shorter than `kc` reads as zeros). Sixteen
 /// columns at a time: contiguous loads from each row, then one transposed block out.
 #[inline]
-fn transpose_rows<const R: usize>(rows: &[&[f32]; R], kc: usize, dst: &mut [[f32; R]]) {
+pub(crate) fn transpose_rows<const R: usize>(rows: &[&[f32]; R], kc: usize, dst: &mut [[f32; R]]) {
     let (blocks, tail) = dst.as_chunks_mut::<16>();
     let mut c = 0;
     for blk in blocks.iter_mut().take(kc / 16) {
