@@ -864,34 +864,48 @@ mod lower {
         }
     }
 
+    impl super::Attention {
+        /// The Q, K and V operand types (unpacked from a packed Q|K|V input) and the query and
+        /// key/value head counts.
+        fn operands(&self, n: &NodeView) -> OpResult<([TensorType; 3], usize, usize)> {
+            let [q, k, v] = match self.packed_qkv {
+                Some(w) => super::Attention::unpacked_types(w, n.in_ty(0)?)?,
+                None => [n.in_ty(0)?.clone(), n.in_ty(1)?.clone(), n.in_ty(2)?.clone()],
+            };
+            let (qh, kvh) = if q.rank() == 4 {
+                (q.shape[1], k.shape.get(1).copied().unwrap_or(0))
+            } else {
+                (self.q_num_heads.unwrap_or(0), self.kv_num_heads.unwrap_or(0))
+            };
+            Ok(([q, k, v], qh, kvh))
+        }
+    }
+
     impl Lower for super::Attention {
         fn scratch(&self, n: &NodeView) -> Vec<(DType, usize)> {
-            // Rows of scores: `attention_scratch_len` of the call's dimensions.
-            let dims = (|| {
-                let q = n.in_ty(0).ok()?;
-                // Packed Q|K|V: K has Q's rows.
-                let k = if self.packed_qkv.is_some() { q } else { n.in_ty(1).ok()? };
-                let rank = q.rank();
-                let mut q_len = q.shape[rank.checked_sub(2)?];
-                let kv_len = k.shape[k.rank().checked_sub(2)?];
-                // K / V of batch 1 for a larger query batch: the kernel runs the batch's
-                // queries as one sequence (without a mask), so the rows of all of them.
-                if k.shape[0] == 1 && q.shape[0] > 1 && !n.has_input(3) && !self.is_causal {
-                    q_len = q_len.saturating_mul(q.shape[0]);
-                }
-                Some(blind_runtime::attention::AttnDims {
-                    batch: 1,
-                    q_heads: 1,
-                    kv_heads: 1,
-                    q_len,
+            // `attention_scratch_len` of the call's dimensions, as the kernel sees them: K / V
+            // of batch 1 for a larger query batch (without a mask or causal limit) run the
+            // batch's queries as one sequence.
+            let dims = (|| -> OpResult<blind_runtime::attention::AttnDims> {
+                let ([q, k, v], qh, kvh) = self.operands(n)?;
+                let (_, batch, q_len, head_dim) = attn_layout(&q, qh)?;
+                let (_, kb, kv_len, _) = attn_layout(&k, kvh)?;
+                let (_, _, _, v_head_dim) = attn_layout(&v, kvh)?;
+                let merged = kb == 1 && batch > 1 && !n.has_input(3) && !self.is_causal;
+                Ok(blind_runtime::attention::AttnDims {
+                    batch: if merged { 1 } else { batch },
+                    q_heads: qh,
+                    kv_heads: kvh,
+                    q_len: if merged { q_len.saturating_mul(batch) } else { q_len },
                     kv_len,
-                    head_dim: 1,
-                    v_head_dim: 1,
+                    head_dim,
+                    v_head_dim,
                 })
             })();
-            dims.map_or_else(Vec::new, |d| {
-                vec![(DType::F32, blind_runtime::attention::attention_scratch_len(&d))]
-            })
+            dims.map_or_else(
+                |_| Vec::new(),
+                |d| vec![(DType::F32, blind_runtime::attention::attention_scratch_len(&d))],
+            )
         }
 
         fn lower(&self, cx: &mut LowerCx) -> OpResult<TokenStream> {
@@ -911,23 +925,11 @@ mod lower {
             if matches!(self.softmax_precision, Some(d) if d != DType::F32) {
                 return Err(OpError::new("only an f32 softmax is lowered"));
             }
-            let [q, k, v] = match self.packed_qkv {
-                Some(w) => super::Attention::unpacked_types(w, cx.view.in_ty(0)?)?,
-                None => [
-                    cx.view.in_ty(0)?.clone(),
-                    cx.view.in_ty(1)?.clone(),
-                    cx.view.in_ty(2)?.clone(),
-                ],
-            };
+            let ([q, k, v], qh, kvh) = self.operands(&cx.view)?;
             let out = cx.view.out_ty(0)?.clone();
             if q.dtype != DType::F32 {
                 return Err(OpError::new("only f32 operands are lowered"));
             }
-            let (qh, kvh) = if q.rank() == 4 {
-                (q.shape[1], k.shape[1])
-            } else {
-                (self.q_num_heads.unwrap_or(0), self.kv_num_heads.unwrap_or(0))
-            };
             let (mut ql, batch, q_len, head_dim) = attn_layout(&q, qh)?;
             let (mut kl, kb, kv_len, _) = attn_layout(&k, kvh)?;
             let (mut vl, _, _, v_dim) = attn_layout(&v, kvh)?;
