@@ -7,7 +7,9 @@ use blind_compiler::codegen::{self, Generated, Options};
 use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::ir::Graph;
 use blind_compiler::onnx::Source;
-use blind_compiler::onnx::proto::{GraphProto, ModelProto, OperatorSetIdProto};
+use blind_compiler::onnx::proto::{
+    AttributeProto, GraphProto, ModelProto, OperatorSetIdProto, attribute_proto::AttributeType,
+};
 use blind_compiler::passes;
 
 mod common;
@@ -76,6 +78,64 @@ fn snapshot_broadcast_add() {
 #[test]
 fn snapshot_gemm_with_bias() {
     check("gemm_bias", &node_test("test_gemm_default_matrix_bias"));
+}
+
+/// One opset-23 `Attention` of 3-D `[1, len, 64]` operands with 4 heads of 16 (the encoder's
+/// self-attention when `len` = 37).
+fn attention_3d(q_len: i64, kv_len: i64) -> Graph {
+    let mut att = node("Attention", "attention", &["q", "k", "v"], &["y"]);
+    for name in ["q_num_heads", "kv_num_heads"] {
+        att.attribute.push(AttributeProto {
+            name: Some(name.into()),
+            r#type: Some(AttributeType::Int as i32),
+            i: Some(4),
+            ..Default::default()
+        });
+    }
+    let m = ModelProto {
+        ir_version: Some(10),
+        opset_import: vec![OperatorSetIdProto {
+            domain: Some(String::new()),
+            version: Some(23),
+        }],
+        graph: Some(GraphProto {
+            name: Some("attention".into()),
+            node: vec![att],
+            input: vec![
+                value_info("q", 1, &[Some(1), Some(q_len), Some(64)]),
+                value_info("k", 1, &[Some(1), Some(kv_len), Some(64)]),
+                value_info("v", 1, &[Some(1), Some(kv_len), Some(64)]),
+            ],
+            output: vec![value_info("y", 1, &[Some(1), Some(q_len), Some(64)])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let mut g = import::import(
+        &m,
+        &Source::bytes("attention.onnx"),
+        &ImportOptions::default(),
+    )
+    .unwrap();
+    passes::simplify(&mut g).unwrap();
+    g
+}
+
+/// The attention call gets the scratch its kernel wants for the call's real head widths: the
+/// transposed keys of one head (16 · ⌈kv_len / 16⌉ · 16 floats) for short heads, the scores of
+/// one head (q_len · kv_len) for long ones.
+#[test]
+fn attention_scratch_follows_the_head_widths() {
+    for (q_len, kv_len, scratch) in [(37, 37, 16 * 3 * 16), (10, 10, 16 * 16), (3, 80, 3 * 80)] {
+        let out = generate(&attention_3d(q_len, kv_len), "attention");
+        // The output is the caller's: the arena holds the scratch alone (rounded to 64 bytes).
+        let bytes = 4 * scratch;
+        assert!(
+            out.report.arena_bytes >= bytes && out.report.arena_bytes < bytes + 64,
+            "{q_len}×{kv_len}: arena {} bytes, want {bytes} bytes of scratch",
+            out.report.arena_bytes
+        );
+    }
 }
 
 #[test]
