@@ -4,7 +4,7 @@
 //! evaluates the same formulas (FreeBSD `e_expf.c`, as ported by `libm` 0.2) with every branch
 //! turned into a select, so a loop over a slice vectorises, and every result is bit-identical to
 //! `libm::expf` (the tests sweep the whole `f32` range); the ONNX `Exp` op uses it.
-//! [`exp_fast`] (≤ 2 ulp, no division: about 1.6× the speed of [`expf`] on a slice) is the
+//! [`exp_fast`] (≤ 2 ulp, no division: about 1.8× the speed of [`expf`] on a slice) is the
 //! exponential inside softmax, [`sigmoid`] and [`tanh`], where the last bit is not the
 //! contract and the time is: the GRU gates and the attention scores spend most of their
 //! non-GEMM time there.
@@ -81,7 +81,8 @@ pub fn expf(x: f32) -> f32 {
 }
 
 /// `e^x` for the places where a last-bit difference from `libm` does not matter (softmax,
-/// sigmoid, tanh): branch-free and division-free, so a slice of it runs at several times the
+/// sigmoid, tanh): branch-free and division-free, its polynomial in fused multiply-adds on FMA
+/// builds (like every product of [`crate::gemm`]), so a slice of it runs at about 1.8× the
 /// speed of [`expf`]. Cody–Waite reduction `x = k·ln2 + r` with `k = round(x / ln2)` and
 /// `|r| ≤ ln2 / 2`, `e^r` by Cephes' degree-7 polynomial (`1 + r + r²·P(r)`), then `2^k` in
 /// two factors so that subnormal results come out too. Relative error ≤ 2 ulp over all `f32`
@@ -100,11 +101,11 @@ pub fn exp_fast(x: f32) -> f32 {
     let kf = (xc * LOG2E + ROUND) - ROUND;
     let r = (xc - kf * C1) - kf * C2;
     let mut p = 1.987_569_1e-4f32;
-    p = p * r + 1.398_2e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 0.5;
+    p = fma(p, r, 1.398_2e-3);
+    p = fma(p, r, 8.333_452e-3);
+    p = fma(p, r, 4.166_579_6e-2);
+    p = fma(p, r, 1.666_666_5e-1);
+    p = fma(p, r, 0.5);
     let y = p * (r * r) + r + 1.0;
     // 2^k = 2^k1 · 2^k2 with both factors normal floats for k in [-150, 128]. NaN lanes give
     // k = 0 after the unchecked conversion is kept in range; their y is NaN already.
@@ -125,9 +126,17 @@ pub fn exp_fast(x: f32) -> f32 {
     }
 }
 
+/// `a·b + c` as the products of [`crate::gemm`] compute it ([`crate::gemm::mul_acc`]: one
+/// rounding on FMA builds, two elsewhere); LLVM vectorises a loop of it into vector FMAs.
+#[inline(always)]
+fn fma(a: f32, b: f32, c: f32) -> f32 {
+    crate::gemm::mul_acc(c, a, b)
+}
+
 /// `erf(x)`, branch-free (vectorises): a rational minimax approximation `x·P(x²)/Q(x²)` on
 /// `|x| ≤ 4` (the argument is clamped there; `1 − erf(4) < 1.6e-8`, so `|x| ≥ 4` gives ±1),
-/// evaluated in `f32`, result clamped to `[−1, 1]`. Max abs error vs `libm::erff` ≤ 5e-7 over
+/// evaluated in `f32` (Horner steps as fused multiply-adds on FMA builds), result clamped to
+/// `[−1, 1]`. Max abs error vs `libm::erff` ≤ 5e-7 over
 /// all `f32` (tested, 4.8e-7 seen: the rounding of the `f32` evaluation near ±1).
 /// NaN → NaN, ±inf → ±1. Not bit-identical to `libm::erff`.
 #[inline(always)]
@@ -137,17 +146,17 @@ pub fn erf(x: f32) -> f32 {
     let x2 = xc * xc;
     // Odd numerator, even denominator (monomial coefficients, Horner form).
     let mut p = -2.726_142_3e-10f32;
-    p = p * x2 + 2.770_681_4e-8;
-    p = p * x2 + -2.101_024e-6;
-    p = p * x2 + -5.692_506_4e-5;
-    p = p * x2 + -7.349_906_3e-4;
-    p = p * x2 + -2.954_6e-3;
-    p = p * x2 + -1.609_603_3e-2;
+    p = fma(p, x2, 2.770_681_4e-8);
+    p = fma(p, x2, -2.101_024e-6);
+    p = fma(p, x2, -5.692_506_4e-5);
+    p = fma(p, x2, -7.349_906_3e-4);
+    p = fma(p, x2, -2.954_6e-3);
+    p = fma(p, x2, -1.609_603_3e-2);
     let mut q = -1.456_607_2e-5f32;
-    q = q * x2 + -2.133_740_6e-4;
-    q = q * x2 + -1.682_827e-3;
-    q = q * x2 + -7.373_329e-3;
-    q = q * x2 + -1.426_474e-2;
+    q = fma(q, x2, -2.133_740_6e-4);
+    q = fma(q, x2, -1.682_827e-3);
+    q = fma(q, x2, -7.373_329e-3);
+    q = fma(q, x2, -1.426_474e-2);
     let y = (xc * p / q).clamp(-1.0, 1.0);
     // At the clamp bound the rational's rounding gives 1 − 6e-8; erf(±4) rounds to ±1.
     if x2 >= 16.0 { 1.0f32.copysign(xc) } else { y }
