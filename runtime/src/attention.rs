@@ -252,41 +252,52 @@ pub fn attention(
             return;
         };
         let (kt, _) = kt.as_chunks_mut::<NR>();
-        for b in 0..d.batch {
-            for h in 0..d.q_heads {
-                let kvh = h / group;
-                let (Some(kh), Some(vh)) = (k.get(kl.at(b, kvh, 0)..), v.get(vl.at(b, kvh, 0)..))
-                else {
-                    return;
-                };
-                let head = Head {
-                    b,
-                    h,
-                    kh,
-                    vh,
-                    kl,
-                    vl,
-                };
-                let args = FusedArgs {
-                    q,
-                    ql,
-                    mask: &mask,
-                    d: &d,
-                    scale,
-                    causal,
-                    softcap,
-                };
-                if !head_fused(&head, &args, kt, out, ol) {
-                    return;
-                }
-            }
-        }
+        let args = FusedArgs {
+            q,
+            ql,
+            mask: &mask,
+            d: &d,
+            scale,
+            causal,
+            softcap,
+        };
+        each_head(&d, [k, v], [kl, vl], |head| {
+            head_fused(&head, &args, kt, out, ol)
+        });
         return;
     }
     if rows_per_pass < 4 && rows_per_pass < d.q_len {
         row_at_a_time(
             q, ql, k, kl, v, vl, out, ol, mask, scores, dims, scale, causal, softcap,
         );
+        return;
+    }
+    each_head(&d, [k, v], [kl, vl], |head| {
+        let mut i0 = 0;
+        while i0 < d.q_len {
+            let nr = rows_per_pass.min(d.q_len - i0);
+            let rows = [i0, nr];
+            if !rows_pass(
+                &head, q, ql, out, ol, &mask, scores, &d, rows, scale, causal, softcap,
+            ) {
+                return false;
+            }
+            i0 += nr;
+        }
+        true
+    });
+}
+
+/// Calls `f` with the key and value rows of every (batch, query head) in order, until it
+/// returns `false` or an operand is too short.
+fn each_head<'a>(
+    d: &AttnDims,
+    [k, v]: [&'a [f32]; 2],
+    [kl, vl]: [Layout; 2],
+    mut f: impl FnMut(Head<'a>) -> bool,
+) {
+    let group = d.q_heads.checked_div(d.kv_heads).unwrap_or(0);
+    if group == 0 {
         return;
     }
     for b in 0..d.batch {
@@ -296,34 +307,16 @@ pub fn attention(
             else {
                 return;
             };
-            let mut i0 = 0;
-            while i0 < d.q_len {
-                let nr = rows_per_pass.min(d.q_len - i0);
-                let head = Head {
-                    b,
-                    h,
-                    kh,
-                    vh,
-                    kl,
-                    vl,
-                };
-                if !rows_pass(
-                    &head,
-                    q,
-                    ql,
-                    out,
-                    ol,
-                    &mask,
-                    scores,
-                    &d,
-                    [i0, nr],
-                    scale,
-                    causal,
-                    softcap,
-                ) {
-                    return;
-                }
-                i0 += nr;
+            let head = Head {
+                b,
+                h,
+                kh,
+                vh,
+                kl,
+                vl,
+            };
+            if !f(head) {
+                return;
             }
         }
     }

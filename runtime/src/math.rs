@@ -216,14 +216,37 @@ mod tests {
         );
     }
 
-    #[test]
-    fn expf_matches_libm_on_a_sweep_and_edges() {
-        // Every 61st bit pattern: all exponents, both signs, NaNs and infinities.
+    /// The inputs both exponentials are checked on: every 61st bit pattern (all exponents,
+    /// both signs, NaNs and infinities), [−110, 95) in steps of 1e-3 (subnormal results, the
+    /// region softmax lives in, overflow) and the special values.
+    fn exp_sweep(mut f: impl FnMut(f32)) {
         let mut b = 0u32;
         while let Some(next) = b.checked_add(61) {
-            same(f32::from_bits(b));
+            f(f32::from_bits(b));
             b = next;
         }
+        let mut x = -110.0f32;
+        while x < 95.0 {
+            f(x);
+            x += 1.0e-3;
+        }
+        for x in [
+            0.0,
+            -0.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE,
+            88.722_83,
+            88.722_84,
+        ] {
+            f(x);
+        }
+    }
+
+    #[test]
+    fn expf_matches_libm_on_a_sweep_and_edges() {
+        exp_sweep(same);
         // A few ulps around each threshold of the algorithm.
         for edge in [
             0x3900_0000u32,
@@ -240,22 +263,6 @@ mod tests {
                     same(f32::from_bits(edge.saturating_sub(d) | sign));
                 }
             }
-        }
-        // Subnormal results and the region softmax lives in.
-        let mut x = -110.0f32;
-        while x < 5.0 {
-            same(x);
-            x += 1.0e-3;
-        }
-        for x in [
-            0.0,
-            -0.0,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::NAN,
-            f32::MIN_POSITIVE,
-        ] {
-            same(x);
         }
         // A million random bit patterns with |x| < 128 (where all the arithmetic happens).
         let mut rng = crate::test_support::Rng::new(80);
@@ -305,27 +312,7 @@ mod tests {
                 worst = worst.max(d);
             }
         };
-        let mut b = 0u32;
-        while let Some(next) = b.checked_add(61) {
-            check(f32::from_bits(b));
-            b = next;
-        }
-        let mut x = -110.0f32;
-        while x < 95.0 {
-            check(x);
-            x += 1.0e-3;
-        }
-        for x in [
-            0.0,
-            -0.0,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::NAN,
-            88.722_83,
-            88.722_84,
-        ] {
-            check(x);
-        }
+        exp_sweep(&mut check);
         std::println!("exp_fast: worst {worst} ulp");
         assert_eq!(exp_fast(0.0), 1.0);
         assert_eq!(exp_fast(f32::NEG_INFINITY), 0.0);
