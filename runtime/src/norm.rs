@@ -77,34 +77,51 @@ pub fn layer_norm_stats(
         return;
     }
     let n_cols = cols as f32;
-    for (r, (xr, or)) in x
-        .chunks_exact(cols)
-        .zip(out.chunks_exact_mut(cols))
-        .take(rows)
-        .enumerate()
+    // Four rows at a time, each step for all of them before the next: a row's statistics are
+    // one long dependency chain (sum, fold, mean, squared deviations, fold, sqrt, divide), and
+    // the rows' chains overlap. Every value is computed as the per-row formula above.
+    const ROWS: usize = 4;
+    let mut r0 = 0;
+    for (xg, og) in x
+        .chunks(ROWS * cols)
+        .zip(out.chunks_mut(ROWS * cols))
+        .take(rows.div_ceil(ROWS))
     {
-        let mu = lane_sum(xr, |v| v) / n_cols;
-        let var = lane_sum(xr, |v| (v - mu) * (v - mu)) / n_cols;
-        let is = 1.0 / libm::sqrtf(var + epsilon);
-        for (o, &v) in or.iter_mut().zip(xr) {
-            *o = (v - mu) * is;
+        let nr = xg.len() / cols;
+        let xs: [&[f32]; ROWS] =
+            core::array::from_fn(|i| xg.get(i * cols..(i + 1) * cols).unwrap_or_default());
+        let mut mu = [0.0f32; ROWS];
+        for (m, xr) in mu.iter_mut().zip(&xs).take(nr) {
+            *m = lane_sum(xr, |v| v) / n_cols;
         }
-        if let Some(s) = scale {
-            for (o, &g) in or.iter_mut().zip(s) {
-                *o *= g;
+        let mut is = [0.0f32; ROWS];
+        for ((i, xr), &m) in is.iter_mut().zip(&xs).zip(&mu).take(nr) {
+            let var = lane_sum(xr, |v| (v - m) * (v - m)) / n_cols;
+            *i = 1.0 / libm::sqrtf(var + epsilon);
+        }
+        let stats = xs.iter().zip(mu.iter().zip(&is));
+        for (r, (or, (xr, (&m, &i)))) in og.chunks_exact_mut(cols).zip(stats).enumerate() {
+            for (o, &v) in or.iter_mut().zip(*xr) {
+                *o = (v - m) * i;
+            }
+            if let Some(s) = scale {
+                for (o, &g) in or.iter_mut().zip(s) {
+                    *o *= g;
+                }
+            }
+            if let Some(b) = bias {
+                for (o, &bv) in or.iter_mut().zip(b) {
+                    *o += bv;
+                }
+            }
+            if let Some(mo) = mean.as_deref_mut().and_then(|mo| mo.get_mut(r0 + r)) {
+                *mo = m;
+            }
+            if let Some(so) = inv_std.as_deref_mut().and_then(|so| so.get_mut(r0 + r)) {
+                *so = i;
             }
         }
-        if let Some(b) = bias {
-            for (o, &bv) in or.iter_mut().zip(b) {
-                *o += bv;
-            }
-        }
-        if let Some(m) = mean.as_deref_mut().and_then(|m| m.get_mut(r)) {
-            *m = mu;
-        }
-        if let Some(s) = inv_std.as_deref_mut().and_then(|s| s.get_mut(r)) {
-            *s = is;
-        }
+        r0 += nr;
     }
 }
 
@@ -334,6 +351,44 @@ mod tests {
         assert_close(&out, &[-1.069_041_4, -0.267_260_28, 1.336_301_8], 1e-6);
         assert_close(&mean, &[2.333_333_3], 1e-7);
         assert_close(&is, &[0.801_781_06], 1e-7);
+    }
+
+    /// Rows normalised four at a time give the bits of each row normalised alone, statistics
+    /// included.
+    #[test]
+    fn layer_norm_groups_of_rows_equal_single_rows() {
+        let mut rng = Rng::new(21);
+        let (rows, cols) = (37, 64);
+        let x: Vec<f32> = rng.vec(rows * cols).iter().map(|v| v * 3.0 + 1.0).collect();
+        let (g, b) = (rng.vec(cols), rng.vec(cols));
+        let mut out = vec![0.0; x.len()];
+        let (mut mean, mut inv) = (vec![0.0; rows], vec![0.0; rows]);
+        ok(|| {
+            let (m, i) = (Some(&mut mean[..]), Some(&mut inv[..]));
+            layer_norm_stats(&x, Some(&g), Some(&b), &mut out, m, i, rows, cols, 1e-5)
+        });
+        for r in 0..rows {
+            let mut one = vec![0.0; cols];
+            let (mut m1, mut i1) = ([0.0f32], [0.0f32]);
+            let xr = &x[r * cols..(r + 1) * cols];
+            layer_norm_stats(
+                xr,
+                Some(&g),
+                Some(&b),
+                &mut one,
+                Some(&mut m1),
+                Some(&mut i1),
+                1,
+                cols,
+                1e-5,
+            );
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&out[r * cols..(r + 1) * cols]), bits(&one), "row {r}");
+            assert_eq!(
+                (mean[r].to_bits(), inv[r].to_bits()),
+                (m1[0].to_bits(), i1[0].to_bits())
+            );
+        }
     }
 
     #[test]
