@@ -1,7 +1,9 @@
 //! Fused scaled-dot-product attention (ONNX `Attention`, or the MatMul–Softmax–MatMul pattern
 //! the compiler fuses). Short heads (every BLInD attention: 16-wide heads, at most 64 keys) run
 //! a kernel that transposes each head's keys once and then, per group of up to eight query rows,
-//! keeps the scores in registers from `Q·Kᵀ` through the softmax to `P·V`. Longer heads run
+//! runs `Q·Kᵀ` as register tiles, the softmax on the group's scores in a small stack buffer
+//! (whole vectors, all rows step by step) and `P·V` as register tiles, with no pass through the
+//! scratch. Longer heads run
 //! `Q·Kᵀ` and `P·V` as register-blocked products over a group of query rows held in the
 //! scratch, the masked softmax row by row in between. Both give the bits of the plain
 //! row-at-a-time loop (the tests compare them).
@@ -125,7 +127,7 @@ impl Mask<'_> {
 /// Scratch elements for [`attention`] at full speed. For short heads (`kv_len`, `head_dim` ≤ 64,
 /// `v_head_dim` a multiple of 16 up to 64: every BLInD attention) the transposed keys of one
 /// head, `head_dim·⌈kv_len / 16⌉·16`, for the fused kernel that keeps each group of query rows'
-/// scores in registers; otherwise the scores of every query row of one head, `q_len·kv_len`.
+/// scores on its stack; otherwise the scores of every query row of one head, `q_len·kv_len`.
 /// Less works too, down to one row (`kv_len`): the rows of a head are then processed
 /// `⌊scratch / kv_len⌋` at a time, with identical results (but the keys are re-packed for every
 /// group of rows).
@@ -534,14 +536,16 @@ struct FusedArgs<'a, 'm> {
     softcap: f32,
 }
 
-/// Query rows per group of the fused kernel: `rows × ⌈kv_len / 16⌉` score accumulators stay in
-/// registers while `q·kᵀ` runs (24 of the 32 AVX-512 registers at 8 rows and 37 keys).
+/// Query rows per group of the fused kernel: the register tiles of `q·kᵀ` and `p·v` are
+/// `rows × 16` (8 accumulators of the 32 AVX-512 registers), and the more rows a group has,
+/// the more independent chains its softmax steps overlap.
 const FUSED_ROWS: usize = if MR >= 8 { 8 } else { 4 };
 
 /// One head of the fused kernel (short heads, see [`attention_scratch_len`]): the keys are
 /// transposed once into `kt` (`kt[p·head_dim + c][lane]` = key `16p + lane`, column `c`; zeros
-/// past `kv_len`), then each group of up to [`FUSED_ROWS`] query rows gets its scores in registers
-/// (`Σ_c q[i][c]·kᵀ[c][j]`, ascending `c`), the softmax of [`rows_pass`] on a stack copy, and
+/// past `kv_len`), then each group of up to [`FUSED_ROWS`] query rows gets its scores from
+/// register tiles (`Σ_c q[i][c]·kᵀ[c][j]`, ascending `c`), the softmax of [`rows_pass`] on a
+/// stack copy, and
 /// `Σ_j p[j]·v[j]` (ascending `j`) with the value rows read in place. Every element sees the
 /// operations of [`row_at_a_time`] in the same order, so the results are bit-identical to it.
 fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], ol: Layout) -> bool {
