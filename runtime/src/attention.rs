@@ -675,7 +675,7 @@ fn group<const R: usize>(
     for vc in 0..d.v_head_dim / NR {
         let mut t = [[0.0f32; NR]; R];
         for j in 0..d.kv_len {
-            let Some(vv) = sub(hd.vh, j.wrapping_mul(hd.vl.row) + vc * NR, NR)
+            let Some(vv) = sub(hd.vh, j.wrapping_mul(hd.vl.row).wrapping_add(vc * NR), NR)
                 .and_then(|x| x.first_chunk::<NR>())
             else {
                 return false;
@@ -686,7 +686,7 @@ fn group<const R: usize>(
             }
         }
         for (r, tr) in t.iter().enumerate() {
-            let Some(dst) = sub_mut(out, ol.at(b, h, i0 + r) + vc * NR, NR) else {
+            let Some(dst) = sub_mut(out, ol.at(b, h, i0 + r).wrapping_add(vc * NR), NR) else {
                 return false;
             };
             if zero_row[r] {

@@ -82,14 +82,17 @@ pub fn layer_norm_stats(
     // the rows' chains overlap. Every value is computed as the per-row formula above.
     const ROWS: usize = 4;
     let mut r0 = 0;
+    let group = ROWS.saturating_mul(cols);
     for (xg, og) in x
-        .chunks(ROWS * cols)
-        .zip(out.chunks_mut(ROWS * cols))
+        .chunks(group)
+        .zip(out.chunks_mut(group))
         .take(rows.div_ceil(ROWS))
     {
         let nr = xg.len() / cols;
-        let xs: [&[f32]; ROWS] =
-            core::array::from_fn(|i| xg.get(i * cols..(i + 1) * cols).unwrap_or_default());
+        let mut xs: [&[f32]; ROWS] = [&[]; ROWS];
+        for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
+            *xr = row;
+        }
         let mut mu = [0.0f32; ROWS];
         for (m, xr) in mu.iter_mut().zip(&xs).take(nr) {
             *m = lane_sum(xr, |v| v) / n_cols;
