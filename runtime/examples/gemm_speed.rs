@@ -343,6 +343,9 @@ fn attention_speed(filter: Option<&str>) {
     let cases: &[(&str, usize, usize, usize)] = &[
         ("attn encoder self 37×37", 1, 37, 37),
         ("attn flow cross 10×37 ×10", 10, 10, 37),
+        // The flow head's hoisted keys and values are shared by the 10 candidates: their 100
+        // query rows meet one set of keys (the kernel merges the batch into the rows).
+        ("attn flow cross 100×37 shared K/V", 1, 100, 37),
         ("attn flow self 10×10 ×10", 10, 10, 10),
     ];
     let mut rng = Rng(0x2545_F491_4F6C_DD1D);

@@ -490,7 +490,7 @@ fn rows_pass(
         }
     }
     for sj in s.iter_mut() {
-        *sj = crate::math::exp_fast(*sj);
+        *sj = crate::math::exp_nonpos(*sj);
     }
     for row in s.chunks_exact_mut(d.kv_len) {
         let sum = crate::norm::lane_sum(row, |v| v);
@@ -660,7 +660,7 @@ fn group<const R: usize>(
             continue;
         }
         for sj in row.iter_mut() {
-            *sj = crate::math::exp_fast(*sj - max);
+            *sj = crate::math::exp_nonpos(*sj - max);
         }
         let sum = crate::norm::lane_sum(row, |v| v);
         if sum != 0.0 {
@@ -702,7 +702,7 @@ fn group<const R: usize>(
 /// The unmasked softmax of `R` rows of raw scores held as `panels` panels of 16 (`n` valid
 /// scores per row, the lanes past them ignored and left 0), whole vectors at a time and each
 /// step for every row before the next (the rows' latency chains overlap): `s·scale + 0`, the
-/// maximum, `exp_fast(s − max)`, the sum in the order of [`crate::norm::lane_sum`] (lanes over
+/// maximum, `exp_nonpos(s − max)`, the sum in the order of [`crate::norm::lane_sum`] (lanes over
 /// the full panels, folded, then the tail one by one), the division. The same values as
 /// [`row_at_a_time`] (a row holding a NaN comes out all NaN in both, possibly with other NaN
 /// payloads). Returns which rows are all zeros (their maximum is −inf).
@@ -714,28 +714,44 @@ fn softmax_panels<const R: usize>(
     scale: f32,
 ) -> [bool; R] {
     let panels = panels.min(FUSED_PANELS);
+    // Full panels, then the partial one (if any), whose lanes past `n` become −inf: the
+    // per-lane test is hoisted out of the full panels, which LLVM then keeps in whole vectors.
+    let full = (n / NR).min(panels);
+    let mut keep = [false; NR];
+    for (l, k) in keep.iter_mut().enumerate() {
+        *k = full * NR + l < n;
+    }
+    let max_step = |m: f32, v: f32| if m > v { m } else { v };
     let mut max = [f32::NEG_INFINITY; R];
     for (sr, mr) in s.iter_mut().zip(max.iter_mut()) {
         let mut m = [f32::NEG_INFINITY; NR];
-        for (p, sp) in sr.iter_mut().take(panels).enumerate() {
-            for (l, (v, ml)) in sp.iter_mut().zip(m.iter_mut()).enumerate() {
-                let x = *v * scale + 0.0;
-                *v = if p * NR + l < n { x } else { f32::NEG_INFINITY };
-                *ml = if *ml > *v { *ml } else { *v };
+        for sp in sr.iter_mut().take(full) {
+            for (v, ml) in sp.iter_mut().zip(m.iter_mut()) {
+                *v = *v * scale + 0.0;
+                *ml = max_step(*ml, *v);
             }
         }
-        *mr = crate::norm::tree16(m, |a, b| if a > b { a } else { b });
+        if let Some(sp) = sr.get_mut(full..panels).and_then(|t| t.first_mut()) {
+            for ((v, ml), &k) in sp.iter_mut().zip(m.iter_mut()).zip(&keep) {
+                let x = *v * scale + 0.0;
+                *v = if k { x } else { f32::NEG_INFINITY };
+                *ml = max_step(*ml, *v);
+            }
+        }
+        *mr = crate::norm::tree16(m, max_step);
     }
-    let full = n / NR;
     let mut sum = [0.0f32; R];
     for ((sr, &mr), sum) in s.iter_mut().zip(&max).zip(sum.iter_mut()) {
         let mut lanes = [0.0f32; NR];
-        for (p, sp) in sr.iter_mut().take(panels).enumerate() {
+        for sp in sr.iter_mut().take(full) {
             for (v, ll) in sp.iter_mut().zip(lanes.iter_mut()) {
-                *v = crate::math::exp_fast(*v - mr);
-                if p < full {
-                    *ll += *v;
-                }
+                *v = crate::math::exp_nonpos(*v - mr);
+                *ll += *v;
+            }
+        }
+        for sp in sr.iter_mut().take(panels).skip(full) {
+            for v in sp.iter_mut() {
+                *v = crate::math::exp_nonpos(*v - mr);
             }
         }
         *sum = crate::norm::tree16(lanes, |a, b| a + b);

@@ -5,9 +5,11 @@
 //! turned into a select, so a loop over a slice vectorises, and every result is bit-identical to
 //! `libm::expf` (the tests sweep the whole `f32` range); the ONNX `Exp` op uses it.
 //! [`exp_fast`] (≤ 2 ulp, no division: about 1.8× the speed of [`expf`] on a slice) is the
-//! exponential inside softmax, [`sigmoid`] and [`tanh`], where the last bit is not the
-//! contract and the time is: the GRU gates and the attention scores spend most of their
-//! non-GEMM time there.
+//! exponential inside [`sigmoid`] and [`tanh`], and [`exp_nonpos`] (≤ 2 ulp for arguments ≤ 0,
+//! subnormal results flushed to zero, about half of [`exp_fast`]'s instructions) the one of
+//! every softmax (attention and the `Softmax` op), where the last bit is not the contract and
+//! the time is: the GRU gates and the attention scores spend most of their non-GEMM time
+//! there.
 
 /// `e^x`, bit-identical to `libm::expf` (including NaN, ±inf, overflow, underflow, subnormal
 /// results), written without branches.
@@ -126,6 +128,49 @@ pub fn exp_fast(x: f32) -> f32 {
     }
 }
 
+/// `e^x` for the shifted scores `x = s − max ≤ 0` of a softmax (attention and the `Softmax`
+/// op): about half the instructions of [`exp_fast`], because the argument is one-sided and the
+/// result is a normal float or zero. Relative error ≤ 2 ulp from `libm::expf` for
+/// `−87.336 ≤ x ≤ 0` (results down to the smallest normal float, tested); `x` below that gives
+/// +0, flushed where `libm` gives a subnormal (less than `1.2e-38`: no probability of a softmax
+/// row, whose largest element is 1, changes by more than that); −inf → +0, NaN → NaN; `x > 0`
+/// is taken as 0 (gives 1). Cody–Waite reduction `x = k·ln2 + r` (`k` in [−126, 0]), `e^r` by
+/// the polynomial of [`exp_fast`], `2^k` assembled from `k`'s bits in one product.
+#[inline(always)]
+pub fn exp_nonpos(x: f32) -> f32 {
+    const LOG2E: f32 = core::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0;
+    // ln(2^-126) rounded up: e^LO ≥ 2^-126, so every result below is normal.
+    const LO: f32 = -87.336_54;
+    // Comparisons rather than `clamp`/`max`, so that NaN passes through.
+    let xc = if x < LO {
+        LO
+    } else if x > 0.0 {
+        0.0
+    } else {
+        x
+    };
+    // `t` is ROUND + k exactly (k = round(xc / ln2) in [−126, 0] is far below ROUND's ulp).
+    let t = fma(xc, LOG2E, ROUND);
+    let kf = t - ROUND;
+    let r = fma(kf, -C2, fma(kf, -C1, xc));
+    let mut p = 1.987_569_1e-4f32;
+    p = fma(p, r, 1.398_2e-3);
+    p = fma(p, r, 8.333_452e-3);
+    p = fma(p, r, 4.166_579_6e-2);
+    p = fma(p, r, 1.666_666_5e-1);
+    p = fma(p, r, 0.5);
+    let y = fma(p, r * r, r) + 1.0;
+    // The low mantissa bits of `t` hold k in two's complement; k + 127 in [1, 127] shifted
+    // into the exponent field is 2^k (the bits of ROUND shift out). A NaN `t` gives some
+    // float, and `y` is NaN already.
+    let two_k = f32::from_bits(t.to_bits().wrapping_add(127) << 23);
+    let v = y * two_k;
+    if x < LO { 0.0 } else { v }
+}
+
 /// `a·b + c` as the products of [`crate::gemm`] compute it ([`crate::gemm::mul_acc`]: one
 /// rounding on FMA builds, two elsewhere); LLVM vectorises a loop of it into vector FMAs.
 #[inline(always)]
@@ -192,12 +237,13 @@ pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp_fast(-x))
 }
 
-/// `x[i] = exp_fast(x[i] − sub)` for every element (vectorised), returning `Σ x[i]` summed in the
-/// fixed order of [`crate::norm::lane_sum`] (a serial sum was half the cost of a softmax row).
+/// `x[i] = exp_nonpos(x[i] − sub)` for every element (vectorised; `sub` is the maximum of a
+/// softmax row), returning `Σ x[i]` summed in the fixed order of [`crate::norm::lane_sum`] (a
+/// serial sum was half the cost of a softmax row).
 #[inline]
 pub(crate) fn exp_sub_sum(x: &mut [f32], sub: f32) -> f32 {
     for v in x.iter_mut() {
-        *v = exp_fast(*v - sub);
+        *v = exp_nonpos(*v - sub);
     }
     crate::norm::lane_sum(x, |v| v)
 }
@@ -320,10 +366,60 @@ mod tests {
     }
 
     #[test]
+    fn exp_nonpos_is_within_two_ulp_of_libm_down_to_the_smallest_normal() {
+        let lo = -87.336_54f32;
+        let mut worst = 0u32;
+        let mut checked = 0u32;
+        let mut check = |x: f32| {
+            let got = exp_nonpos(x);
+            if x.is_nan() {
+                assert!(got.is_nan(), "exp_nonpos(NaN) = {got:e}");
+                return;
+            }
+            if x > 0.0 {
+                assert_eq!(got, 1.0, "exp_nonpos({x:e}) is taken at 0");
+                return;
+            }
+            if x < lo {
+                assert_eq!(got.to_bits(), 0, "exp_nonpos({x:e}) = {got:e}, want +0");
+                return;
+            }
+            let want = libm::expf(x);
+            assert!(
+                want >= f32::MIN_POSITIVE,
+                "{x:e}: the bound is above the normal range"
+            );
+            let d = ulps(got, want);
+            assert!(
+                d <= 2,
+                "exp_nonpos({x:e} = {:#x}) = {got:e} vs libm {want:e} ({d} ulp)",
+                x.to_bits()
+            );
+            worst = worst.max(d);
+            checked += 1;
+        };
+        exp_sweep(&mut check);
+        // Every 613th float in [−1, 0], and every float around the flush bound.
+        for b in (0x8000_0000u32..=0xbf80_0000).step_by(613) {
+            check(f32::from_bits(b));
+        }
+        for b in lo.to_bits() - 4096..lo.to_bits() + 4096 {
+            check(f32::from_bits(b));
+        }
+        std::println!("exp_nonpos: worst {worst} ulp over {checked} arguments");
+        assert!(checked > 100_000);
+        assert_eq!(exp_nonpos(0.0), 1.0);
+        assert_eq!(exp_nonpos(-0.0), 1.0);
+        assert_eq!(exp_nonpos(f32::NEG_INFINITY).to_bits(), 0);
+        assert!(exp_nonpos(f32::NAN).is_nan());
+        assert_eq!(exp_nonpos(f32::INFINITY), 1.0);
+    }
+
+    #[test]
     fn exp_sub_sum_matches_scalar() {
         let mut x: std::vec::Vec<f32> = (0..37).map(|i| (i as f32 * 0.37).sin() * 9.0).collect();
-        let max = 8.5;
-        let want: std::vec::Vec<f32> = x.iter().map(|&v| exp_fast(v - max)).collect();
+        let max = crate::norm::row_max(&x);
+        let want: std::vec::Vec<f32> = x.iter().map(|&v| exp_nonpos(v - max)).collect();
         let want_sum = crate::norm::lane_sum(&want, |v| v);
         let sum = exp_sub_sum(&mut x, max);
         assert_eq!(x, want);

@@ -130,7 +130,8 @@ pub fn layer_norm_stats(
 
 /// ONNX `Softmax` over the middle axis of an `[outer, axis, inner]` view:
 /// `out = exp(x − max) / Σ exp(x − max)`, max and sum taken along `axis` (sum ascending),
-/// `exp` by [`crate::math::exp_fast`] (≤ 2 ulp from `libm::expf`).
+/// `exp` by [`crate::math::exp_nonpos`] (≤ 2 ulp from `libm::expf`; an `exp(x − max)` below
+/// `1.2e-38` is flushed to 0).
 ///
 /// NaN and infinities behave as in onnxruntime: a slice containing NaN, or one whose elements are
 /// all −inf, becomes all NaN (use [`crate::attention()`] for masked rows that should give 0).
@@ -245,7 +246,7 @@ fn softmax_lane(x: &mut [f32], stride: usize) {
     }
     let mut sum = 0.0f32;
     for v in x.iter_mut().step_by(stride) {
-        *v = crate::math::exp_fast(*v - max);
+        *v = crate::math::exp_nonpos(*v - max);
         sum += *v;
     }
     for v in x.iter_mut().step_by(stride) {
