@@ -33,7 +33,10 @@
 //! features) is held in registers over the whole `k` loop, reading one packed row of `B` and `R`
 //! values of `A` per step; fixed-size arrays let LLVM vectorise it for whatever SIMD the build
 //! enables (SSE2, AVX2, AVX-512, NEON). Rows are split into
-//! balanced tiles of at most [`MR`] rows (37 rows at `MR = 10` run as 10 + 9 + 9 + 9).
+//! balanced tiles of at most [`MR`] rows (37 rows at `MR = 10` run as 10 + 9 + 9 + 9). With
+//! AVX-512 a tile covers two panels (`R × 2·NR`, the last panel alone when their count is odd):
+//! each value of `A` is then broadcast once for two multiply-adds, which a core with two
+//! 512-bit FMA units needs to keep both busy.
 //! `k` is blocked by 256. `A` is read in place, never packed (its `R` rows, sixteen values of
 //! each per block of steps): at the BLInD sizes a tile meets only a few panels, and packing
 //! cost more than it saved.
@@ -43,6 +46,11 @@ use crate::strided::{sub, sub_mut};
 
 /// Columns per packed panel of `B` (part of the packed format; independent of the target).
 pub const NR: usize = 16;
+
+/// Whether [`gemm_packed`] runs two panels per register tile: with AVX-512 (32 registers hold
+/// `2·MR` accumulators), where a cycle can issue two 16-lane multiply-adds and one panel's
+/// tile spends a load of `A` per multiply-add.
+const TWO_PANELS: bool = cfg!(all(target_arch = "x86_64", target_feature = "avx512f"));
 
 /// Depth of one `k` block (the strided path packs `B` panels of `NR·KC` floats on the stack).
 const KC: usize = 256;
@@ -398,6 +406,12 @@ pub(crate) fn madd(acc: &mut [f32; NR], a: f32, b: &[f32; NR]) {
 /// early otherwise).
 trait Micro<const R: usize> {
     fn run_rows(acc: &mut [[f32; NR]; R], rows: &[&[f32]; R], b: &[[f32; NR]]);
+
+    /// Two panels side by side (`acc[q]` against `b[q]`, the `b`s of equal length): each value
+    /// of `A` is loaded once for both, so a step issues `R + 2` loads for `2·R` multiply-adds
+    /// instead of `R + 1` for `R`. Every element's sequence of operations is that of
+    /// [`Micro::run_rows`].
+    fn run_rows2(acc: &mut [[[f32; NR]; R]; 2], rows: &[&[f32]; R], b: [&[[f32; NR]]; 2]);
 }
 
 /// The micro-kernels, one per tile height (rows written out so that LLVM keeps every
@@ -432,6 +446,44 @@ macro_rules! micro {
                     $(madd(&mut t[$i], $a, bv);)*
                 }
                 *acc = t;
+            }
+
+            #[inline(always)]
+            fn run_rows2(
+                acc: &mut [[[f32; NR]; $r]; 2],
+                rows: &[&[f32]; $r],
+                [b0, b1]: [&[[f32; NR]]; 2],
+            ) {
+                let [mut t0, mut t1] = *acc;
+                let (blocks0, tail0) = b0.as_chunks::<16>();
+                let (blocks1, tail1) = b1.as_chunks::<16>();
+                let mut c = 0;
+                for (bblk0, bblk1) in blocks0.iter().zip(blocks1) {
+                    let ($(Some($a),)*) =
+                        ($(sub(rows[$i], c, 16).and_then(|x| x.first_chunk::<16>()),)*)
+                    else {
+                        *acc = [t0, t1];
+                        return;
+                    };
+                    for (j, (bv0, bv1)) in bblk0.iter().zip(bblk1).enumerate() {
+                        $(
+                            let x = $a.get(j).copied().unwrap_or(0.0);
+                            madd(&mut t0[$i], x, bv0);
+                            madd(&mut t1[$i], x, bv1);
+                        )*
+                    }
+                    c += 16;
+                }
+                for (j, (bv0, bv1)) in tail0.iter().zip(tail1).enumerate() {
+                    let ($(Some(&$a),)*) = ($(rows[$i].get(c + j),)*) else {
+                        break;
+                    };
+                    $(
+                        madd(&mut t0[$i], $a, bv0);
+                        madd(&mut t1[$i], $a, bv1);
+                    )*
+                }
+                *acc = [t0, t1];
             }
         }
     )*};
@@ -630,7 +682,40 @@ where
         *row = x;
     }
     let kcb = t.kcb.max(1);
-    for p in 0..g.n.div_ceil(NR) {
+    let panels = g.n.div_ceil(NR);
+    let dst = |p: usize| Dst {
+        ep: g.ep,
+        row0: t.row0,
+        c0: p.saturating_mul(NR),
+        n: g.n,
+        ldo: g.ldo,
+    };
+    let mut p = 0;
+    while p < panels {
+        if TWO_PANELS && p + 1 < panels {
+            let (Some(panel0), Some(panel1)) = (
+                p.checked_mul(k).and_then(|s| sub(g.panels, s, k)),
+                (p + 1).checked_mul(k).and_then(|s| sub(g.panels, s, k)),
+            ) else {
+                return;
+            };
+            let mut acc = [[[0.0f32; NR]; R]; 2];
+            let mut k0 = 0;
+            while k0 < k {
+                let kc = kcb.min(k - k0);
+                let blk = rows.map(|r| sub(r, k0, kc).unwrap_or_default());
+                let (Some(bp0), Some(bp1)) = (sub(panel0, k0, kc), sub(panel1, k0, kc)) else {
+                    return;
+                };
+                Kern::run_rows2(&mut acc, &blk, [bp0, bp1]);
+                k0 += kc;
+            }
+            if !store_tile(&acc[0], &dst(p), out) || !store_tile(&acc[1], &dst(p + 1), out) {
+                return;
+            }
+            p += 2;
+            continue;
+        }
         let Some(panel) = p.checked_mul(k).and_then(|s| sub(g.panels, s, k)) else {
             return;
         };
@@ -645,16 +730,10 @@ where
             Kern::run_rows(&mut acc, &blk, bp);
             k0 += kc;
         }
-        let dst = Dst {
-            ep: g.ep,
-            row0: t.row0,
-            c0: p.saturating_mul(NR),
-            n: g.n,
-            ldo: g.ldo,
-        };
-        if !store_tile(&acc, &dst, out) {
+        if !store_tile(&acc, &dst(p), out) {
             return;
         }
+        p += 1;
     }
 }
 
