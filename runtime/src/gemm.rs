@@ -62,7 +62,8 @@ const KC_SMALL: usize = 64;
 const MAX_MR: usize = 12;
 
 /// Rows per register tile on this target, chosen from the compile-time target features:
-/// 10 with AVX-512 (32 vector registers of 16 lanes: 10 accumulators), 6 with AVX/AVX2 and on
+/// 10 with AVX-512 (32 vector registers of 16 lanes: 20 accumulators for the two-panel tiles of
+/// [`gemm_packed`], 10 elsewhere), 6 with AVX/AVX2 and on
 /// AArch64 NEON (16 ymm: 12 accumulators; 32 q registers: 24), 2 otherwise (SSE2: 8 of 16
 /// xmm registers hold the accumulators).
 pub const MR: usize = if cfg!(target_feature = "avx512f") {
