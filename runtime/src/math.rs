@@ -144,14 +144,8 @@ pub fn exp_nonpos(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0;
     // ln(2^-126) rounded up: e^LO ≥ 2^-126, so every result below is normal.
     const LO: f32 = -87.336_54;
-    // Comparisons rather than `clamp`/`max`, so that NaN passes through.
-    let xc = if x < LO {
-        LO
-    } else if x > 0.0 {
-        0.0
-    } else {
-        x
-    };
+    // `clamp` keeps NaN (`f32::max`/`min` would drop it).
+    let xc = x.clamp(LO, 0.0);
     // `t` is ROUND + k exactly (k = round(xc / ln2) in [−126, 0] is far below ROUND's ulp).
     let t = fma(xc, LOG2E, ROUND);
     let kf = t - ROUND;
