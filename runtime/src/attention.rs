@@ -744,15 +744,13 @@ fn softmax_panels<const R: usize>(
     for ((sr, &mr), sum) in s.iter_mut().zip(&max).zip(sum.iter_mut()) {
         let mut lanes = [0.0f32; NR];
         for sp in sr.iter_mut().take(full) {
-            for (v, ll) in sp.iter_mut().zip(lanes.iter_mut()) {
-                *v = crate::math::exp_nonpos(*v - mr);
-                *ll += *v;
+            *sp = crate::math::exp_nonpos16(sp.map(|v| v - mr));
+            for (ll, &v) in lanes.iter_mut().zip(sp.iter()) {
+                *ll += v;
             }
         }
         for sp in sr.iter_mut().take(panels).skip(full) {
-            for v in sp.iter_mut() {
-                *v = crate::math::exp_nonpos(*v - mr);
-            }
+            *sp = crate::math::exp_nonpos16(sp.map(|v| v - mr));
         }
         *sum = crate::norm::tree16(lanes, |a, b| a + b);
     }

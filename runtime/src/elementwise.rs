@@ -367,7 +367,7 @@ fn sigmoid(x: f32) -> f32 {
 
 #[inline(always)]
 fn gelu(x: f32) -> f32 {
-    0.5 * x * (1.0 + crate::math::erf(x * core::f32::consts::FRAC_1_SQRT_2))
+    crate::math::gelu(x)
 }
 
 #[inline(always)]
@@ -461,6 +461,17 @@ pub fn unary(op: UnOp, x: &[f32], out: &mut [f32]) {
 
 /// `x[i] = op(x[i])`.
 pub fn unary_inplace(op: UnOp, x: &mut [f32]) {
+    if op == UnOp::Gelu {
+        // Sixteen at a time (512-bit registers on AVX-512 builds), the same bits as `gelu`.
+        let (chunks, tail) = x.as_chunks_mut::<16>();
+        for c in chunks {
+            *c = crate::math::gelu16(*c);
+        }
+        for v in tail {
+            *v = gelu(*v);
+        }
+        return;
+    }
     per_unop!(op, |f| {
         for v in x.iter_mut() {
             *v = f(*v);

@@ -165,6 +165,150 @@ pub fn exp_nonpos(x: f32) -> f32 {
     if x < LO { 0.0 } else { v }
 }
 
+/// [`exp_nonpos`] of sixteen values, the same bits lane by lane (tested). With AVX-512 one
+/// 512-bit register per step in `core::arch` intrinsics: LLVM vectorises the scalar function in
+/// 256-bit halves on the cores it tunes for 256-bit vectors, which have two 512-bit FMA units
+/// and so do twice the work per instruction in 512 bits. The scalar function lane by lane
+/// elsewhere.
+#[inline(always)]
+pub fn exp_nonpos16(x: [f32; 16]) -> [f32; 16] {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ))]
+    {
+        // SAFETY: the build enables AVX-512F and FMA (cfg above).
+        unsafe { exp_nonpos16_avx512(x) }
+    }
+    #[cfg(not(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    )))]
+    {
+        x.map(exp_nonpos)
+    }
+}
+
+/// [`exp_nonpos`]'s operations, in its order, on one 512-bit register.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+))]
+#[inline]
+#[target_feature(enable = "avx512f,fma")]
+fn exp_nonpos16_avx512(x: [f32; 16]) -> [f32; 16] {
+    use core::arch::x86_64::*;
+    const LOG2E: f32 = core::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0;
+    const LO: f32 = -87.336_54;
+    let s = _mm512_set1_ps;
+    // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
+    let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+    // `clamp`: vmaxps/vminps return their second operand when either is NaN (and when both
+    // are zeros), so NaN and −0 pass through as in `f32::clamp`.
+    let xc = _mm512_min_ps(_mm512_setzero_ps(), _mm512_max_ps(s(LO), v));
+    let t = _mm512_fmadd_ps(xc, s(LOG2E), s(ROUND));
+    let kf = _mm512_sub_ps(t, s(ROUND));
+    let r = _mm512_fmadd_ps(kf, s(-C2), _mm512_fmadd_ps(kf, s(-C1), xc));
+    let mut p = s(1.987_569_1e-4);
+    p = _mm512_fmadd_ps(p, r, s(1.398_2e-3));
+    p = _mm512_fmadd_ps(p, r, s(8.333_452e-3));
+    p = _mm512_fmadd_ps(p, r, s(4.166_579_6e-2));
+    p = _mm512_fmadd_ps(p, r, s(1.666_666_5e-1));
+    p = _mm512_fmadd_ps(p, r, s(0.5));
+    let y = _mm512_add_ps(_mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r), s(1.0));
+    let bits = _mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127));
+    let two_k = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits));
+    let e = _mm512_mul_ps(y, two_k);
+    let below = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, s(LO));
+    let out = _mm512_mask_blend_ps(below, e, _mm512_setzero_ps());
+    let mut o = [0.0f32; 16];
+    // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
+    unsafe { _mm512_storeu_ps(o.as_mut_ptr(), out) };
+    o
+}
+
+/// `GELU(x) = 0.5·x·(1 + erf(x/√2))` (with [`erf`]) of sixteen values, in this order of
+/// operations; with AVX-512 in one 512-bit register per step (see [`exp_nonpos16`]), the
+/// scalar formula lane by lane elsewhere: the same bits either way (tested).
+#[inline(always)]
+pub fn gelu16(x: [f32; 16]) -> [f32; 16] {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ))]
+    {
+        // SAFETY: the build enables AVX-512F and FMA (cfg above).
+        unsafe { gelu16_avx512(x) }
+    }
+    #[cfg(not(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    )))]
+    {
+        x.map(gelu)
+    }
+}
+
+/// The exact GELU of one value: `0.5·x·(1 + erf(x/√2))`.
+#[inline(always)]
+pub fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * core::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// [`gelu`]'s operations (and [`erf`]'s), in their order, on one 512-bit register.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+))]
+#[inline]
+#[target_feature(enable = "avx512f,fma")]
+fn gelu16_avx512(x: [f32; 16]) -> [f32; 16] {
+    use core::arch::x86_64::*;
+    let s = _mm512_set1_ps;
+    // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
+    let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+    let xs = _mm512_mul_ps(v, s(core::f32::consts::FRAC_1_SQRT_2));
+    // `clamp` as in `exp_nonpos16_avx512` (NaN and −0 pass through).
+    let xc = _mm512_min_ps(s(4.0), _mm512_max_ps(s(-4.0), xs));
+    let x2 = _mm512_mul_ps(xc, xc);
+    let mut p = s(-2.726_142_3e-10);
+    for c in [
+        2.770_681_4e-8,
+        -2.101_024e-6,
+        -5.692_506_4e-5,
+        -7.349_906_3e-4,
+        -2.954_6e-3,
+        -1.609_603_3e-2,
+    ] {
+        p = _mm512_fmadd_ps(p, x2, s(c));
+    }
+    let mut q = s(-1.456_607_2e-5);
+    for c in [-2.133_740_6e-4, -1.682_827e-3, -7.373_329e-3, -1.426_474e-2] {
+        q = _mm512_fmadd_ps(q, x2, s(c));
+    }
+    let y = _mm512_div_ps(_mm512_mul_ps(xc, p), q);
+    let y = _mm512_min_ps(s(1.0), _mm512_max_ps(s(-1.0), y));
+    // ±1 with the sign of xc where x2 ≥ 16.
+    let sign = _mm512_and_si512(_mm512_castps_si512(xc), _mm512_set1_epi32(i32::MIN));
+    let one = _mm512_castsi512_ps(_mm512_or_si512(sign, _mm512_castps_si512(s(1.0))));
+    let sat = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x2, s(16.0));
+    let e = _mm512_mask_blend_ps(sat, y, one);
+    let g = _mm512_mul_ps(_mm512_mul_ps(s(0.5), v), _mm512_add_ps(s(1.0), e));
+    let mut o = [0.0f32; 16];
+    // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
+    unsafe { _mm512_storeu_ps(o.as_mut_ptr(), g) };
+    o
+}
+
 /// `a·b + c` as the products of [`crate::gemm`] compute it ([`crate::gemm::mul_acc`]: one
 /// rounding on FMA builds, two elsewhere); LLVM vectorises a loop of it into vector FMAs.
 #[inline(always)]
@@ -407,6 +551,76 @@ mod tests {
         assert_eq!(exp_nonpos(f32::NEG_INFINITY).to_bits(), 0);
         assert!(exp_nonpos(f32::NAN).is_nan());
         assert_eq!(exp_nonpos(f32::INFINITY), 1.0);
+    }
+
+    #[test]
+    fn exp_nonpos16_equals_exp_nonpos_lane_by_lane() {
+        let mut batch = [0.0f32; 16];
+        let mut n = 0;
+        let mut check = |x: f32| {
+            batch[n] = x;
+            n += 1;
+            if n == 16 {
+                let got = exp_nonpos16(batch);
+                for (&x, g) in batch.iter().zip(got) {
+                    let want = exp_nonpos(x);
+                    assert!(
+                        g.to_bits() == want.to_bits() || (g.is_nan() && want.is_nan()),
+                        "exp_nonpos16 lane {x:e} = {g:e}, exp_nonpos {want:e}"
+                    );
+                }
+                n = 0;
+            }
+        };
+        exp_sweep(&mut check);
+        for x in [
+            -0.0,
+            0.0,
+            -87.336_54,
+            -87.336_55,
+            f32::NAN,
+            -f32::NAN,
+            1.0,
+            -1e-45,
+        ] {
+            for _ in 0..16 {
+                check(x);
+            }
+        }
+    }
+
+    #[test]
+    fn gelu16_equals_gelu_lane_by_lane() {
+        let mut batch = [0.0f32; 16];
+        let mut n = 0;
+        let mut check = |x: f32| {
+            batch[n] = x;
+            n += 1;
+            if n == 16 {
+                for (&x, g) in batch.iter().zip(gelu16(batch)) {
+                    let want = gelu(x);
+                    assert!(
+                        g.to_bits() == want.to_bits() || (g.is_nan() && want.is_nan()),
+                        "gelu16 lane {x:e} = {g:e}, gelu {want:e}"
+                    );
+                }
+                n = 0;
+            }
+        };
+        exp_sweep(&mut check);
+        for x in [
+            -0.0,
+            0.0,
+            5.656_854,
+            -5.656_854,
+            5.656_855,
+            f32::NAN,
+            f32::INFINITY,
+        ] {
+            for _ in 0..16 {
+                check(x);
+            }
+        }
     }
 
     #[test]
