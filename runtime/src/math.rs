@@ -11,6 +11,43 @@
 //! the time is: the GRU gates and the attention scores spend most of their non-GEMM time
 //! there.
 
+// The constants the exponentials (and erf) share, scalar and sixteen-lane forms alike.
+const LOG2E: f32 = core::f32::consts::LOG2_E;
+// ln 2 split so that `k·C1` is exact for |k| < 2^9 (Cephes).
+const C1: f32 = 0.693_359_4;
+const C2: f32 = -2.121_944_4e-4;
+// 1.5·2^23: adding it rounds to an integer (round half to even) for |v| < 2^22.
+const ROUND: f32 = 12_582_912.0;
+/// Cephes' `P(r)` of `e^r = 1 + r + r²·P(r)`, highest degree first (Horner).
+const EXP_P: [f32; 6] = [
+    1.987_569_1e-4,
+    1.398_2e-3,
+    8.333_452e-3,
+    4.166_579_6e-2,
+    1.666_666_5e-1,
+    0.5,
+];
+/// [`exp_nonpos`]'s lower bound: ln(2^-126) rounded up, so that `e^LO ≥ 2^-126` and every
+/// result above it is normal.
+const NONPOS_LO: f32 = -87.336_54;
+/// [`erf`]'s odd numerator and even denominator in `x²`, highest degree first (Horner).
+const ERF_P: [f32; 7] = [
+    -2.726_142_3e-10,
+    2.770_681_4e-8,
+    -2.101_024e-6,
+    -5.692_506_4e-5,
+    -7.349_906_3e-4,
+    -2.954_6e-3,
+    -1.609_603_3e-2,
+];
+const ERF_Q: [f32; 5] = [
+    -1.456_607_2e-5,
+    -2.133_740_6e-4,
+    -1.682_827e-3,
+    -7.373_329e-3,
+    -1.426_474e-2,
+];
+
 /// `e^x`, bit-identical to `libm::expf` (including NaN, ±inf, overflow, underflow, subnormal
 /// results), written without branches.
 #[inline(always)]
@@ -92,22 +129,11 @@ pub fn expf(x: f32) -> f32 {
 /// `x < −103.97` → +0. Deterministic per build like every function here.
 #[inline(always)]
 pub fn exp_fast(x: f32) -> f32 {
-    const LOG2E: f32 = core::f32::consts::LOG2_E;
-    // ln 2 split so that `k·C1` is exact for |k| < 2^9 (Cephes).
-    const C1: f32 = 0.693_359_4;
-    const C2: f32 = -2.121_944_4e-4;
-    // 1.5·2^23: adding it rounds to an integer (round half to even) for |v| < 2^22.
-    const ROUND: f32 = 12_582_912.0;
     // The clamp keeps k in [-150, 128]; NaN stays NaN through `clamp`.
     let xc = x.clamp(-104.0, 89.0);
     let kf = (xc * LOG2E + ROUND) - ROUND;
     let r = (xc - kf * C1) - kf * C2;
-    let mut p = 1.987_569_1e-4f32;
-    p = fma(p, r, 1.398_2e-3);
-    p = fma(p, r, 8.333_452e-3);
-    p = fma(p, r, 4.166_579_6e-2);
-    p = fma(p, r, 1.666_666_5e-1);
-    p = fma(p, r, 0.5);
+    let p = horner(&EXP_P, r);
     let y = p * (r * r) + r + 1.0;
     // 2^k = 2^k1 · 2^k2 with both factors normal floats for k in [-150, 128]. NaN lanes give
     // k = 0 after the unchecked conversion is kept in range; their y is NaN already.
@@ -138,31 +164,20 @@ pub fn exp_fast(x: f32) -> f32 {
 /// the polynomial of [`exp_fast`], `2^k` assembled from `k`'s bits in one product.
 #[inline(always)]
 pub fn exp_nonpos(x: f32) -> f32 {
-    const LOG2E: f32 = core::f32::consts::LOG2_E;
-    const C1: f32 = 0.693_359_4;
-    const C2: f32 = -2.121_944_4e-4;
-    const ROUND: f32 = 12_582_912.0;
-    // ln(2^-126) rounded up: e^LO ≥ 2^-126, so every result below is normal.
-    const LO: f32 = -87.336_54;
     // `clamp` keeps NaN (`f32::max`/`min` would drop it).
-    let xc = x.clamp(LO, 0.0);
+    let xc = x.clamp(NONPOS_LO, 0.0);
     // `t` is ROUND + k exactly (k = round(xc / ln2) in [−126, 0] is far below ROUND's ulp).
     let t = fma(xc, LOG2E, ROUND);
     let kf = t - ROUND;
     let r = fma(kf, -C2, fma(kf, -C1, xc));
-    let mut p = 1.987_569_1e-4f32;
-    p = fma(p, r, 1.398_2e-3);
-    p = fma(p, r, 8.333_452e-3);
-    p = fma(p, r, 4.166_579_6e-2);
-    p = fma(p, r, 1.666_666_5e-1);
-    p = fma(p, r, 0.5);
+    let p = horner(&EXP_P, r);
     let y = fma(p, r * r, r) + 1.0;
     // The low mantissa bits of `t` hold k in two's complement; k + 127 in [1, 127] shifted
     // into the exponent field is 2^k (the bits of ROUND shift out). A NaN `t` gives some
     // float, and `y` is NaN already.
     let two_k = f32::from_bits(t.to_bits().wrapping_add(127) << 23);
     let v = y * two_k;
-    if x < LO { 0.0 } else { v }
+    if x < NONPOS_LO { 0.0 } else { v }
 }
 
 /// [`exp_nonpos`] of sixteen values, the same bits lane by lane (tested). With AVX-512 one
@@ -172,65 +187,7 @@ pub fn exp_nonpos(x: f32) -> f32 {
 /// elsewhere.
 #[inline(always)]
 pub fn exp_nonpos16(x: [f32; 16]) -> [f32; 16] {
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    ))]
-    {
-        // SAFETY: the build enables AVX-512F and FMA (cfg above).
-        unsafe { exp_nonpos16_avx512(x) }
-    }
-    #[cfg(not(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    )))]
-    {
-        x.map(exp_nonpos)
-    }
-}
-
-/// [`exp_nonpos`]'s operations, in its order, on one 512-bit register.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "fma"
-))]
-#[inline]
-#[target_feature(enable = "avx512f,fma")]
-fn exp_nonpos16_avx512(x: [f32; 16]) -> [f32; 16] {
-    use core::arch::x86_64::*;
-    const LOG2E: f32 = core::f32::consts::LOG2_E;
-    const C1: f32 = 0.693_359_4;
-    const C2: f32 = -2.121_944_4e-4;
-    const ROUND: f32 = 12_582_912.0;
-    const LO: f32 = -87.336_54;
-    let s = _mm512_set1_ps;
-    // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
-    let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
-    // `clamp`: vmaxps/vminps return their second operand when either is NaN (and when both
-    // are zeros), so NaN and −0 pass through as in `f32::clamp`.
-    let xc = _mm512_min_ps(_mm512_setzero_ps(), _mm512_max_ps(s(LO), v));
-    let t = _mm512_fmadd_ps(xc, s(LOG2E), s(ROUND));
-    let kf = _mm512_sub_ps(t, s(ROUND));
-    let r = _mm512_fmadd_ps(kf, s(-C2), _mm512_fmadd_ps(kf, s(-C1), xc));
-    let mut p = s(1.987_569_1e-4);
-    p = _mm512_fmadd_ps(p, r, s(1.398_2e-3));
-    p = _mm512_fmadd_ps(p, r, s(8.333_452e-3));
-    p = _mm512_fmadd_ps(p, r, s(4.166_579_6e-2));
-    p = _mm512_fmadd_ps(p, r, s(1.666_666_5e-1));
-    p = _mm512_fmadd_ps(p, r, s(0.5));
-    let y = _mm512_add_ps(_mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r), s(1.0));
-    let bits = _mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127));
-    let two_k = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits));
-    let e = _mm512_mul_ps(y, two_k);
-    let below = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, s(LO));
-    let out = _mm512_mask_blend_ps(below, e, _mm512_setzero_ps());
-    let mut o = [0.0f32; 16];
-    // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
-    unsafe { _mm512_storeu_ps(o.as_mut_ptr(), out) };
-    o
+    wide::exp_nonpos16(x)
 }
 
 /// `GELU(x) = 0.5·x·(1 + erf(x/√2))` (with [`erf`]) of sixteen values, in this order of
@@ -238,23 +195,7 @@ fn exp_nonpos16_avx512(x: [f32; 16]) -> [f32; 16] {
 /// scalar formula lane by lane elsewhere: the same bits either way (tested).
 #[inline(always)]
 pub fn gelu16(x: [f32; 16]) -> [f32; 16] {
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    ))]
-    {
-        // SAFETY: the build enables AVX-512F and FMA (cfg above).
-        unsafe { gelu16_avx512(x) }
-    }
-    #[cfg(not(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    )))]
-    {
-        x.map(gelu)
-    }
+    wide::gelu16(x)
 }
 
 /// The exact GELU of one value: `0.5·x·(1 + erf(x/√2))`.
@@ -263,50 +204,117 @@ pub fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + erf(x * core::f32::consts::FRAC_1_SQRT_2))
 }
 
-/// [`gelu`]'s operations (and [`erf`]'s), in their order, on one 512-bit register.
+/// The scalar functions lane by lane, on builds without AVX-512.
+#[cfg(not(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+)))]
+mod wide {
+    #[inline(always)]
+    pub(super) fn exp_nonpos16(x: [f32; 16]) -> [f32; 16] {
+        x.map(super::exp_nonpos)
+    }
+
+    #[inline(always)]
+    pub(super) fn gelu16(x: [f32; 16]) -> [f32; 16] {
+        x.map(super::gelu)
+    }
+}
+
+/// The sixteen-lane functions in 512-bit registers, each the operations of its scalar
+/// function in their order.
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx512f",
     target_feature = "fma"
 ))]
-#[inline]
-#[target_feature(enable = "avx512f,fma")]
-fn gelu16_avx512(x: [f32; 16]) -> [f32; 16] {
+mod wide {
+    use super::{C1, C2, ERF_P, ERF_Q, EXP_P, LOG2E, NONPOS_LO, ROUND};
     use core::arch::x86_64::*;
-    let s = _mm512_set1_ps;
-    // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
-    let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
-    let xs = _mm512_mul_ps(v, s(core::f32::consts::FRAC_1_SQRT_2));
-    // `clamp` as in `exp_nonpos16_avx512` (NaN and −0 pass through).
-    let xc = _mm512_min_ps(s(4.0), _mm512_max_ps(s(-4.0), xs));
-    let x2 = _mm512_mul_ps(xc, xc);
-    let mut p = s(-2.726_142_3e-10);
-    for c in [
-        2.770_681_4e-8,
-        -2.101_024e-6,
-        -5.692_506_4e-5,
-        -7.349_906_3e-4,
-        -2.954_6e-3,
-        -1.609_603_3e-2,
-    ] {
-        p = _mm512_fmadd_ps(p, x2, s(c));
+
+    #[inline(always)]
+    pub(super) fn exp_nonpos16(x: [f32; 16]) -> [f32; 16] {
+        // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
+        unsafe { exp_nonpos16_avx512(x) }
     }
-    let mut q = s(-1.456_607_2e-5);
-    for c in [-2.133_740_6e-4, -1.682_827e-3, -7.373_329e-3, -1.426_474e-2] {
-        q = _mm512_fmadd_ps(q, x2, s(c));
+
+    #[inline(always)]
+    pub(super) fn gelu16(x: [f32; 16]) -> [f32; 16] {
+        // SAFETY: as above.
+        unsafe { gelu16_avx512(x) }
     }
-    let y = _mm512_div_ps(_mm512_mul_ps(xc, p), q);
-    let y = _mm512_min_ps(s(1.0), _mm512_max_ps(s(-1.0), y));
-    // ±1 with the sign of xc where x2 ≥ 16.
-    let sign = _mm512_and_si512(_mm512_castps_si512(xc), _mm512_set1_epi32(i32::MIN));
-    let one = _mm512_castsi512_ps(_mm512_or_si512(sign, _mm512_castps_si512(s(1.0))));
-    let sat = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x2, s(16.0));
-    let e = _mm512_mask_blend_ps(sat, y, one);
-    let g = _mm512_mul_ps(_mm512_mul_ps(s(0.5), v), _mm512_add_ps(s(1.0), e));
-    let mut o = [0.0f32; 16];
-    // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
-    unsafe { _mm512_storeu_ps(o.as_mut_ptr(), g) };
-    o
+
+    /// [`super::horner`] on sixteen lanes.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn horner16<const N: usize>(c: &[f32; N], x: __m512) -> __m512 {
+        let (first, rest) = c.split_first().unwrap_or((&0.0, &[]));
+        rest.iter().fold(_mm512_set1_ps(*first), |p, &ci| {
+            _mm512_fmadd_ps(p, x, _mm512_set1_ps(ci))
+        })
+    }
+
+    /// [`super::exp_nonpos`]'s operations, in its order, on one 512-bit register.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn exp_nonpos16_avx512(x: [f32; 16]) -> [f32; 16] {
+        let s = _mm512_set1_ps;
+        // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
+        let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+        // `clamp`: vmaxps/vminps return their second operand when either is NaN (and when both
+        // are zeros), so NaN and −0 pass through as in `f32::clamp`.
+        let xc = _mm512_min_ps(_mm512_setzero_ps(), _mm512_max_ps(s(NONPOS_LO), v));
+        let t = _mm512_fmadd_ps(xc, s(LOG2E), s(ROUND));
+        let kf = _mm512_sub_ps(t, s(ROUND));
+        let r = _mm512_fmadd_ps(kf, s(-C2), _mm512_fmadd_ps(kf, s(-C1), xc));
+        let p = horner16(&EXP_P, r);
+        let y = _mm512_add_ps(_mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r), s(1.0));
+        let bits = _mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127));
+        let two_k = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits));
+        let e = _mm512_mul_ps(y, two_k);
+        let below = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, s(NONPOS_LO));
+        let out = _mm512_mask_blend_ps(below, e, _mm512_setzero_ps());
+        let mut o = [0.0f32; 16];
+        // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
+        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), out) };
+        o
+    }
+
+    /// [`super::gelu`]'s operations (and [`super::erf`]'s), in their order, on one 512-bit
+    /// register.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn gelu16_avx512(x: [f32; 16]) -> [f32; 16] {
+        let s = _mm512_set1_ps;
+        // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
+        let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+        let xs = _mm512_mul_ps(v, s(core::f32::consts::FRAC_1_SQRT_2));
+        // `clamp` as in `exp_nonpos16_avx512` (NaN and −0 pass through).
+        let xc = _mm512_min_ps(s(4.0), _mm512_max_ps(s(-4.0), xs));
+        let x2 = _mm512_mul_ps(xc, xc);
+        let p = horner16(&ERF_P, x2);
+        let q = horner16(&ERF_Q, x2);
+        let y = _mm512_div_ps(_mm512_mul_ps(xc, p), q);
+        let y = _mm512_min_ps(s(1.0), _mm512_max_ps(s(-1.0), y));
+        // ±1 with the sign of xc where x2 ≥ 16.
+        let sign = _mm512_and_si512(_mm512_castps_si512(xc), _mm512_set1_epi32(i32::MIN));
+        let one = _mm512_castsi512_ps(_mm512_or_si512(sign, _mm512_castps_si512(s(1.0))));
+        let sat = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x2, s(16.0));
+        let e = _mm512_mask_blend_ps(sat, y, one);
+        let g = _mm512_mul_ps(_mm512_mul_ps(s(0.5), v), _mm512_add_ps(s(1.0), e));
+        let mut o = [0.0f32; 16];
+        // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
+        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), g) };
+        o
+    }
+}
+
+/// `c[0]·x^(n−1) + … + c[n−1]` in Horner form, one [`fma`] per step.
+#[inline(always)]
+fn horner<const N: usize>(c: &[f32; N], x: f32) -> f32 {
+    let (first, rest) = c.split_first().unwrap_or((&0.0, &[]));
+    rest.iter().fold(*first, |p, &ci| fma(p, x, ci))
 }
 
 /// `a·b + c` as the products of [`crate::gemm`] compute it ([`crate::gemm::mul_acc`]: one
@@ -328,18 +336,8 @@ pub fn erf(x: f32) -> f32 {
     let xc = x.clamp(-4.0, 4.0);
     let x2 = xc * xc;
     // Odd numerator, even denominator (monomial coefficients, Horner form).
-    let mut p = -2.726_142_3e-10f32;
-    p = fma(p, x2, 2.770_681_4e-8);
-    p = fma(p, x2, -2.101_024e-6);
-    p = fma(p, x2, -5.692_506_4e-5);
-    p = fma(p, x2, -7.349_906_3e-4);
-    p = fma(p, x2, -2.954_6e-3);
-    p = fma(p, x2, -1.609_603_3e-2);
-    let mut q = -1.456_607_2e-5f32;
-    q = fma(q, x2, -2.133_740_6e-4);
-    q = fma(q, x2, -1.682_827e-3);
-    q = fma(q, x2, -7.373_329e-3);
-    q = fma(q, x2, -1.426_474e-2);
+    let p = horner(&ERF_P, x2);
+    let q = horner(&ERF_Q, x2);
     let y = (xc * p / q).clamp(-1.0, 1.0);
     // At the clamp bound the rational's rounding gives 1 − 6e-8; erf(±4) rounds to ±1.
     if x2 >= 16.0 { 1.0f32.copysign(xc) } else { y }
@@ -505,7 +503,7 @@ mod tests {
 
     #[test]
     fn exp_nonpos_is_within_two_ulp_of_libm_down_to_the_smallest_normal() {
-        let lo = -87.336_54f32;
+        let lo = NONPOS_LO;
         let mut worst = 0u32;
         let mut checked = 0u32;
         let mut check = |x: f32| {
@@ -553,36 +551,33 @@ mod tests {
         assert_eq!(exp_nonpos(f32::INFINITY), 1.0);
     }
 
-    #[test]
-    fn exp_nonpos16_equals_exp_nonpos_lane_by_lane() {
+    /// Checks that `wide` equals `scalar` bit for bit (NaN as NaN) on every lane, over the
+    /// exponential sweep (sixteen consecutive arguments per call) and on sixteen copies of
+    /// each of `extra`.
+    fn check16(
+        name: &str,
+        wide: fn([f32; 16]) -> [f32; 16],
+        scalar: fn(f32) -> f32,
+        extra: &[f32],
+    ) {
         let mut batch = [0.0f32; 16];
         let mut n = 0;
         let mut check = |x: f32| {
             batch[n] = x;
             n += 1;
             if n == 16 {
-                let got = exp_nonpos16(batch);
-                for (&x, g) in batch.iter().zip(got) {
-                    let want = exp_nonpos(x);
+                for (&x, g) in batch.iter().zip(wide(batch)) {
+                    let want = scalar(x);
                     assert!(
                         g.to_bits() == want.to_bits() || (g.is_nan() && want.is_nan()),
-                        "exp_nonpos16 lane {x:e} = {g:e}, exp_nonpos {want:e}"
+                        "{name} lane {x:e} = {g:e}, scalar {want:e}"
                     );
                 }
                 n = 0;
             }
         };
         exp_sweep(&mut check);
-        for x in [
-            -0.0,
-            0.0,
-            -87.336_54,
-            -87.336_55,
-            f32::NAN,
-            -f32::NAN,
-            1.0,
-            -1e-45,
-        ] {
+        for &x in extra {
             for _ in 0..16 {
                 check(x);
             }
@@ -590,37 +585,33 @@ mod tests {
     }
 
     #[test]
-    fn gelu16_equals_gelu_lane_by_lane() {
-        let mut batch = [0.0f32; 16];
-        let mut n = 0;
-        let mut check = |x: f32| {
-            batch[n] = x;
-            n += 1;
-            if n == 16 {
-                for (&x, g) in batch.iter().zip(gelu16(batch)) {
-                    let want = gelu(x);
-                    assert!(
-                        g.to_bits() == want.to_bits() || (g.is_nan() && want.is_nan()),
-                        "gelu16 lane {x:e} = {g:e}, gelu {want:e}"
-                    );
-                }
-                n = 0;
-            }
-        };
-        exp_sweep(&mut check);
-        for x in [
-            -0.0,
+    fn exp_nonpos16_equals_exp_nonpos_lane_by_lane() {
+        let extra = [
             0.0,
+            -0.0,
+            NONPOS_LO,
+            -87.336_55,
+            f32::NAN,
+            -f32::NAN,
+            1.0,
+            -1e-45,
+        ];
+        check16("exp_nonpos16", exp_nonpos16, exp_nonpos, &extra);
+    }
+
+    #[test]
+    fn gelu16_equals_gelu_lane_by_lane() {
+        // ±4·√2 is where erf's argument reaches its clamp.
+        let extra = [
+            0.0,
+            -0.0,
             5.656_854,
             -5.656_854,
             5.656_855,
             f32::NAN,
             f32::INFINITY,
-        ] {
-            for _ in 0..16 {
-                check(x);
-            }
-        }
+        ];
+        check16("gelu16", gelu16, gelu, &extra);
     }
 
     #[test]
