@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::ir::Graph;
 use blind_compiler::onnx::proto::{
-    self, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    self, AttributeProto, GraphProto, ModelProto, NodeProto, TensorProto,
     attribute_proto::AttributeType,
 };
 use blind_compiler::onnx::{self as onnx_mod, Source};
@@ -14,26 +14,22 @@ use blind_compiler::passes;
 use prost::Message;
 
 mod common;
-use common::{f32_tensor, node, value_info};
+use common::{f32_tensor, model_of, node, value_info};
 
 /// `y = Relu(x + w)` with x: f32[2,3].
 fn model(nodes: Vec<NodeProto>) -> ModelProto {
-    ModelProto {
-        ir_version: Some(8),
-        opset_import: vec![OperatorSetIdProto {
-            domain: Some(String::new()),
-            version: Some(17),
-        }],
-        graph: Some(GraphProto {
+    model_of(
+        8,
+        17,
+        GraphProto {
             name: Some("g".into()),
             node: nodes,
             initializer: vec![f32_tensor("w", &[3], &[1.0, 2.0, 3.0])],
             input: vec![value_info("x", 1, &[Some(2), Some(3)])],
             output: vec![value_info("y", 1, &[Some(2), Some(3)])],
             ..Default::default()
-        }),
-        ..Default::default()
-    }
+        },
+    )
 }
 
 fn good_nodes() -> Vec<NodeProto> {

@@ -8,38 +8,34 @@ use blind_compiler::import::{self, ImportOptions};
 use blind_compiler::ir::Graph;
 use blind_compiler::onnx::Source;
 use blind_compiler::onnx::proto::{
-    AttributeProto, GraphProto, ModelProto, OperatorSetIdProto, attribute_proto::AttributeType,
+    AttributeProto, GraphProto, ModelProto, attribute_proto::AttributeType,
 };
 use blind_compiler::passes;
 
 mod common;
-use common::{f32_tensor, node, value_info};
+use common::{f32_tensor, model_of, node, value_info};
 
 /// x[2,3] → Relu → +w → Relu → +w → y: a chain whose intermediates can all share one buffer.
 fn chain() -> Graph {
-    let m = ModelProto {
-        ir_version: Some(8),
-        opset_import: vec![OperatorSetIdProto {
-            domain: Some(String::new()),
-            version: Some(17),
-        }],
-        graph: Some(GraphProto {
-            name: Some("chain".into()),
-            node: vec![
-                node("Relu", "relu_1", &["x"], &["a"]),
-                node("Add", "add_1", &["a", "w"], &["b"]),
-                node("Relu", "relu_2", &["b"], &["c"]),
-                node("Add", "add_2", &["c", "w"], &["y"]),
-            ],
-            initializer: vec![f32_tensor("w", &[3], &[0.5, -1.0, 2.0])],
-            input: vec![value_info("x", 1, &[Some(2), Some(3)])],
-            output: vec![value_info("y", 1, &[Some(2), Some(3)])],
-            ..Default::default()
-        }),
+    let g = GraphProto {
+        name: Some("chain".into()),
+        node: vec![
+            node("Relu", "relu_1", &["x"], &["a"]),
+            node("Add", "add_1", &["a", "w"], &["b"]),
+            node("Relu", "relu_2", &["b"], &["c"]),
+            node("Add", "add_2", &["c", "w"], &["y"]),
+        ],
+        initializer: vec![f32_tensor("w", &[3], &[0.5, -1.0, 2.0])],
+        input: vec![value_info("x", 1, &[Some(2), Some(3)])],
+        output: vec![value_info("y", 1, &[Some(2), Some(3)])],
         ..Default::default()
     };
-    let mut g =
-        import::import(&m, &Source::bytes("chain.onnx"), &ImportOptions::default()).unwrap();
+    imported(&model_of(8, 17, g), "chain.onnx")
+}
+
+/// `m` imported (as the file `name`) and simplified.
+fn imported(m: &ModelProto, name: &str) -> Graph {
+    let mut g = import::import(m, &Source::bytes(name), &ImportOptions::default()).unwrap();
     passes::simplify(&mut g).unwrap();
     g
 }
@@ -92,33 +88,18 @@ fn attention_3d(q_len: i64, kv_len: i64) -> Graph {
             ..Default::default()
         });
     }
-    let m = ModelProto {
-        ir_version: Some(10),
-        opset_import: vec![OperatorSetIdProto {
-            domain: Some(String::new()),
-            version: Some(23),
-        }],
-        graph: Some(GraphProto {
-            name: Some("attention".into()),
-            node: vec![att],
-            input: vec![
-                value_info("q", 1, &[Some(1), Some(q_len), Some(64)]),
-                value_info("k", 1, &[Some(1), Some(kv_len), Some(64)]),
-                value_info("v", 1, &[Some(1), Some(kv_len), Some(64)]),
-            ],
-            output: vec![value_info("y", 1, &[Some(1), Some(q_len), Some(64)])],
-            ..Default::default()
-        }),
+    let g = GraphProto {
+        name: Some("attention".into()),
+        node: vec![att],
+        input: vec![
+            value_info("q", 1, &[Some(1), Some(q_len), Some(64)]),
+            value_info("k", 1, &[Some(1), Some(kv_len), Some(64)]),
+            value_info("v", 1, &[Some(1), Some(kv_len), Some(64)]),
+        ],
+        output: vec![value_info("y", 1, &[Some(1), Some(q_len), Some(64)])],
         ..Default::default()
     };
-    let mut g = import::import(
-        &m,
-        &Source::bytes("attention.onnx"),
-        &ImportOptions::default(),
-    )
-    .unwrap();
-    passes::simplify(&mut g).unwrap();
-    g
+    imported(&model_of(10, 23, g), "attention.onnx")
 }
 
 /// The attention call gets the scratch its kernel wants for the call's real head widths: the

@@ -626,50 +626,14 @@ fn group<const R: usize>(
     // 2–3. Scale, mask and softmax each row (as `rows_pass`, on the row's `kv_len` scores).
     let plain = matches!(a.mask, Mask::None) && a.causal.is_none();
     let whole = plain && a.softcap <= 0.0;
-    let mut zero_row = [false; R];
-    if whole {
-        zero_row = softmax_panels(&mut s, panels, d.kv_len, a.scale);
-    }
-    for (r, sr) in s.iter_mut().enumerate() {
-        if whole {
-            break;
-        }
-        let Some(row) = sr.as_flattened_mut().get_mut(..d.kv_len) else {
-            return false;
-        };
-        let allowed = if whole {
-            for sj in row.iter_mut() {
-                *sj = *sj * a.scale + 0.0;
-            }
-            true
-        } else {
-            mask_row(
-                row,
-                a.mask,
-                [b, h, i0 + r],
-                a.scale,
-                a.causal,
-                a.softcap,
-                plain,
-            )
-        };
-        let max = crate::norm::row_max(row);
-        if !allowed || max == f32::NEG_INFINITY {
-            row.fill(0.0);
-            zero_row[r] = true;
-            continue;
-        }
-        for sj in row.iter_mut() {
-            *sj = crate::math::exp_nonpos(*sj - max);
-        }
-        let sum = crate::norm::lane_sum(row, |v| v);
-        if sum != 0.0 {
-            for sj in row.iter_mut() {
-                *sj /= sum;
-            }
-        }
-        zero_row[r] = row.iter().all(|&p| p == 0.0);
-    }
+    let zero_row = if whole {
+        Some(softmax_panels(&mut s, panels, d.kv_len, a.scale))
+    } else {
+        softmax_masked(&mut s, a, [b, h, i0], plain)
+    };
+    let Some(zero_row) = zero_row else {
+        return false;
+    };
     // 4. out = p·v per 16 value columns, an `R × 16` tile in registers over the `j` loop, the
     // value rows read in place.
     for vc in 0..d.v_head_dim / NR {
@@ -697,6 +661,37 @@ fn group<const R: usize>(
         }
     }
     true
+}
+
+/// The masked or softcapped softmax of `R` rows of raw scores (query rows `i0..` of head
+/// `(b, h)`), row by row as in [`rows_pass`]. Returns which rows are all zeros; `None` when a
+/// row is shorter than `kv_len` (a broken contract).
+fn softmax_masked<const R: usize>(
+    s: &mut [[[f32; NR]; FUSED_PANELS]; R],
+    a: &FusedArgs,
+    [b, h, i0]: [usize; 3],
+    plain: bool,
+) -> Option<[bool; R]> {
+    let mut zero = [false; R];
+    for (r, (sr, z)) in s.iter_mut().zip(zero.iter_mut()).enumerate() {
+        let row = sr.as_flattened_mut().get_mut(..a.d.kv_len)?;
+        let at = [b, h, i0 + r];
+        let allowed = mask_row(row, a.mask, at, a.scale, a.causal, a.softcap, plain);
+        let max = crate::norm::row_max(row);
+        if !allowed || max == f32::NEG_INFINITY {
+            row.fill(0.0);
+            *z = true;
+            continue;
+        }
+        let sum = crate::math::exp_sub_sum(row, max);
+        if sum != 0.0 {
+            for sj in row.iter_mut() {
+                *sj /= sum;
+            }
+        }
+        *z = row.iter().all(|&p| p == 0.0);
+    }
+    Some(zero)
 }
 
 /// The unmasked softmax of `R` rows of raw scores held as `panels` panels of 16 (`n` valid

@@ -691,13 +691,11 @@ where
         n: g.n,
         ldo: g.ldo,
     };
+    let panel = |p: usize| p.checked_mul(k).and_then(|s| sub(g.panels, s, k));
     let mut p = 0;
     while p < panels {
         if TWO_PANELS && p + 1 < panels {
-            let (Some(panel0), Some(panel1)) = (
-                p.checked_mul(k).and_then(|s| sub(g.panels, s, k)),
-                (p + 1).checked_mul(k).and_then(|s| sub(g.panels, s, k)),
-            ) else {
+            let (Some(panel0), Some(panel1)) = (panel(p), panel(p + 1)) else {
                 return;
             };
             let mut acc = [[[0.0f32; NR]; R]; 2];
@@ -717,7 +715,7 @@ where
             p += 2;
             continue;
         }
-        let Some(panel) = p.checked_mul(k).and_then(|s| sub(g.panels, s, k)) else {
+        let Some(panel) = panel(p) else {
             return;
         };
         let mut acc = [[0.0f32; NR]; R];

@@ -119,8 +119,8 @@ pub fn expf(x: f32) -> f32 {
     }
 }
 
-/// `e^x` for the places where a last-bit difference from `libm` does not matter (softmax,
-/// sigmoid, tanh): branch-free and division-free, its polynomial in fused multiply-adds on FMA
+/// `e^x` for the places where a last-bit difference from `libm` does not matter (sigmoid,
+/// tanh; softmax has the cheaper [`exp_nonpos`]): branch-free and division-free, its polynomial in fused multiply-adds on FMA
 /// builds (like every product of [`crate::gemm`]), so a slice of it runs at about 1.8× the
 /// speed of [`expf`]. Cody–Waite reduction `x = k·ln2 + r` with `k = round(x / ln2)` and
 /// `|r| ≤ ln2 / 2`, `e^r` by Cephes' degree-7 polynomial (`1 + r + r²·P(r)`), then `2^k` in
@@ -503,7 +503,6 @@ mod tests {
 
     #[test]
     fn exp_nonpos_is_within_two_ulp_of_libm_down_to_the_smallest_normal() {
-        let lo = NONPOS_LO;
         let mut worst = 0u32;
         let mut checked = 0u32;
         let mut check = |x: f32| {
@@ -516,7 +515,7 @@ mod tests {
                 assert_eq!(got, 1.0, "exp_nonpos({x:e}) is taken at 0");
                 return;
             }
-            if x < lo {
+            if x < NONPOS_LO {
                 assert_eq!(got.to_bits(), 0, "exp_nonpos({x:e}) = {got:e}, want +0");
                 return;
             }
@@ -539,7 +538,7 @@ mod tests {
         for b in (0x8000_0000u32..=0xbf80_0000).step_by(613) {
             check(f32::from_bits(b));
         }
-        for b in lo.to_bits() - 4096..lo.to_bits() + 4096 {
+        for b in NONPOS_LO.to_bits() - 4096..NONPOS_LO.to_bits() + 4096 {
             check(f32::from_bits(b));
         }
         std::println!("exp_nonpos: worst {worst} ulp over {checked} arguments");

@@ -3,8 +3,22 @@
 #![allow(dead_code)]
 
 use blind_compiler::onnx::proto::{
-    self, NodeProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
+    self, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto, TensorShapeProto,
+    TypeProto, ValueInfoProto,
 };
+
+/// A model of IR version `ir` importing the default domain at `opset`, around `graph`.
+pub fn model_of(ir: i64, opset: i64, graph: GraphProto) -> ModelProto {
+    ModelProto {
+        ir_version: Some(ir),
+        opset_import: vec![OperatorSetIdProto {
+            domain: Some(String::new()),
+            version: Some(opset),
+        }],
+        graph: Some(graph),
+        ..Default::default()
+    }
+}
 
 /// A tensor input/output of element type `elem` (ONNX code); `None` dims are dynamic ('batch').
 pub fn value_info(name: &str, elem: i32, dims: &[Option<i64>]) -> ValueInfoProto {
