@@ -36,7 +36,11 @@
 //! balanced tiles of at most [`MR`] rows (37 rows at `MR = 10` run as 10 + 9 + 9 + 9). With
 //! AVX-512 a tile covers two panels (`R × 2·NR`, the last panel alone when their count is odd):
 //! each value of `A` is then broadcast once for two multiply-adds, which a core with two
-//! 512-bit FMA units needs to keep both busy.
+//! 512-bit FMA units needs to keep both busy. A full two-panel tile whose epilogue has no
+//! activation (every tile of [`gemm_packed`] but a residual product with an activation) runs
+//! as one function on `core::arch` AVX-512 intrinsics: the accumulators stay in registers from
+//! the first step to the store, and the bounds are checked once per tile. Its operations are
+//! those of the generic tile, in their order.
 //! `k` is blocked by 256. `A` is read in place, never packed (its `R` rows, sixteen values of
 //! each per block of steps): at the BLInD sizes a tile meets only a few panels, and packing
 //! cost more than it saved.
@@ -698,6 +702,15 @@ where
             let (Some(panel0), Some(panel1)) = (panel(p), panel(p + 1)) else {
                 return;
             };
+            #[cfg(all(
+                target_arch = "x86_64",
+                target_feature = "avx512f",
+                target_feature = "fma"
+            ))]
+            if wide::tile2(&rows, [panel0, panel1], &dst(p), out) {
+                p += 2;
+                continue;
+            }
             let mut acc = [[[0.0f32; NR]; R]; 2];
             let mut k0 = 0;
             while k0 < k {
@@ -733,6 +746,106 @@ where
             return;
         }
         p += 1;
+    }
+}
+
+/// The two-panel tile in 512-bit registers, from the first step of `k` to the stored result:
+/// the accumulators never leave the registers, and every operand's bounds are checked once
+/// before the loop. The multiply-adds and the epilogue's additions are those of
+/// [`Micro::run_rows2`] and [`store_tile`], in their order, so the bits are the same.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+))]
+mod wide {
+    use super::{Act, Dst, NR, at};
+    use core::arch::x86_64::*;
+
+    /// Columns of a two-panel tile.
+    const W: usize = 2 * NR;
+
+    /// Runs the tile of `rows` (each as long as the panels) against panels `b` into `out`, as
+    /// [`super::tile_packed`] would, when both panels are full, the epilogue has no activation
+    /// (which [`super::gemm_packed`] applies after the product) and every operand holds what
+    /// the tile reads. `false`, with nothing written, otherwise.
+    #[inline(always)]
+    pub(super) fn tile2<const R: usize>(
+        rows: &[&[f32]; R],
+        [b0, b1]: [&[[f32; NR]]; 2],
+        d: &Dst,
+        out: &mut [f32],
+    ) -> bool {
+        let k = b0.len();
+        let ep = d.ep;
+        let fits = |len: usize, s: Option<usize>| {
+            s.and_then(|s| s.checked_add(W)).is_some_and(|e| e <= len)
+        };
+        let res_at = |r: usize| d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0));
+        let ok = b1.len() == k
+            && rows.iter().all(|r| r.len() >= k)
+            && ep.act == Act::None
+            && d.c0.checked_add(W).is_some_and(|e| e <= d.n)
+            && ep.bias.is_none_or(|b| fits(b.len(), Some(d.c0)))
+            && (0..R).all(|r| fits(out.len(), at(r, d.ldo, d.c0)))
+            && ep
+                .residual
+                .is_none_or(|x| (0..R).all(|r| fits(x.len(), res_at(r))));
+        if !ok {
+            return false;
+        }
+        // SAFETY: the build enables AVX-512F and FMA (cfg above); every pointer the kernel
+        // reads or writes was checked above to lie inside its slice.
+        unsafe { tile2_avx512(rows, [b0, b1], d, out) };
+        true
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn tile2_avx512<const R: usize>(
+        rows: &[&[f32]; R],
+        [b0, b1]: [&[[f32; NR]]; 2],
+        d: &Dst,
+        out: &mut [f32],
+    ) {
+        let mut t0 = [_mm512_setzero_ps(); R];
+        let mut t1 = [_mm512_setzero_ps(); R];
+        let a = rows.map(|r| r.as_ptr());
+        for (kk, (p0, p1)) in b0.iter().zip(b1).enumerate() {
+            let v0 = unsafe { _mm512_loadu_ps(p0.as_ptr()) };
+            let v1 = unsafe { _mm512_loadu_ps(p1.as_ptr()) };
+            for ((x0, x1), ar) in t0.iter_mut().zip(t1.iter_mut()).zip(&a) {
+                // SAFETY: `kk <` the panels' length `≤` the row's length.
+                let x = _mm512_set1_ps(unsafe { *ar.add(kk) });
+                *x0 = _mm512_fmadd_ps(x, v0, *x0);
+                *x1 = _mm512_fmadd_ps(x, v1, *x1);
+            }
+        }
+        let ep = d.ep;
+        let o = out.as_mut_ptr();
+        for (r, (x0, x1)) in t0.into_iter().zip(t1).enumerate() {
+            let (mut x0, mut x1) = (x0, x1);
+            // SAFETY (all loads and stores below): offsets checked by `tile2`.
+            unsafe {
+                if let Some(b) = ep.bias {
+                    let b = b.as_ptr().add(d.c0);
+                    x0 = _mm512_add_ps(x0, _mm512_loadu_ps(b));
+                    x1 = _mm512_add_ps(x1, _mm512_loadu_ps(b.add(NR)));
+                }
+                if let Some(res) = ep.residual {
+                    let x = res.as_ptr().add((d.row0 + r) * d.n + d.c0);
+                    x0 = _mm512_add_ps(x0, _mm512_loadu_ps(x));
+                    x1 = _mm512_add_ps(x1, _mm512_loadu_ps(x.add(NR)));
+                }
+                let dst = o.add(r * d.ldo + d.c0);
+                if ep.accumulate {
+                    x0 = _mm512_add_ps(x0, _mm512_loadu_ps(dst));
+                    x1 = _mm512_add_ps(x1, _mm512_loadu_ps(dst.add(NR)));
+                }
+                _mm512_storeu_ps(dst, x0);
+                _mm512_storeu_ps(dst.add(NR), x1);
+            }
+        }
     }
 }
 
@@ -1219,7 +1332,17 @@ mod tests {
             let out0 = rng.vec(m * n);
             let mut bp = vec![f32::NAN; packed_len(k, n)];
             ok(|| pack_b(&b, k, n, &mut bp));
-            let mut eps = vec![Epilogue::none(), Epilogue::bias(&bias)];
+            // Every combination of bias, residual and accumulate without an activation (the
+            // AVX-512 two-panel tiles apply these from registers), then each activation.
+            let mut eps = Vec::new();
+            for t in 0..8 {
+                eps.push(Epilogue {
+                    bias: (t & 1 != 0).then_some(&bias[..]),
+                    act: Act::None,
+                    residual: (t & 2 != 0).then_some(&res[..]),
+                    accumulate: t & 4 != 0,
+                });
+            }
             for (t, act) in ACTS.into_iter().enumerate() {
                 eps.push(Epilogue {
                     bias: (t % 2 == 0).then_some(&bias[..]),
