@@ -29,9 +29,12 @@
 //! The rows are quantised once into the caller's `u8` scratch (`m · ⌈k/4⌉ · 4` bytes), then
 //! tiles of up to [`MR`] = 8 rows × one panel are accumulated in registers over the whole `k`.
 //! With `avx512f` and `avx512vnni` enabled at compile time (e.g. `-C target-cpu=native` on a
-//! machine that has them) the tile uses `vpdpbusd`; otherwise portable loops that LLVM
-//! vectorises for the enabled features (`pmaddwd`-style widening on SSE2/AVX2). Both give the
-//! same i32 sums; [`qgemm_portable`] is always compiled and the tests compare against it.
+//! machine that has them) the tile uses `vpdpbusd`, and two full panels side by side run as
+//! one function from the first group of `k` to the stored outputs (the epilogue applied from
+//! registers, lane for lane the operations of the portable one); otherwise portable loops
+//! that LLVM vectorises for the enabled features (`pmaddwd`-style widening on SSE2/AVX2).
+//! Both give the same bits; [`qgemm_portable`] is always compiled and the tests compare
+//! against it.
 
 use crate::gemm::Act;
 use crate::norm::tree16;
@@ -248,7 +251,18 @@ pub fn qgemm_dynamic(
     out: &mut [f32],
 ) {
     dynamic(
-        x, m, k, asymmetric, packed, sums, n, ep, scratch, rows, out, tile_fast,
+        x,
+        m,
+        k,
+        asymmetric,
+        packed,
+        sums,
+        n,
+        ep,
+        scratch,
+        rows,
+        out,
+        Tile::Fast,
     );
 }
 
@@ -279,7 +293,7 @@ pub fn qgemm_dynamic_portable(
         scratch,
         rows,
         out,
-        tile_portable,
+        Tile::Portable,
     );
 }
 
@@ -430,7 +444,7 @@ pub fn qgemm(
         ep,
         scratch,
         out,
-        tile_fast,
+        Tile::Fast,
     );
 }
 
@@ -466,7 +480,7 @@ pub fn qgemm_channels(
         ep,
         scratch,
         out,
-        tile_fast,
+        Tile::Fast,
     );
 }
 
@@ -497,7 +511,7 @@ pub fn qgemm_channels_portable(
         ep,
         scratch,
         out,
-        tile_portable,
+        Tile::Portable,
     );
 }
 
@@ -528,7 +542,7 @@ pub fn qgemm_portable(
         ep,
         scratch,
         out,
-        tile_portable,
+        Tile::Portable,
     );
 }
 
@@ -573,11 +587,22 @@ fn quantize_rows(x: &[f32], m: usize, k: usize, kp: usize, scale: XScale, zp: i8
     }
 }
 
+/// Which tile kernels a product runs: the plain loops, or the fastest the build enables.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Tile {
+    Portable,
+    Fast,
+}
+
 /// A tile kernel: `rows` (1..=MR) quantised rows of `kp` bytes each (row `r` at `r · kp`) times
 /// one packed panel, into `acc[r][c]` (every element of rows `0..rows` written).
-type Tile = fn(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]);
+type TileFn = fn(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]);
 
 fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
+    let tile_fn: TileFn = match tile {
+        Tile::Portable => tile_portable,
+        Tile::Fast => tile_fast,
+    };
     let panel_len = p.kp * NR;
     let panels = p.n.div_ceil(NR);
     // Without a residual after it, the activation runs once over the whole output (one call
@@ -591,12 +616,26 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
         let Some(a_tile) = a.get(i0 * p.kp..(i0 + rows) * p.kp) else {
             return;
         };
-        for pi in 0..panels {
+        let mut pi = 0;
+        while pi < panels {
+            #[cfg(all(
+                target_arch = "x86_64",
+                target_feature = "avx512f",
+                target_feature = "avx512vnni"
+            ))]
+            if tile == Tile::Fast
+                && (late_act || p.ep.act == Act::None)
+                && vnni::tile2(p, a_tile, rows, i0, pi, out)
+            {
+                pi += 2;
+                continue;
+            }
             let Some(panel) = p.packed.get(pi * panel_len..(pi + 1) * panel_len) else {
                 return;
             };
-            tile(a_tile, rows, p.kp, panel, &mut acc);
+            tile_fn(a_tile, rows, p.kp, panel, &mut acc);
             epilogue(p, &acc, i0, rows, pi * NR, !late_act, out);
+            pi += 1;
         }
         i0 += rows;
     }
@@ -746,11 +785,127 @@ use vnni::tile as tile_fast;
     target_feature = "avx512vnni"
 ))]
 mod vnni {
-    use super::{KG, MR, NR};
-    use core::arch::x86_64::{
-        __m512i, _mm512_dpbusd_epi32, _mm512_loadu_si512, _mm512_set1_epi32, _mm512_setzero_si512,
-        _mm512_storeu_si512,
-    };
+    use super::{KG, MR, NR, Problem};
+    use core::arch::x86_64::*;
+
+    /// Two full panels `pi, pi + 1` of row tile `a` (rows `i0..i0 + rows`), from the first
+    /// group of `k` to the stored outputs in 512-bit registers: the products of
+    /// [`rows_n`] and the epilogue of [`super::epilogue`] without its activation (the caller
+    /// checks that none is due per tile), lane for lane the same operations. `false`, with
+    /// nothing written, when the panels are not both full or an operand is shorter than the
+    /// tile reads.
+    #[inline(always)]
+    pub(super) fn tile2(
+        p: &Problem,
+        a: &[u8],
+        rows: usize,
+        i0: usize,
+        pi: usize,
+        out: &mut [f32],
+    ) -> bool {
+        let c0 = pi * NR;
+        let w = 2 * NR;
+        let end = c0 + w;
+        let panel_len = p.kp * NR;
+        let fits = |len: usize, at: usize| at.checked_add(w).is_some_and(|e| e <= len);
+        let ok = end <= p.n
+            && rows <= MR
+            && p.kp.is_multiple_of(KG)
+            && a.len() >= rows * p.kp
+            && p.packed.len() >= (pi + 2) * panel_len
+            && p.corr.len() >= end
+            && p.ep.scale.len() >= end
+            && p.ep.bias.is_none_or(|b| b.len() >= end)
+            && p.rows.is_none_or(|r| r.len() >= 2 * (i0 + rows))
+            && (0..rows).all(|r| fits(out.len(), (i0 + r) * p.n + c0))
+            && p.ep
+                .residual
+                .is_none_or(|x| (0..rows).all(|r| fits(x.len(), (i0 + r) * p.n + c0)));
+        if !ok {
+            return false;
+        }
+        // SAFETY: the build enables avx512f and avx512vnni (cfg of this module); every offset
+        // the kernels read or write was checked above.
+        unsafe {
+            match rows {
+                8 => tile2_n::<8>(p, a, i0, c0, out),
+                7 => tile2_n::<7>(p, a, i0, c0, out),
+                6 => tile2_n::<6>(p, a, i0, c0, out),
+                5 => tile2_n::<5>(p, a, i0, c0, out),
+                4 => tile2_n::<4>(p, a, i0, c0, out),
+                3 => tile2_n::<3>(p, a, i0, c0, out),
+                2 => tile2_n::<2>(p, a, i0, c0, out),
+                _ => tile2_n::<1>(p, a, i0, c0, out),
+            }
+        }
+        true
+    }
+
+    #[target_feature(enable = "avx512f,avx512vnni")]
+    unsafe fn tile2_n<const R: usize>(
+        p: &Problem,
+        a: &[u8],
+        i0: usize,
+        c0: usize,
+        out: &mut [f32],
+    ) {
+        let kp = p.kp;
+        let mut v0 = [_mm512_setzero_si512(); R];
+        let mut v1 = [_mm512_setzero_si512(); R];
+        let b0 = unsafe { p.packed.as_ptr().add(c0 * kp) };
+        let b1 = unsafe { b0.add(NR * kp) };
+        let ap = a.as_ptr();
+        for g in 0..kp / KG {
+            // SAFETY (loads in this loop): group `g` of both panels and bytes `4g..4g + 4` of
+            // each row lie inside the slices (checked by `tile2`).
+            let (bv0, bv1) = unsafe {
+                (
+                    _mm512_loadu_si512(b0.add(g * 64).cast()),
+                    _mm512_loadu_si512(b1.add(g * 64).cast()),
+                )
+            };
+            for (r, (x0, x1)) in v0.iter_mut().zip(v1.iter_mut()).enumerate() {
+                let word = unsafe { ap.add(r * kp + g * KG).cast::<i32>().read_unaligned() };
+                let wv = _mm512_set1_epi32(word);
+                *x0 = _mm512_dpbusd_epi32(*x0, wv, bv0);
+                *x1 = _mm512_dpbusd_epi32(*x1, wv, bv1);
+            }
+        }
+        let ep = &p.ep;
+        for (r, (x0, x1)) in v0.into_iter().zip(v1).enumerate() {
+            let i = i0 + r;
+            let (f, rs) = match p.rows.and_then(|rp| rp.get(2 * i..2 * i + 2)) {
+                Some(&[rs, rz]) => (128 + rz as i32, rs),
+                _ => (1, 1.0),
+            };
+            let at = i * p.n + c0;
+            for (h, x) in [x0, x1].into_iter().enumerate() {
+                let c = c0 + h * NR;
+                // SAFETY: columns `c..c + 16` of the correction, scale, bias, residual and
+                // output row `i` (checked by `tile2`).
+                unsafe {
+                    let corr = _mm512_loadu_si512(p.corr.as_ptr().add(c).cast());
+                    let d = _mm512_sub_epi32(x, _mm512_mullo_epi32(_mm512_set1_epi32(f), corr));
+                    let sc = _mm512_mul_ps(
+                        _mm512_set1_ps(rs),
+                        _mm512_loadu_ps(ep.scale.as_ptr().add(c)),
+                    );
+                    let mut y = _mm512_mul_ps(_mm512_cvtepi32_ps(d), sc);
+                    if let Some(b) = ep.bias {
+                        y = _mm512_add_ps(y, _mm512_loadu_ps(b.as_ptr().add(c)));
+                    }
+                    if let Some(res) = ep.residual {
+                        y = _mm512_add_ps(y, _mm512_loadu_ps(res.as_ptr().add(at + h * NR)));
+                    }
+                    let o = out.as_mut_ptr().add(at + h * NR);
+                    if ep.accumulate {
+                        y = _mm512_add_ps(_mm512_loadu_ps(o), y);
+                    }
+                    _mm512_storeu_ps(o, y);
+                }
+            }
+        }
+    }
 
     pub(super) fn tile(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
         // SAFETY: this module is compiled only when the build enables avx512f and avx512vnni.
@@ -884,7 +1039,8 @@ mod tests {
         ok(|| pack_b(&w, k, n, &mut packed));
         let mut corr = vec![0i32; corr_len(n)];
         ok(|| zero_point_correction(&w, k, n, zp, &mut corr));
-        let mut want = naive(&x, m, k, xs, zp, &w, n, &scale, Some(&bias), act, None);
+        let plain = naive(&x, m, k, xs, zp, &w, n, &scale, Some(&bias), act, None);
+        let mut want = plain.clone();
         for (y, r) in want.iter_mut().zip(&residual) {
             *y += r;
         }
@@ -896,11 +1052,28 @@ mod tests {
             accumulate: false,
         };
         let mut s = vec![0u8; scratch_len(m, k)];
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        // No residual (the activation then runs once after the product), with and without a
+        // bias.
+        for bias in [Some(&bias[..]), None] {
+            let ep = QEpilogue {
+                bias,
+                residual: None,
+                ..ep
+            };
+            let mut fast = vec![f32::NAN; m * n];
+            ok(|| qgemm(&x, m, k, xs, zp, &packed, &corr, n, ep, &mut s, &mut fast));
+            let mut port = vec![f32::NAN; m * n];
+            ok(|| qgemm_portable(&x, m, k, xs, zp, &packed, &corr, n, ep, &mut s, &mut port));
+            assert_eq!(bits(&fast), bits(&port), "no residual, m={m} k={k} n={n}");
+            if bias.is_some() {
+                assert_eq!(bits(&port), bits(&plain), "no residual, m={m} k={k} n={n}");
+            }
+        }
         let mut fast = vec![f32::NAN; m * n];
         ok(|| qgemm(&x, m, k, xs, zp, &packed, &corr, n, ep, &mut s, &mut fast));
         let mut port = vec![f32::NAN; m * n];
         ok(|| qgemm_portable(&x, m, k, xs, zp, &packed, &corr, n, ep, &mut s, &mut port));
-        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
         assert_eq!(
             bits(&fast),
             bits(&port),
