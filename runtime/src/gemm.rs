@@ -550,6 +550,22 @@ pub(crate) fn transpose_rows<const R: usize>(rows: &[&[f32]; R], kc: usize, dst:
     let (blocks, tail) = dst.as_chunks_mut::<16>();
     let mut c = 0;
     for blk in blocks.iter_mut().take(kc / 16) {
+        #[cfg(all(
+            target_arch = "x86_64",
+            target_feature = "avx512f",
+            target_feature = "fma"
+        ))]
+        if let (Ok(rows16), Some(out)) = (
+            <&[&[f32]; 16]>::try_from(&rows[..]),
+            blk.as_flattened_mut()
+                .as_chunks_mut::<16>()
+                .0
+                .first_chunk_mut::<16>(),
+        ) {
+            wide::transpose16(rows16, c, out);
+            c += 16;
+            continue;
+        }
         let mut t = [[0.0f32; 16]; R];
         for (tr, row) in t.iter_mut().zip(rows) {
             if let Some(x) = sub(row, c, 16).and_then(|x| x.first_chunk::<16>()) {
@@ -764,6 +780,78 @@ mod wide {
 
     /// Columns of a two-panel tile.
     const W: usize = 2 * NR;
+
+    /// One 16 × 16 block of [`super::transpose_rows`] on sixteen rows: `out[j][r] =
+    /// rows[r][c + j]`, a row shorter than `c + 16` read as zeros. In registers (unpacks and
+    /// 128-bit lane shuffles) where the generic loop compiles to scatters.
+    #[inline(always)]
+    pub(super) fn transpose16(rows: &[&[f32]; 16], c: usize, out: &mut [[f32; 16]; 16]) {
+        // SAFETY: the build enables AVX-512F (cfg above); each load reads a checked 16-value
+        // window, each store writes one row of `out`.
+        unsafe {
+            let r: [__m512; 16] = core::array::from_fn(|i| match super::sub(rows[i], c, 16) {
+                Some(x) => _mm512_loadu_ps(x.as_ptr()),
+                None => _mm512_setzero_ps(),
+            });
+            let t = transpose16_avx512(r);
+            for (o, v) in out.iter_mut().zip(t) {
+                _mm512_storeu_ps(o.as_mut_ptr(), v);
+            }
+        }
+    }
+
+    /// The transpose of the 16 × 16 matrix whose rows are `r`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn transpose16_avx512(r: [__m512; 16]) -> [__m512; 16] {
+        // Within each 128-bit lane: pairs of rows interleaved, then quadruples, so that lane
+        // `L` of `b[4i + j]` holds column `4L + j` of rows `4i .. 4i + 4`.
+        let a: [__m512; 16] = core::array::from_fn(|i| {
+            let (x, y) = (r[i & !1], r[i | 1]);
+            if i % 2 == 0 {
+                _mm512_unpacklo_ps(x, y)
+            } else {
+                _mm512_unpackhi_ps(x, y)
+            }
+        });
+        let b: [__m512; 16] = core::array::from_fn(|i| {
+            let q = i / 4 * 4;
+            let (x, y) = (
+                _mm512_castps_pd(a[q + (i % 4) / 2]),
+                _mm512_castps_pd(a[q + 2 + (i % 4) / 2]),
+            );
+            _mm512_castpd_ps(if i % 2 == 0 {
+                _mm512_unpacklo_pd(x, y)
+            } else {
+                _mm512_unpackhi_pd(x, y)
+            })
+        });
+        // Gather the four lanes of each column: c[j] and c[j + 4] take lanes (0, 2) and (1, 3)
+        // of rows 0..8, c[j + 8] and c[j + 12] those of rows 8..16.
+        let c: [__m512; 16] = core::array::from_fn(|i| {
+            let j = i % 4;
+            let h = if i < 8 { 0 } else { 8 };
+            let (x, y) = (b[h + j], b[h + 4 + j]);
+            if i % 8 < 4 {
+                _mm512_shuffle_f32x4::<0x88>(x, y)
+            } else {
+                _mm512_shuffle_f32x4::<0xdd>(x, y)
+            }
+        });
+        core::array::from_fn(|col| {
+            let (l, j) = (col / 4, col % 4);
+            let (x, y) = if l % 2 == 0 {
+                (c[j], c[j + 8])
+            } else {
+                (c[j + 4], c[j + 12])
+            };
+            if l < 2 {
+                _mm512_shuffle_f32x4::<0x88>(x, y)
+            } else {
+                _mm512_shuffle_f32x4::<0xdd>(x, y)
+            }
+        })
+    }
 
     /// Runs the tile of `rows` (each as long as the panels) against panels `b` into `out`, as
     /// [`super::tile_packed`] would, when both panels are full, the epilogue has no activation
