@@ -627,7 +627,7 @@ fn group<const R: usize>(
     let plain = matches!(a.mask, Mask::None) && a.causal.is_none();
     let whole = plain && a.softcap <= 0.0;
     let zero_row = if whole {
-        Some(softmax_panels(&mut s, panels, d.kv_len, a.scale))
+        Some(wide::softmax_panels(&mut s, panels, d.kv_len, a.scale))
     } else {
         softmax_masked(&mut s, a, [b, h, i0], plain)
     };
@@ -702,13 +702,22 @@ fn softmax_masked<const R: usize>(
 /// [`row_at_a_time`] (a row holding a NaN comes out all NaN in both, possibly with other NaN
 /// payloads). Returns which rows are all zeros (their maximum is −inf).
 #[inline(always)]
+#[cfg_attr(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma",
+        not(test)
+    ),
+    allow(dead_code)
+)]
 fn softmax_panels<const R: usize>(
     s: &mut [[[f32; NR]; FUSED_PANELS]; R],
     panels: usize,
     n: usize,
     scale: f32,
 ) -> [bool; R] {
-    let panels = panels.min(FUSED_PANELS);
+    let panels = panels.min(FUSED_PANELS).min(n.div_ceil(NR));
     // Full panels, then the partial one (if any), whose lanes past `n` become −inf: the
     // per-lane test is hoisted out of the full panels, which LLVM then keeps in whole vectors.
     let full = (n / NR).min(panels);
@@ -767,6 +776,126 @@ fn softmax_panels<const R: usize>(
         }
     }
     zero
+}
+
+/// [`softmax_panels`] as the build runs it.
+#[cfg(not(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+)))]
+mod wide {
+    pub(super) use super::softmax_panels;
+}
+
+/// [`softmax_panels`] in 512-bit registers (the generic body runs in 256-bit halves on cores
+/// LLVM tunes for 256-bit vectors): each step the same operation, lane for lane, in the same
+/// order, the lane trees as [`crate::norm::tree16`] pairs them.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+))]
+mod wide {
+    use super::{FUSED_PANELS, NR};
+    use core::arch::x86_64::*;
+
+    #[inline(always)]
+    pub(super) fn softmax_panels<const R: usize>(
+        s: &mut [[[f32; NR]; FUSED_PANELS]; R],
+        panels: usize,
+        n: usize,
+        scale: f32,
+    ) -> [bool; R] {
+        // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
+        unsafe { softmax_avx512(s, panels, n, scale) }
+    }
+
+    /// `f(l[i], l[i + w])` for `w` = 8, 4, 2, 1, then lane 0 (the order of `tree16`).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn tree(mut l: __m512, f: impl Fn(__m512, __m512) -> __m512) -> f32 {
+        l = f(l, _mm512_shuffle_f32x4::<0b00_00_11_10>(l, l));
+        l = f(l, _mm512_shuffle_f32x4::<0b00_00_00_01>(l, l));
+        l = f(l, _mm512_permute_ps::<0b00_00_11_10>(l));
+        l = f(l, _mm512_permute_ps::<0b00_00_00_01>(l));
+        _mm512_cvtss_f32(l)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn softmax_avx512<const R: usize>(
+        s: &mut [[[f32; NR]; FUSED_PANELS]; R],
+        panels: usize,
+        n: usize,
+        scale: f32,
+    ) -> [bool; R] {
+        let panels = panels.min(FUSED_PANELS).min(n.div_ceil(NR));
+        let full = (n / NR).min(panels);
+        // Lanes of the partial panel (index `full`) that hold scores.
+        let valid = n.saturating_sub(full * NR).min(NR);
+        let keep: __mmask16 = ((1u32 << valid) - 1) as u16;
+        let (sc, zero, ninf) = (
+            _mm512_set1_ps(scale),
+            _mm512_setzero_ps(),
+            _mm512_set1_ps(f32::NEG_INFINITY),
+        );
+        // SAFETY (every load and store below): each addresses one `[f32; 16]` of `s`.
+        let load = |x: &[f32; NR]| unsafe { _mm512_loadu_ps(x.as_ptr()) };
+        let store = |x: &mut [f32; NR], v| unsafe { _mm512_storeu_ps(x.as_mut_ptr(), v) };
+        let max_step = |m, x| _mm512_max_ps(m, x);
+        let mut max = [f32::NEG_INFINITY; R];
+        for (sr, mr) in s.iter_mut().zip(max.iter_mut()) {
+            let mut m = ninf;
+            for (p, x) in sr.iter_mut().enumerate().take(panels) {
+                let mut y = _mm512_add_ps(_mm512_mul_ps(load(x), sc), zero);
+                if p >= full {
+                    y = _mm512_mask_blend_ps(keep, ninf, y);
+                }
+                store(x, y);
+                m = max_step(m, y);
+            }
+            *mr = tree(m, max_step);
+        }
+        let mut sum = [0.0f32; R];
+        for ((sr, &mr), sum) in s.iter_mut().zip(&max).zip(sum.iter_mut()) {
+            let mut lanes = zero;
+            let mv = _mm512_set1_ps(mr);
+            for (p, x) in sr.iter_mut().enumerate().take(panels) {
+                let mut d = [0.0f32; NR];
+                store(&mut d, _mm512_sub_ps(load(x), mv));
+                *x = crate::math::exp_nonpos16(d);
+                if p < full {
+                    lanes = _mm512_add_ps(lanes, load(x));
+                }
+            }
+            *sum = tree(lanes, |a, b| _mm512_add_ps(a, b));
+        }
+        // The partial panels' scores one by one, each row in ascending order, the rows side
+        // by side (their chains of additions overlap).
+        if full < panels {
+            for j in 0..n % NR {
+                for (sum, sr) in sum.iter_mut().zip(s.iter()) {
+                    *sum += sr[full][j];
+                }
+            }
+        }
+        let mut zero_rows = [false; R];
+        for ((sr, &sum), (&mr, z)) in s
+            .iter_mut()
+            .zip(&sum)
+            .zip(max.iter().zip(zero_rows.iter_mut()))
+        {
+            // exp(−inf − (−inf)) is NaN: a row whose maximum is −inf is zeros.
+            *z = mr == f32::NEG_INFINITY;
+            let sv = _mm512_set1_ps(sum);
+            for x in sr.iter_mut().take(panels) {
+                let y = if *z { zero } else { _mm512_div_ps(load(x), sv) };
+                store(x, y);
+            }
+        }
+        zero_rows
+    }
 }
 
 /// Scales (and softcaps) one row of raw scores and applies the mask and causal limit: excluded
@@ -1228,6 +1357,45 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn softmax_panels_as_built_equal_the_generic_body() {
+        fn check<const R: usize>(rng: &mut Rng, n: usize) {
+            let panels = n.div_ceil(NR);
+            let mut s = [[[0.0f32; NR]; FUSED_PANELS]; R];
+            for (r, sr) in s.iter_mut().enumerate() {
+                for (j, x) in sr.as_flattened_mut().iter_mut().take(n).enumerate() {
+                    *x = match (r, j) {
+                        (1, 0) => f32::NAN,
+                        (2, _) => f32::NEG_INFINITY,
+                        (3, 1) => f32::INFINITY,
+                        _ => rng.f32() * 40.0 - 20.0,
+                    };
+                }
+            }
+            let mut want = s;
+            let zw = softmax_panels(&mut want, panels, n, 0.25);
+            let zg = wide::softmax_panels(&mut s, panels, n, 0.25);
+            assert_eq!(zg, zw, "n={n} R={R}");
+            for (g, w) in s
+                .iter()
+                .flatten()
+                .flatten()
+                .zip(want.iter().flatten().flatten())
+            {
+                assert!(
+                    g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()),
+                    "n={n}"
+                );
+            }
+        }
+        let mut rng = Rng::new(31);
+        for n in [1, 2, 10, 15, 16, 17, 37, 48, 63, 64] {
+            check::<8>(&mut rng, n);
+            check::<5>(&mut rng, n);
+            check::<1>(&mut rng, n);
         }
     }
 
