@@ -126,7 +126,12 @@ pub fn quantize(x: f32, scale: f32, zp: i8) -> i8 {
 pub fn quantize_row(x: &[f32], scale: f32, zp: i8, out: &mut [u8]) {
     let n = x.len().min(out.len());
     let (head, tail) = out.split_at_mut(n);
-    for (o, &v) in head.iter_mut().zip(&x[..n]) {
+    let (xc, xt) = x[..n].as_chunks::<16>();
+    let (oc, ot) = head.as_chunks_mut::<16>();
+    for (o, c) in oc.iter_mut().zip(xc) {
+        *o = wide::quantize16(c, scale, zp);
+    }
+    for (o, &v) in ot.iter_mut().zip(xt) {
         *o = (quantize(v, scale, zp) as i32 + 128) as u8;
     }
     tail.fill(0);
@@ -213,6 +218,16 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
 /// vectors.
 #[inline(never)]
 fn chunk_min_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
+    wide::chunk_min_max(chunks)
+}
+
+/// [`chunk_min_max`]'s body on any build.
+#[inline(always)]
+#[cfg_attr(
+    all(target_arch = "x86_64", target_feature = "avx512f", not(test)),
+    allow(dead_code)
+)]
+fn chunk_min_max_generic(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
     let (mut lo, mut hi) = ([0.0f32; 16], [0.0f32; 16]);
     for c in chunks {
         for j in 0..16 {
@@ -228,6 +243,89 @@ fn chunk_min_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
 #[inline(always)]
 fn finite(v: f32) -> f32 {
     if v.abs() <= f32::MAX { v } else { 0.0 }
+}
+
+/// Sixteen `q + 128` of [`quantize`] at a time (the shared step of [`quantize_row`]).
+#[inline(always)]
+#[cfg_attr(
+    all(target_arch = "x86_64", target_feature = "avx512f"),
+    allow(dead_code)
+)]
+fn quantize16_generic(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
+    x.map(|v| (quantize(v, scale, zp) as i32 + 128) as u8)
+}
+
+/// The quantisation steps as the build runs them.
+#[cfg(not(all(target_arch = "x86_64", target_feature = "avx512f")))]
+mod wide {
+    pub(super) use super::chunk_min_max_generic as chunk_min_max;
+    pub(super) use super::quantize16_generic as quantize16;
+}
+
+/// [`quantize16_generic`] and [`chunk_min_max_generic`] in 512-bit registers (LLVM runs the
+/// generic bodies in 256-bit halves on cores it tunes for 256-bit vectors): each step the same
+/// operation, lane for lane.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+mod wide {
+    use core::arch::x86_64::*;
+
+    #[inline(always)]
+    pub(super) fn quantize16(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
+        // SAFETY: this module is compiled only when the build enables AVX-512F.
+        unsafe { quantize16_avx512(x, scale, zp) }
+    }
+
+    #[inline(always)]
+    pub(super) fn chunk_min_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
+        // SAFETY: as above.
+        unsafe { chunk_min_max_avx512(chunks) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn quantize16_avx512(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
+        const MAGIC: f32 = 12_582_912.0;
+        let s = _mm512_set1_ps;
+        // SAFETY: `x` holds the sixteen floats the load reads.
+        let v = _mm512_div_ps(unsafe { _mm512_loadu_ps(x.as_ptr()) }, s(scale));
+        // `v > -256 ? v : -256` and `v < 256 ? v : 256` (the operand order of maxps/minps:
+        // a NaN becomes -256).
+        let v = _mm512_min_ps(_mm512_max_ps(v, s(-256.0)), s(256.0));
+        let r = _mm512_sub_ps(_mm512_add_ps(v, s(MAGIC)), s(MAGIC));
+        let q = _mm512_add_epi32(_mm512_cvttps_epi32(r), _mm512_set1_epi32(i32::from(zp)));
+        let q = _mm512_min_epi32(
+            _mm512_max_epi32(q, _mm512_set1_epi32(-128)),
+            _mm512_set1_epi32(127),
+        );
+        let q = _mm512_add_epi32(q, _mm512_set1_epi32(128));
+        let mut out = [0u8; 16];
+        // SAFETY: sixteen bytes, each the low byte of a lane in 0..=255.
+        unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(q)) };
+        out
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn chunk_min_max_avx512(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
+        let (mut lo, mut hi) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+        let max = _mm512_set1_ps(f32::MAX);
+        for c in chunks {
+            // SAFETY: `c` holds the sixteen floats the load reads.
+            let x = unsafe { _mm512_loadu_ps(c.as_ptr()) };
+            // `finite`: |v| <= MAX ? v : 0 (NaN fails the comparison).
+            let fin = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(_mm512_abs_ps(x), max);
+            let v = _mm512_maskz_mov_ps(fin, x);
+            lo = _mm512_min_ps(lo, v);
+            hi = _mm512_max_ps(hi, v);
+        }
+        let (mut l, mut h) = ([0.0f32; 16], [0.0f32; 16]);
+        // SAFETY: sixteen floats each.
+        unsafe {
+            _mm512_storeu_ps(l.as_mut_ptr(), lo);
+            _mm512_storeu_ps(h.as_mut_ptr(), hi);
+        }
+        (l, h)
+    }
 }
 
 /// [`qgemm`] with dynamic per-row activation quantisation: each row of `x` gets its own scale
@@ -1300,6 +1398,50 @@ mod tests {
         );
         assert_eq!(quantize(126.0, 1.0, 5), 127);
         assert_eq!(quantize(-0.49, 0.001, -3), -128);
+    }
+
+    #[test]
+    fn quantize_row_and_min_max_equal_the_scalar_steps() {
+        let mut rng = Rng::new(41);
+        let special = [
+            0.0,
+            -0.0,
+            0.5,
+            -1.5,
+            2.5,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e30,
+            -1e30,
+            f32::MIN_POSITIVE,
+        ];
+        for n in [0, 1, 15, 16, 17, 40, 64, 100] {
+            let x: Vec<f32> = (0..n)
+                .map(|i| {
+                    if i % 5 == 0 {
+                        special[i / 5 % special.len()]
+                    } else {
+                        rng.f32() * 600.0 - 300.0
+                    }
+                })
+                .collect();
+            for (scale, zp) in [(1.0, 0), (0.37, -5), (2.5, 100), (1e-3, -128)] {
+                let mut got = vec![7u8; n + 3];
+                quantize_row(&x, scale, zp, &mut got);
+                let want: Vec<u8> = x
+                    .iter()
+                    .map(|&v| (quantize(v, scale, zp) as i32 + 128) as u8)
+                    .chain([0; 3])
+                    .collect();
+                assert_eq!(got, want, "n={n} scale={scale} zp={zp}");
+            }
+            let (chunks, _) = x.as_chunks::<16>();
+            let (lo, hi) = chunk_min_max(chunks);
+            let (lo_g, hi_g) = chunk_min_max_generic(chunks);
+            let b = |v: [f32; 16]| v.map(f32::to_bits);
+            assert_eq!((b(lo), b(hi)), (b(lo_g), b(hi_g)), "n={n}");
+        }
     }
 
     #[test]
