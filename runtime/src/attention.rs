@@ -798,6 +798,7 @@ mod wide {
 ))]
 mod wide {
     use super::{FUSED_PANELS, NR};
+    use crate::norm::wide::tree16 as tree;
     use core::arch::x86_64::*;
 
     #[inline(always)]
@@ -809,17 +810,6 @@ mod wide {
     ) -> [bool; R] {
         // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
         unsafe { softmax_avx512(s, panels, n, scale) }
-    }
-
-    /// `f(l[i], l[i + w])` for `w` = 8, 4, 2, 1, then lane 0 (the order of `tree16`).
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn tree(mut l: __m512, f: impl Fn(__m512, __m512) -> __m512) -> f32 {
-        l = f(l, _mm512_shuffle_f32x4::<0b00_00_11_10>(l, l));
-        l = f(l, _mm512_shuffle_f32x4::<0b00_00_00_01>(l, l));
-        l = f(l, _mm512_permute_ps::<0b00_00_11_10>(l));
-        l = f(l, _mm512_permute_ps::<0b00_00_00_01>(l));
-        _mm512_cvtss_f32(l)
     }
 
     #[inline]

@@ -333,7 +333,7 @@ pub fn binary_i64(
 pub enum UnOp {
     /// `-x`.
     Neg,
-    /// `libm::sqrtf` (correctly rounded; NaN for negative x).
+    /// [`crate::math::sqrtf`] (correctly rounded; NaN for negative x).
     Sqrt,
     /// `libm::expf` (computed by the bit-identical, vectorisable [`crate::math::expf`]).
     Exp,
@@ -390,7 +390,7 @@ macro_rules! per_unop {
                 $body
             }
             UnOp::Sqrt => {
-                let $f = libm::sqrtf;
+                let $f = crate::math::sqrtf;
                 $body
             }
             UnOp::Exp => {

@@ -48,6 +48,23 @@ const ERF_Q: [f32; 5] = [
     -1.426_474e-2,
 ];
 
+/// The correctly rounded square root (the bits of `libm::sqrtf`). On builds with AVX it is the
+/// VEX-encoded `vsqrtss`: libm's x86 form is a legacy-SSE `sqrtss` in inline assembly, which
+/// next to 256- and 512-bit code stalls on the registers' upper halves.
+#[inline(always)]
+pub fn sqrtf(x: f32) -> f32 {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
+    {
+        use core::arch::x86_64::{_mm_cvtss_f32, _mm_set_ss, _mm_sqrt_ss};
+        // SAFETY: the build enables AVX (cfg above), which includes SSE; no memory is touched.
+        unsafe { _mm_cvtss_f32(_mm_sqrt_ss(_mm_set_ss(x))) }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx")))]
+    {
+        libm::sqrtf(x)
+    }
+}
+
 /// `e^x`, bit-identical to `libm::expf` (including NaN, ±inf, overflow, underflow, subnormal
 /// results), written without branches.
 #[inline(always)]
@@ -423,6 +440,27 @@ mod tests {
             88.722_84,
         ] {
             f(x);
+        }
+    }
+
+    #[test]
+    fn sqrtf_is_libms() {
+        let special = [
+            0.0,
+            -0.0,
+            -1.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            1e-45,
+        ];
+        let sweep = (0..200_000u32).map(|i| f32::from_bits(i.wrapping_mul(21_475)));
+        for x in special.into_iter().chain(sweep) {
+            let (got, want) = (sqrtf(x), libm::sqrtf(x));
+            assert!(
+                got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                "{x}"
+            );
         }
     }
 

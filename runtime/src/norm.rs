@@ -58,8 +58,8 @@ pub fn layer_norm_stats(
     scale: Option<&[f32]>,
     bias: Option<&[f32]>,
     out: &mut [f32],
-    mut mean: Option<&mut [f32]>,
-    mut inv_std: Option<&mut [f32]>,
+    mean: Option<&mut [f32]>,
+    inv_std: Option<&mut [f32]>,
     rows: usize,
     cols: usize,
     epsilon: f32,
@@ -76,6 +76,26 @@ pub fn layer_norm_stats(
     if cols == 0 {
         return;
     }
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+    if cols.is_multiple_of(16) {
+        wide::layer_norm_rows(x, scale, bias, out, [mean, inv_std], rows, cols, epsilon);
+        return;
+    }
+    layer_norm_generic(x, scale, bias, out, [mean, inv_std], rows, cols, epsilon);
+}
+
+/// The body of [`layer_norm_stats`] on every build (`cols > 0`).
+#[allow(clippy::too_many_arguments)]
+fn layer_norm_generic(
+    x: &[f32],
+    scale: Option<&[f32]>,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    [mut mean, mut inv_std]: [Option<&mut [f32]>; 2],
+    rows: usize,
+    cols: usize,
+    epsilon: f32,
+) {
     let n_cols = cols as f32;
     // Four rows at a time, each step for all of them before the next: a row's statistics are
     // one long dependency chain (sum, fold, mean, squared deviations, fold, sqrt, divide), and
@@ -100,7 +120,7 @@ pub fn layer_norm_stats(
         let mut is = [0.0f32; ROWS];
         for ((i, xr), &m) in is.iter_mut().zip(&xs).zip(&mu).take(nr) {
             let var = lane_sum(xr, |v| (v - m) * (v - m)) / n_cols;
-            *i = 1.0 / libm::sqrtf(var + epsilon);
+            *i = 1.0 / crate::math::sqrtf(var + epsilon);
         }
         let stats = xs.iter().zip(mu.iter().zip(&is));
         for (r, (or, (xr, (&m, &i)))) in og.chunks_exact_mut(cols).zip(stats).enumerate() {
@@ -254,6 +274,127 @@ fn softmax_lane(x: &mut [f32], stride: usize) {
     }
 }
 
+/// [`layer_norm_stats`] for rows of whole chunks of sixteen, and the lane tree of
+/// [`tree16`], in 512-bit registers (LLVM runs the generic bodies in 256-bit halves on cores it
+/// tunes for 256-bit vectors): each step the operation of the generic body, lane for lane, in
+/// its order.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+pub(crate) mod wide {
+    use core::arch::x86_64::*;
+
+    /// [`super::tree16`] of the lanes of `l`: `f(l[i], l[i + w])` for `w` = 8, 4, 2, 1.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) fn tree16(mut l: __m512, f: impl Fn(__m512, __m512) -> __m512) -> f32 {
+        l = f(l, _mm512_shuffle_f32x4::<0b00_00_11_10>(l, l));
+        l = f(l, _mm512_shuffle_f32x4::<0b00_00_00_01>(l, l));
+        l = f(l, _mm512_permute_ps::<0b00_00_11_10>(l));
+        l = f(l, _mm512_permute_ps::<0b00_00_00_01>(l));
+        _mm512_cvtss_f32(l)
+    }
+
+    /// The rows of [`super::layer_norm_stats`] when `cols` is a multiple of 16 (checked
+    /// contract as there; a row past the end of `x` or `out` is not normalised).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(super) fn layer_norm_rows(
+        x: &[f32],
+        scale: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+        [mut mean, mut inv_std]: [Option<&mut [f32]>; 2],
+        rows: usize,
+        cols: usize,
+        epsilon: f32,
+    ) {
+        const ROWS: usize = 4;
+        let scale = scale.filter(|s| s.len() >= cols);
+        let bias = bias.filter(|b| b.len() >= cols);
+        let group = ROWS * cols;
+        let groups = x.chunks(group).zip(out.chunks_mut(group));
+        for (g, (xg, og)) in groups.take(rows.div_ceil(ROWS)).enumerate() {
+            let mut xs: [&[[f32; 16]]; ROWS] = [&[]; ROWS];
+            for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
+                *xr = row.as_chunks::<16>().0;
+            }
+            let nr = xg.len() / cols;
+            // SAFETY: this module is compiled only when the build enables AVX-512F.
+            let (mu, is) = unsafe { stats(&xs, nr, cols as f32, epsilon) };
+            for (r, (or, xr)) in og.chunks_exact_mut(cols).zip(&xs).enumerate().take(nr) {
+                // SAFETY: as above; `or` has `cols` elements, `scale` and `bias` at least as
+                // many (filtered above).
+                unsafe { normalise(xr, mu[r], is[r], scale, bias, or) };
+                let at = g * ROWS + r;
+                if let Some(mo) = mean.as_deref_mut().and_then(|mo| mo.get_mut(at)) {
+                    *mo = mu[r];
+                }
+                if let Some(so) = inv_std.as_deref_mut().and_then(|so| so.get_mut(at)) {
+                    *so = is[r];
+                }
+            }
+        }
+    }
+
+    /// Mean and `1 / sqrt(var + epsilon)` of the first `nr` rows, each step for every row
+    /// before the next (the rows' chains overlap).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn stats<const R: usize>(
+        xs: &[&[[f32; 16]]; R],
+        nr: usize,
+        n: f32,
+        epsilon: f32,
+    ) -> ([f32; R], [f32; R]) {
+        // SAFETY (loads): each reads one chunk of sixteen floats.
+        let load = |c: &[f32; 16]| unsafe { _mm512_loadu_ps(c.as_ptr()) };
+        let add = |a, b| _mm512_add_ps(a, b);
+        let mut mu = [0.0f32; R];
+        for (m, xr) in mu.iter_mut().zip(xs).take(nr) {
+            let lanes = xr.iter().fold(_mm512_setzero_ps(), |l, c| add(l, load(c)));
+            *m = tree16(lanes, add) / n;
+        }
+        let mut is = [0.0f32; R];
+        for ((i, xr), &m) in is.iter_mut().zip(xs).zip(&mu).take(nr) {
+            let mv = _mm512_set1_ps(m);
+            let lanes = xr.iter().fold(_mm512_setzero_ps(), |l, c| {
+                let d = _mm512_sub_ps(load(c), mv);
+                add(l, _mm512_mul_ps(d, d))
+            });
+            let var = tree16(lanes, add) / n;
+            *i = 1.0 / crate::math::sqrtf(var + epsilon);
+        }
+        (mu, is)
+    }
+
+    /// `out = (x − mean) · inv_std (· scale) (+ bias)`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn normalise(
+        xr: &[[f32; 16]],
+        m: f32,
+        i: f32,
+        scale: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let (mv, iv) = (_mm512_set1_ps(m), _mm512_set1_ps(i));
+        for (c, (o, xc)) in out.as_chunks_mut::<16>().0.iter_mut().zip(xr).enumerate() {
+            // SAFETY: `xc` and `o` are sixteen floats; `scale` and `bias` hold column chunk `c`
+            // (their length is at least the row's, checked by the caller).
+            unsafe {
+                let mut y = _mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(xc.as_ptr()), mv), iv);
+                if let Some(s) = scale {
+                    y = _mm512_mul_ps(y, _mm512_loadu_ps(s.as_ptr().add(16 * c)));
+                }
+                if let Some(b) = bias {
+                    y = _mm512_add_ps(y, _mm512_loadu_ps(b.as_ptr().add(16 * c)));
+                }
+                _mm512_storeu_ps(o.as_mut_ptr(), y);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -392,6 +533,38 @@ mod tests {
                 (mean[r].to_bits(), inv[r].to_bits()),
                 (m1[0].to_bits(), i1[0].to_bits())
             );
+        }
+    }
+
+    /// The build's layer norm (512-bit on AVX-512 builds when `cols` is a multiple of 16)
+    /// equals the generic body bit for bit.
+    #[test]
+    fn layer_norm_as_built_equals_the_generic_body() {
+        let mut rng = Rng::new(24);
+        for &(rows, cols) in &[(1, 16), (3, 64), (4, 64), (37, 64), (5, 256), (2, 48)] {
+            let x: Vec<f32> = rng.vec(rows * cols).iter().map(|v| v * 5.0 - 1.0).collect();
+            let (g, b) = (rng.vec(cols), rng.vec(cols));
+            for (sc, bi) in [
+                (Some(&g[..]), Some(&b[..])),
+                (None, None),
+                (Some(&g[..]), None),
+            ] {
+                let mut got = vec![0.0; x.len()];
+                let (mut m, mut i) = (vec![0.0; rows], vec![0.0; rows]);
+                let stats = (Some(&mut m[..]), Some(&mut i[..]));
+                layer_norm_stats(&x, sc, bi, &mut got, stats.0, stats.1, rows, cols, 1e-5);
+                let mut want = vec![0.0; x.len()];
+                let (mut mw, mut iw) = (vec![0.0; rows], vec![0.0; rows]);
+                let st = [Some(&mut mw[..]), Some(&mut iw[..])];
+                layer_norm_generic(&x, sc, bi, &mut want, st, rows, cols, 1e-5);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "{rows}x{cols}");
+                assert_eq!(
+                    (bits(&m), bits(&i)),
+                    (bits(&mw), bits(&iw)),
+                    "{rows}x{cols}"
+                );
+            }
         }
     }
 
