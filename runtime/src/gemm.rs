@@ -43,7 +43,9 @@
 //! those of the generic tile, in their order.
 //! `k` is blocked by 256. `A` is read in place, never packed (its `R` rows, sixteen values of
 //! each per block of steps): at the BLInD sizes a tile meets only a few panels, and packing
-//! cost more than it saved.
+//! cost more than it saved. When `B` is larger than 24 KiB and there are several row tiles, the
+//! panels are taken in blocks of at most that size, every row tile passing over one block
+//! before the next, so that the block stays in the L1 data cache.
 
 use crate::elementwise::UnOp;
 use crate::strided::{sub, sub_mut};
@@ -662,20 +664,48 @@ struct PackedGemm<'a, 'e> {
     ep: &'a Epilogue<'e>,
 }
 
-/// Row tiles outside, panels inside, `k` in blocks of `kcb`.
+/// Bytes of packed `B` that the row tiles of [`run_packed`] pass over before moving on to the
+/// next panels: what stays in a 32 KiB or larger L1 data cache beside the rows of `A`.
+const PANEL_BLOCK_BYTES: usize = 24 * 1024;
+
+/// Panels per block of [`run_packed`]: all of them when one row tile reads each panel once or
+/// `B` fits [`PANEL_BLOCK_BYTES`], else as many as fit (an even count of at least two, for the
+/// two-panel tiles).
+fn panels_per_block(m: usize, mr: usize, k: usize, panels: usize) -> usize {
+    let per_panel = k.saturating_mul(NR * core::mem::size_of::<f32>()).max(1);
+    if m <= mr || panels.saturating_mul(per_panel) <= PANEL_BLOCK_BYTES {
+        return panels;
+    }
+    (PANEL_BLOCK_BYTES / per_panel).max(2) & !1
+}
+
+/// Blocks of panels outside (see [`panels_per_block`]), row tiles inside, `k` in blocks of
+/// `kcb`. The order of the tiles changes no element's operations.
 fn run_packed<const MRX: usize>(g: &PackedGemm, out: &mut [f32], kcb: usize) {
     if g.n == 0 || g.m == 0 {
         return;
     }
-    for (i0, rows) in row_tiles(g.m, MRX) {
-        let (Some(a0), Some(o0)) = (i0.checked_mul(g.lda), i0.checked_mul(g.ldo)) else {
-            return;
-        };
-        let (Some(at), Some(ot)) = (g.a.get(a0..), out.get_mut(o0..)) else {
-            return;
-        };
-        let tile = PackedTile { g, row0: i0, kcb };
-        with_rows!(rows, MRX, tile_packed(&tile, at, ot));
+    let panels = g.n.div_ceil(NR);
+    let per_block = panels_per_block(g.m, MRX, g.k, panels).max(1);
+    let mut first = 0;
+    while first < panels {
+        let end = first.saturating_add(per_block).min(panels);
+        for (i0, rows) in row_tiles(g.m, MRX) {
+            let (Some(a0), Some(o0)) = (i0.checked_mul(g.lda), i0.checked_mul(g.ldo)) else {
+                return;
+            };
+            let (Some(at), Some(ot)) = (g.a.get(a0..), out.get_mut(o0..)) else {
+                return;
+            };
+            let tile = PackedTile {
+                g,
+                row0: i0,
+                kcb,
+                panels: first..end,
+            };
+            with_rows!(rows, MRX, tile_packed(&tile, at, ot));
+        }
+        first = end;
     }
 }
 
@@ -684,9 +714,11 @@ struct PackedTile<'a, 'b, 'e> {
     row0: usize,
     /// `k` block.
     kcb: usize,
+    /// The panels this tile covers.
+    panels: core::ops::Range<usize>,
 }
 
-/// One row tile against every panel: `a` and `out` start at the tile's first row. `A` is read
+/// One row tile against the panels of `t`: `a` and `out` start at the tile's first row. `A` is read
 /// in place (its rows are contiguous in `k`): packing it cost more than it saved at the BLInD
 /// sizes, where each tile meets only a few panels.
 fn tile_packed<const R: usize>(t: &PackedTile, a: &[f32], out: &mut [f32])
@@ -703,7 +735,7 @@ where
         *row = x;
     }
     let kcb = t.kcb.max(1);
-    let panels = g.n.div_ceil(NR);
+    let panels = t.panels.end;
     let dst = |p: usize| Dst {
         ep: g.ep,
         row0: t.row0,
@@ -712,7 +744,7 @@ where
         ldo: g.ldo,
     };
     let panel = |p: usize| p.checked_mul(k).and_then(|s| sub(g.panels, s, k));
-    let mut p = 0;
+    let mut p = t.panels.start;
     while p < panels {
         if TWO_PANELS && p + 1 < panels {
             let (Some(panel0), Some(panel1)) = (panel(p), panel(p + 1)) else {
@@ -1398,6 +1430,9 @@ mod tests {
             (4, 520, 33),
             (25, 33, 16),
             (11, 2, 47),
+            // Several blocks of panels (`panels_per_block`), the last one odd or partial.
+            (25, 128, 80),
+            (23, 200, 70),
         ];
         for _ in 0..12 {
             v.push((
