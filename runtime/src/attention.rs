@@ -3,7 +3,10 @@
 //! a kernel that transposes each head's keys once and then, per group of up to eight query rows,
 //! runs `Q·Kᵀ` as register tiles, the softmax on the group's scores in a small stack buffer
 //! (whole vectors, all rows step by step) and `P·V` as register tiles, with no pass through the
-//! scratch. Longer heads run
+//! scratch. On AVX-512 builds, unmasked heads with 16-wide rows (BLInD's) instead put sixteen
+//! queries in the lanes of a register: the scores of a key are one vector, the softmax runs
+//! down the keys with no reduction across lanes, keys and values are read in place, and only
+//! the query and output blocks are transposed. Longer heads run
 //! `Q·Kᵀ` and `P·V` as register-blocked products over a group of query rows held in the
 //! scratch, the masked softmax row by row in between. Both give the bits of the plain
 //! row-at-a-time loop (the tests compare them).
@@ -480,7 +483,7 @@ fn rows_pass(
     for (r, row) in s.chunks_exact_mut(d.kv_len).enumerate() {
         let allowed = whole || mask_row(row, mask, [b, h, i0 + r], scale, causal, softcap, plain);
         let max = crate::norm::row_max(row);
-        if !allowed || max == f32::NEG_INFINITY {
+        if !allowed || all_excluded(row, max) {
             // exp(−inf) is exactly 0: the row comes out as zeros.
             row.fill(f32::NEG_INFINITY);
         } else {
@@ -550,6 +553,19 @@ const FUSED_ROWS: usize = if MR >= 8 { 8 } else { 4 };
 /// operations of [`row_at_a_time`] in the same order, so the results are bit-identical to it.
 fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], ol: Layout) -> bool {
     let d = a.d;
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ))]
+    if matches!(a.mask, Mask::None)
+        && a.causal.is_none()
+        && a.softcap <= 0.0
+        && d.head_dim == NR
+        && d.v_head_dim == NR
+    {
+        return wide::head_lanes(hd, a, out, ol);
+    }
     let panels = d.kv_len.div_ceil(NR);
     for (p, dst) in kt.chunks_exact_mut(d.head_dim).take(panels).enumerate() {
         // Keys 16p .. 16p + 16 (rows past `kv_len` stay empty and transpose to zeros).
@@ -678,7 +694,7 @@ fn softmax_masked<const R: usize>(
         let at = [b, h, i0 + r];
         let allowed = mask_row(row, a.mask, at, a.scale, a.causal, a.softcap, plain);
         let max = crate::norm::row_max(row);
-        if !allowed || max == f32::NEG_INFINITY {
+        if !allowed || all_excluded(row, max) {
             row.fill(0.0);
             *z = true;
             continue;
@@ -744,6 +760,7 @@ fn softmax_panels<const R: usize>(
         }
         *mr = crate::norm::tree16(m, max_step);
     }
+    let zero_rows = excluded_rows(s, &max, n);
     let mut sum = [0.0f32; R];
     for ((sr, &mr), sum) in s.iter_mut().zip(&max).zip(sum.iter_mut()) {
         let mut lanes = [0.0f32; NR];
@@ -765,17 +782,36 @@ fn softmax_panels<const R: usize>(
             }
         }
     }
-    let mut zero = [false; R];
-    for ((sr, &sum), (&mr, z)) in s.iter_mut().zip(&sum).zip(max.iter().zip(zero.iter_mut())) {
+    for ((sr, &sum), &z) in s.iter_mut().zip(&sum).zip(&zero_rows) {
         // exp(−inf − (−inf)) is NaN: a row whose maximum is −inf is zeros, as in `rows_pass`.
-        *z = mr == f32::NEG_INFINITY;
         for sp in sr.iter_mut().take(panels) {
             for v in sp.iter_mut() {
-                *v = if *z { 0.0 } else { *v / sum };
+                *v = if z { 0.0 } else { *v / sum };
             }
         }
     }
-    zero
+    zero_rows
+}
+
+/// Whether a row of scores whose maximum is `max` comes out as zeros: every key excluded
+/// (`max` is −inf) and no score NaN (a NaN makes the row NaN, as in [`row_at_a_time`], whose
+/// running maximum keeps a NaN; the lane trees of the other kernels may lose it).
+#[inline]
+fn all_excluded(row: &[f32], max: f32) -> bool {
+    max == f32::NEG_INFINITY && !row.iter().any(|v| v.is_nan())
+}
+
+/// [`all_excluded`] for each of `R` rows of `n` scaled scores held in panels.
+#[inline]
+fn excluded_rows<const R: usize>(
+    s: &[[[f32; NR]; FUSED_PANELS]; R],
+    max: &[f32; R],
+    n: usize,
+) -> [bool; R] {
+    core::array::from_fn(|r| {
+        let row = s[r].as_flattened();
+        all_excluded(row.get(..n).unwrap_or(row), max[r])
+    })
 }
 
 /// [`softmax_panels`] as the build runs it.
@@ -797,9 +833,161 @@ mod wide {
     target_feature = "fma"
 ))]
 mod wide {
-    use super::{FUSED_PANELS, NR};
+    use super::{FUSED_MAX, FUSED_PANELS, FusedArgs, Head, Layout, NR};
+    use crate::gemm::wide::transpose16_avx512;
     use crate::norm::wide::tree16 as tree;
+    use crate::strided::{sub, sub_mut};
     use core::arch::x86_64::*;
+
+    /// One head of the unmasked fused kernel with 16-wide query, key and value rows, sixteen
+    /// queries at a time in the lanes of a register (keys and values read in place, no key
+    /// transpose, no reductions across lanes): `Q` transposed per block, `sᵀ[j] = Σ_c k[j][c] ·
+    /// qᵀ[c]`, the softmax of [`super::softmax_panels`] down the keys (its maximum and its sum
+    /// in the lane order of the row layout, replayed key by key), `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`,
+    /// transposed back. Every query sees the operations of [`super::row_at_a_time`] in their
+    /// order. `false` when an operand is too short.
+    #[inline(always)]
+    pub(super) fn head_lanes(hd: &Head, a: &FusedArgs, out: &mut [f32], ol: Layout) -> bool {
+        let d = a.d;
+        let n = d.kv_len.min(FUSED_MAX);
+        let mut keys: [&[f32; NR]; FUSED_MAX] = [&[0.0; NR]; FUSED_MAX];
+        let mut vals: [&[f32; NR]; FUSED_MAX] = [&[0.0; NR]; FUSED_MAX];
+        for j in 0..n {
+            let (Some(k), Some(v)) = (
+                sub(hd.kh, j.wrapping_mul(hd.kl.row), NR).and_then(|x| x.first_chunk::<NR>()),
+                sub(hd.vh, j.wrapping_mul(hd.vl.row), NR).and_then(|x| x.first_chunk::<NR>()),
+            ) else {
+                return false;
+            };
+            keys[j] = k;
+            vals[j] = v;
+        }
+        let mut q0 = 0;
+        while q0 < d.q_len {
+            let nq = (d.q_len - q0).min(NR);
+            let mut rows: [&[f32]; NR] = [&[]; NR];
+            for (i, row) in rows.iter_mut().enumerate().take(nq) {
+                let Some(x) = sub(a.q, a.ql.at(hd.b, hd.h, q0 + i), NR) else {
+                    return false;
+                };
+                *row = x;
+            }
+            let mut o = [[0.0f32; NR]; NR];
+            // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
+            let zero = unsafe { block(&rows, &keys[..n], &vals[..n], a.scale, &mut o) };
+            for (i, orow) in o.iter().enumerate().take(nq) {
+                let Some(dst) = sub_mut(out, ol.at(hd.b, hd.h, q0 + i), NR) else {
+                    return false;
+                };
+                if zero & (1 << i) != 0 {
+                    dst.fill(0.0);
+                } else {
+                    dst.copy_from_slice(orow);
+                }
+            }
+            q0 += nq;
+        }
+        true
+    }
+
+    /// Sixteen query rows (`rows`, empty past the block) against `keys` and `vals`: `o[i]` the
+    /// attention output of row `i`; returns the mask of rows whose maximum score is −inf.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn block(
+        rows: &[&[f32]; NR],
+        keys: &[&[f32; NR]],
+        vals: &[&[f32; NR]],
+        scale: f32,
+        o: &mut [[f32; NR]; NR],
+    ) -> u16 {
+        let n = keys.len();
+        let r: [__m512; NR] = core::array::from_fn(|i| match rows[i].first_chunk::<NR>() {
+            // SAFETY: sixteen floats.
+            Some(x) => unsafe { _mm512_loadu_ps(x.as_ptr()) },
+            None => _mm512_setzero_ps(),
+        });
+        let qt = transpose16_avx512(r);
+        let (sc, zero, ninf) = (
+            _mm512_set1_ps(scale),
+            _mm512_setzero_ps(),
+            _mm512_set1_ps(f32::NEG_INFINITY),
+        );
+        // Scores, scaled as in the row layout (`s·scale + 0`).
+        let mut s = [zero; super::FUSED_MAX];
+        for (sj, k) in s.iter_mut().zip(keys) {
+            let mut t = zero;
+            for (c, &kc) in k.iter().enumerate() {
+                t = _mm512_fmadd_ps(_mm512_set1_ps(kc), qt[c], t);
+            }
+            *sj = _mm512_add_ps(_mm512_mul_ps(t, sc), zero);
+        }
+        // The maximum: lane `l` of the row layout takes keys `16p + l` in ascending `p` (the
+        // lanes past `n` in the partial panel take −inf), then the lanes fold pairwise.
+        let max_step = |m, x| _mm512_max_ps(m, x);
+        let panels = n.div_ceil(NR);
+        let full = n / NR;
+        let mut m = [ninf; NR];
+        for p in 0..panels {
+            for (l, ml) in m.iter_mut().enumerate() {
+                let j = p * NR + l;
+                *ml = max_step(*ml, if j < n { s[j] } else { ninf });
+            }
+        }
+        let mut w = NR / 2;
+        while w > 0 {
+            for i in 0..w {
+                m[i] = max_step(m[i], m[i + w]);
+            }
+            w /= 2;
+        }
+        let mx = m[0];
+        // A row whose maximum is −inf and which holds no NaN is zeros (see `all_excluded`).
+        let mut zero_rows = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(mx, ninf);
+        if zero_rows != 0 {
+            for sj in s.iter().take(n) {
+                zero_rows &= !_mm512_cmp_ps_mask::<_CMP_UNORD_Q>(*sj, *sj);
+            }
+        }
+        // exp(s − max); the sum as the row layout's: lanes over the full panels from +0,
+        // folded pairwise, then the partial panel's keys one by one.
+        let mut lanes = [zero; NR];
+        for (j, sj) in s.iter_mut().enumerate().take(n) {
+            let mut d = [0.0f32; NR];
+            // SAFETY: sixteen floats each way.
+            unsafe {
+                _mm512_storeu_ps(d.as_mut_ptr(), _mm512_sub_ps(*sj, mx));
+                *sj = _mm512_loadu_ps(crate::math::exp_nonpos16(d).as_ptr());
+            }
+            if j < full * NR {
+                lanes[j % NR] = _mm512_add_ps(lanes[j % NR], *sj);
+            }
+        }
+        let mut w = NR / 2;
+        while w > 0 {
+            for i in 0..w {
+                lanes[i] = _mm512_add_ps(lanes[i], lanes[i + w]);
+            }
+            w /= 2;
+        }
+        let mut sum = lanes[0];
+        for sj in s.iter().take(n).skip(full * NR) {
+            sum = _mm512_add_ps(sum, *sj);
+        }
+        let mut acc = [zero; NR];
+        for (sj, v) in s.iter().zip(vals) {
+            let p = _mm512_maskz_div_ps(!zero_rows, *sj, sum);
+            for (ac, &vc) in acc.iter_mut().zip(v.iter()) {
+                *ac = _mm512_fmadd_ps(_mm512_set1_ps(vc), p, *ac);
+            }
+        }
+        let ot = transpose16_avx512(acc);
+        for (orow, v) in o.iter_mut().zip(ot) {
+            // SAFETY: sixteen floats.
+            unsafe { _mm512_storeu_ps(orow.as_mut_ptr(), v) };
+        }
+        zero_rows
+    }
 
     #[inline(always)]
     pub(super) fn softmax_panels<const R: usize>(
@@ -847,6 +1035,7 @@ mod wide {
             }
             *mr = tree(m, max_step);
         }
+        let zero_rows = super::excluded_rows(s, &max, n);
         let mut sum = [0.0f32; R];
         for ((sr, &mr), sum) in s.iter_mut().zip(&max).zip(sum.iter_mut()) {
             let mut lanes = zero;
@@ -870,17 +1059,11 @@ mod wide {
                 }
             }
         }
-        let mut zero_rows = [false; R];
-        for ((sr, &sum), (&mr, z)) in s
-            .iter_mut()
-            .zip(&sum)
-            .zip(max.iter().zip(zero_rows.iter_mut()))
-        {
+        for ((sr, &sum), &z) in s.iter_mut().zip(&sum).zip(&zero_rows) {
             // exp(−inf − (−inf)) is NaN: a row whose maximum is −inf is zeros.
-            *z = mr == f32::NEG_INFINITY;
             let sv = _mm512_set1_ps(sum);
             for x in sr.iter_mut().take(panels) {
-                let y = if *z { zero } else { _mm512_div_ps(load(x), sv) };
+                let y = if z { zero } else { _mm512_div_ps(load(x), sv) };
                 store(x, y);
             }
         }
@@ -1276,6 +1459,11 @@ mod tests {
             dims(2, 6, 1, 5, 4, 3, 6),
             dims(1, 2, 2, 10, 37, 16, 16),
             dims(1, 2, 1, 37, 37, 16, 16),
+            // Query blocks of sixteen, keys in whole and partial panels (the AVX-512 kernel
+            // with queries in lanes).
+            dims(1, 1, 1, 20, 16, 16, 16),
+            dims(1, 1, 1, 17, 33, 16, 16),
+            dims(2, 2, 2, 5, 64, 16, 16),
             dims(2, 1, 1, 10, 300, 20, 17),
             dims(2, 2, 1, 9, 64, 64, 32),
             dims(1, 1, 1, 11, 17, 7, 48),
@@ -1386,6 +1574,34 @@ mod tests {
             check::<8>(&mut rng, n);
             check::<5>(&mut rng, n);
             check::<1>(&mut rng, n);
+        }
+    }
+
+    /// Without a mask, a query whose every score is −inf gives zeros and a NaN score a NaN row,
+    /// as in the row-at-a-time kernel; the other rows keep its bits.
+    #[test]
+    fn unmasked_special_scores_match_the_row_kernel() {
+        let mut rng = Rng::new(44);
+        let d = dims(1, 1, 1, 20, 37, 16, 16);
+        let mut q: Vec<f32> = rng.vec(d.q_len * 16);
+        let mut k: Vec<f32> = rng.vec(d.kv_len * 16);
+        let v = rng.vec(d.kv_len * 16);
+        for j in 0..d.kv_len {
+            k[j * 16] = -1.0 - k[j * 16];
+        }
+        q[3 * 16..4 * 16].fill(0.0);
+        q[3 * 16] = f32::INFINITY;
+        q[5 * 16 + 7] = f32::NAN;
+        q[17 * 16] = f32::NEG_INFINITY;
+        let got = run4(&q, &k, &v, d, Mask::None, 0.25, None, 0.0);
+        let old = run_scratch(&q, &k, &v, d, Mask::None, 0.25, None, 0.0, 37, true);
+        assert!(got[3 * 16..4 * 16].iter().all(|&x| x == 0.0));
+        assert!(got[5 * 16..6 * 16].iter().all(|x| x.is_nan()));
+        for (i, (g, o)) in got.iter().zip(&old).enumerate() {
+            assert!(
+                g.to_bits() == o.to_bits() || (g.is_nan() && o.is_nan()),
+                "element {i}"
+            );
         }
     }
 

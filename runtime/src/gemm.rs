@@ -806,7 +806,7 @@ where
     target_feature = "avx512f",
     target_feature = "fma"
 ))]
-mod wide {
+pub(crate) mod wide {
     use super::{Act, Dst, NR, at};
     use core::arch::x86_64::*;
 
@@ -835,7 +835,7 @@ mod wide {
     /// The transpose of the 16 × 16 matrix whose rows are `r`.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    fn transpose16_avx512(r: [__m512; 16]) -> [__m512; 16] {
+    pub(crate) fn transpose16_avx512(r: [__m512; 16]) -> [__m512; 16] {
         // Within each 128-bit lane: pairs of rows interleaved, then quadruples, so that lane
         // `L` of `b[4i + j]` holds column `4L + j` of rows `4i .. 4i + 4`.
         let a: [__m512; 16] = core::array::from_fn(|i| {
