@@ -718,9 +718,9 @@ struct PackedTile<'a, 'b, 'e> {
     panels: core::ops::Range<usize>,
 }
 
-/// One row tile against the panels of `t`: `a` and `out` start at the tile's first row. `A` is read
-/// in place (its rows are contiguous in `k`): packing it cost more than it saved at the BLInD
-/// sizes, where each tile meets only a few panels.
+/// One row tile against the panels of `t`: `a` and `out` start at the tile's first row. `A`
+/// is read in place (its rows are contiguous in `k`): packing it cost more than it saved at
+/// the BLInD sizes, where each tile meets only a few panels.
 fn tile_packed<const R: usize>(t: &PackedTile, a: &[f32], out: &mut [f32])
 where
     Kern: Micro<R>,
