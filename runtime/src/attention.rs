@@ -835,6 +835,7 @@ mod wide {
 mod wide {
     use super::{FUSED_MAX, FUSED_PANELS, FusedArgs, Head, Layout, NR};
     use crate::gemm::wide::transpose16_avx512;
+    use crate::math::wide::exp_nonpos_512;
     use crate::norm::wide::tree16 as tree;
     use crate::strided::{sub, sub_mut};
     use core::arch::x86_64::*;
@@ -890,6 +891,20 @@ mod wide {
         true
     }
 
+    /// [`crate::norm::tree16`]'s pairing on sixteen registers standing for the lanes of the
+    /// row layout: `f(l[i], l[i + w])` for `w` = 8, 4, 2, 1, every lane (query) at once.
+    #[inline(always)]
+    fn fold_pairs(mut l: [__m512; NR], f: impl Fn(__m512, __m512) -> __m512) -> __m512 {
+        let mut w = NR / 2;
+        while w > 0 {
+            for i in 0..w {
+                l[i] = f(l[i], l[i + w]);
+            }
+            w /= 2;
+        }
+        l[0]
+    }
+
     /// Sixteen query rows (`rows`, empty past the block) against `keys` and `vals`: `o[i]` the
     /// attention output of row `i`; returns the mask of rows whose maximum score is −inf.
     #[inline]
@@ -934,14 +949,7 @@ mod wide {
                 *ml = max_step(*ml, if j < n { s[j] } else { ninf });
             }
         }
-        let mut w = NR / 2;
-        while w > 0 {
-            for i in 0..w {
-                m[i] = max_step(m[i], m[i + w]);
-            }
-            w /= 2;
-        }
-        let mx = m[0];
+        let mx = fold_pairs(m, max_step);
         // A row whose maximum is −inf and which holds no NaN is zeros (see `all_excluded`).
         let mut zero_rows = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(mx, ninf);
         if zero_rows != 0 {
@@ -953,24 +961,12 @@ mod wide {
         // folded pairwise, then the partial panel's keys one by one.
         let mut lanes = [zero; NR];
         for (j, sj) in s.iter_mut().enumerate().take(n) {
-            let mut d = [0.0f32; NR];
-            // SAFETY: sixteen floats each way.
-            unsafe {
-                _mm512_storeu_ps(d.as_mut_ptr(), _mm512_sub_ps(*sj, mx));
-                *sj = _mm512_loadu_ps(crate::math::exp_nonpos16(d).as_ptr());
-            }
+            *sj = exp_nonpos_512(_mm512_sub_ps(*sj, mx));
             if j < full * NR {
                 lanes[j % NR] = _mm512_add_ps(lanes[j % NR], *sj);
             }
         }
-        let mut w = NR / 2;
-        while w > 0 {
-            for i in 0..w {
-                lanes[i] = _mm512_add_ps(lanes[i], lanes[i + w]);
-            }
-            w /= 2;
-        }
-        let mut sum = lanes[0];
+        let mut sum = fold_pairs(lanes, |a, b| _mm512_add_ps(a, b));
         for sj in s.iter().take(n).skip(full * NR) {
             sum = _mm512_add_ps(sum, *sj);
         }
@@ -1041,11 +1037,10 @@ mod wide {
             let mut lanes = zero;
             let mv = _mm512_set1_ps(mr);
             for (p, x) in sr.iter_mut().enumerate().take(panels) {
-                let mut d = [0.0f32; NR];
-                store(&mut d, _mm512_sub_ps(load(x), mv));
-                *x = crate::math::exp_nonpos16(d);
+                let e = exp_nonpos_512(_mm512_sub_ps(load(x), mv));
+                store(x, e);
                 if p < full {
-                    lanes = _mm512_add_ps(lanes, load(x));
+                    lanes = _mm512_add_ps(lanes, e);
                 }
             }
             *sum = tree(lanes, |a, b| _mm512_add_ps(a, b));

@@ -246,7 +246,7 @@ mod wide {
     target_feature = "avx512f",
     target_feature = "fma"
 ))]
-mod wide {
+pub(crate) mod wide {
     use super::{C1, C2, ERF_P, ERF_Q, EXP_P, LOG2E, NONPOS_LO, ROUND};
     use core::arch::x86_64::*;
 
@@ -276,9 +276,20 @@ mod wide {
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     fn exp_nonpos16_avx512(x: [f32; 16]) -> [f32; 16] {
-        let s = _mm512_set1_ps;
         // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
-        let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+        let out = exp_nonpos_512(unsafe { _mm512_loadu_ps(x.as_ptr()) });
+        let mut o = [0.0f32; 16];
+        // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
+        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), out) };
+        o
+    }
+
+    /// [`super::exp_nonpos`] of the lanes of a register, for kernels that hold their values
+    /// in registers (no round trip through an array).
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub(crate) fn exp_nonpos_512(v: __m512) -> __m512 {
+        let s = _mm512_set1_ps;
         // `clamp`: vmaxps/vminps return their second operand when either is NaN (and when both
         // are zeros), so NaN and −0 pass through as in `f32::clamp`.
         let xc = _mm512_min_ps(_mm512_setzero_ps(), _mm512_max_ps(s(NONPOS_LO), v));
@@ -291,11 +302,7 @@ mod wide {
         let two_k = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits));
         let e = _mm512_mul_ps(y, two_k);
         let below = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, s(NONPOS_LO));
-        let out = _mm512_mask_blend_ps(below, e, _mm512_setzero_ps());
-        let mut o = [0.0f32; 16];
-        // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
-        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), out) };
-        o
+        _mm512_mask_blend_ps(below, e, _mm512_setzero_ps())
     }
 
     /// [`super::gelu`]'s operations (and [`super::erf`]'s), in their order, on one 512-bit
