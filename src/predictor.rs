@@ -5,7 +5,8 @@
 //!
 //! - **AR**: `ar_head` gives the top-10 intent modes (`mode_prob` descending) with greedy
 //!   speed/curvature bin decodes. The first `k` modes become the candidates, their mode
-//!   probabilities the weights; bins map to the bin centres in `ar_head::meta` and
+//!   probabilities the weights; bins map to their values in `ar_head::meta` (speed: the bin
+//!   centres with bin 0 at standstill, curvature: the bin centres) and
 //!   [`kinematics::integrate`] turns them into waypoints.
 //! - **Flow**: candidate 0 starts from a zero base, candidates 1..9 from N(0,1) bases drawn
 //!   from a PCG64 stream seeded with the predictor's seed (reset on every call, so the output
@@ -271,10 +272,11 @@ macro_rules! build {
 build!(F32, "f32", encoder, ar_head, flow_head);
 build!(Int8, "int8", encoder_int8, ar_head_int8, flow_head_int8);
 
-/// The speed (m/s) of a speed-bin index: its centre in `ar_head::meta`. An index outside the
-/// table (which a well-formed head never emits) takes the nearest end.
+/// The speed (m/s) of a speed-bin index: its value in `ar_head::meta::SPEED_BIN_VALUES` (the
+/// bin's centre, but 0 for bin 0, which is mostly standstill: see `models/README.md`). An
+/// index outside the table (which a well-formed head never emits) takes the nearest end.
 pub fn speed_of_bin(bin: i64) -> f32 {
-    let c = &ar_head::meta::SPEED_BIN_CENTERS;
+    let c = &ar_head::meta::SPEED_BIN_VALUES;
     c[bin.clamp(0, c.len() as i64 - 1) as usize]
 }
 

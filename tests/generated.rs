@@ -143,6 +143,15 @@ fn metadata_travels_as_typed_consts() {
     assert_eq!(flow_head::meta::EULER_STEPS, 10);
     assert_eq!(flow_head::meta::TRAJ_SCALE, [40.0, 5.0]);
     assert!((ar_head::meta::SPEED_BIN_CENTERS[0] - 0.3125).abs() < 1e-6);
+    // Bin 0 decodes to standstill, every other bin to its centre.
+    assert_eq!(ar_head::meta::SPEED_BIN_VALUES[0], 0.0);
+    assert_eq!(
+        ar_head::meta::SPEED_BIN_VALUES[1..],
+        ar_head::meta::SPEED_BIN_CENTERS[1..]
+    );
+    assert_eq!(blind::predictor::speed_of_bin(0), 0.0);
+    assert_eq!(blind::predictor::speed_of_bin(-5), 0.0);
+    assert_eq!(blind::predictor::speed_of_bin(63), 39.6875);
 }
 
 /// `sample` (the token-only part hoisted out of the Euler loop) gives bit for bit what ten

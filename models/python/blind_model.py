@@ -63,6 +63,19 @@ def speed_bin_centers() -> np.ndarray:
     return (np.arange(N_SPEED_BINS, dtype=np.float64) + 0.5) * (SPEED_MAX / N_SPEED_BINS)
 
 
+def speed_bin_values() -> np.ndarray:
+    """What each speed bin decodes to (m/s): its centre, except bin 0, which decodes to 0.
+
+    Bin 0 spans [0, 0.625) m/s and is mostly standstill: in the NGSIM train split 41 % of the
+    future speeds fall in it, 85 % of those below 0.05 m/s (median 0, mean 0.04 m/s). Its
+    centre, 0.3125 m/s, would move a stopped vehicle 0.6 m in 2 s. The other bins' mean
+    speeds are within 0.07 m/s of their centres. Exported as `blind.speed_bin_values`.
+    """
+    v = speed_bin_centers()
+    v[0] = 0.0
+    return v
+
+
 def curvature_bin_edges() -> np.ndarray:
     """257 edges e_j = 0.25 * sinh(a u_j) / sinh(a), u_j uniform on [-1, 1], a = 4.
 

@@ -112,6 +112,7 @@ def metadata(key: str, exporter: str, opset: int, trained: bool = False) -> dict
                 "blind.step_s": repr(bm.STEP_S),
                 "blind.horizon_s": repr(bm.HORIZON_S),
                 "blind.speed_bin_centers": floats_json(bm.speed_bin_centers()),
+                "blind.speed_bin_values": floats_json(bm.speed_bin_values()),
                 "blind.curvature_bin_centers": floats_json(bm.curvature_bin_centers()),
                 "blind.curvature_bin_edges": floats_json(bm.curvature_bin_edges()),
             }

@@ -9,7 +9,7 @@ distance, ADE, of the integrated trajectory against the ground truth) is the
 window's best mode. With --select free (the default) a mode's reconstruction
 is its greedy decode, what it predicts at inference; with --select teacher it
 is the teacher-forced decode's soft-expected speeds and curvatures
-(softmax-weighted bin centres), which follow the ground truth whatever the
+(softmax-weighted bin values), which follow the ground truth whatever the
 mode and so barely tell the modes apart. The best mode is then decoded teacher
 forced (previous ground-truth speed / curvature bins as inputs, start rows at
 step 0, curvature logits conditioned on the step's ground-truth speed bin);
@@ -91,7 +91,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 # ---------------------------------------------------------------------------
 # Losses
 # ---------------------------------------------------------------------------
-SPEED_CENTERS = torch.tensor(bm.speed_bin_centers(), dtype=torch.float32)
+# What each bin decodes to at inference (`blind.speed_bin_values`: centres, bin 0 = standstill).
+SPEED_VALUES = torch.tensor(bm.speed_bin_values(), dtype=torch.float32)
 CURV_CENTERS = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float32)
 TRAJ_SCALE = torch.tensor(bm.TRAJ_SCALE)
 
@@ -106,12 +107,12 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tup
     with torch.no_grad():
         all_modes = torch.arange(bm.MODES).expand(n, bm.MODES)
         if args.select == "free":
-            # What the mode predicts at inference: its greedy decode's bin centres.
+            # What the mode predicts at inference: its greedy decode's bin values.
             sb, cb = bm.ar_greedy_modes(ar, ctx, all_modes)
-            v, k = SPEED_CENTERS[sb], CURV_CENTERS[cb]  # [B,M,T]
+            v, k = SPEED_VALUES[sb], CURV_CENTERS[cb]  # [B,M,T]
         else:
             s_all, c_all = bm.ar_teacher_forced(ar, ctx, all_modes, b.speed_bin, b.curvature_bin)
-            v = torch.softmax(s_all, -1) @ SPEED_CENTERS  # [B,M,T] soft-expected speed
+            v = torch.softmax(s_all, -1) @ SPEED_VALUES  # [B,M,T] soft-expected speed
             k = torch.softmax(c_all, -1) @ CURV_CENTERS  # soft-expected curvature
             del s_all, c_all
         wp = bm.integrate_arcs(v, k)  # [B,M,T,2]
@@ -173,7 +174,7 @@ def predict(enc, ar, flow, w: dataset.Windows, seed: int, chunk: int = 500) -> d
         c = w.take(torch.arange(i, min(i + chunk, len(w))))
         tokens = enc(c.speed, c.curvature, c.indicator, c.vehicle_type)
         _, sb, cb = bm.ar_greedy_batched(ar, tokens)
-        out["ar"].append(bm.integrate_arcs(SPEED_CENTERS.double()[sb], CURV_CENTERS.double()[cb]).float())
+        out["ar"].append(bm.integrate_arcs(SPEED_VALUES.double()[sb], CURV_CENTERS.double()[cb]).float())
         x0 = torch.randn(len(c), bm.K, bm.STEPS, 2, generator=gen)
         x0[:, 0] = 0.0
         out["flow"].append(bm.flow_sample_batched(flow, tokens, x0))

@@ -364,8 +364,9 @@ fn traj_scale(g: &Graph) -> (f64, f64) {
     )
 }
 
-/// What turns the AR head's bins into waypoints: the bin centres and the step length, from
-/// the head's metadata.
+/// What turns the AR head's bins into waypoints: the bins' values and the step length, from
+/// the head's metadata (speed: `blind.speed_bin_values`, or the centres for a head exported
+/// without it).
 #[derive(Clone, Debug)]
 struct ArMeta {
     speed: Vec<f64>,
@@ -375,14 +376,15 @@ struct ArMeta {
 
 fn ar_meta(g: &Graph) -> Option<ArMeta> {
     Some(ArMeta {
-        speed: meta_floats(g, "blind.speed_bin_centers")?,
+        speed: meta_floats(g, "blind.speed_bin_values")
+            .or_else(|| meta_floats(g, "blind.speed_bin_centers"))?,
         curvature: meta_floats(g, "blind.curvature_bin_centers")?,
         step_s: g.meta("blind.step_s")?.trim().parse().ok()?,
     })
 }
 
 impl ArMeta {
-    /// Waypoints `[T][2]` of mode row `m`: the bins' centres integrated as arcs of constant
+    /// Waypoints `[T][2]` of mode row `m`: the bins' values integrated as arcs of constant
     /// speed and curvature per step (the predictor's `kinematics::integrate`, same f64 steps).
     fn trajectory(&self, ar: &ArOutcome, m: usize) -> Vec<[f64; 2]> {
         let k = ar.modes.len().max(1);
