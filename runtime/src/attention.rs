@@ -544,6 +544,15 @@ struct FusedArgs<'a, 'm> {
 /// the more independent chains its softmax steps overlap.
 const FUSED_ROWS: usize = if MR >= 8 { 8 } else { 4 };
 
+/// The fewest queries a last, partial block of the lanes kernel (`wide::head_lanes`) takes;
+/// shorter tails run in the row groups, which cost in proportion to their rows.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+))]
+const LANES_MIN_TAIL: usize = 8;
+
 /// One head of the fused kernel (short heads, see [`attention_scratch_len`]): the keys are
 /// transposed once into `kt` (`kt[p·head_dim + c][lane]` = key `16p + lane`, column `c`; zeros
 /// past `kv_len`), then each group of up to [`FUSED_ROWS`] query rows gets its scores from
@@ -553,6 +562,15 @@ const FUSED_ROWS: usize = if MR >= 8 { 8 } else { 4 };
 /// operations of [`row_at_a_time`] in the same order, so the results are bit-identical to it.
 fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], ol: Layout) -> bool {
     let d = a.d;
+    #[cfg_attr(
+        not(all(
+            target_arch = "x86_64",
+            target_feature = "avx512f",
+            target_feature = "fma"
+        )),
+        allow(unused_mut)
+    )]
+    let mut first = 0;
     #[cfg(all(
         target_arch = "x86_64",
         target_feature = "avx512f",
@@ -564,7 +582,20 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         && d.head_dim == NR
         && d.v_head_dim == NR
     {
-        return wide::head_lanes(hd, a, out, ol);
+        // Whole blocks of sixteen queries in lanes; a short last block (the encoder's 37 = 2 ×
+        // 16 + 5) costs a lanes block as much as a full one and goes to the row groups below.
+        let tail = d.q_len % NR;
+        first = if tail >= LANES_MIN_TAIL {
+            d.q_len
+        } else {
+            d.q_len - tail
+        };
+        if !wide::head_lanes(hd, a, first, out, ol) {
+            return false;
+        }
+        if first == d.q_len {
+            return true;
+        }
     }
     let panels = d.kv_len.div_ceil(NR);
     for (p, dst) in kt.chunks_exact_mut(d.head_dim).take(panels).enumerate() {
@@ -583,7 +614,8 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
     }
     let kt = &*kt;
     let mut ok = true;
-    for (i0, rows) in row_tiles(d.q_len, FUSED_ROWS) {
+    for (i0, rows) in row_tiles(d.q_len - first, FUSED_ROWS) {
+        let i0 = first + i0;
         ok = match rows {
             8 => group::<8>(hd, a, kt, i0, out, ol),
             7 => group::<7>(hd, a, kt, i0, out, ol),
@@ -848,7 +880,13 @@ mod wide {
     /// transposed back. Every query sees the operations of [`super::row_at_a_time`] in their
     /// order. `false` when an operand is too short.
     #[inline(always)]
-    pub(super) fn head_lanes(hd: &Head, a: &FusedArgs, out: &mut [f32], ol: Layout) -> bool {
+    pub(super) fn head_lanes(
+        hd: &Head,
+        a: &FusedArgs,
+        q_end: usize,
+        out: &mut [f32],
+        ol: Layout,
+    ) -> bool {
         let d = a.d;
         let n = d.kv_len.min(FUSED_MAX);
         let mut keys: [&[f32; NR]; FUSED_MAX] = [&[0.0; NR]; FUSED_MAX];
@@ -864,8 +902,8 @@ mod wide {
             vals[j] = v;
         }
         let mut q0 = 0;
-        while q0 < d.q_len {
-            let nq = (d.q_len - q0).min(NR);
+        while q0 < q_end {
+            let nq = (q_end - q0).min(NR);
             let mut rows: [&[f32]; NR] = [&[]; NR];
             for (i, row) in rows.iter_mut().enumerate().take(nq) {
                 let Some(x) = sub(a.q, a.ql.at(hd.b, hd.h, q0 + i), NR) else {
