@@ -423,16 +423,24 @@ fn dynamic(
             r.copy_from_slice(&[1.0, 0.0]);
         }
     } else {
-        for (i, (row, dst)) in x
+        // Every row's parameters first, then the rows: each row's parameters are a chain of
+        // dependent steps (min/max, two divisions, a rounding), and the rows' chains overlap.
+        for (row, r) in x
             .chunks_exact(k.max(1))
-            .zip(scratch.chunks_exact_mut(kp))
+            .zip(rows.chunks_exact_mut(2))
             .take(m)
-            .enumerate()
         {
             let (sc, zp) = row_params(row, asymmetric);
-            rows[2 * i] = sc;
-            rows[2 * i + 1] = zp as f32;
-            quantize_row(row, sc, zp, dst);
+            r.copy_from_slice(&[sc, zp as f32]);
+        }
+        for ((row, dst), r) in x
+            .chunks_exact(k.max(1))
+            .zip(scratch.chunks_exact_mut(kp))
+            .zip(rows.chunks_exact(2))
+            .take(m)
+        {
+            // The zero point is an integer in [-128, 127], exact as f32.
+            quantize_row(row, r[0], r[1] as i8, dst);
         }
     }
     let p = Problem {
