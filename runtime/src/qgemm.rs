@@ -185,9 +185,7 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
     const MAGIC: f32 = 12_582_912.0;
     // Min and max are exact, so the lane order cannot change them; the range always includes 0.
     let (chunks, tail) = x.as_chunks::<16>();
-    let (lo_l, hi_l) = chunk_min_max(chunks);
-    let mut lo = tree16(lo_l, |a, b| if a < b { a } else { b });
-    let mut hi = tree16(hi_l, |a, b| if a > b { a } else { b });
+    let (mut lo, mut hi) = wide::row_min_max(chunks);
     for &v in tail {
         let v = finite(v);
         lo = if lo < v { lo } else { v };
@@ -217,8 +215,26 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
 /// `maxps`). Not inlined: inlined next to the reduction, LLVM regroups the lanes into narrow
 /// vectors.
 #[inline(never)]
+#[cfg_attr(
+    all(target_arch = "x86_64", target_feature = "avx512f", not(test)),
+    allow(dead_code)
+)]
 fn chunk_min_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
-    wide::chunk_min_max(chunks)
+    chunk_min_max_generic(chunks)
+}
+
+/// The minimum and maximum of [`chunk_min_max`]'s lanes, each reduced by [`tree16`].
+#[inline(always)]
+#[cfg_attr(
+    all(target_arch = "x86_64", target_feature = "avx512f", not(test)),
+    allow(dead_code)
+)]
+fn row_min_max_generic(chunks: &[[f32; 16]]) -> (f32, f32) {
+    let (lo, hi) = chunk_min_max(chunks);
+    (
+        tree16(lo, |a, b| if a < b { a } else { b }),
+        tree16(hi, |a, b| if a > b { a } else { b }),
+    )
 }
 
 /// [`chunk_min_max`]'s body on any build.
@@ -258,8 +274,8 @@ fn quantize16_generic(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
 /// The quantisation steps as the build runs them.
 #[cfg(not(all(target_arch = "x86_64", target_feature = "avx512f")))]
 mod wide {
-    pub(super) use super::chunk_min_max_generic as chunk_min_max;
     pub(super) use super::quantize16_generic as quantize16;
+    pub(super) use super::row_min_max_generic as row_min_max;
 }
 
 /// [`quantize16_generic`] and [`chunk_min_max_generic`] in 512-bit registers (LLVM runs the
@@ -267,6 +283,7 @@ mod wide {
 /// operation, lane for lane.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
 mod wide {
+    use crate::norm::wide::tree16;
     use core::arch::x86_64::*;
 
     #[inline(always)]
@@ -276,9 +293,9 @@ mod wide {
     }
 
     #[inline(always)]
-    pub(super) fn chunk_min_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
+    pub(super) fn row_min_max(chunks: &[[f32; 16]]) -> (f32, f32) {
         // SAFETY: as above.
-        unsafe { chunk_min_max_avx512(chunks) }
+        unsafe { row_min_max_avx512(chunks) }
     }
 
     #[inline]
@@ -304,9 +321,10 @@ mod wide {
         out
     }
 
+    /// [`super::row_min_max_generic`]: the lanes in registers, then the same lane tree.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    fn chunk_min_max_avx512(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
+    fn row_min_max_avx512(chunks: &[[f32; 16]]) -> (f32, f32) {
         let (mut lo, mut hi) = (_mm512_setzero_ps(), _mm512_setzero_ps());
         let max = _mm512_set1_ps(f32::MAX);
         for c in chunks {
@@ -318,13 +336,10 @@ mod wide {
             lo = _mm512_min_ps(lo, v);
             hi = _mm512_max_ps(hi, v);
         }
-        let (mut l, mut h) = ([0.0f32; 16], [0.0f32; 16]);
-        // SAFETY: sixteen floats each.
-        unsafe {
-            _mm512_storeu_ps(l.as_mut_ptr(), lo);
-            _mm512_storeu_ps(h.as_mut_ptr(), hi);
-        }
-        (l, h)
+        (
+            tree16(lo, |a, b| _mm512_min_ps(a, b)),
+            tree16(hi, |a, b| _mm512_max_ps(a, b)),
+        )
     }
 }
 
@@ -1445,9 +1460,9 @@ mod tests {
                 assert_eq!(got, want, "n={n} scale={scale} zp={zp}");
             }
             let (chunks, _) = x.as_chunks::<16>();
-            let (lo, hi) = chunk_min_max(chunks);
-            let (lo_g, hi_g) = chunk_min_max_generic(chunks);
-            let b = |v: [f32; 16]| v.map(f32::to_bits);
+            let (lo, hi) = wide::row_min_max(chunks);
+            let (lo_g, hi_g) = row_min_max_generic(chunks);
+            let b = |v: f32| v.to_bits();
             assert_eq!((b(lo), b(hi)), (b(lo_g), b(hi_g)), "n={n}");
         }
     }
