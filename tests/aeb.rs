@@ -338,6 +338,21 @@ fn cli_generate_and_eval() {
         stdout.contains("CTRV top-k") && stdout.contains("k=5"),
         "{stdout}"
     );
+    // The per-kind table: a column per kind, CTRV k=1 fires on every FP sample of every kind.
+    let per_kind = stdout
+        .split("Per kind")
+        .nth(1)
+        .expect("a per-kind table")
+        .lines()
+        .take(3)
+        .collect::<Vec<_>>();
+    assert!(
+        per_kind[1].contains("ccrs") && per_kind[1].contains("indicator-turn"),
+        "{stdout}"
+    );
+    let ctrv1: Vec<&str> = per_kind[2].split_whitespace().collect();
+    assert_eq!(ctrv1[..4], ["CTRV", "top-k", "k=1", "100.0"], "{stdout}");
+    assert!(ctrv1[7..].iter().all(|c| *c == "100.0"), "{stdout}");
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["runs"].as_array().unwrap().len(), 2);

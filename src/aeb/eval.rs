@@ -106,6 +106,14 @@ impl Outcome {
     pub fn fp_rate_pct(&self) -> f64 {
         pct(self.fp_triggers as f64, self.fp_samples)
     }
+
+    /// Per kind in the sets: (kind, TP score % for a TP kind or FP rate % for an FP kind,
+    /// scenarios or samples).
+    pub fn by_kind_pct(&self) -> impl Iterator<Item = (Kind, f64, usize)> + '_ {
+        self.by_kind
+            .iter()
+            .map(|&(kind, x, n)| (kind, pct(x, n), n))
+    }
 }
 
 fn pct(x: f64, n: usize) -> f64 {

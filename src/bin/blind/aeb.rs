@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use blind::aeb::{self, AebSet, Flips, Outcome, Policy, io};
+use blind::aeb::{self, AebSet, Flips, Kind, Outcome, Policy, io};
 use blind::baselines::KCtrv;
 use blind::predictor::Precision;
 use blind::types::IntentModel;
@@ -217,6 +217,27 @@ fn eval(a: EvalArgs) -> Result<()> {
         }
         println!();
     }
+    println!(
+        "\nPer kind, policy `{table_policy}`: TP score (%) per TP kind, FP rate (%) per FP kind:"
+    );
+    let kinds: Vec<Kind> = Kind::TP.iter().chain(&Kind::FP).copied().collect();
+    print!("{:<16}", "");
+    for kind in &kinds {
+        print!(" {:>14}", kind.name());
+    }
+    println!();
+    for run in &runs {
+        print!("{:<16}", format!("{} k={}", run.label(), run.k));
+        let o = pick(&run.outcomes, table_policy);
+        for kind in &kinds {
+            match o.by_kind_pct().find(|e| e.0 == *kind) {
+                Some((_, pct, _)) => print!(" {pct:>14.1}"),
+                None => print!(" {:>14}", "-"),
+            }
+        }
+        println!();
+    }
+
     println!("\nOperating curve (TP score % / FP rate %) per policy:");
     print!("{:<16}", "");
     for p in &policies {
@@ -286,11 +307,10 @@ fn eval(a: EvalArgs) -> Result<()> {
                     "fp_rate_pct": o.fp_rate_pct(),
                     "fp_triggers": o.fp_triggers,
                     "fp_samples": o.fp_samples,
-                    "by_kind": o.by_kind.iter().map(|(kind, x, n)| json!({
+                    "by_kind": o.by_kind_pct().map(|(kind, pct, n)| json!({
                         "kind": kind.name(),
                         "n": n,
-                        (if kind.is_tp() { "tp_score_pct" } else { "fp_rate_pct" }):
-                            100.0 * x / (*n).max(1) as f64,
+                        (if kind.is_tp() { "tp_score_pct" } else { "fp_rate_pct" }): pct,
                     })).collect::<Vec<_>>(),
                 })).collect::<Vec<_>>(),
             })).collect::<Vec<_>>(),
