@@ -871,6 +871,7 @@ mod wide {
     use crate::norm::wide::tree16 as tree;
     use crate::strided::{sub, sub_mut};
     use core::arch::x86_64::*;
+    use core::mem::MaybeUninit;
 
     /// One head of the unmasked fused kernel with 16-wide query, key and value rows, sixteen
     /// queries at a time in the lanes of a register (keys and values read in place, no key
@@ -966,15 +967,21 @@ mod wide {
             _mm512_setzero_ps(),
             _mm512_set1_ps(f32::NEG_INFINITY),
         );
-        // Scores, scaled as in the row layout (`s·scale + 0`).
-        let mut s = [zero; super::FUSED_MAX];
-        for (sj, k) in s.iter_mut().zip(keys) {
+        // Scores, scaled as in the row layout (`s·scale + 0`). Only the first `n` are written
+        // and read: zeroing all `FUSED_MAX` (4 KiB) per block cost as much as a short head.
+        let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
+        for (sj, k) in scores.iter_mut().zip(keys) {
             let mut t = zero;
             for (c, &kc) in k.iter().enumerate() {
                 t = _mm512_fmadd_ps(_mm512_set1_ps(kc), qt[c], t);
             }
-            *sj = _mm512_add_ps(_mm512_mul_ps(t, sc), zero);
+            sj.write(_mm512_add_ps(_mm512_mul_ps(t, sc), zero));
         }
+        let n = n.min(super::FUSED_MAX);
+        // SAFETY: the loop above wrote elements `0..n` (`keys` has `n` entries, at most
+        // `FUSED_MAX`), and `MaybeUninit<T>` has the layout of `T`.
+        let s: &mut [__m512] =
+            unsafe { core::slice::from_raw_parts_mut(scores.as_mut_ptr().cast(), n) };
         // The maximum: lane `l` of the row layout takes keys `16p + l` in ascending `p` (the
         // lanes past `n` in the partial panel take −inf), then the lanes fold pairwise.
         let max_step = |m, x| _mm512_max_ps(m, x);
