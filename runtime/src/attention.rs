@@ -968,7 +968,7 @@ mod wide {
             _mm512_set1_ps(f32::NEG_INFINITY),
         );
         // Scores, scaled as in the row layout (`s·scale + 0`). Only the first `n` are written
-        // and read: zeroing all `FUSED_MAX` (4 KiB) per block cost as much as a short head.
+        // and read (zeroing all `FUSED_MAX`, 4 KiB per block, took 2 % of the flow head).
         let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
         for (sj, k) in scores.iter_mut().zip(keys) {
             let mut t = zero;

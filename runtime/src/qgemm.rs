@@ -278,7 +278,7 @@ mod wide {
     pub(super) use super::row_min_max_generic as row_min_max;
 }
 
-/// [`quantize16_generic`] and [`chunk_min_max_generic`] in 512-bit registers (LLVM runs the
+/// [`quantize16_generic`] and [`row_min_max_generic`] in 512-bit registers (LLVM runs the
 /// generic bodies in 256-bit halves on cores it tunes for 256-bit vectors): each step the same
 /// operation, lane for lane.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
