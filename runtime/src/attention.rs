@@ -890,8 +890,10 @@ mod wide {
     ) -> bool {
         let d = a.d;
         let n = d.kv_len.min(FUSED_MAX);
-        let mut keys: [&[f32; NR]; FUSED_MAX] = [&[0.0; NR]; FUSED_MAX];
-        let mut vals: [&[f32; NR]; FUSED_MAX] = [&[0.0; NR]; FUSED_MAX];
+        // The first `n` entries are written, and only they are read (filling all `FUSED_MAX`
+        // took a seventh of a ten-key head).
+        let mut key_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
+        let mut val_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
         for j in 0..n {
             let (Some(k), Some(v)) = (
                 sub(hd.kh, j.wrapping_mul(hd.kl.row), NR).and_then(|x| x.first_chunk::<NR>()),
@@ -899,9 +901,17 @@ mod wide {
             ) else {
                 return false;
             };
-            keys[j] = k;
-            vals[j] = v;
+            key_rows[j].write(k);
+            val_rows[j].write(v);
         }
+        // SAFETY: the loop wrote entries `0..n` (`n ≤ FUSED_MAX`) of both, and
+        // `MaybeUninit<T>` has the layout of `T`.
+        let (keys, vals): (&[&[f32; NR]], &[&[f32; NR]]) = unsafe {
+            (
+                core::slice::from_raw_parts(key_rows.as_ptr().cast(), n),
+                core::slice::from_raw_parts(val_rows.as_ptr().cast(), n),
+            )
+        };
         let mut q0 = 0;
         while q0 < q_end {
             let nq = (q_end - q0).min(NR);
@@ -914,7 +924,7 @@ mod wide {
             }
             let mut o = [[0.0f32; NR]; NR];
             // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
-            let zero = unsafe { block(&rows, &keys[..n], &vals[..n], a.scale, &mut o) };
+            let zero = unsafe { block(&rows, keys, vals, a.scale, &mut o) };
             for (i, orow) in o.iter().enumerate().take(nq) {
                 let Some(dst) = sub_mut(out, ol.at(hd.b, hd.h, q0 + i), NR) else {
                     return false;
