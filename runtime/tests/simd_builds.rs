@@ -46,8 +46,11 @@ fn configs() -> Vec<Config> {
 
 fn workspace_target() -> PathBuf {
     let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
-    match std::env::var_os("CARGO_TARGET_DIR") {
-        Some(t) => PathBuf::from(t),
+    match std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from) {
+        Some(t) if t.is_absolute() => t,
+        // Relative: cargo took it from the folder it started in, normally the workspace root;
+        // this test runs in the package's folder.
+        Some(t) => manifest.join("..").join(t),
         None => manifest.join("..").join("target"),
     }
 }
