@@ -965,7 +965,7 @@ mod wide {
         scale: f32,
         o: &mut [[f32; NR]; NR],
     ) -> u16 {
-        let n = keys.len();
+        let n = keys.len().min(super::FUSED_MAX);
         let r: [__m512; NR] = core::array::from_fn(|i| match rows[i].first_chunk::<NR>() {
             // SAFETY: sixteen floats.
             Some(x) => unsafe { _mm512_loadu_ps(x.as_ptr()) },
@@ -980,16 +980,15 @@ mod wide {
         // Scores, scaled as in the row layout (`s·scale + 0`). Only the first `n` are written
         // and read (zeroing all `FUSED_MAX`, 4 KiB per block, took 2 % of the flow head).
         let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
-        for (sj, k) in scores.iter_mut().zip(keys) {
+        for (sj, k) in scores.iter_mut().zip(&keys[..n]) {
             let mut t = zero;
             for (c, &kc) in k.iter().enumerate() {
                 t = _mm512_fmadd_ps(_mm512_set1_ps(kc), qt[c], t);
             }
             sj.write(_mm512_add_ps(_mm512_mul_ps(t, sc), zero));
         }
-        let n = n.min(super::FUSED_MAX);
-        // SAFETY: the loop above wrote elements `0..n` (`keys` has `n` entries, at most
-        // `FUSED_MAX`), and `MaybeUninit<T>` has the layout of `T`.
+        // SAFETY: the loop above wrote elements `0..n`, and `MaybeUninit<T>` has the layout of
+        // `T`.
         let s: &mut [__m512] =
             unsafe { core::slice::from_raw_parts_mut(scores.as_mut_ptr().cast(), n) };
         // The maximum: lane `l` of the row layout takes keys `16p + l` in ascending `p` (the
@@ -1008,21 +1007,21 @@ mod wide {
         // A row whose maximum is −inf and which holds no NaN is zeros (see `all_excluded`).
         let mut zero_rows = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(mx, ninf);
         if zero_rows != 0 {
-            for sj in s.iter().take(n) {
+            for sj in s.iter() {
                 zero_rows &= !_mm512_cmp_ps_mask::<_CMP_UNORD_Q>(*sj, *sj);
             }
         }
         // exp(s − max); the sum as the row layout's: lanes over the full panels from +0,
         // folded pairwise, then the partial panel's keys one by one.
         let mut lanes = [zero; NR];
-        for (j, sj) in s.iter_mut().enumerate().take(n) {
+        for (j, sj) in s.iter_mut().enumerate() {
             *sj = exp_nonpos_512(_mm512_sub_ps(*sj, mx));
             if j < full * NR {
                 lanes[j % NR] = _mm512_add_ps(lanes[j % NR], *sj);
             }
         }
         let mut sum = fold_pairs(lanes, |a, b| _mm512_add_ps(a, b));
-        for sj in s.iter().take(n).skip(full * NR) {
+        for sj in s.iter().skip(full * NR) {
             sum = _mm512_add_ps(sum, *sj);
         }
         let mut acc = [zero; NR];

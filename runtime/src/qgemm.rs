@@ -220,7 +220,15 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
     allow(dead_code)
 )]
 fn chunk_min_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
-    chunk_min_max_generic(chunks)
+    let (mut lo, mut hi) = ([0.0f32; 16], [0.0f32; 16]);
+    for c in chunks {
+        for j in 0..16 {
+            let v = finite(c[j]);
+            lo[j] = if lo[j] < v { lo[j] } else { v };
+            hi[j] = if hi[j] > v { hi[j] } else { v };
+        }
+    }
+    (lo, hi)
 }
 
 /// The minimum and maximum of [`chunk_min_max`]'s lanes, each reduced by [`tree16`].
@@ -235,24 +243,6 @@ fn row_min_max_generic(chunks: &[[f32; 16]]) -> (f32, f32) {
         tree16(lo, |a, b| if a < b { a } else { b }),
         tree16(hi, |a, b| if a > b { a } else { b }),
     )
-}
-
-/// [`chunk_min_max`]'s body on any build.
-#[inline(always)]
-#[cfg_attr(
-    all(target_arch = "x86_64", target_feature = "avx512f", not(test)),
-    allow(dead_code)
-)]
-fn chunk_min_max_generic(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
-    let (mut lo, mut hi) = ([0.0f32; 16], [0.0f32; 16]);
-    for c in chunks {
-        for j in 0..16 {
-            let v = finite(c[j]);
-            lo[j] = if lo[j] < v { lo[j] } else { v };
-            hi[j] = if hi[j] > v { hi[j] } else { v };
-        }
-    }
-    (lo, hi)
 }
 
 /// `v`, or 0 for a non-finite `v`.
