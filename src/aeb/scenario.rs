@@ -20,13 +20,17 @@
 //! a T-junction with the indicator on) avoids the obstacle. They are drawn by rejection: the
 //! behaviour, the timestamp and the obstacle placement are random, and a draw is kept when
 //! that extrapolation collides and the true path keeps [`FP_MARGIN_M`] from every obstacle
-//! for 4 s. Up to two parked cars beside the true path are added as clutter.
+//! for 4 s. Up to two parked cars beside the true path are added as clutter. FP drivers stay
+//! within their vehicle type's limits ([`Limits`]: turning circle, and at most 50–90 % of its
+//! lateral-acceleration limit, the range the synthetic training domains use): a driver slows
+//! for a turn before taking it.
 
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
 use super::collision::{
     Footprint, OBS_TIMES, ObstacleTrack, OrientedBox, boxes_overlap, trajectory_collides,
 };
+use crate::data::synth::Limits;
 use crate::kinematics::{Pose, integrate};
 use crate::types::{HISTORY_LEN, History, Indicator, STEPS, Trajectory, VehicleType};
 
@@ -504,10 +508,33 @@ struct Behaviour {
     t0: (f64, f64),
 }
 
-fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
-    const TICKS: usize = 1600;
+/// Ticks simulated per FP draw.
+const FP_TICKS: usize = 1600;
+/// Share of the vehicle type's lateral-acceleration limit that an FP driver uses: the range
+/// of the synthetic domains' driving styles (`lat_use`, 0.4 to 0.9).
+const FP_LAT_USE: (f64, f64) = (0.5, 0.9);
+/// Firmest braking an FP driver uses to slow for a turn (m/s²).
+const FP_TURN_DECEL_MAX: f64 = 3.0;
+
+/// Whether a noise-free (speed, curvature) profile stays within the vehicle type's limits:
+/// |κ| within the turning circle and v²·|κ| within `lat_max` (m/s²) at every tick. FP drivers
+/// drive what the synthetic training domains drive; a turn no such driver takes is no test of
+/// what an intent model predicts.
+fn drivable(vehicle: VehicleType, lat_max: f64, profile: &dyn Fn(f64) -> (f64, f64)) -> bool {
+    let lim = Limits::of(vehicle);
+    (0..FP_TICKS).all(|n| {
+        let (v, k) = profile(n as f64 * TICK_S);
+        k.abs() <= lim.curvature_max + 1e-9 && v * v * k.abs() <= lat_max + 1e-9
+    })
+}
+
+/// One FP driver's behaviour of `kind`, or `None` when the draw is not drivable (the caller
+/// draws again).
+fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
+    const TICKS: usize = FP_TICKS;
     let vehicle = rng.ego_type();
     let big = matches!(vehicle, VehicleType::Truck | VehicleType::Bus);
+    let lat_max = rng.uniform(FP_LAT_USE.0, FP_LAT_USE.1) * Limits::of(vehicle).lat_accel_max;
     let side = rng.sign();
     let turn_ind = if side > 0.0 {
         Indicator::Left
@@ -523,7 +550,7 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
             } else {
                 rng.uniform(4.0, 8.0).min(v0 - 0.5)
             };
-            let a = if junction {
+            let mut a = if junction {
                 rng.uniform(1.5, 3.0)
             } else {
                 rng.uniform(0.5, 2.0)
@@ -533,13 +560,23 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
             } else {
                 rng.uniform(8.0, 15.0)
             };
+            // The driver slows to a speed at which the turn is within the vehicle's limits.
+            let vt = vt.min(0.95 * (lat_max * r).sqrt());
             let t_d = 5.0;
             let t_reach = t_d + (v0 - vt) / a;
-            let t_s = if junction {
+            let mut t_s = if junction {
                 t_reach + rng.uniform(-0.5, 0.3)
             } else {
                 t_d + rng.uniform(1.5, 3.0)
             };
+            if !junction && v0 - a * (t_s - t_d) > vt {
+                // Still too fast where the turn starts: brake firmer, or turn later.
+                a = (v0 - vt) / (t_s - t_d);
+                if a > FP_TURN_DECEL_MAX {
+                    a = FP_TURN_DECEL_MAX;
+                    t_s = t_d + (v0 - vt) / a;
+                }
+            }
             let t_ind = if junction {
                 t_d - rng.uniform(0.5, 2.0)
             } else {
@@ -562,13 +599,19 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
                 };
                 (v, k, ind)
             };
+            if !drivable(vehicle, lat_max, &|t| {
+                let (v, k, _) = profile(t);
+                (v, k)
+            }) {
+                return None;
+            }
             let ego = simulate_ego(vehicle, TICKS, &profile, rng);
             let t0 = if junction {
                 (t_s - 1.2, t_s + 0.6)
             } else {
                 ((t_s - 1.5).max(t_ind + 0.3), t_s + 0.2)
             };
-            Behaviour { ego, t0 }
+            Some(Behaviour { ego, t0 })
         }
         Kind::LaneChange => {
             let v0 = rng.uniform(8.0, 20.0);
@@ -578,7 +621,8 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
                 rng.uniform(0.3, 1.5)
             };
             let d = 3.5 + rng.uniform(-0.3, 0.3);
-            let dur = rng.uniform(3.0, 5.0);
+            // The peak lateral acceleration of this lane change is 2π·d / dur².
+            let dur = rng.uniform(3.0, 5.0).max((TAU * d / lat_max).sqrt());
             let t_i = 5.0;
             let t_lc = t_i + rng.uniform(0.5, 2.0);
             let profile = move |t: f64| {
@@ -597,10 +641,10 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
                 (v, k, ind)
             };
             let ego = simulate_ego(vehicle, TICKS, &profile, rng);
-            Behaviour {
+            Some(Behaviour {
                 ego,
                 t0: (t_lc - 0.3, t_lc + 0.6 * dur),
-            }
+            })
         }
         Kind::QueueStop => {
             let v0 = rng.uniform(6.0, 16.0);
@@ -610,14 +654,15 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
             let profile =
                 move |t: f64| ((v0 - a * (t - t_d).max(0.0)).max(0.0), 0.0, Indicator::Off);
             let ego = simulate_ego(vehicle, TICKS, &profile, rng);
-            Behaviour {
+            Some(Behaviour {
                 ego,
                 t0: (t_d + 0.2, t_stop - 0.3),
-            }
+            })
         }
         _ => {
             let v0 = rng.uniform(8.0, 20.0);
-            let r = rng.uniform((v0 * v0 / 3.0).max(25.0), 150.0);
+            let r_min = (v0 * v0 / lat_max).max(25.0);
+            let r = rng.uniform(r_min, 150.0_f64.max(1.5 * r_min));
             let a = rng.uniform(0.0, 1.0);
             let entry = rng.chance(0.5);
             let t_c = 5.0;
@@ -633,10 +678,10 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Behaviour {
                 (v, k, Indicator::Off)
             };
             let ego = simulate_ego(vehicle, TICKS, &profile, rng);
-            Behaviour {
+            Some(Behaviour {
                 ego,
                 t0: (t_c - 0.3, t_c + 0.6 * ramp),
-            }
+            })
         }
     }
 }
@@ -686,7 +731,7 @@ fn truth_clear(ego: &Ego, obstacles: &[Obstacle], n0: usize) -> bool {
 }
 
 fn fp_draw(kind: Kind, rng: &mut Rng) -> Option<Sample> {
-    let b = behaviour(kind, rng);
+    let b = behaviour(kind, rng)?;
     let ego = b.ego;
     let fp = Footprint::of(ego.vehicle);
     let n0 = (rng.uniform(b.t0.0, b.t0.1) / TICK_S).round() as usize;
@@ -849,6 +894,41 @@ mod tests {
             }
             if ttc > 2.1 {
                 assert!(hit.is_none(), "not yet within the horizon at ttc {ttc}");
+            }
+        }
+    }
+
+    /// Every FP driver stays within its vehicle type's turning circle and lateral-acceleration
+    /// limit, measured on the true poses (heading change per tick times speed), not on the
+    /// profile that made them.
+    #[test]
+    fn fp_drivers_stay_within_their_vehicle_limits() {
+        for kind in Kind::FP {
+            let mut rng = Rng::new(7, 2, kind.code() as u64);
+            let mut drawn = 0;
+            while drawn < 60 {
+                let Some(b) = behaviour(kind, &mut rng) else {
+                    continue;
+                };
+                drawn += 1;
+                let lim = Limits::of(b.ego.vehicle);
+                let worst = b
+                    .ego
+                    .poses
+                    .windows(2)
+                    .map(|w| {
+                        let ds = (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
+                        let dh = (w[1].heading - w[0].heading).abs();
+                        (ds / TICK_S) * dh / TICK_S
+                    })
+                    .fold(0.0, f64::max);
+                assert!(
+                    worst <= lim.lat_accel_max * 1.01,
+                    "{}: {:?} at {worst:.2} m/s² (limit {})",
+                    kind.name(),
+                    b.ego.vehicle,
+                    lim.lat_accel_max
+                );
             }
         }
     }
