@@ -175,9 +175,12 @@ fn int8_modules_are_the_quantized_graphs() {
                 "{name} differs"
             );
         }
-        assert!(
+        // The default policy keeps every product of the AR head f32: its logits heads, its
+        // recurrent inputs, and (first:2) its one remaining layer, the context projection.
+        assert_eq!(
             source.contains("rt::qgemm::qgemm"),
-            "{module}: no int8 GEMM"
+            graph != "ar_head",
+            "{module}: int8 GEMMs"
         );
     }
     // The FLOP counts the benches report are the quantised graphs' own.

@@ -12,7 +12,7 @@ use blind_compiler::onnx;
 use blind_compiler::ops::Op;
 use blind_compiler::passes;
 use blind_compiler::quant::{
-    self, ActScheme, CalibSet, Granularity, KeepPolicy, Method, QuantConfig, WeightRounding,
+    self, ActScheme, CalibSet, Granularity, KeepPolicy, KeepRoles, Method, QuantConfig, WeightRounding,
     calib_set, npz,
 };
 use blind_compiler::testset::{self, Tolerance};
@@ -458,7 +458,7 @@ fn generated_int8_code_matches_the_interpreter() {
     let tensor = QuantConfig {
         act: ActScheme::Symmetric,
         granularity: Granularity::Tensor,
-        policy: KeepPolicy::None,
+        policy: KeepPolicy::NONE,
         ..QuantConfig::default()
     };
     let default = QuantConfig::default();
@@ -597,7 +597,7 @@ fn head_policy_keeps_the_decision_layers() {
     let (_, _, r) = quantized(
         "models/fixtures/legacy17/ar_head.onnx",
         &QuantConfig {
-            policy: KeepPolicy::HeadsAndRecurrent,
+            policy: KeepPolicy::roles(KeepRoles::HeadsAndRecurrent),
             ..QuantConfig::default()
         },
     );
@@ -610,7 +610,7 @@ fn head_policy_keeps_the_decision_layers() {
     );
     // Kept f32 by the policy, and the others still int8.
     let cfg = QuantConfig {
-        policy: KeepPolicy::Heads,
+        policy: KeepPolicy::roles(KeepRoles::Heads),
         ..QuantConfig::default()
     };
     let (_, _, r) = quantized("models/fixtures/legacy17/flow_head.onnx", &cfg);
@@ -621,6 +621,53 @@ fn head_policy_keeps_the_decision_layers() {
         .collect();
     assert_eq!(kept.len(), 1, "{:?}", r.layers);
     assert!(r.layers.iter().filter(|l| l.x_scale.is_some()).count() > 10);
+}
+
+/// `+first:N` keeps the first N layers that would otherwise be int8, in execution order: in
+/// the encoder, the first attention block's QKV and output projections (the two embedding
+/// products before them have K below `min_k`).
+#[test]
+fn keep_first_takes_the_first_int8_layers_in_order() {
+    let policy = |s: &str| KeepPolicy::parse(s).unwrap();
+    let base = QuantConfig {
+        policy: policy("heads+gru"),
+        ..QuantConfig::default()
+    };
+    let (_, _, all) = quantized("models/blind/encoder.onnx", &base);
+    let (_, _, first) = quantized(
+        "models/blind/encoder.onnx",
+        &QuantConfig {
+            policy: policy("heads+gru+first:2"),
+            ..base.clone()
+        },
+    );
+    let int8 = |r: &quant::QuantReport| -> Vec<String> {
+        r.layers
+            .iter()
+            .filter(|l| l.x_scale.is_some())
+            .map(|l| l.node.clone())
+            .collect()
+    };
+    let (a, f) = (int8(&all), int8(&first));
+    assert_eq!(a.len(), 16, "{a:?}");
+    assert_eq!(f, a[2..], "the first two int8 layers left int8, nothing else");
+    let kept: Vec<&str> = first
+        .layers
+        .iter()
+        .filter(|l| l.reason == "kept f32 (first layers)")
+        .map(|l| l.node.as_str())
+        .collect();
+    assert_eq!(kept, a[..2].iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(kept[0].ends_with("attention+qkv/linear"), "{kept:?}");
+    assert_eq!((first.layers[0].k, first.layers[1].k), (1, 1), "embeddings first");
+    // The policy's syntax, both ways.
+    for s in ["none", "heads", "heads+gru", "heads+gru+first:2", "none+first:3"] {
+        assert_eq!(policy(s).to_string(), s);
+    }
+    assert_eq!(policy("first:1"), policy("none+first:1"));
+    for bad in ["heads+first", "heads+gru+first:x", "gru", "headsfirst:2", ""] {
+        assert!(KeepPolicy::parse(bad).is_err(), "{bad}");
+    }
 }
 
 fn eval_set(model_graph: &Graph, every: usize) -> quant::compare::EvalSet {
@@ -689,7 +736,7 @@ fn sensitivity_rows_equal_their_configurations_run_from_scratch() {
     use quant::sensitivity::Mode;
     use std::collections::HashSet;
     let all_int8 = QuantConfig {
-        policy: KeepPolicy::None,
+        policy: KeepPolicy::NONE,
         ..QuantConfig::default()
     };
     let (p, eval) = ar_pipeline(all_int8, 6);
@@ -748,7 +795,7 @@ fn auto_keeps_layers_until_the_targets_hold() {
     use quant::compare::Targets;
     use quant::sensitivity::{Mode, auto};
     let all_int8 = QuantConfig {
-        policy: KeepPolicy::None,
+        policy: KeepPolicy::NONE,
         ..QuantConfig::default()
     };
     let (p, eval) = ar_pipeline(all_int8, 6);
@@ -904,6 +951,10 @@ fn gptq_lowers_the_output_error_on_its_calibration_set() {
         weights,
         act: ActScheme::Symmetric,
         granularity: Granularity::Tensor,
+        // Every layer int8 but the heads and recurrent inputs: with the first block in f32 the
+        // later layers' GPTQ rounding, each optimal for its own layer, adds up to a larger
+        // output error on this fixture than nearest rounding does.
+        policy: KeepPolicy::roles(KeepRoles::HeadsAndRecurrent),
         ..QuantConfig::default()
     };
     let g = optimized(model);

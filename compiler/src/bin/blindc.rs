@@ -213,8 +213,9 @@ struct CompareArgs {
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::WeightRounding::parse)]
     weight_rounding: Vec<blind_compiler::quant::WeightRounding>,
     /// Layers kept f32 by their role: none, heads (every Linear feeding an ArgMax/TopK or a
-    /// graph output) or heads+gru (and every Linear feeding a GRU cell); several give a table.
-    /// Default: the `compile` default.
+    /// graph output) or heads+gru (and every Linear feeding a GRU cell), each optionally
+    /// +first:N (and the first N layers that would otherwise be int8, in execution order);
+    /// several give a table. Default: the `compile` default.
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::KeepPolicy::parse)]
     keep_policy: Vec<blind_compiler::quant::KeepPolicy>,
     /// Keep the Linear layers whose node name contains NODE in f32 (repeatable), or `auto`:
@@ -276,7 +277,8 @@ struct QuantArgs {
     weight_rounding: blind_compiler::quant::WeightRounding,
     /// Layers kept f32 by their role: none, heads (every Linear feeding an ArgMax/TopK or a
     /// graph output) or heads+gru (and every Linear feeding a GRU cell: its initial state and
-    /// input gates).
+    /// input gates), each optionally +first:N: and the first N layers that would otherwise be
+    /// int8, in execution order (the products nearest the inputs).
     #[arg(long, default_value_t = QuantConfig::default().policy, value_parser = blind_compiler::quant::KeepPolicy::parse)]
     keep_policy: blind_compiler::quant::KeepPolicy,
     /// Keep the Linear layers whose node name contains NODE in f32 (repeatable).

@@ -231,16 +231,31 @@ impl std::fmt::Display for WeightRounding {
     }
 }
 
-/// Which layers stay f32 by their place in the graph (on top of `keep_f32` and `min_k`).
+/// Which layers stay f32 by their place in the graph (on top of `keep_f32` and `min_k`): by
+/// their role ([`KeepRoles`]), and the first `first` layers that would otherwise be int8, in
+/// execution order.
+///
+/// The first layers are the products nearest the inputs: in the encoder, the first attention
+/// block's projections read the embedded raw speed and curvature, whose fine differences a
+/// 256-step grid per row blurs before any layer has spread them over many channels. The
+/// README's sensitivity sweep measures it: of the encoder's 16 int8 layers, keeping its first
+/// (the QKV projection) in f32 recovers more than any other one.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum KeepPolicy {
+pub struct KeepPolicy {
+    pub roles: KeepRoles,
+    pub first: usize,
+}
+
+/// The roles [`KeepPolicy`] keeps f32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KeepRoles {
     /// Every eligible layer int8.
     None,
     /// The output heads stay f32: every `Linear` whose output reaches an `ArgMax` or `TopK`
     /// (a logits layer: speed, curvature and mode heads) or a graph output (a regression head:
     /// the flow velocity) through data movement and element-wise ops only ([`head_layers`]).
     Heads,
-    /// [`KeepPolicy::Heads`], and the products that feed a recurrent cell: every `Linear` whose
+    /// [`KeepRoles::Heads`], and the products that feed a recurrent cell: every `Linear` whose
     /// output reaches a `GRU` or `GruGates` that way ([`recurrent_layers`]: the AR decoder's
     /// initial state and its input gates' context part). Their error is fed back at every
     /// decode step.
@@ -248,24 +263,44 @@ pub enum KeepPolicy {
 }
 
 impl KeepPolicy {
-    /// Parses `none`, `heads` or `heads+gru`.
-    pub fn parse(s: &str) -> std::result::Result<KeepPolicy, String> {
-        match s {
-            "none" => Ok(KeepPolicy::None),
-            "heads" => Ok(KeepPolicy::Heads),
-            "heads+gru" => Ok(KeepPolicy::HeadsAndRecurrent),
-            _ => Err(format!(
-                "unknown keep policy '{s}' (none, heads, heads+gru)"
-            )),
-        }
+    /// Every eligible layer int8.
+    pub const NONE: KeepPolicy = KeepPolicy::roles(KeepRoles::None);
+
+    /// The policy keeping `roles` and no first layers.
+    pub const fn roles(roles: KeepRoles) -> KeepPolicy {
+        KeepPolicy { roles, first: 0 }
     }
 
-    /// The `Linear` nodes (indices) of `g` the policy keeps f32.
+    /// Parses `none`, `heads` or `heads+gru`, optionally followed by `+first:N` (or `first:N`
+    /// alone, for no role).
+    pub fn parse(s: &str) -> std::result::Result<KeepPolicy, String> {
+        let bad = || format!("unknown keep policy '{s}' (none, heads, heads+gru; each optionally +first:N)");
+        let (roles, first) = match s.rsplit_once("first:") {
+            Some((head, n)) => {
+                let n: usize = n.parse().map_err(|_| bad())?;
+                let head = match head {
+                    "" => "none",
+                    h => h.strip_suffix('+').ok_or_else(bad)?,
+                };
+                (head, n)
+            }
+            None => (s, 0),
+        };
+        let roles = match roles {
+            "none" => KeepRoles::None,
+            "heads" => KeepRoles::Heads,
+            "heads+gru" => KeepRoles::HeadsAndRecurrent,
+            _ => return Err(bad()),
+        };
+        Ok(KeepPolicy { roles, first })
+    }
+
+    /// The `Linear` nodes (indices) of `g` the policy's roles keep f32.
     pub fn layers(self, g: &Graph) -> Vec<usize> {
-        match self {
-            KeepPolicy::None => Vec::new(),
-            KeepPolicy::Heads => head_layers(g),
-            KeepPolicy::HeadsAndRecurrent => {
+        match self.roles {
+            KeepRoles::None => Vec::new(),
+            KeepRoles::Heads => head_layers(g),
+            KeepRoles::HeadsAndRecurrent => {
                 let mut v = head_layers(g);
                 v.extend(recurrent_layers(g));
                 v.sort_unstable();
@@ -278,11 +313,15 @@ impl KeepPolicy {
 
 impl std::fmt::Display for KeepPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            KeepPolicy::None => "none",
-            KeepPolicy::Heads => "heads",
-            KeepPolicy::HeadsAndRecurrent => "heads+gru",
-        })
+        let roles = match self.roles {
+            KeepRoles::None => "none",
+            KeepRoles::Heads => "heads",
+            KeepRoles::HeadsAndRecurrent => "heads+gru",
+        };
+        match self.first {
+            0 => f.write_str(roles),
+            n => write!(f, "{roles}+first:{n}"),
+        }
     }
 }
 
@@ -313,14 +352,14 @@ const PASS_THROUGH: &[&str] = &[
     "Softmax",
 ];
 
-/// The `Linear` nodes (indices) of [`KeepPolicy::Heads`]: those from which an `ArgMax`,
+/// The `Linear` nodes (indices) of [`KeepRoles::Heads`]: those from which an `ArgMax`,
 /// a `TopK` or a graph output is reached through [`PASS_THROUGH`] ops only.
 pub fn head_layers(g: &Graph) -> Vec<usize> {
     layers_reaching(g, &["ArgMax", "TopK"], true)
 }
 
 /// The `Linear` nodes (indices) from which a `GRU` or `GruGates` is reached through
-/// [`PASS_THROUGH`] ops only (see [`KeepPolicy::HeadsAndRecurrent`]).
+/// [`PASS_THROUGH`] ops only (see [`KeepRoles::HeadsAndRecurrent`]).
 pub fn recurrent_layers(g: &Graph) -> Vec<usize> {
     layers_reaching(g, &["GRU", "GruGates"], false)
 }
@@ -388,7 +427,10 @@ impl Default for QuantConfig {
             act: ActScheme::Asymmetric,
             granularity: Granularity::Row,
             weights: WeightRounding::Gptq,
-            policy: KeepPolicy::HeadsAndRecurrent,
+            policy: KeepPolicy {
+                roles: KeepRoles::HeadsAndRecurrent,
+                first: 2,
+            },
             keep_f32: Vec::new(),
             min_k: 16,
         }
@@ -767,14 +809,49 @@ pub fn apply(
         head_layers(g)
     };
     let empty = calibrate::TensorStats::default();
-    let mut layers = Vec::new();
-    for &(ni, x) in &lin {
-        let name = g.nodes[ni].name.clone();
+    let kn = |g: &Graph, ni: usize| {
         let w = g.nodes[ni].inputs.get(1).copied().flatten();
-        let (k, n) = match w.and_then(|w| g.ty(w)).map(|t| &t.shape[..]) {
+        match w.and_then(|w| g.ty(w)).map(|t| &t.shape[..]) {
             Some(&[k, n]) => (k, n),
             _ => (0, 0),
-        };
+        }
+    };
+    let mut reasons: Vec<&'static str> = lin
+        .iter()
+        .map(|&(ni, x)| {
+            let name = &g.nodes[ni].name;
+            let st = cal.stats(x).unwrap_or(&empty);
+            if cfg.keep_f32.iter().any(|p| name.contains(p.as_str())) {
+                "kept f32 (--keep-f32)"
+            } else if kn(g, ni).0 < cfg.min_k {
+                "kept f32 (K below min_k)"
+            } else if g.values[x].konst.is_some() {
+                "kept f32 (constant input)"
+            } else if st.count == 0 {
+                "kept f32 (no finite calibration values)"
+            } else if keep(name) {
+                "kept f32 (mixed precision)"
+            } else if heads.contains(&ni) {
+                "kept f32 (output head)"
+            } else if by_role.contains(&ni) {
+                "kept f32 (recurrent input)"
+            } else {
+                "int8"
+            }
+        })
+        .collect();
+    for r in reasons
+        .iter_mut()
+        .filter(|r| **r == "int8")
+        .take(cfg.policy.first)
+    {
+        *r = "kept f32 (first layers)";
+    }
+    let mut layers = Vec::new();
+    for (&(ni, x), &reason) in lin.iter().zip(&reasons) {
+        let name = g.nodes[ni].name.clone();
+        let (k, n) = kn(g, ni);
+        let w = g.nodes[ni].inputs.get(1).copied().flatten();
         let st = cal.stats(x).unwrap_or(&empty);
         let wt = w.and_then(|w| g.values[w].konst.clone());
         // Per-channel smoothing (static scales only).
@@ -786,23 +863,6 @@ pub fn apply(
         };
         let smoothed = channel.as_ref().map(|c| st.smoothed(c));
         let aq = act_quant(smoothed.as_ref().unwrap_or(st), cfg);
-        let reason = if cfg.keep_f32.iter().any(|p| name.contains(p.as_str())) {
-            "kept f32 (--keep-f32)"
-        } else if k < cfg.min_k {
-            "kept f32 (K below min_k)"
-        } else if g.values[x].konst.is_some() {
-            "kept f32 (constant input)"
-        } else if st.count == 0 {
-            "kept f32 (no finite calibration values)"
-        } else if keep(&name) {
-            "kept f32 (mixed precision)"
-        } else if heads.contains(&ni) {
-            "kept f32 (output head)"
-        } else if by_role.contains(&ni) {
-            "kept f32 (recurrent input)"
-        } else {
-            "int8"
-        };
         let int8 = reason == "int8";
         let rows = match cfg.granularity {
             Granularity::Row if int8 => RowQuant::Dynamic {
