@@ -11,8 +11,8 @@
 //!   inputs;
 //! - which layers stay f32 by their role ([`KeepPolicy`]) or name (`keep_f32`).
 //!
-//! The default is the configuration that met issue D's targets (see the README's int8
-//! section for the measurements).
+//! The default is the configuration that did best in the README's int8 measurements (see there
+//! for what it meets).
 //!
 //! Everything else stays f32: LayerNorm, softmax, GELU, sigmoid/tanh, the attention score path,
 //! the table lookups the `gather_linear` rewrite made of the AR head's GRU input products, and
@@ -415,11 +415,11 @@ pub struct QuantConfig {
     pub min_k: usize,
 }
 
-/// The default is the configuration that did best in the README's int8 sweeps (measured on
-/// an earlier, barely trained checkpoint, where it met every accuracy target; on the
-/// retrained models it misses the AR decision targets, see the README): dynamic asymmetric
-/// per-row activations, GPTQ weights, output heads and recurrent inputs in f32. `method`
-/// applies to static activation ranges only (min-max did best there).
+/// The default is the configuration that did best in the README's int8 sweeps: dynamic
+/// asymmetric per-row activations, GPTQ weights, output heads, recurrent inputs and the first
+/// two layers of each graph in f32 (on the trained models it meets the mode-set, shift and
+/// minFDE targets and misses the AR bins target, see the README). `method` applies to static
+/// activation ranges only (min-max did best there).
 impl Default for QuantConfig {
     fn default() -> Self {
         QuantConfig {
