@@ -38,9 +38,9 @@ pub mod models {
 
     // The int8 builds of the same graphs (post-training quantisation of the Linears with
     // `QuantConfig::default()`: per-row activations quantised at run time, GPTQ weights
-    // from `data/calib/<graph>.npz`, the decision heads and GRU inputs in f32; see the
-    // README's int8 section). Same `Inputs`, `Outputs`, `run` (and `sample`) as the f32 modules, plus
-    // `INT8_OPS`: the part of `FLOPS` done in int8 GEMMs.
+    // from `data/calib/<graph>.npz`, the decision heads, GRU inputs and each graph's first two
+    // layers in f32; see the README's int8 section). Same `Inputs`, `Outputs`, `run` (and
+    // `sample`) and `INT8_OPS` (the part of `FLOPS` done in int8 GEMMs) as the f32 modules.
 
     /// `encoder.onnx` in int8.
     pub mod encoder_int8 {

@@ -188,6 +188,9 @@ fn int8_modules_are_the_quantized_graphs() {
     assert_eq!(ar_head_int8::FLOPS, passes::flops(&quantized("ar_head")));
     const { assert!(encoder_int8::INT8_OPS > encoder_int8::FLOPS / 2) };
     const { assert!(flow_head_int8::SAMPLE_INT8_OPS < flow_head_int8::SAMPLE_FLOPS) };
+    // Every module has the const; the f32 ones, and an int8 one with no int8 layer, say 0.
+    const { assert!(encoder::INT8_OPS == 0 && flow_head::SAMPLE_INT8_OPS == 0) };
+    const { assert!(ar_head_int8::INT8_OPS == 0) };
 }
 
 fn check(what: &str, set: &TestSet, want: &Tensor, got: Tensor) {

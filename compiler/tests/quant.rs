@@ -12,8 +12,8 @@ use blind_compiler::onnx;
 use blind_compiler::ops::Op;
 use blind_compiler::passes;
 use blind_compiler::quant::{
-    self, ActScheme, CalibSet, Granularity, KeepPolicy, KeepRoles, Method, QuantConfig, WeightRounding,
-    calib_set, npz,
+    self, ActScheme, CalibSet, Granularity, KeepPolicy, KeepRoles, Method, QuantConfig,
+    WeightRounding, calib_set, npz,
 };
 use blind_compiler::testset::{self, Tolerance};
 use blind_compiler::verify::{self, Bench, Subject};
@@ -650,7 +650,11 @@ fn keep_first_takes_the_first_int8_layers_in_order() {
     };
     let (a, f) = (int8(&all), int8(&first));
     assert_eq!(a.len(), 16, "{a:?}");
-    assert_eq!(f, a[2..], "the first two int8 layers left int8, nothing else");
+    assert_eq!(
+        f,
+        a[2..],
+        "the first two int8 layers left int8, nothing else"
+    );
     let kept: Vec<&str> = first
         .layers
         .iter()
@@ -659,13 +663,29 @@ fn keep_first_takes_the_first_int8_layers_in_order() {
         .collect();
     assert_eq!(kept, a[..2].iter().map(String::as_str).collect::<Vec<_>>());
     assert!(kept[0].ends_with("attention+qkv/linear"), "{kept:?}");
-    assert_eq!((first.layers[0].k, first.layers[1].k), (1, 1), "embeddings first");
+    assert_eq!(
+        (first.layers[0].k, first.layers[1].k),
+        (1, 1),
+        "embeddings first"
+    );
     // The policy's syntax, both ways.
-    for s in ["none", "heads", "heads+gru", "heads+gru+first:2", "none+first:3"] {
+    for s in [
+        "none",
+        "heads",
+        "heads+gru",
+        "heads+gru+first:2",
+        "none+first:3",
+    ] {
         assert_eq!(policy(s).to_string(), s);
     }
     assert_eq!(policy("first:1"), policy("none+first:1"));
-    for bad in ["heads+first", "heads+gru+first:x", "gru", "headsfirst:2", ""] {
+    for bad in [
+        "heads+first",
+        "heads+gru+first:x",
+        "gru",
+        "headsfirst:2",
+        "",
+    ] {
         assert!(KeepPolicy::parse(bad).is_err(), "{bad}");
     }
 }

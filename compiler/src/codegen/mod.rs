@@ -323,17 +323,15 @@ fn module_items(
     arena_bytes: usize,
 ) -> Result<TokenStream> {
     let flops = proc_macro2::Literal::u64_unsuffixed(passes::flops(g));
-    // Only int8 modules get the const, so f32 modules read as before.
-    let int8_ops = match passes::int8_ops(g) {
-        0 => quote!(),
-        ops => {
-            let ops = proc_macro2::Literal::u64_unsuffixed(ops);
-            quote!(
-                /// The part of `FLOPS` done in int8 GEMMs (integer multiply-adds, counted 2
-                /// each); the rest is f32.
-                pub const INT8_OPS: u64 = #ops;
-            )
-        }
+    // Every module has the const (0 for f32 ones), so that code reading it does not depend on
+    // which layers a quantisation policy left int8.
+    let int8_ops = {
+        let ops = proc_macro2::Literal::u64_unsuffixed(passes::int8_ops(g));
+        quote!(
+            /// The part of `FLOPS` done in int8 GEMMs (integer multiply-adds, counted 2
+            /// each); the rest is f32.
+            pub const INT8_OPS: u64 = #ops;
+        )
     };
     let ab = lit(arena_bytes);
     let wb = lit(weight_bytes);

@@ -141,11 +141,9 @@ pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
     .collect();
     let tok_shape = shape_of(p, &p.inputs, TOKENS).map(|c| quote!(pub use prelude::#c;));
 
-    // int8 modules: the integer share of `FLOPS` and `SAMPLE_FLOPS` (as in the parts).
+    // The integer share of `FLOPS` and `SAMPLE_FLOPS` (as in the parts; 0 for f32 modules).
     let (pre_i8, step_i8) = (passes::int8_ops(p), passes::int8_ops(s));
-    let int8_ops = if pre_i8 + step_i8 == 0 {
-        quote!()
-    } else {
+    let int8_ops = {
         let run_i8 = proc_macro2::Literal::u64_unsuffixed(pre_i8 + step_i8);
         let sample_i8 = proc_macro2::Literal::u64_unsuffixed(pre_i8 + steps as u64 * step_i8);
         quote! {

@@ -274,7 +274,9 @@ impl KeepPolicy {
     /// Parses `none`, `heads` or `heads+gru`, optionally followed by `+first:N` (or `first:N`
     /// alone, for no role).
     pub fn parse(s: &str) -> std::result::Result<KeepPolicy, String> {
-        let bad = || format!("unknown keep policy '{s}' (none, heads, heads+gru; each optionally +first:N)");
+        let bad = || {
+            format!("unknown keep policy '{s}' (none, heads, heads+gru; each optionally +first:N)")
+        };
         let (roles, first) = match s.rsplit_once("first:") {
             Some((head, n)) => {
                 let n: usize = n.parse().map_err(|_| bad())?;
