@@ -236,10 +236,11 @@ impl std::fmt::Display for WeightRounding {
 /// execution order.
 ///
 /// The first layers are the products nearest the inputs: in the encoder, the first attention
-/// block's projections read the embedded raw speed and curvature, whose fine differences a
-/// 256-step grid per row blurs before any layer has spread them over many channels. The
-/// README's sensitivity sweep measures it: of the encoder's 16 int8 layers, keeping its first
-/// (the QKV projection) in f32 recovers more than any other one.
+/// block's projections, which read the embedded raw speed and curvature. The README's
+/// sensitivity sweep measures what they cost in int8: of the encoder's 16 int8 layers, keeping
+/// its first (the QKV projection) in f32 recovers more of the flow shift than any other layer
+/// (likely because a 256-step grid per row blurs the inputs' fine differences before any layer
+/// has spread them over many channels).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct KeepPolicy {
     pub roles: KeepRoles,
