@@ -668,6 +668,21 @@ fn keep_first_takes_the_first_int8_layers_in_order() {
         (1, 1),
         "embeddings first"
     );
+    // A first layer kept f32 by name still counts: the third int8 layer stays int8.
+    let (_, _, named) = quantized(
+        "models/blind/encoder.onnx",
+        &QuantConfig {
+            policy: policy("heads+gru+first:2"),
+            keep_f32: vec![a[0].clone()],
+            ..base.clone()
+        },
+    );
+    assert_eq!(int8(&named), f);
+    let reason = |r: &quant::QuantReport, node: &str| {
+        r.layers.iter().find(|l| l.node == node).unwrap().reason
+    };
+    assert_eq!(reason(&named, &a[0]), "kept f32 (--keep-f32)");
+    assert_eq!(reason(&named, &a[1]), "kept f32 (first layers)");
     // The policy's syntax, both ways.
     for s in [
         "none",

@@ -232,8 +232,9 @@ impl std::fmt::Display for WeightRounding {
 }
 
 /// Which layers stay f32 by their place in the graph (on top of `keep_f32` and `min_k`): by
-/// their role ([`KeepRoles`]), and the first `first` layers that would otherwise be int8, in
-/// execution order.
+/// their role ([`KeepRoles`]), and the first `first` layers, in execution order, that the roles
+/// and the graph (`min_k`, constant inputs) leave int8; a layer kept f32 by name still counts
+/// as one of them.
 ///
 /// The first layers are the products nearest the inputs: in the encoder, the first attention
 /// block's projections, which read the embedded raw speed and curvature. The README's
@@ -819,9 +820,27 @@ pub fn apply(
             _ => (0, 0),
         }
     };
-    let mut reasons: Vec<&'static str> = lin
+    // The first layers are counted among those the roles and the graph leave int8, before any
+    // name pattern or mixed-precision choice: keeping one of them f32 by name does not move
+    // the count on to the next layer.
+    let structural: Vec<bool> = lin
         .iter()
         .map(|&(ni, x)| {
+            kn(g, ni).0 >= cfg.min_k
+                && g.values[x].konst.is_none()
+                && cal.stats(x).is_some_and(|st| st.count > 0)
+                && !heads.contains(&ni)
+                && !by_role.contains(&ni)
+        })
+        .collect();
+    let first: Vec<usize> = (0..lin.len())
+        .filter(|&i| structural[i])
+        .take(cfg.policy.first)
+        .collect();
+    let reasons: Vec<&'static str> = lin
+        .iter()
+        .enumerate()
+        .map(|(i, &(ni, x))| {
             let name = &g.nodes[ni].name;
             let st = cal.stats(x).unwrap_or(&empty);
             if cfg.keep_f32.iter().any(|p| name.contains(p.as_str())) {
@@ -838,18 +857,13 @@ pub fn apply(
                 "kept f32 (output head)"
             } else if by_role.contains(&ni) {
                 "kept f32 (recurrent input)"
+            } else if first.contains(&i) {
+                "kept f32 (first layers)"
             } else {
                 "int8"
             }
         })
         .collect();
-    for r in reasons
-        .iter_mut()
-        .filter(|r| **r == "int8")
-        .take(cfg.policy.first)
-    {
-        *r = "kept f32 (first layers)";
-    }
     let mut layers = Vec::new();
     for (&(ni, x), &reason) in lin.iter().zip(&reasons) {
         let name = g.nodes[ni].name.clone();
