@@ -517,14 +517,31 @@ const FP_LAT_USE: (f64, f64) = (0.5, 0.9);
 const FP_TURN_DECEL_MAX: f64 = 3.0;
 
 /// Whether a noise-free (speed, curvature) profile stays within the vehicle type's limits:
-/// |κ| within the turning circle and v²·|κ| within `lat_max` (m/s²) at every tick. FP drivers
-/// drive what the synthetic training domains drive; a turn no such driver takes is no test of
-/// what an intent model predicts.
+/// |κ| within the turning circle, v²·|κ| within `lat_max` (m/s²) and |dκ/dt| within the
+/// steering rate at every tick. FP drivers drive what the synthetic training domains drive; a
+/// turn no such driver takes is no test of what an intent model predicts.
 fn drivable(vehicle: VehicleType, lat_max: f64, profile: &dyn Fn(f64) -> (f64, f64)) -> bool {
     let lim = Limits::of(vehicle);
+    let mut prev = profile(0.0).1;
     (0..FP_TICKS).all(|n| {
         let (v, k) = profile(n as f64 * TICK_S);
-        k.abs() <= lim.curvature_max + 1e-9 && v * v * k.abs() <= lat_max + 1e-9
+        let rate = (k - prev).abs() / TICK_S;
+        prev = k;
+        k.abs() <= lim.curvature_max + 1e-9
+            && v * v * k.abs() <= lat_max + 1e-9
+            && rate <= lim.curvature_rate_max + 1e-6
+    })
+}
+
+/// `drivable` for a profile that also returns the indicator.
+fn drivable_with(
+    vehicle: VehicleType,
+    lat_max: f64,
+    profile: &dyn Fn(f64) -> (f64, f64, Indicator),
+) -> bool {
+    drivable(vehicle, lat_max, &|t| {
+        let (v, k, _) = profile(t);
+        (v, k)
     })
 }
 
@@ -582,7 +599,11 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
             } else {
                 t_d - rng.uniform(0.0, 1.0)
             };
-            let ramp = rng.uniform(0.8, 1.5);
+            // The curvature ramps in along a smoothstep, whose steepest slope is 1.5 / ramp:
+            // no faster than the vehicle steers.
+            let ramp = rng
+                .uniform(0.8, 1.5)
+                .max(1.02 * 1.5 / (r * Limits::of(vehicle).curvature_rate_max));
             let t_e = t_s + FRAC_PI_2 * r / vt;
             let profile = move |t: f64| {
                 let mut v = (v0 - a * (t - t_d).max(0.0)).max(vt);
@@ -599,10 +620,7 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
                 };
                 (v, k, ind)
             };
-            if !drivable(vehicle, lat_max, &|t| {
-                let (v, k, _) = profile(t);
-                (v, k)
-            }) {
+            if !drivable_with(vehicle, lat_max, &profile) {
                 return None;
             }
             let ego = simulate_ego(vehicle, TICKS, &profile, rng);
@@ -621,8 +639,13 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
                 rng.uniform(0.3, 1.5)
             };
             let d = 3.5 + rng.uniform(-0.3, 0.3);
-            // The peak lateral acceleration of this lane change is 2π·d / dur².
-            let dur = rng.uniform(3.0, 5.0).max((TAU * d / lat_max).sqrt());
+            // The peak lateral acceleration of this lane change is 2π·d / dur², its peak
+            // steering rate 4π²·d / (dur³·v²) at the lowest speed, 0.6·v0.
+            let rate_max = Limits::of(vehicle).curvature_rate_max;
+            let dur = rng
+                .uniform(3.0, 5.0)
+                .max((TAU * d / lat_max).sqrt())
+                .max(1.02 * (TAU * TAU * d / (rate_max * (0.6 * v0).powi(2))).cbrt());
             let t_i = 5.0;
             let t_lc = t_i + rng.uniform(0.5, 2.0);
             let profile = move |t: f64| {
@@ -640,6 +663,9 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
                 };
                 (v, k, ind)
             };
+            if !drivable_with(vehicle, lat_max, &profile) {
+                return None;
+            }
             let ego = simulate_ego(vehicle, TICKS, &profile, rng);
             Some(Behaviour {
                 ego,
@@ -677,6 +703,9 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
                 };
                 (v, k, Indicator::Off)
             };
+            if !drivable_with(vehicle, lat_max, &profile) {
+                return None;
+            }
             let ego = simulate_ego(vehicle, TICKS, &profile, rng);
             Some(Behaviour {
                 ego,
@@ -898,9 +927,9 @@ mod tests {
         }
     }
 
-    /// Every FP driver stays within its vehicle type's turning circle and lateral-acceleration
-    /// limit, measured on the true poses (heading change per tick times speed), not on the
-    /// profile that made them.
+    /// Every FP driver stays within its vehicle type's turning circle, lateral-acceleration
+    /// limit and steering rate, measured on the true poses (curvature: heading change over
+    /// distance per tick), not on the profile that made them.
     #[test]
     fn fp_drivers_stay_within_their_vehicle_limits() {
         for kind in Kind::FP {
@@ -912,22 +941,30 @@ mod tests {
                 };
                 drawn += 1;
                 let lim = Limits::of(b.ego.vehicle);
-                let worst = b
+                // (speed, curvature) per tick.
+                let sk: Vec<(f64, f64)> = b
                     .ego
                     .poses
                     .windows(2)
                     .map(|w| {
                         let ds = (w[1].x - w[0].x).hypot(w[1].y - w[0].y);
-                        let dh = (w[1].heading - w[0].heading).abs();
-                        (ds / TICK_S) * dh / TICK_S
+                        let dh = w[1].heading - w[0].heading;
+                        (ds / TICK_S, if ds > 1e-9 { dh / ds } else { 0.0 })
                     })
+                    .collect();
+                let lat = sk.iter().map(|(v, k)| v * v * k.abs()).fold(0.0, f64::max);
+                let kmax = sk.iter().map(|(_, k)| k.abs()).fold(0.0, f64::max);
+                let rate = sk
+                    .windows(2)
+                    .map(|w| (w[1].1 - w[0].1).abs() / TICK_S)
                     .fold(0.0, f64::max);
+                let what = format!("{} {:?}", kind.name(), b.ego.vehicle);
+                assert!(lat <= lim.lat_accel_max * 1.01, "{what}: {lat:.2} m/s²");
+                assert!(kmax <= lim.curvature_max * 1.01, "{what}: κ {kmax:.3}");
                 assert!(
-                    worst <= lim.lat_accel_max * 1.01,
-                    "{}: {:?} at {worst:.2} m/s² (limit {})",
-                    kind.name(),
-                    b.ego.vehicle,
-                    lim.lat_accel_max
+                    rate <= lim.curvature_rate_max * 1.01,
+                    "{what}: dκ/dt {rate:.3} (limit {})",
+                    lim.curvature_rate_max
                 );
             }
         }
