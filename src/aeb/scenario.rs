@@ -21,9 +21,9 @@
 //! behaviour, the timestamp and the obstacle placement are random, and a draw is kept when
 //! that extrapolation collides and the true path keeps [`FP_MARGIN_M`] from every obstacle
 //! for 4 s. Up to two parked cars beside the true path are added as clutter. FP drivers stay
-//! within their vehicle type's limits ([`Limits`]: turning circle, and at most 50–90 % of its
-//! lateral-acceleration limit, the range the synthetic training domains use): a driver slows
-//! for a turn before taking it.
+//! within their vehicle type's limits ([`Limits`]: turning circle, steering rate, and at most
+//! 50–90 % of its lateral-acceleration limit, the range the synthetic training domains use): a
+//! driver slows for a turn before taking it.
 
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
