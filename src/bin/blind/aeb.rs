@@ -126,6 +126,28 @@ fn load(dir: &Path) -> Result<(AebSet, AebSet)> {
 }
 
 /// One method at one k: outcomes for every policy of [`Policy::sweep`].
+/// A table with a row per run (its label and `k`) and a column per name, `width` wide;
+/// `cell(run, column)` fills it.
+fn print_runs(
+    runs: &[Run],
+    names: &[impl AsRef<str>],
+    width: usize,
+    cell: impl Fn(&Run, usize) -> String,
+) {
+    print!("{:<16}", "");
+    for n in names {
+        print!(" {:>width$}", n.as_ref());
+    }
+    println!();
+    for run in runs {
+        print!("{:<16}", format!("{} k={}", run.label(), run.k));
+        for i in 0..names.len() {
+            print!(" {:>width$}", cell(run, i));
+        }
+        println!();
+    }
+}
+
 struct Run {
     method: String,
     /// The models' build; `None` for CTRV, which has no model.
@@ -221,40 +243,21 @@ fn eval(a: EvalArgs) -> Result<()> {
         "\nPer kind, policy `{table_policy}`: TP score (%) per TP kind, FP rate (%) per FP kind:"
     );
     let kinds: Vec<Kind> = Kind::TP.iter().chain(&Kind::FP).copied().collect();
-    print!("{:<16}", "");
-    for kind in &kinds {
-        print!(" {:>14}", kind.name());
-    }
-    println!();
-    for run in &runs {
-        print!("{:<16}", format!("{} k={}", run.label(), run.k));
+    let names: Vec<&str> = kinds.iter().map(|k| k.name()).collect();
+    print_runs(&runs, &names, 14, |run, i| {
         let o = pick(&run.outcomes, table_policy);
-        for kind in &kinds {
-            match o.by_kind_pct().find(|e| e.0 == *kind) {
-                Some((_, pct, _)) => print!(" {pct:>14.1}"),
-                None => print!(" {:>14}", "-"),
-            }
+        match o.by_kind_pct().find(|e| e.0 == kinds[i]) {
+            Some((_, pct, _)) => format!("{pct:.1}"),
+            None => "-".into(),
         }
-        println!();
-    }
+    });
 
     println!("\nOperating curve (TP score % / FP rate %) per policy:");
-    print!("{:<16}", "");
-    for p in &policies {
-        print!(" {:>11}", p.to_string());
-    }
-    println!();
-    for run in &runs {
-        print!("{:<16}", format!("{} k={}", run.label(), run.k));
-        for p in &policies {
-            let o = pick(&run.outcomes, *p);
-            print!(
-                " {:>11}",
-                format!("{:.1}/{:.1}", o.tp_score_pct(), o.fp_rate_pct())
-            );
-        }
-        println!();
-    }
+    let names: Vec<String> = policies.iter().map(|p| p.to_string()).collect();
+    print_runs(&runs, &names, 11, |run, i| {
+        let o = pick(&run.outcomes, policies[i]);
+        format!("{:.1}/{:.1}", o.tp_score_pct(), o.fp_rate_pct())
+    });
 
     let flips = flip_counts(&runs, table_policy);
     if !flips.is_empty() {
