@@ -520,11 +520,15 @@ const FP_TURN_DECEL_MAX: f64 = 3.0;
 /// |κ| within the turning circle, v²·|κ| within `lat_max` (m/s²) and |dκ/dt| within the
 /// steering rate at every tick. FP drivers drive what the synthetic training domains drive; a
 /// turn no such driver takes is no test of what an intent model predicts.
-fn drivable(vehicle: VehicleType, lat_max: f64, profile: &dyn Fn(f64) -> (f64, f64)) -> bool {
+fn drivable(
+    vehicle: VehicleType,
+    lat_max: f64,
+    profile: &dyn Fn(f64) -> (f64, f64, Indicator),
+) -> bool {
     let lim = Limits::of(vehicle);
     let mut prev = profile(0.0).1;
     (0..FP_TICKS).all(|n| {
-        let (v, k) = profile(n as f64 * TICK_S);
+        let (v, k, _) = profile(n as f64 * TICK_S);
         let rate = (k - prev).abs() / TICK_S;
         prev = k;
         k.abs() <= lim.curvature_max + 1e-9
@@ -533,22 +537,9 @@ fn drivable(vehicle: VehicleType, lat_max: f64, profile: &dyn Fn(f64) -> (f64, f
     })
 }
 
-/// `drivable` for a profile that also returns the indicator.
-fn drivable_with(
-    vehicle: VehicleType,
-    lat_max: f64,
-    profile: &dyn Fn(f64) -> (f64, f64, Indicator),
-) -> bool {
-    drivable(vehicle, lat_max, &|t| {
-        let (v, k, _) = profile(t);
-        (v, k)
-    })
-}
-
 /// One FP driver's behaviour of `kind`, or `None` when the draw is not drivable (the caller
 /// draws again).
 fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
-    const TICKS: usize = FP_TICKS;
     let vehicle = rng.ego_type();
     let big = matches!(vehicle, VehicleType::Truck | VehicleType::Bus);
     let lat_max = rng.uniform(FP_LAT_USE.0, FP_LAT_USE.1) * Limits::of(vehicle).lat_accel_max;
@@ -620,10 +611,10 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
                 };
                 (v, k, ind)
             };
-            if !drivable_with(vehicle, lat_max, &profile) {
+            if !drivable(vehicle, lat_max, &profile) {
                 return None;
             }
-            let ego = simulate_ego(vehicle, TICKS, &profile, rng);
+            let ego = simulate_ego(vehicle, FP_TICKS, &profile, rng);
             let t0 = if junction {
                 (t_s - 1.2, t_s + 0.6)
             } else {
@@ -663,10 +654,10 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
                 };
                 (v, k, ind)
             };
-            if !drivable_with(vehicle, lat_max, &profile) {
+            if !drivable(vehicle, lat_max, &profile) {
                 return None;
             }
-            let ego = simulate_ego(vehicle, TICKS, &profile, rng);
+            let ego = simulate_ego(vehicle, FP_TICKS, &profile, rng);
             Some(Behaviour {
                 ego,
                 t0: (t_lc - 0.3, t_lc + 0.6 * dur),
@@ -679,7 +670,7 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
             let t_stop = t_d + v0 / a;
             let profile =
                 move |t: f64| ((v0 - a * (t - t_d).max(0.0)).max(0.0), 0.0, Indicator::Off);
-            let ego = simulate_ego(vehicle, TICKS, &profile, rng);
+            let ego = simulate_ego(vehicle, FP_TICKS, &profile, rng);
             Some(Behaviour {
                 ego,
                 t0: (t_d + 0.2, t_stop - 0.3),
@@ -703,10 +694,10 @@ fn behaviour(kind: Kind, rng: &mut Rng) -> Option<Behaviour> {
                 };
                 (v, k, Indicator::Off)
             };
-            if !drivable_with(vehicle, lat_max, &profile) {
+            if !drivable(vehicle, lat_max, &profile) {
                 return None;
             }
-            let ego = simulate_ego(vehicle, TICKS, &profile, rng);
+            let ego = simulate_ego(vehicle, FP_TICKS, &profile, rng);
             Some(Behaviour {
                 ego,
                 t0: (t_c - 0.3, t_c + 0.6 * ramp),
