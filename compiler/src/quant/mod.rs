@@ -820,21 +820,36 @@ pub fn apply(
             _ => (0, 0),
         }
     };
+    // Why the graph (`min_k`, constant input, no calibration values) or a role keeps a layer
+    // f32, in that order of precedence, with name patterns and mixed precision between them.
+    let by_graph = |ni: usize, x: ValueId| {
+        if kn(g, ni).0 < cfg.min_k {
+            Some("kept f32 (K below min_k)")
+        } else if g.values[x].konst.is_some() {
+            Some("kept f32 (constant input)")
+        } else if cal.stats(x).is_none_or(|st| st.count == 0) {
+            Some("kept f32 (no finite calibration values)")
+        } else {
+            None
+        }
+    };
+    let by_role_of = |ni: usize| {
+        if heads.contains(&ni) {
+            Some("kept f32 (output head)")
+        } else if by_role.contains(&ni) {
+            Some("kept f32 (recurrent input)")
+        } else {
+            None
+        }
+    };
     // The first layers are counted among those the roles and the graph leave int8, before any
     // name pattern or mixed-precision choice: keeping one of them f32 by name does not move
     // the count on to the next layer.
-    let structural: Vec<bool> = lin
-        .iter()
-        .map(|&(ni, x)| {
-            kn(g, ni).0 >= cfg.min_k
-                && g.values[x].konst.is_none()
-                && cal.stats(x).is_some_and(|st| st.count > 0)
-                && !heads.contains(&ni)
-                && !by_role.contains(&ni)
-        })
-        .collect();
     let first: Vec<usize> = (0..lin.len())
-        .filter(|&i| structural[i])
+        .filter(|&i| {
+            let (ni, x) = lin[i];
+            by_graph(ni, x).is_none() && by_role_of(ni).is_none()
+        })
         .take(cfg.policy.first)
         .collect();
     let reasons: Vec<&'static str> = lin
@@ -842,21 +857,14 @@ pub fn apply(
         .enumerate()
         .map(|(i, &(ni, x))| {
             let name = &g.nodes[ni].name;
-            let st = cal.stats(x).unwrap_or(&empty);
             if cfg.keep_f32.iter().any(|p| name.contains(p.as_str())) {
                 "kept f32 (--keep-f32)"
-            } else if kn(g, ni).0 < cfg.min_k {
-                "kept f32 (K below min_k)"
-            } else if g.values[x].konst.is_some() {
-                "kept f32 (constant input)"
-            } else if st.count == 0 {
-                "kept f32 (no finite calibration values)"
+            } else if let Some(r) = by_graph(ni, x) {
+                r
             } else if keep(name) {
                 "kept f32 (mixed precision)"
-            } else if heads.contains(&ni) {
-                "kept f32 (output head)"
-            } else if by_role.contains(&ni) {
-                "kept f32 (recurrent input)"
+            } else if let Some(r) = by_role_of(ni) {
+                r
             } else if first.contains(&i) {
                 "kept f32 (first layers)"
             } else {
