@@ -1,15 +1,48 @@
 //! Runs one generated model in a loop, for profilers (`perf record`, `valgrind --tool=callgrind`):
 //! `cargo run --release --example profile_models -- flow_head 2000`. Models: `encoder`,
 //! `ar_head`, `flow_head`, and the int8 builds `encoder_int8`, `ar_head_int8`, `flow_head_int8`.
+//! Inputs are golden test set 0 of each graph, as in `benches/models.rs`.
+
+use std::path::PathBuf;
 
 use blind::models::{ar_head, ar_head_int8, encoder, encoder_int8, flow_head, flow_head_int8};
+use blind_compiler::ir::Elem;
+use blind_compiler::testset::{self, TestSet};
 
-/// Runs module `$m` `$n` times on fixed inputs (`$set` fills them) and prints one output value
-/// (so that the work is not optimised away).
+fn golden(graph: &str) -> TestSet {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join(format!("models/blind/{graph}/test_data_set_0"));
+    testset::load(&dir).unwrap_or_else(|e| {
+        eprintln!("error: {}: {e}", dir.display());
+        std::process::exit(1);
+    })
+}
+
+/// Copies input `name` of `set` into `dst` (same element type and count).
+fn fill<T: Elem>(set: &TestSet, name: &str, dst: &mut [T]) {
+    let src = set
+        .inputs
+        .iter()
+        .find(|(n, _)| n == name)
+        .and_then(|(_, t)| t.view::<T>().ok());
+    match src {
+        Some(s) if s.len() == dst.len() => dst.copy_from_slice(s),
+        _ => {
+            eprintln!(
+                "error: golden set 0 has no input '{name}' of {} elements",
+                dst.len()
+            );
+            std::process::exit(1);
+        }
+    }
+}
+
+/// Runs module `$m` `$n` times on golden set 0 of `$graph` (`$set` copies the inputs) and
+/// prints one output value (so that the work is not optimised away).
 macro_rules! run_loop {
-    ($m:ident, $n:expr, |$i:ident| $set:block, $out:ident) => {{
+    ($m:ident, $graph:literal, $n:expr, |$s:ident, $i:ident| $set:block, $out:ident) => {{
+        let $s = golden($graph);
         let mut a = Box::new($m::Arena::new());
-        #[allow(unused_mut)]
         let mut $i = Box::new($m::Inputs::zeroed());
         $set
         let mut o = Box::new($m::Outputs::zeroed());
@@ -20,6 +53,23 @@ macro_rules! run_loop {
     }};
 }
 
+macro_rules! encoder_inputs {
+    ($s:ident, $i:ident) => {
+        fill(&$s, "speed", &mut $i.speed);
+        fill(&$s, "curvature", &mut $i.curvature);
+        fill(&$s, "indicator", &mut $i.indicator);
+        fill(&$s, "vehicle_type", &mut $i.vehicle_type);
+    };
+}
+
+macro_rules! flow_inputs {
+    ($s:ident, $i:ident) => {
+        fill(&$s, "tokens", &mut $i.tokens);
+        fill(&$s, "x_t", &mut $i.x_t);
+        fill(&$s, "t", &mut $i.t);
+    };
+}
+
 fn main() {
     let mut args = std::env::args().skip(1);
     let which = args.next().unwrap_or_else(|| "flow_head".into());
@@ -27,35 +77,55 @@ fn main() {
     match which.as_str() {
         "encoder" => run_loop!(
             encoder,
+            "encoder",
             n,
-            |i| {
-                i.speed = [15.0; 12];
+            |s, i| {
+                encoder_inputs!(s, i);
             },
             tokens
         ),
         "encoder_int8" => run_loop!(
             encoder_int8,
+            "encoder",
             n,
-            |i| {
-                i.speed = [15.0; 12];
+            |s, i| {
+                encoder_inputs!(s, i);
             },
             tokens
         ),
-        "ar_head" => run_loop!(ar_head, n, |i| {}, mode_prob),
-        "ar_head_int8" => run_loop!(ar_head_int8, n, |i| {}, mode_prob),
+        "ar_head" => run_loop!(
+            ar_head,
+            "ar_head",
+            n,
+            |s, i| {
+                fill(&s, "tokens", &mut i.tokens);
+            },
+            mode_prob
+        ),
+        "ar_head_int8" => run_loop!(
+            ar_head_int8,
+            "ar_head",
+            n,
+            |s, i| {
+                fill(&s, "tokens", &mut i.tokens);
+            },
+            mode_prob
+        ),
         "flow_head" => run_loop!(
             flow_head,
+            "flow_head",
             n,
-            |i| {
-                i.t = [0.5; 10];
+            |s, i| {
+                flow_inputs!(s, i);
             },
             velocity
         ),
         "flow_head_int8" => run_loop!(
             flow_head_int8,
+            "flow_head",
             n,
-            |i| {
-                i.t = [0.5; 10];
+            |s, i| {
+                flow_inputs!(s, i);
             },
             velocity
         ),

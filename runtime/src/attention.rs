@@ -176,7 +176,10 @@ const fn fused_scratch_len(d: &AttnDims) -> usize {
 ///    `j > i + offset`; otherwise the additive mask value is added. ONNX `is_causal` is
 ///    `Some(0)` without a KV cache (top-left aligned, as onnxruntime and the ONNX reference) and
 ///    `Some(past_len)` = `Some(kv_len − q_len)` when `k`/`v` hold a cache followed by the new rows;
-/// 3. softmax over `j`: `p[j] = exp(s[j] − max) / Σ exp(s[j] − max)` (ascending `j`);
+/// 3. softmax over `j`: `p[j] = e[j] / Σ e[j]` (ascending `j`), `e[j] = exp(s[j] − max)` by
+///    [`crate::math::exp_score`]: 0 where `s[j] − max < −40` (those keys' share of the row is
+///    below `4.2e-18`; keeping them makes subnormal floats, which x86 cores compute in
+///    microcode);
 /// 4. `out[i] = Σ_j p[j]·v[j]` (ascending `j`).
 ///
 /// A row where every key is excluded, or whose largest score is −inf, is written as zeros (as the
@@ -493,7 +496,7 @@ fn rows_pass(
         }
     }
     for sj in s.iter_mut() {
-        *sj = crate::math::exp_nonpos(*sj);
+        *sj = crate::math::exp_score(*sj);
     }
     for row in s.chunks_exact_mut(d.kv_len) {
         let sum = crate::norm::lane_sum(row, |v| v);
@@ -745,7 +748,7 @@ fn softmax_masked<const R: usize>(
 /// The unmasked softmax of `R` rows of raw scores held as `panels` panels of 16 (`n` valid
 /// scores per row, the lanes past them ignored and left 0), whole vectors at a time and each
 /// step for every row before the next (the rows' latency chains overlap): `s·scale + 0`, the
-/// maximum, `exp_nonpos(s − max)`, the sum in the order of [`crate::norm::lane_sum`] (lanes over
+/// maximum, `exp_score(s − max)`, the sum in the order of [`crate::norm::lane_sum`] (lanes over
 /// the full panels, folded, then the tail one by one), the division. The same values as
 /// [`row_at_a_time`] (a row holding a NaN comes out all NaN in both, possibly with other NaN
 /// payloads). Returns which rows are all zeros (their maximum is −inf).
@@ -797,13 +800,13 @@ fn softmax_panels<const R: usize>(
     for ((sr, &mr), sum) in s.iter_mut().zip(&max).zip(sum.iter_mut()) {
         let mut lanes = [0.0f32; NR];
         for sp in sr.iter_mut().take(full) {
-            *sp = crate::math::exp_nonpos16(sp.map(|v| v - mr));
+            *sp = crate::math::exp_score16(sp.map(|v| v - mr));
             for (ll, &v) in lanes.iter_mut().zip(sp.iter()) {
                 *ll += v;
             }
         }
         for sp in sr.iter_mut().take(panels).skip(full) {
-            *sp = crate::math::exp_nonpos16(sp.map(|v| v - mr));
+            *sp = crate::math::exp_score16(sp.map(|v| v - mr));
         }
         *sum = crate::norm::tree16(lanes, |a, b| a + b);
     }
@@ -867,7 +870,7 @@ mod wide {
 mod wide {
     use super::{FUSED_MAX, FUSED_PANELS, FusedArgs, Head, Layout, NR};
     use crate::gemm::wide::transpose16_avx512;
-    use crate::math::wide::exp_nonpos_512;
+    use crate::math::wide::exp_score_512;
     use crate::norm::wide::tree16 as tree;
     use crate::strided::{sub, sub_mut};
     use core::arch::x86_64::*;
@@ -1015,7 +1018,7 @@ mod wide {
         // folded pairwise, then the partial panel's keys one by one.
         let mut lanes = [zero; NR];
         for (j, sj) in s.iter_mut().enumerate() {
-            *sj = exp_nonpos_512(_mm512_sub_ps(*sj, mx));
+            *sj = exp_score_512(_mm512_sub_ps(*sj, mx));
             if j < full * NR {
                 lanes[j % NR] = _mm512_add_ps(lanes[j % NR], *sj);
             }
@@ -1091,7 +1094,7 @@ mod wide {
             let mut lanes = zero;
             let mv = _mm512_set1_ps(mr);
             for (p, x) in sr.iter_mut().enumerate().take(panels) {
-                let e = exp_nonpos_512(_mm512_sub_ps(load(x), mv));
+                let e = exp_score_512(_mm512_sub_ps(load(x), mv));
                 store(x, e);
                 if p < full {
                     lanes = _mm512_add_ps(lanes, e);

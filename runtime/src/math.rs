@@ -7,9 +7,9 @@
 //! [`exp_fast`] (≤ 2 ulp, no division: about 1.8× the speed of [`expf`] on a slice) is the
 //! exponential inside [`sigmoid`] and [`tanh`], and [`exp_nonpos`] (≤ 2 ulp for arguments ≤ 0,
 //! subnormal results flushed to zero, about half of [`exp_fast`]'s instructions) the one of
-//! every softmax (attention and the `Softmax` op), where the last bit is not the contract and
-//! the time is: the GRU gates and the attention scores spend most of their non-GEMM time
-//! there.
+//! every softmax, where the last bit is not the contract and the time is: the `Softmax` op, and
+//! attention as [`exp_score`], which also flushes `e^x` below `e^−40` (there a probability is
+//! too small to matter, and subnormal ones cost the attention half its time).
 
 // The constants the exponentials (and erf) share, scalar and sixteen-lane forms alike.
 const LOG2E: f32 = core::f32::consts::LOG2_E;
@@ -30,6 +30,10 @@ const EXP_P: [f32; 6] = [
 /// [`exp_nonpos`]'s lower bound: ln(2^-126) rounded up, so that `e^LO ≥ 2^-126` and every
 /// result above it is normal.
 const NONPOS_LO: f32 = -87.336_54;
+/// [`exp_score`]'s lower bound: `e^−40 ≈ 4.2e-18`. A probability of an attention row
+/// (`kv_len ≤ 2^16` keys) is then 0 or at least `6e-23`, and its products with values of
+/// magnitude `≥ 2e-16` stay normal.
+pub const SCORE_LO: f32 = -40.0;
 /// [`erf`]'s odd numerator and even denominator in `x²`, highest degree first (Horner).
 const ERF_P: [f32; 7] = [
     -2.726_142_3e-10,
@@ -181,8 +185,32 @@ pub fn exp_fast(x: f32) -> f32 {
 /// the polynomial of [`exp_fast`], `2^k` assembled from `k`'s bits in one product.
 #[inline(always)]
 pub fn exp_nonpos(x: f32) -> f32 {
+    exp_nonpos_from(x, NONPOS_LO)
+}
+
+/// The exponential of attention's shifted scores: [`exp_nonpos`], and +0 for `x <`
+/// [`SCORE_LO`] = −40 (where [`exp_nonpos`] gives `e^x` down to `1.2e-38`). Probabilities that
+/// small change no row of the output by more than `4.2e-18` of its largest value, but they and
+/// their products with the values are subnormal floats, and x86 cores run each operation on a
+/// subnormal operand or result in microcode: on the trained encoder's peaked heads that was
+/// half of the attention's time. For `x ≥ SCORE_LO` the bits of [`exp_nonpos`].
+#[inline(always)]
+pub fn exp_score(x: f32) -> f32 {
+    exp_nonpos_from(x, SCORE_LO)
+}
+
+/// [`exp_score`] of sixteen values, the same bits lane by lane (see [`exp_nonpos16`]).
+#[inline(always)]
+pub fn exp_score16(x: [f32; 16]) -> [f32; 16] {
+    wide::exp_score16(x)
+}
+
+/// `e^x` for `lo ≤ x ≤ 0`, +0 below `lo` (`lo ≥` [`NONPOS_LO`]): clamping at `lo` instead of
+/// [`NONPOS_LO`] changes nothing at or above `lo`.
+#[inline(always)]
+fn exp_nonpos_from(x: f32, lo: f32) -> f32 {
     // `clamp` keeps NaN (`f32::max`/`min` would drop it).
-    let xc = x.clamp(NONPOS_LO, 0.0);
+    let xc = x.clamp(lo, 0.0);
     // `t` is ROUND + k exactly (k = round(xc / ln2) in [−126, 0] is far below ROUND's ulp).
     let t = fma(xc, LOG2E, ROUND);
     let kf = t - ROUND;
@@ -194,7 +222,7 @@ pub fn exp_nonpos(x: f32) -> f32 {
     // float, and `y` is NaN already.
     let two_k = f32::from_bits(t.to_bits().wrapping_add(127) << 23);
     let v = y * two_k;
-    if x < NONPOS_LO { 0.0 } else { v }
+    if x < lo { 0.0 } else { v }
 }
 
 /// [`exp_nonpos`] of sixteen values, the same bits lane by lane (tested). With AVX-512 one
@@ -234,6 +262,11 @@ mod wide {
     }
 
     #[inline(always)]
+    pub(super) fn exp_score16(x: [f32; 16]) -> [f32; 16] {
+        x.map(super::exp_score)
+    }
+
+    #[inline(always)]
     pub(super) fn gelu16(x: [f32; 16]) -> [f32; 16] {
         x.map(super::gelu)
     }
@@ -247,13 +280,19 @@ mod wide {
     target_feature = "fma"
 ))]
 pub(crate) mod wide {
-    use super::{C1, C2, ERF_P, ERF_Q, EXP_P, LOG2E, NONPOS_LO, ROUND};
+    use super::{C1, C2, ERF_P, ERF_Q, EXP_P, LOG2E, NONPOS_LO, ROUND, SCORE_LO};
     use core::arch::x86_64::*;
 
     #[inline(always)]
     pub(super) fn exp_nonpos16(x: [f32; 16]) -> [f32; 16] {
         // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
-        unsafe { exp_nonpos16_avx512(x) }
+        unsafe { exp16_avx512(x, NONPOS_LO) }
+    }
+
+    #[inline(always)]
+    pub(super) fn exp_score16(x: [f32; 16]) -> [f32; 16] {
+        // SAFETY: as above.
+        unsafe { exp16_avx512(x, SCORE_LO) }
     }
 
     #[inline(always)]
@@ -272,27 +311,34 @@ pub(crate) mod wide {
         })
     }
 
-    /// [`super::exp_nonpos`]'s operations, in its order, on one 512-bit register.
+    /// [`super::exp_nonpos_from`]'s operations, in its order, on one 512-bit register.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
-    fn exp_nonpos16_avx512(x: [f32; 16]) -> [f32; 16] {
+    fn exp16_avx512(x: [f32; 16], lo: f32) -> [f32; 16] {
         // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
-        let out = exp_nonpos_512(unsafe { _mm512_loadu_ps(x.as_ptr()) });
+        let out = exp_from_512(unsafe { _mm512_loadu_ps(x.as_ptr()) }, lo);
         let mut o = [0.0f32; 16];
         // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
         unsafe { _mm512_storeu_ps(o.as_mut_ptr(), out) };
         o
     }
 
-    /// [`super::exp_nonpos`] of the lanes of a register, for kernels that hold their values
+    /// [`super::exp_score`] of the lanes of a register, for kernels that hold their values
     /// in registers (no round trip through an array).
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
-    pub(crate) fn exp_nonpos_512(v: __m512) -> __m512 {
+    pub(crate) fn exp_score_512(v: __m512) -> __m512 {
+        exp_from_512(v, SCORE_LO)
+    }
+
+    /// [`super::exp_nonpos_from`] of the lanes of a register.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn exp_from_512(v: __m512, lo: f32) -> __m512 {
         let s = _mm512_set1_ps;
         // `clamp`: vmaxps/vminps return their second operand when either is NaN (and when both
         // are zeros), so NaN and −0 pass through as in `f32::clamp`.
-        let xc = _mm512_min_ps(_mm512_setzero_ps(), _mm512_max_ps(s(NONPOS_LO), v));
+        let xc = _mm512_min_ps(_mm512_setzero_ps(), _mm512_max_ps(s(lo), v));
         let t = _mm512_fmadd_ps(xc, s(LOG2E), s(ROUND));
         let kf = _mm512_sub_ps(t, s(ROUND));
         let r = _mm512_fmadd_ps(kf, s(-C2), _mm512_fmadd_ps(kf, s(-C1), xc));
@@ -301,7 +347,7 @@ pub(crate) mod wide {
         let bits = _mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127));
         let two_k = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(bits));
         let e = _mm512_mul_ps(y, two_k);
-        let below = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, s(NONPOS_LO));
+        let below = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, s(lo));
         _mm512_mask_blend_ps(below, e, _mm512_setzero_ps())
     }
 
@@ -397,13 +443,13 @@ pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp_fast(-x))
 }
 
-/// `x[i] = exp_nonpos(x[i] − sub)` for every element (vectorised; `sub` is the maximum of a
-/// softmax row), returning `Σ x[i]` summed in the fixed order of [`crate::norm::lane_sum`] (a
-/// serial sum was half the cost of a softmax row).
+/// `x[i] = exp_score(x[i] − sub)` for every element (vectorised; `sub` is the maximum of an
+/// attention row), returning `Σ x[i]` summed in the fixed order of [`crate::norm::lane_sum`]
+/// (a serial sum was half the cost of a softmax row).
 #[inline]
 pub(crate) fn exp_sub_sum(x: &mut [f32], sub: f32) -> f32 {
     for v in x.iter_mut() {
-        *v = exp_nonpos(*v - sub);
+        *v = exp_score(*v - sub);
     }
     crate::norm::lane_sum(x, |v| v)
 }
@@ -644,6 +690,49 @@ mod tests {
     }
 
     #[test]
+    fn exp_score_is_exp_nonpos_down_to_its_bound_and_zero_below() {
+        let mut zeros = 0u32;
+        exp_sweep(|x| {
+            let got = exp_score(x);
+            if x < SCORE_LO {
+                assert_eq!(got.to_bits(), 0, "exp_score({x:e}) = {got:e}, want +0");
+                zeros += 1;
+            } else {
+                let want = exp_nonpos(x);
+                assert!(
+                    got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                    "exp_score({x:e}) = {got:e} vs exp_nonpos {want:e}"
+                );
+                if !x.is_nan() {
+                    // A probability of a row of up to 2^16 keys stays normal.
+                    assert!(
+                        got / 65536.0 >= f32::MIN_POSITIVE,
+                        "exp_score({x:e}) = {got:e}"
+                    );
+                }
+            }
+        });
+        assert!(zeros > 0);
+        assert_eq!(exp_score(SCORE_LO), exp_nonpos(SCORE_LO));
+        assert_eq!(exp_score(-40.000_004).to_bits(), 0);
+    }
+
+    #[test]
+    fn exp_score16_equals_exp_score_lane_by_lane() {
+        let extra = [
+            0.0,
+            -0.0,
+            SCORE_LO,
+            -40.000_004,
+            NONPOS_LO,
+            f32::NAN,
+            -f32::NAN,
+            1.0,
+        ];
+        check16("exp_score16", exp_score16, exp_score, &extra);
+    }
+
+    #[test]
     fn gelu16_equals_gelu_lane_by_lane() {
         // ±4·√2 is where erf's argument reaches its clamp.
         let extra = [
@@ -660,9 +749,11 @@ mod tests {
 
     #[test]
     fn exp_sub_sum_matches_scalar() {
-        let mut x: std::vec::Vec<f32> = (0..37).map(|i| (i as f32 * 0.37).sin() * 9.0).collect();
+        // Scores spread over 60: some fall below `SCORE_LO` of the maximum.
+        let mut x: std::vec::Vec<f32> = (0..37).map(|i| (i as f32 * 0.37).sin() * 30.0).collect();
         let max = crate::norm::row_max(&x);
-        let want: std::vec::Vec<f32> = x.iter().map(|&v| exp_nonpos(v - max)).collect();
+        let want: std::vec::Vec<f32> = x.iter().map(|&v| exp_score(v - max)).collect();
+        assert!(want.contains(&0.0));
         let want_sum = crate::norm::lane_sum(&want, |v| v);
         let sum = exp_sub_sum(&mut x, max);
         assert_eq!(x, want);
