@@ -176,7 +176,8 @@ const fn fused_scratch_len(d: &AttnDims) -> usize {
 ///    `j > i + offset`; otherwise the additive mask value is added. ONNX `is_causal` is
 ///    `Some(0)` without a KV cache (top-left aligned, as onnxruntime and the ONNX reference) and
 ///    `Some(past_len)` = `Some(kv_len − q_len)` when `k`/`v` hold a cache followed by the new rows;
-/// 3. softmax over `j`: `p[j] = e[j] / Σ e[j]` (ascending `j`), `e[j] = exp(s[j] − max)` by
+/// 3. softmax over `j`: `p[j] = e[j] · (1 / Σ e[j])` (one division per row, the sum in the
+///    order of [`crate::norm::lane_sum`]), `e[j] = exp(s[j] − max)` by
 ///    [`crate::math::exp_score`]: 0 where `s[j] − max < −40` (those keys' share of the row is
 ///    below `4.2e-18`; keeping them makes subnormal floats, which x86 cores compute in
 ///    microcode);
@@ -398,12 +399,12 @@ fn row_at_a_time(
                 if !any_allowed || max == f32::NEG_INFINITY {
                     continue;
                 }
-                let sum = crate::math::exp_sub_sum(scores, max);
+                let inv = 1.0 / crate::math::exp_sub_sum(scores, max);
                 for (j, &e) in scores.iter().enumerate() {
                     let Some(vrow) = sub(v, vl.at(b, kvh, j), d.v_head_dim) else {
                         return;
                     };
-                    let p = e / sum;
+                    let p = e * inv;
                     for (o, &vv) in orow.iter_mut().zip(vrow) {
                         *o = mul_acc(*o, p, vv);
                     }
@@ -502,8 +503,9 @@ fn rows_pass(
         let sum = crate::norm::lane_sum(row, |v| v);
         // 0 only for a row of zeros (a real row holds exp(0) = 1); NaN propagates.
         if sum != 0.0 {
+            let inv = 1.0 / sum;
             for sj in row.iter_mut() {
-                *sj /= sum;
+                *sj *= inv;
             }
         }
     }
@@ -736,8 +738,9 @@ fn softmax_masked<const R: usize>(
         }
         let sum = crate::math::exp_sub_sum(row, max);
         if sum != 0.0 {
+            let inv = 1.0 / sum;
             for sj in row.iter_mut() {
-                *sj /= sum;
+                *sj *= inv;
             }
         }
         *z = row.iter().all(|&p| p == 0.0);
@@ -749,8 +752,8 @@ fn softmax_masked<const R: usize>(
 /// scores per row, the lanes past them ignored and left 0), whole vectors at a time and each
 /// step for every row before the next (the rows' latency chains overlap): `s·scale + 0`, the
 /// maximum, `exp_score(s − max)`, the sum in the order of [`crate::norm::lane_sum`] (lanes over
-/// the full panels, folded, then the tail one by one), the division. The same values as
-/// [`row_at_a_time`] (a row holding a NaN comes out all NaN in both, possibly with other NaN
+/// the full panels, folded, then the tail one by one), the products with the sum's reciprocal.
+/// The same values as [`row_at_a_time`] (a row holding a NaN comes out all NaN in both, possibly with other NaN
 /// payloads). Returns which rows are all zeros (their maximum is −inf).
 #[inline(always)]
 #[cfg_attr(
@@ -819,9 +822,10 @@ fn softmax_panels<const R: usize>(
     }
     for ((sr, &sum), &z) in s.iter_mut().zip(&sum).zip(&zero_rows) {
         // exp(−inf − (−inf)) is NaN: a row whose maximum is −inf is zeros, as in `rows_pass`.
+        let inv = 1.0 / sum;
         for sp in sr.iter_mut().take(panels) {
             for v in sp.iter_mut() {
-                *v = if z { 0.0 } else { *v / sum };
+                *v = if z { 0.0 } else { *v * inv };
             }
         }
     }
@@ -1028,8 +1032,9 @@ mod wide {
             sum = _mm512_add_ps(sum, *sj);
         }
         let mut acc = [zero; NR];
+        let inv = _mm512_div_ps(_mm512_set1_ps(1.0), sum);
         for (sj, v) in s.iter().zip(vals) {
-            let p = _mm512_maskz_div_ps(!zero_rows, *sj, sum);
+            let p = _mm512_maskz_mul_ps(!zero_rows, *sj, inv);
             for (ac, &vc) in acc.iter_mut().zip(v.iter()) {
                 *ac = _mm512_fmadd_ps(_mm512_set1_ps(vc), p, *ac);
             }
@@ -1113,9 +1118,9 @@ mod wide {
         }
         for ((sr, &sum), &z) in s.iter_mut().zip(&sum).zip(&zero_rows) {
             // exp(−inf − (−inf)) is NaN: a row whose maximum is −inf is zeros.
-            let sv = _mm512_set1_ps(sum);
+            let inv = _mm512_set1_ps(1.0 / sum);
             for x in sr.iter_mut().take(panels) {
-                let y = if z { zero } else { _mm512_div_ps(load(x), sv) };
+                let y = if z { zero } else { _mm512_mul_ps(load(x), inv) };
                 store(x, y);
             }
         }
