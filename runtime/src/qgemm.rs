@@ -210,6 +210,19 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
     }
 }
 
+/// [`row_params`] of each `k`-wide row of `x` (`k > 0`) into `rows` as `[scale, zero point]`
+/// pairs, row by row.
+#[cfg_attr(
+    all(target_arch = "x86_64", target_feature = "avx512f", not(test)),
+    allow(dead_code)
+)]
+fn rows_params_generic(x: &[f32], k: usize, asymmetric: bool, rows: &mut [f32]) {
+    for (row, r) in x.chunks_exact(k).zip(rows.chunks_exact_mut(2)) {
+        let (sc, zp) = row_params(row, asymmetric);
+        r.copy_from_slice(&[sc, zp as f32]);
+    }
+}
+
 /// Lane-wise minima and maxima of `chunks` over 16 lanes that start at 0, non-finite elements
 /// read as 0. Each step is written `a < b ? a : b`, the operand order of one `minps` (likewise
 /// `maxps`). Not inlined: inlined next to the reduction, LLVM regroups the lanes into narrow
@@ -266,6 +279,7 @@ fn quantize16_generic(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
 mod wide {
     pub(super) use super::quantize16_generic as quantize16;
     pub(super) use super::row_min_max_generic as row_min_max;
+    pub(super) use super::rows_params_generic as rows_params;
 }
 
 /// [`quantize16_generic`] and [`row_min_max_generic`] in 512-bit registers (LLVM runs the
@@ -273,6 +287,7 @@ mod wide {
 /// operation, lane for lane.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
 mod wide {
+    use crate::gemm::wide::transpose16_avx512;
     use crate::norm::wide::tree16;
     use core::arch::x86_64::*;
 
@@ -286,6 +301,101 @@ mod wide {
     pub(super) fn row_min_max(chunks: &[[f32; 16]]) -> (f32, f32) {
         // SAFETY: as above.
         unsafe { row_min_max_avx512(chunks) }
+    }
+
+    /// [`super::rows_params_generic`], sixteen rows at a time in the lanes of a register: each
+    /// row's lane minima and maxima as in [`row_min_max_avx512`] (a partial last chunk padded
+    /// with zeros, which every range includes), transposed, reduced across the sixteen vectors
+    /// (minima and maxima are exact, so the order cannot change them), then the steps of
+    /// [`super::row_params`] for all sixteen rows at once. The rows past the last sixteen go
+    /// through [`super::row_params`].
+    #[inline(always)]
+    pub(super) fn rows_params(x: &[f32], k: usize, asymmetric: bool, rows: &mut [f32]) {
+        let groups = x.len() / k.max(1) / 16;
+        let (head, tail) = x.split_at(groups * 16 * k);
+        let (rh, rt) = rows.split_at_mut((groups * 32).min(rows.len()));
+        for (g, r) in head.chunks_exact(16 * k).zip(rh.chunks_exact_mut(32)) {
+            // SAFETY: as above.
+            unsafe { params16_avx512(g, k, asymmetric, r) };
+        }
+        super::rows_params_generic(tail, k, asymmetric, rt);
+    }
+
+    /// `f` over the lanes of each of sixteen registers: lane `r` of the result folds `v[r]`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn fold16(v: [__m512; 16], f: impl Fn(__m512, __m512) -> __m512) -> __m512 {
+        let mut t = transpose16_avx512(v);
+        let mut w = 8;
+        while w > 0 {
+            for i in 0..w {
+                t[i] = f(t[i], t[i + w]);
+            }
+            w /= 2;
+        }
+        t[0]
+    }
+
+    /// Sixteen `k`-wide rows `x` (`k > 0`) → their `[scale, zero point]` pairs in `out` (32).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn params16_avx512(x: &[f32], k: usize, asymmetric: bool, out: &mut [f32]) {
+        const MAGIC: f32 = 12_582_912.0;
+        let s = _mm512_set1_ps;
+        let max = s(f32::MAX);
+        let mut lo = [_mm512_setzero_ps(); 16];
+        let mut hi = [_mm512_setzero_ps(); 16];
+        for ((row, l), h) in x.chunks_exact(k).zip(lo.iter_mut()).zip(hi.iter_mut()) {
+            let (chunks, tail) = row.as_chunks::<16>();
+            let mut pad = [0.0f32; 16];
+            pad[..tail.len()].copy_from_slice(tail);
+            for c in chunks.iter().chain(core::iter::once(&pad)) {
+                // SAFETY: `c` holds the sixteen floats the load reads.
+                let v = unsafe { _mm512_loadu_ps(c.as_ptr()) };
+                // `finite`: |v| <= MAX ? v : 0 (NaN fails the comparison).
+                let fin = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(_mm512_abs_ps(v), max);
+                let v = _mm512_maskz_mov_ps(fin, v);
+                *l = _mm512_min_ps(*l, v);
+                *h = _mm512_max_ps(*h, v);
+            }
+        }
+        // Lane `r` of `lo` / `hi`: row `r`'s minimum / maximum.
+        let lo = fold16(lo, |a, b| _mm512_min_ps(a, b));
+        let hi = fold16(hi, |a, b| _mm512_max_ps(a, b));
+        let (scale, zp) = if asymmetric {
+            let w = _mm512_sub_ps(hi, lo);
+            let ok = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(w, _mm512_setzero_ps())
+                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(w, max);
+            let scale = _mm512_div_ps(w, s(255.0));
+            // In [-128, 127.5]: lo / scale is in [-255, 0] (on the valid lanes).
+            let z = _mm512_sub_ps(s(-128.0), _mm512_div_ps(lo, scale));
+            let r = _mm512_sub_ps(_mm512_add_ps(z, s(MAGIC)), s(MAGIC));
+            let q = _mm512_min_epi32(
+                _mm512_max_epi32(_mm512_cvttps_epi32(r), _mm512_set1_epi32(-128)),
+                _mm512_set1_epi32(127),
+            );
+            (
+                _mm512_mask_blend_ps(ok, s(1.0), scale),
+                _mm512_maskz_mov_ps(ok, _mm512_cvtepi32_ps(q)),
+            )
+        } else {
+            let m = _mm512_max_ps(hi, _mm512_sub_ps(_mm512_setzero_ps(), lo));
+            let ok = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(m, _mm512_setzero_ps())
+                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(m, max);
+            (
+                _mm512_mask_blend_ps(ok, s(1.0), _mm512_div_ps(m, s(127.0))),
+                _mm512_setzero_ps(),
+            )
+        };
+        let (mut sc, mut zq) = ([0.0f32; 16], [0.0f32; 16]);
+        // SAFETY: sixteen floats each.
+        unsafe {
+            _mm512_storeu_ps(sc.as_mut_ptr(), scale);
+            _mm512_storeu_ps(zq.as_mut_ptr(), zp);
+        }
+        for ((o, &a), &b) in out.chunks_exact_mut(2).zip(&sc).zip(&zq) {
+            o.copy_from_slice(&[a, b]);
+        }
     }
 
     #[inline]
@@ -429,14 +539,12 @@ fn dynamic(
         }
     } else {
         // Every row's parameters first, then the rows: each row's parameters are a chain of
-        // dependent steps (min/max, two divisions, a rounding), and the rows' chains overlap.
-        for (row, r) in x
-            .chunks_exact(k.max(1))
-            .zip(rows.chunks_exact_mut(2))
-            .take(m)
-        {
-            let (sc, zp) = row_params(row, asymmetric);
-            r.copy_from_slice(&[sc, zp as f32]);
+        // dependent steps (min/max, two divisions, a rounding), and the rows' chains overlap
+        // (on AVX-512 builds sixteen rows share each step, one per lane).
+        let (xr, rr) = (&x[..m * k], &mut rows[..row_params_len(m)]);
+        match tile {
+            Tile::Fast => wide::rows_params(xr, k, asymmetric, rr),
+            Tile::Portable => rows_params_generic(xr, k, asymmetric, rr),
         }
         for ((row, dst), r) in x
             .chunks_exact(k.max(1))
@@ -1397,6 +1505,46 @@ mod tests {
                     x[n / 3] = f32::INFINITY;
                 }
                 assert_eq!(row_params(&x, asym), plain(&x, asym), "n = {n}, case {t}");
+            }
+        }
+    }
+
+    /// The rows' parameters as the build computes them (sixteen rows per register on AVX-512)
+    /// equal [`row_params`] row by row, for every row count and width, with zero, constant,
+    /// one-sided, huge and non-finite rows among them.
+    #[test]
+    fn rows_params_as_built_equal_row_params() {
+        let mut rng = Rng::new(43);
+        for k in [1, 5, 16, 17, 64, 100] {
+            for m in [1, 15, 16, 17, 33, 40] {
+                let mut x: Vec<f32> = rng.vec(m * k).iter().map(|v| v * 6.0 - 2.0).collect();
+                for (i, row) in x.chunks_exact_mut(k).enumerate() {
+                    match i % 8 {
+                        1 => row.fill(0.0),
+                        2 => row.iter_mut().for_each(|v| *v = v.abs() + 1.0),
+                        3 => row.iter_mut().for_each(|v| *v = -v.abs() - 1e-3),
+                        4 => row[0] = f32::NAN,
+                        5 => row[k - 1] = f32::INFINITY,
+                        6 => row.fill(-0.0),
+                        7 => {
+                            row[0] = f32::MAX;
+                            row[k / 2] = -f32::MAX;
+                        }
+                        _ => {}
+                    }
+                }
+                for asym in [false, true] {
+                    let mut got = vec![f32::NAN; 2 * m];
+                    let mut want = vec![f32::NAN; 2 * m];
+                    wide::rows_params(&x, k, asym, &mut got);
+                    rows_params_generic(&x, k, asym, &mut want);
+                    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&got), bits(&want), "m = {m}, k = {k}, asymmetric {asym}");
+                    for (row, p) in x.chunks_exact(k).zip(want.chunks_exact(2)) {
+                        let (sc, zp) = row_params(row, asym);
+                        assert_eq!([sc, zp as f32], [p[0], p[1]]);
+                    }
+                }
             }
         }
     }
