@@ -293,6 +293,23 @@ pub(crate) mod wide {
         _mm512_cvtss_f32(l)
     }
 
+    /// [`tree16`] of sixteen registers at once: lane `r` of the result is `tree16(v[r], f)`,
+    /// the same pairs in the same order (`v` transposed, then `f(t[i], t[i + w])` for `w` = 8,
+    /// 4, 2, 1 across the registers).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) fn tree16_rows(v: [__m512; 16], f: impl Fn(__m512, __m512) -> __m512) -> __m512 {
+        let mut t = crate::gemm::wide::transpose16_avx512(v);
+        let mut w = 8;
+        while w > 0 {
+            for i in 0..w {
+                t[i] = f(t[i], t[i + w]);
+            }
+            w /= 2;
+        }
+        t[0]
+    }
+
     /// The rows of [`super::layer_norm_stats`] when `cols` is a multiple of 16 (checked
     /// contract as there; a row past the end of `x` or `out` is not normalised).
     #[allow(clippy::too_many_arguments)]
@@ -307,32 +324,87 @@ pub(crate) mod wide {
         cols: usize,
         epsilon: f32,
     ) {
+        // Sixteen rows at a time, one per lane ([`stats16`]), then the rest four at a time.
+        const WIDE: usize = 16;
         const ROWS: usize = 4;
         let scale = scale.filter(|s| s.len() >= cols);
         let bias = bias.filter(|b| b.len() >= cols);
-        let group = ROWS * cols;
-        let groups = x.chunks(group).zip(out.chunks_mut(group));
-        for (g, (xg, og)) in groups.take(rows.div_ceil(ROWS)).enumerate() {
-            let mut xs: [&[[f32; 16]]; ROWS] = [&[]; ROWS];
-            for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
-                *xr = row.as_chunks::<16>().0;
-            }
-            let nr = xg.len() / cols;
-            // SAFETY: this module is compiled only when the build enables AVX-512F.
-            let (mu, is) = unsafe { stats(&xs, nr, cols as f32, epsilon) };
-            for (r, (or, xr)) in og.chunks_exact_mut(cols).zip(&xs).enumerate().take(nr) {
-                // SAFETY: as above; `or` has `cols` elements, `scale` and `bias` at least as
-                // many (filtered above).
+        let rows = rows.min(x.len() / cols).min(out.len() / cols);
+        let wide_rows = rows / WIDE * WIDE;
+        let (xw, xn) = x.split_at(wide_rows * cols);
+        let (ow, on) = out.split_at_mut(wide_rows * cols);
+        let mut at = 0;
+        let mut emit = |og: &mut [f32], xs: &[&[[f32; 16]]], mu: &[f32], is: &[f32]| {
+            for (r, (or, xr)) in og.chunks_exact_mut(cols).zip(xs).enumerate() {
+                // SAFETY: this module is compiled only when the build enables AVX-512F; `or`
+                // has `cols` elements, `scale` and `bias` at least as many (filtered above).
                 unsafe { normalise(xr, mu[r], is[r], scale, bias, or) };
-                let at = g * ROWS + r;
                 if let Some(mo) = mean.as_deref_mut().and_then(|mo| mo.get_mut(at)) {
                     *mo = mu[r];
                 }
                 if let Some(so) = inv_std.as_deref_mut().and_then(|so| so.get_mut(at)) {
                     *so = is[r];
                 }
+                at += 1;
             }
+        };
+        for (xg, og) in xw
+            .chunks_exact(WIDE * cols)
+            .zip(ow.chunks_exact_mut(WIDE * cols))
+        {
+            let mut xs: [&[[f32; 16]]; WIDE] = [&[]; WIDE];
+            for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
+                *xr = row.as_chunks::<16>().0;
+            }
+            // SAFETY: as above.
+            let (mu, is) = unsafe { stats16(&xs, cols as f32, epsilon) };
+            emit(og, &xs, &mu, &is);
         }
+        let group = ROWS * cols;
+        for (xg, og) in xn.chunks(group).zip(on.chunks_mut(group)) {
+            let mut xs: [&[[f32; 16]]; ROWS] = [&[]; ROWS];
+            for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
+                *xr = row.as_chunks::<16>().0;
+            }
+            let nr = xg.len() / cols;
+            // SAFETY: as above.
+            let (mu, is) = unsafe { stats(&xs, nr, cols as f32, epsilon) };
+            emit(og, &xs[..nr], &mu, &is);
+        }
+    }
+
+    /// [`stats`] of sixteen rows, one per lane: each row's lane sums as there, [`tree16_rows`]
+    /// in place of sixteen [`tree16`]s (the same pairs), and the divisions and square roots
+    /// of all sixteen rows in one instruction each (IEEE-exact, as the scalar ones).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn stats16(xs: &[&[[f32; 16]]; 16], n: f32, epsilon: f32) -> ([f32; 16], [f32; 16]) {
+        // SAFETY (loads): each reads one chunk of sixteen floats.
+        let load = |c: &[f32; 16]| unsafe { _mm512_loadu_ps(c.as_ptr()) };
+        let add = |a, b| _mm512_add_ps(a, b);
+        let nv = _mm512_set1_ps(n);
+        let lanes: [__m512; 16] = core::array::from_fn(|r| {
+            xs[r]
+                .iter()
+                .fold(_mm512_setzero_ps(), |l, c| add(l, load(c)))
+        });
+        let mv = _mm512_div_ps(tree16_rows(lanes, add), nv);
+        let mut mu = [0.0f32; 16];
+        // SAFETY: sixteen floats.
+        unsafe { _mm512_storeu_ps(mu.as_mut_ptr(), mv) };
+        let lanes: [__m512; 16] = core::array::from_fn(|r| {
+            let m = _mm512_set1_ps(mu[r]);
+            xs[r].iter().fold(_mm512_setzero_ps(), |l, c| {
+                let d = _mm512_sub_ps(load(c), m);
+                add(l, _mm512_mul_ps(d, d))
+            })
+        });
+        let var = _mm512_div_ps(tree16_rows(lanes, add), nv);
+        let sd = _mm512_sqrt_ps(_mm512_add_ps(var, _mm512_set1_ps(epsilon)));
+        let mut is = [0.0f32; 16];
+        // SAFETY: sixteen floats.
+        unsafe { _mm512_storeu_ps(is.as_mut_ptr(), _mm512_div_ps(_mm512_set1_ps(1.0), sd)) };
+        (mu, is)
     }
 
     /// Mean and `1 / sqrt(var + epsilon)` of the first `nr` rows, each step for every row
@@ -541,7 +613,15 @@ mod tests {
     #[test]
     fn layer_norm_as_built_equals_the_generic_body() {
         let mut rng = Rng::new(24);
-        for &(rows, cols) in &[(1, 16), (3, 64), (4, 64), (37, 64), (5, 256), (2, 48)] {
+        for &(rows, cols) in &[
+            (1, 16),
+            (3, 64),
+            (4, 64),
+            (16, 32),
+            (37, 64),
+            (33, 256),
+            (2, 48),
+        ] {
             let x: Vec<f32> = rng.vec(rows * cols).iter().map(|v| v * 5.0 - 1.0).collect();
             let (g, b) = (rng.vec(cols), rng.vec(cols));
             for (sc, bi) in [

@@ -287,8 +287,7 @@ mod wide {
 /// operation, lane for lane.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
 mod wide {
-    use crate::gemm::wide::transpose16_avx512;
-    use crate::norm::wide::tree16;
+    use crate::norm::wide::{tree16, tree16_rows};
     use core::arch::x86_64::*;
 
     #[inline(always)]
@@ -321,21 +320,6 @@ mod wide {
         super::rows_params_generic(tail, k, asymmetric, rt);
     }
 
-    /// `f` over the lanes of each of sixteen registers: lane `r` of the result folds `v[r]`.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn fold16(v: [__m512; 16], f: impl Fn(__m512, __m512) -> __m512) -> __m512 {
-        let mut t = transpose16_avx512(v);
-        let mut w = 8;
-        while w > 0 {
-            for i in 0..w {
-                t[i] = f(t[i], t[i + w]);
-            }
-            w /= 2;
-        }
-        t[0]
-    }
-
     /// Sixteen `k`-wide rows `x` (`k > 0`) → their `[scale, zero point]` pairs in `out` (32).
     #[inline]
     #[target_feature(enable = "avx512f")]
@@ -360,8 +344,8 @@ mod wide {
             }
         }
         // Lane `r` of `lo` / `hi`: row `r`'s minimum / maximum.
-        let lo = fold16(lo, |a, b| _mm512_min_ps(a, b));
-        let hi = fold16(hi, |a, b| _mm512_max_ps(a, b));
+        let lo = tree16_rows(lo, |a, b| _mm512_min_ps(a, b));
+        let hi = tree16_rows(hi, |a, b| _mm512_max_ps(a, b));
         let (scale, zp) = if asymmetric {
             let w = _mm512_sub_ps(hi, lo);
             let ok = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(w, _mm512_setzero_ps())
@@ -1539,7 +1523,11 @@ mod tests {
                     wide::rows_params(&x, k, asym, &mut got);
                     rows_params_generic(&x, k, asym, &mut want);
                     let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-                    assert_eq!(bits(&got), bits(&want), "m = {m}, k = {k}, asymmetric {asym}");
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "m = {m}, k = {k}, asymmetric {asym}"
+                    );
                     for (row, p) in x.chunks_exact(k).zip(want.chunks_exact(2)) {
                         let (sc, zp) = row_params(row, asym);
                         assert_eq!([sc, zp as f32], [p[0], p[1]]);
