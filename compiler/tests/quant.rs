@@ -439,6 +439,34 @@ fn qgemm_kernel_equals_the_qlinear_reference_bit_for_bit() {
     assert_eq!(seen, [true; 4], "not every form was exercised");
 }
 
+/// Dynamic rows quantise by the reciprocal of the row's scale, in the reference and in the
+/// kernel: on this row `x / scale` and `x · (1 / scale)` round to different integers (78 and
+/// 79), and both give 79.
+#[test]
+fn dynamic_rows_quantise_by_the_reciprocal_of_their_scale() {
+    use blind_compiler::ir::Data;
+    use blind_compiler::ops::Operator;
+    use blind_compiler::ops::linear::Act;
+    use blind_compiler::ops::qlinear::{self, QLinear, RowQuant};
+    let (m, v) = (f32::from_bits(1_080_849_678), f32::from_bits(1_074_931_738));
+    let scale = m / 127.0;
+    let (d, r) = (v / scale, v * (1.0 / scale));
+    assert_eq!((d.round_ties_even(), r.round_ties_even()), (78.0, 79.0));
+    let op = QLinear {
+        act: Act::None,
+        rows: RowQuant::Dynamic { asymmetric: false },
+    };
+    let mut args: Vec<Option<Tensor>> = vec![None; qlinear::SLOTS];
+    args[qlinear::X] = Some(Tensor::new(vec![1, 2], Data::F32(vec![m, v])).unwrap());
+    // Column 0 reads the second element.
+    args[qlinear::W] = Some(Tensor::new(vec![2, 1], Data::I8(vec![0, 1])).unwrap());
+    args[qlinear::W_SCALE] = Some(Tensor::new(vec![1], Data::F32(vec![1.0])).unwrap());
+    let refs: Vec<Option<&Tensor>> = args.iter().map(|a| a.as_ref()).collect();
+    let want = op.eval(&refs, &Default::default()).unwrap().remove(0);
+    assert_eq!(want.view::<f32>().unwrap(), &[79.0 * scale]);
+    assert_eq!(kernel_output(&op, &args), vec![79.0 * scale]);
+}
+
 /// The generated int8 code of each fixture graph, built and run, matches the interpreter of the
 /// quantised graph: integer outputs exactly, floats within one int8 step. (Not 0: the f32 ops
 /// around the GEMMs — LayerNorm, softmax, attention — differ from the interpreter's reference

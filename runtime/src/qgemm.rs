@@ -7,6 +7,8 @@
 //!    zp, -128, 127)`; a NaN becomes `-256` in the inner clamp. [`qgemm_channels`] divides
 //!    column `c` by its own `x_scales[c]` instead (per-channel activation scales, the channel
 //!    factors folded into the weight by the compiler); everything after is the same.
+//!    [`qgemm_dynamic`]'s rows multiply by the reciprocal of their own scale instead,
+//!    `x · (1 / scale)` ([`quantize_mul`]): one division per row, not one per element.
 //! 2. The dot products are exact integer sums in i32 (`K ≤` [`MAX_K`]), so tiling, vector width
 //!    and summation order cannot change them. The kernels compute `Σ (q + 128) · w` on `u8 × i8`
 //!    (what AVX-512 VNNI's `vpdpbusd` multiplies) and subtract the correction
@@ -108,9 +110,21 @@ pub fn zero_point_correction(w: &[i8], k: usize, n: usize, zp: i8, out: &mut [i3
 /// Quantises one value (step 1 of the module docs).
 #[inline(always)]
 pub fn quantize(x: f32, scale: f32, zp: i8) -> i8 {
+    round_to_i8(x / scale, zp)
+}
+
+/// [`quantize`] of `x` whose scale's reciprocal is `inv`: `x · inv` in place of `x / scale`
+/// (the rows of [`qgemm_dynamic`]).
+#[inline(always)]
+pub fn quantize_mul(x: f32, inv: f32, zp: i8) -> i8 {
+    round_to_i8(x * inv, zp)
+}
+
+/// The steps of [`quantize`] after the division.
+#[inline(always)]
+fn round_to_i8(v: f32, zp: i8) -> i8 {
     // 1.5 · 2^23: adding and subtracting it rounds |v| ≤ 2^22 to an integer, ties to even.
     const MAGIC: f32 = 12_582_912.0;
-    let v = x / scale;
     // Comparisons, not `max`/`min`: a NaN fails both and becomes -256, and each is one vector
     // max/min instruction.
     let v = if v > -256.0 { v } else { -256.0 };
@@ -124,17 +138,38 @@ pub fn quantize(x: f32, scale: f32, zp: i8) -> i8 {
 /// Quantises `x` into `out` as `q + 128` (u8), zero-filling `out` past `x`. No contract: the
 /// shorter of the two bounds what is quantised.
 pub fn quantize_row(x: &[f32], scale: f32, zp: i8, out: &mut [u8]) {
+    quantize_row_as::<false>(x, scale, zp, out);
+}
+
+/// [`quantize_row`] by [`quantize_mul`]: `inv` is the reciprocal of the row's scale.
+pub fn quantize_row_mul(x: &[f32], inv: f32, zp: i8, out: &mut [u8]) {
+    quantize_row_as::<true>(x, inv, zp, out);
+}
+
+/// [`quantize_row`] (`MUL = false`, `s` the scale) or [`quantize_row_mul`] (`s` its reciprocal).
+#[inline(always)]
+fn quantize_row_as<const MUL: bool>(x: &[f32], s: f32, zp: i8, out: &mut [u8]) {
     let n = x.len().min(out.len());
     let (head, tail) = out.split_at_mut(n);
     let (xc, xt) = x[..n].as_chunks::<16>();
     let (oc, ot) = head.as_chunks_mut::<16>();
     for (o, c) in oc.iter_mut().zip(xc) {
-        *o = wide::quantize16(c, scale, zp);
+        *o = wide::quantize16::<MUL>(c, s, zp);
     }
     for (o, &v) in ot.iter_mut().zip(xt) {
-        *o = (quantize(v, scale, zp) as i32 + 128) as u8;
+        *o = (quantize_as::<MUL>(v, s, zp) as i32 + 128) as u8;
     }
     tail.fill(0);
+}
+
+/// [`quantize`] or [`quantize_mul`].
+#[inline(always)]
+fn quantize_as<const MUL: bool>(x: f32, s: f32, zp: i8) -> i8 {
+    if MUL {
+        quantize_mul(x, s, zp)
+    } else {
+        quantize(x, s, zp)
+    }
 }
 
 /// [`quantize_row`] with one scale per element (`x[i]` with `scales[i]`): per-channel
@@ -264,14 +299,15 @@ fn finite(v: f32) -> f32 {
     if v.abs() <= f32::MAX { v } else { 0.0 }
 }
 
-/// Sixteen `q + 128` of [`quantize`] at a time (the shared step of [`quantize_row`]).
+/// Sixteen `q + 128` of [`quantize`] (or, with `MUL`, [`quantize_mul`]) at a time (the shared
+/// step of [`quantize_row`] and [`quantize_row_mul`]).
 #[inline(always)]
 #[cfg_attr(
     all(target_arch = "x86_64", target_feature = "avx512f"),
     allow(dead_code)
 )]
-fn quantize16_generic(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
-    x.map(|v| (quantize(v, scale, zp) as i32 + 128) as u8)
+fn quantize16_generic<const MUL: bool>(x: &[f32; 16], s: f32, zp: i8) -> [u8; 16] {
+    x.map(|v| (quantize_as::<MUL>(v, s, zp) as i32 + 128) as u8)
 }
 
 /// The quantisation steps as the build runs them.
@@ -291,9 +327,9 @@ mod wide {
     use core::arch::x86_64::*;
 
     #[inline(always)]
-    pub(super) fn quantize16(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
+    pub(super) fn quantize16<const MUL: bool>(x: &[f32; 16], s: f32, zp: i8) -> [u8; 16] {
         // SAFETY: this module is compiled only when the build enables AVX-512F.
-        unsafe { quantize16_avx512(x, scale, zp) }
+        unsafe { quantize16_avx512::<MUL>(x, s, zp) }
     }
 
     #[inline(always)]
@@ -384,11 +420,16 @@ mod wide {
 
     #[inline]
     #[target_feature(enable = "avx512f")]
-    fn quantize16_avx512(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
+    fn quantize16_avx512<const MUL: bool>(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
         const MAGIC: f32 = 12_582_912.0;
         let s = _mm512_set1_ps;
         // SAFETY: `x` holds the sixteen floats the load reads.
-        let v = _mm512_div_ps(unsafe { _mm512_loadu_ps(x.as_ptr()) }, s(scale));
+        let x = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+        let v = if MUL {
+            _mm512_mul_ps(x, s(scale))
+        } else {
+            _mm512_div_ps(x, s(scale))
+        };
         // `v > -256 ? v : -256` and `v < 256 ? v : 256` (the operand order of maxps/minps:
         // a NaN becomes -256).
         let v = _mm512_min_ps(_mm512_max_ps(v, s(-256.0)), s(256.0));
@@ -428,7 +469,8 @@ mod wide {
 }
 
 /// [`qgemm`] with dynamic per-row activation quantisation: each row of `x` gets its own scale
-/// and zero point ([`row_params`]), written to `rows` (two f32 per row) and applied in the
+/// and zero point ([`row_params`]), written to `rows` (two f32 per row), quantises by
+/// [`quantize_mul`] with `1 / scale_i` and applies it in the
 /// epilogue: `(Σ (q - zp_i) · w) · (scale_i · ep.scale[j])`. `sums` are the
 /// [`column_sums`] of the packed weight; `ep.scale[j]` is the weight's scale alone.
 ///
@@ -537,7 +579,7 @@ fn dynamic(
             .take(m)
         {
             // The zero point is an integer in [-128, 127], exact as f32.
-            quantize_row(row, r[0], r[1] as i8, dst);
+            quantize_row_mul(row, 1.0 / r[0], r[1] as i8, dst);
         }
     }
     let p = Problem {
@@ -1208,7 +1250,8 @@ mod tests {
             for j in 0..n {
                 let mut acc = 0i32;
                 for kk in 0..k {
-                    acc += (quantize(row[kk], s, zp) as i32 - zp as i32) * w[kk * n + j] as i32;
+                    acc += (quantize_mul(row[kk], 1.0 / s, zp) as i32 - zp as i32)
+                        * w[kk * n + j] as i32;
                 }
                 y[i * n + j] = acc as f32 * (s * w_scale[j]) + bias[j];
             }
@@ -1414,6 +1457,53 @@ mod tests {
             for (zp, act) in [(0, Act::None), (-3, Act::Gelu), (17, Act::Relu)] {
                 check(Case { m, k, n, zp, act }, i as u64 * 7 + 1);
             }
+        }
+    }
+
+    /// Dynamic rows multiply by the reciprocal of their scale, on every tile: on this row
+    /// `x / scale` and `x · (1 / scale)` round to 78 and 79.
+    #[test]
+    fn dynamic_rows_quantise_by_the_reciprocal() {
+        let (mx, v) = (f32::from_bits(1_080_849_678), f32::from_bits(1_074_931_738));
+        let (s, zp) = row_params(&[mx, v], false);
+        assert_eq!((quantize(v, s, zp), quantize_mul(v, 1.0 / s, zp)), (78, 79));
+        // Seventeen equal rows: sixteen in the lanes of one register (AVX-512), one more.
+        let (m, k, n) = (17, 2, 1);
+        let x: Vec<f32> = (0..m).flat_map(|_| [mx, v]).collect();
+        let w = [0i8, 1];
+        let mut packed = vec![0i8; packed_len(k, n)];
+        pack_b(&w, k, n, &mut packed);
+        let mut sums = vec![0i32; corr_len(n)];
+        column_sums(&w, k, n, &mut sums);
+        let scale = vec![1.0f32; corr_len(n)];
+        let ep = QEpilogue {
+            scale: &scale,
+            bias: None,
+            act: Act::None,
+            residual: None,
+            accumulate: false,
+        };
+        for f in [qgemm_dynamic, qgemm_dynamic_portable] {
+            let mut scratch = vec![0u8; scratch_len(m, k)];
+            let mut rows = vec![0.0f32; row_params_len(m)];
+            let mut out = vec![0.0f32; m * n];
+            let (pk, sm) = (&packed[..], &sums[..]);
+            ok(|| {
+                f(
+                    &x,
+                    m,
+                    k,
+                    false,
+                    pk,
+                    sm,
+                    n,
+                    ep,
+                    &mut scratch,
+                    &mut rows,
+                    &mut out,
+                )
+            });
+            assert_eq!(out, vec![79.0 * s; m]);
         }
     }
 

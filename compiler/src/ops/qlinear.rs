@@ -63,8 +63,9 @@ pub enum RowQuant {
     Static,
     /// Each row of `x` gets its own scale and zero point at run time from its own range
     /// ([`blind_runtime::qgemm::row_params`]); `x_scale`, `x_zero_point` and
-    /// `x_channel_scale` are absent, and step 3 is `y = (acc as f32) · (s_row · w_scale[n])`
-    /// with `acc = Σ_k (q[m, k] - zp_row) · w[k, n]`.
+    /// `x_channel_scale` are absent, step 1 multiplies by the row's reciprocal,
+    /// `x · (1 / s_row)`, in place of the division, and step 3 is
+    /// `y = (acc as f32) · (s_row · w_scale[n])` with `acc = Σ_k (q[m, k] - zp_row) · w[k, n]`.
     Dynamic { asymmetric: bool },
 }
 
@@ -83,12 +84,18 @@ pub(crate) fn runtime_act(a: Act) -> blind_runtime::gemm::Act {
 
 /// Quantises one value (step 1 of the module docs).
 pub fn quantize_value(x: f32, scale: f32, zp: i8) -> i8 {
+    round_scaled(x / scale, zp)
+}
+
+/// The steps of [`quantize_value`] after the division: `v = x / scale`, or `x · (1 / s_row)`
+/// for dynamic rows.
+fn round_scaled(v: f32, zp: i8) -> i8 {
     // 1.5 · 2^23: adding and subtracting it rounds an |v| ≤ 2^22 to the nearest integer, ties
     // to even, in the default rounding mode.
     const MAGIC: f32 = 12_582_912.0;
     // Not `clamp`: that keeps a NaN, this maps it to -256.
     #[allow(clippy::manual_clamp)]
-    let v = (x / scale).max(-256.0).min(256.0);
+    let v = v.max(-256.0).min(256.0);
     let r = (v + MAGIC) - MAGIC;
     (r as i32 + zp as i32).clamp(-128, 127) as i8
 }
@@ -266,12 +273,13 @@ impl Operator for QLinear {
                     z
                 }
             };
+            let inv = 1.0 / row_scale[i];
             for (kk, (o, &v)) in qr.iter_mut().zip(row).enumerate() {
-                let d = match self.rows {
-                    RowQuant::Static => div[kk],
-                    RowQuant::Dynamic { .. } => row_scale[i],
+                let q = match self.rows {
+                    RowQuant::Static => quantize_value(v, div[kk], zp),
+                    RowQuant::Dynamic { .. } => round_scaled(v * inv, zp),
                 };
-                *o = quantize_value(v, d, zp) as i32 - zp as i32;
+                *o = q as i32 - zp as i32;
             }
         }
         let scales = match self.rows {
