@@ -218,7 +218,7 @@ fn chunk_max(chunks: &[[f32; 16]]) -> ([f32; 16], [f32; 16]) {
 /// `f` over 16 lanes pairwise (8, 4, 2, 1 apart): the fixed order in which [`lane_sum`],
 /// [`row_max`], [`crate::qgemm::row_params`] and `argmax` reduce their lanes.
 #[inline(always)]
-pub(crate) fn tree16(mut l: [f32; 16], f: impl Fn(f32, f32) -> f32) -> f32 {
+pub(crate) fn tree16<T: Copy>(mut l: [T; 16], f: impl Fn(T, T) -> T) -> T {
     let mut w = 8;
     while w > 0 {
         for i in 0..w {
@@ -299,15 +299,7 @@ pub(crate) mod wide {
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub(crate) fn tree16_rows(v: [__m512; 16], f: impl Fn(__m512, __m512) -> __m512) -> __m512 {
-        let mut t = crate::gemm::wide::transpose16_avx512(v);
-        let mut w = 8;
-        while w > 0 {
-            for i in 0..w {
-                t[i] = f(t[i], t[i + w]);
-            }
-            w /= 2;
-        }
-        t[0]
+        super::tree16(crate::gemm::wide::transpose16_avx512(v), f)
     }
 
     /// The rows of [`super::layer_norm_stats`] when `cols` is a multiple of 16 (checked

@@ -1460,6 +1460,17 @@ mod tests {
         }
     }
 
+    /// An epilogue that only scales.
+    fn scaled(scale: &[f32]) -> QEpilogue<'_> {
+        QEpilogue {
+            scale,
+            bias: None,
+            act: Act::None,
+            residual: None,
+            accumulate: false,
+        }
+    }
+
     /// Dynamic rows multiply by the reciprocal of their scale, on every tile: on this row
     /// `x / scale` and `x · (1 / scale)` round to 78 and 79.
     #[test]
@@ -1476,13 +1487,7 @@ mod tests {
         let mut sums = vec![0i32; corr_len(n)];
         column_sums(&w, k, n, &mut sums);
         let scale = vec![1.0f32; corr_len(n)];
-        let ep = QEpilogue {
-            scale: &scale,
-            bias: None,
-            act: Act::None,
-            residual: None,
-            accumulate: false,
-        };
+        let ep = scaled(&scale);
         for f in [qgemm_dynamic, qgemm_dynamic_portable] {
             let mut scratch = vec![0u8; scratch_len(m, k)];
             let mut rows = vec![0.0f32; row_params_len(m)];
@@ -1522,13 +1527,7 @@ mod tests {
         pack_b(&w, k, n, &mut packed);
         let mut corr = vec![0i32; corr_len(n)];
         zero_point_correction(&w, k, n, 0, &mut corr);
-        let ep = QEpilogue {
-            scale: &scale,
-            bias: None,
-            act: Act::None,
-            residual: None,
-            accumulate: false,
-        };
+        let ep = scaled(&scale);
         let mut s = vec![0u8; scratch_len(m, k)];
         let mut out = vec![0.0f32; m * n];
         ok(|| qgemm(&x, m, k, 1.0, 0, &packed, &corr, n, ep, &mut s, &mut out));
@@ -1686,13 +1685,7 @@ mod tests {
     #[test]
     fn qgemm_contract_violations_write_nothing() {
         let scale = [1.0f32; NR];
-        let ep = QEpilogue {
-            scale: &scale,
-            bias: None,
-            act: Act::None,
-            residual: None,
-            accumulate: false,
-        };
+        let ep = scaled(&scale);
         let packed = [0i8; 64];
         let corr = [0i32; NR];
         let mut s = [0u8; 4];
