@@ -189,9 +189,9 @@ pub fn exp_nonpos(x: f32) -> f32 {
 }
 
 /// The exponential of attention's shifted scores: [`exp_nonpos`], and +0 for `x <`
-/// [`SCORE_LO`] = −40 (where [`exp_nonpos`] gives `e^x` down to `1.2e-38`). Probabilities that
-/// small change no row of the output by more than `4.2e-18` of its largest value, but they and
-/// their products with the values are subnormal floats, and x86 cores run each operation on a
+/// [`SCORE_LO`] = −40 (where [`exp_nonpos`] gives `e^x` down to `1.2e-38`). A key that far
+/// below the row's maximum holds less than `4.2e-18` of the row's probability, but such
+/// probabilities and their products with the values are subnormal floats, and x86 cores run each operation on a
 /// subnormal operand or result in microcode: on the trained encoder's peaked heads that was
 /// half of the attention's time. For `x ≥ SCORE_LO` the bits of [`exp_nonpos`].
 #[inline(always)]

@@ -1639,7 +1639,7 @@ mod tests {
     }
 
     #[test]
-    fn quantize_row_and_min_max_equal_the_scalar_steps() {
+    fn quantize_rows_and_min_max_equal_the_scalar_steps() {
         let mut rng = Rng::new(41);
         let special = [
             0.0,
@@ -1673,6 +1673,14 @@ mod tests {
                     .chain([0; 3])
                     .collect();
                 assert_eq!(got, want, "n={n} scale={scale} zp={zp}");
+                let inv = 1.0 / scale;
+                quantize_row_mul(&x, inv, zp, &mut got);
+                let want: Vec<u8> = x
+                    .iter()
+                    .map(|&v| (quantize_mul(v, inv, zp) as i32 + 128) as u8)
+                    .chain([0; 3])
+                    .collect();
+                assert_eq!(got, want, "n={n} inv={inv} zp={zp}");
             }
             let (chunks, _) = x.as_chunks::<16>();
             let (lo, hi) = wide::row_min_max(chunks);
