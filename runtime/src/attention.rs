@@ -753,8 +753,8 @@ fn softmax_masked<const R: usize>(
 /// step for every row before the next (the rows' latency chains overlap): `s·scale + 0`, the
 /// maximum, `exp_score(s − max)`, the sum in the order of [`crate::norm::lane_sum`] (lanes over
 /// the full panels, folded, then the tail one by one), the products with the sum's reciprocal.
-/// The same values as [`row_at_a_time`] (a row holding a NaN comes out all NaN in both, possibly with other NaN
-/// payloads). Returns which rows are all zeros (their maximum is −inf).
+/// The same values as [`row_at_a_time`] (a row holding a NaN comes out all NaN in both,
+/// possibly with other NaN payloads). Returns which rows are all zeros (their maximum is −inf).
 #[inline(always)]
 #[cfg_attr(
     all(

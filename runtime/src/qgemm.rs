@@ -369,15 +369,7 @@ mod wide {
             let (chunks, tail) = row.as_chunks::<16>();
             let mut pad = [0.0f32; 16];
             pad[..tail.len()].copy_from_slice(tail);
-            for c in chunks.iter().chain(core::iter::once(&pad)) {
-                // SAFETY: `c` holds the sixteen floats the load reads.
-                let v = unsafe { _mm512_loadu_ps(c.as_ptr()) };
-                // `finite`: |v| <= MAX ? v : 0 (NaN fails the comparison).
-                let fin = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(_mm512_abs_ps(v), max);
-                let v = _mm512_maskz_mov_ps(fin, v);
-                *l = _mm512_min_ps(*l, v);
-                *h = _mm512_max_ps(*h, v);
-            }
+            (*l, *h) = lanes_min_max(chunks.iter().chain(core::iter::once(&pad)));
         }
         // Lane `r` of `lo` / `hi`: row `r`'s minimum / maximum.
         let lo = tree16_rows(lo, |a, b| _mm512_min_ps(a, b));
@@ -450,6 +442,18 @@ mod wide {
     #[inline]
     #[target_feature(enable = "avx512f")]
     fn row_min_max_avx512(chunks: &[[f32; 16]]) -> (f32, f32) {
+        let (lo, hi) = lanes_min_max(chunks);
+        (
+            tree16(lo, |a, b| _mm512_min_ps(a, b)),
+            tree16(hi, |a, b| _mm512_max_ps(a, b)),
+        )
+    }
+
+    /// [`super::chunk_min_max`] in registers: lane-wise minima and maxima of `chunks` from 0,
+    /// non-finite elements read as 0.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn lanes_min_max<'a>(chunks: impl IntoIterator<Item = &'a [f32; 16]>) -> (__m512, __m512) {
         let (mut lo, mut hi) = (_mm512_setzero_ps(), _mm512_setzero_ps());
         let max = _mm512_set1_ps(f32::MAX);
         for c in chunks {
@@ -461,10 +465,7 @@ mod wide {
             lo = _mm512_min_ps(lo, v);
             hi = _mm512_max_ps(hi, v);
         }
-        (
-            tree16(lo, |a, b| _mm512_min_ps(a, b)),
-            tree16(hi, |a, b| _mm512_max_ps(a, b)),
-        )
+        (lo, hi)
     }
 }
 
@@ -1664,23 +1665,23 @@ mod tests {
                     }
                 })
                 .collect();
+            type Row = fn(&[f32], f32, i8, &mut [u8]);
+            type One = fn(f32, f32, i8) -> i8;
             for (scale, zp) in [(1.0, 0), (0.37, -5), (2.5, 100), (1e-3, -128)] {
-                let mut got = vec![7u8; n + 3];
-                quantize_row(&x, scale, zp, &mut got);
-                let want: Vec<u8> = x
-                    .iter()
-                    .map(|&v| (quantize(v, scale, zp) as i32 + 128) as u8)
-                    .chain([0; 3])
-                    .collect();
-                assert_eq!(got, want, "n={n} scale={scale} zp={zp}");
-                let inv = 1.0 / scale;
-                quantize_row_mul(&x, inv, zp, &mut got);
-                let want: Vec<u8> = x
-                    .iter()
-                    .map(|&v| (quantize_mul(v, inv, zp) as i32 + 128) as u8)
-                    .chain([0; 3])
-                    .collect();
-                assert_eq!(got, want, "n={n} inv={inv} zp={zp}");
+                let forms: [(f32, Row, One); 2] = [
+                    (scale, quantize_row, quantize),
+                    (1.0 / scale, quantize_row_mul, quantize_mul),
+                ];
+                for (s, row, one) in forms {
+                    let mut got = vec![7u8; n + 3];
+                    row(&x, s, zp, &mut got);
+                    let want: Vec<u8> = x
+                        .iter()
+                        .map(|&v| (one(v, s, zp) as i32 + 128) as u8)
+                        .chain([0; 3])
+                        .collect();
+                    assert_eq!(got, want, "n={n} s={s} zp={zp}");
+                }
             }
             let (chunks, _) = x.as_chunks::<16>();
             let (lo, hi) = wide::row_min_max(chunks);
