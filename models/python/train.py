@@ -28,7 +28,8 @@ k = 1 and k = 10, on all windows and on moving ones (speed now >= 2 m/s).
 
 Deterministic for a seed and thread count. Checkpoints (model, optimizer,
 schedule, RNG states) go to --ckpt-dir every --eval-every steps;
---resume continues from the last one.
+--resume continues from the last one. --init starts a new run (fresh optimizer
+and schedule) from trained weights, e.g. a continuation on new data.
 
 Example (from the repository root):
     models/python/.venv/bin/python models/python/train.py \\
@@ -80,6 +81,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--final-val-max", type=int, default=1000, help="windows per dataset for the final validation")
     p.add_argument("--ckpt-dir", default="target/train-ckpt")
     p.add_argument("--resume", action="store_true", help="continue from CKPT_DIR/last.pt")
+    p.add_argument("--init", metavar="WEIGHTS",
+                   help="start from these trained weights (a file written by --out) with a fresh optimizer and "
+                        "schedule: a continuation run, e.g. on new data or at a lower --lr (a checkpoint found by --resume "
+                        "takes precedence, so an interrupted continuation resumes with the same command)")
     p.add_argument("--stop-after", type=int, default=0, metavar="N",
                    help="end after the validation checkpoint of step N (a multiple of --eval-every), "
                         "to --resume with other settings")
@@ -291,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
 
-    models = bm.build_models(args.seed)
+    models = bm.build_models(args.seed, args.init)
     enc, ar, flow = models["encoder"].train(), models["ar_head"].train(), models["flow_head"].train()
     params = [p for m in (enc, ar, flow) for p in m.parameters()]
     decay = [p for p in params if p.ndim >= 2]
