@@ -114,8 +114,8 @@ fn committed_sets_load_and_are_consistent() {
 fn generator_is_deterministic_to_the_byte() {
     let (a, b) = (scratch("det-a"), scratch("det-b"));
     for d in [&a, &b] {
-        io::write_set(&d.join("tp.npz"), &generate_tp(6, 42)).unwrap();
-        io::write_set(&d.join("fp.npz"), &generate_fp(40, 42)).unwrap();
+        io::write_set(&d.join("tp.npz"), &generate_tp(6, 42, None)).unwrap();
+        io::write_set(&d.join("fp.npz"), &generate_fp(40, 42, None)).unwrap();
     }
     for f in ["tp.npz", "fp.npz"] {
         let (x, y) = (
@@ -124,12 +124,12 @@ fn generator_is_deterministic_to_the_byte() {
         );
         assert_eq!(x, y, "{f} differs between runs");
     }
-    let other = generate_fp(40, 43);
-    assert_ne!(other, generate_fp(40, 42), "the seed matters");
+    let other = generate_fp(40, 43, None);
+    assert_ne!(other, generate_fp(40, 42, None), "the seed matters");
     // Round trip through the file.
     assert_eq!(
         io::read_set(&a.join("fp.npz")).unwrap(),
-        generate_fp(40, 42)
+        generate_fp(40, 42, None)
     );
 }
 
@@ -174,7 +174,7 @@ fn ctrv_triggers_on_tp_and_on_most_fp() {
         &mut KCtrv,
         10,
         &tp,
-        &generate_fp(3, 9),
+        &generate_fp(3, 9, None),
         &[Policy::All],
         None,
     );

@@ -27,6 +27,8 @@
 
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
+use indicatif::ProgressBar;
+
 use super::collision::{
     Footprint, OBS_TIMES, ObstacleTrack, OrientedBox, boxes_overlap, trajectory_collides,
 };
@@ -471,7 +473,8 @@ fn tp_world(kind: Kind, rng: &mut Rng) -> (Ego, Vec<Obstacle>) {
 }
 
 /// The TP set: `scenarios` collision scenarios, kinds in turn, [`TP_TIMESTAMPS`] samples each.
-pub fn generate_tp(scenarios: usize, seed: u64) -> AebSet {
+/// `progress` advances by one per scenario.
+pub fn generate_tp(scenarios: usize, seed: u64, progress: Option<&ProgressBar>) -> AebSet {
     let mut set = AebSet::default();
     let earliest = (HISTORY_LEN - 1) * TICKS_PER_HISTORY + TP_TIMESTAMPS * TICKS_PER_HISTORY;
     for i in 0..scenarios {
@@ -496,6 +499,9 @@ pub fn generate_tp(scenarios: usize, seed: u64) -> AebSet {
             let mut s = sample_at(&ego, &obstacles, n0, kind).expect("TP horizon inside the run");
             s.scenario = id;
             set.samples.push(s);
+        }
+        if let Some(pb) = progress {
+            pb.inc(1);
         }
     }
     set
@@ -876,8 +882,9 @@ fn fp_draw(kind: Kind, rng: &mut Rng) -> Option<Sample> {
     sample_at(&ego, &obstacles, n0, kind)
 }
 
-/// The FP set: `samples` non-collision samples, kinds in turn.
-pub fn generate_fp(samples: usize, seed: u64) -> AebSet {
+/// The FP set: `samples` non-collision samples, kinds in turn. `progress` advances by one per
+/// sample.
+pub fn generate_fp(samples: usize, seed: u64, progress: Option<&ProgressBar>) -> AebSet {
     let mut set = AebSet::default();
     for i in 0..samples {
         let kind = Kind::FP[i % Kind::FP.len()];
@@ -889,6 +896,9 @@ pub fn generate_fp(samples: usize, seed: u64) -> AebSet {
         };
         s.scenario = i as u32;
         set.samples.push(s);
+        if let Some(pb) = progress {
+            pb.inc(1);
+        }
     }
     set
 }
@@ -899,7 +909,7 @@ mod tests {
 
     #[test]
     fn tp_truth_collides_and_expert_time_is_set() {
-        let set = generate_tp(8, 3);
+        let set = generate_tp(8, 3, None);
         assert_eq!(set.scenarios.len(), 8);
         assert_eq!(set.samples.len(), 8 * TP_TIMESTAMPS);
         for s in &set.samples {
@@ -963,7 +973,7 @@ mod tests {
 
     #[test]
     fn fp_truth_is_clear_and_ctrv_collides() {
-        let set = generate_fp(20, 5);
+        let set = generate_fp(20, 5, None);
         for s in &set.samples {
             let fp = Footprint::of(s.history.vehicle_type);
             assert!(

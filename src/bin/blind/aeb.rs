@@ -76,12 +76,27 @@ pub fn run(args: Args) -> Result<()> {
     }
 }
 
+/// A progress bar of `len` steps, its message naming the current work.
+fn bar(len: u64) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    pb
+}
+
 fn generate(a: GenerateArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let tp = aeb::generate_tp(a.tp, a.seed);
+    let pb = bar((a.tp + a.fp) as u64);
+    pb.set_message("TP scenarios");
+    let tp = aeb::generate_tp(a.tp, a.seed, Some(&pb));
     io::write_set(&a.out.join("tp.npz"), &tp)?;
-    let fp = aeb::generate_fp(a.fp, a.seed);
+    pb.set_message("FP samples");
+    let fp = aeb::generate_fp(a.fp, a.seed, Some(&pb));
     io::write_set(&a.out.join("fp.npz"), &fp)?;
+    pb.finish_and_clear();
     println!(
         "{}: {} TP scenarios ({} timestamps), {} FP samples, seed {}",
         a.out.display(),
@@ -173,6 +188,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         bail!("--k: each value must be in 1..={}", blind::types::MAX_K);
     }
     let (tp, fp) = load(&a.sets)?;
+    if a.methods.iter().any(|m| m != "ctrv") {
+        crate::kernels::note_slow_build();
+    }
     let mut policies = Policy::sweep();
     if !policies.contains(&table_policy) {
         policies.push(table_policy);
@@ -194,12 +212,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         }
     }
     let per_run = (tp.samples.len() + fp.samples.len()) as u64;
-    let pb = ProgressBar::new(per_run * (models.len() * a.k.len()) as u64);
-    pb.set_style(
-        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
+    let pb = bar(per_run * (models.len() * a.k.len()) as u64);
     let mut runs = Vec::new();
     for (name, precision, m) in &mut models {
         for &k in &a.k {

@@ -240,6 +240,9 @@ pub fn run(args: Args) -> Result<()> {
             sets.push(EvalSet::from(&d));
         }
     }
+    if args.methods.iter().any(|m| m == "ar" || m == "flow") {
+        crate::kernels::note_slow_build();
+    }
     if !plot::text_available() && args.plot.is_some() {
         eprintln!("note: no font found (set BLIND_PLOT_FONT to a .ttf file); figures have no text");
     }

@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod aeb;
 mod data;
 mod eval;
+mod kernels;
 
 #[derive(Parser, Debug)]
 #[command(
