@@ -1,2 +1,2 @@
 
-B	mode_probJ(žQ»>Šå=x~ä= ‰=žZz=ûªL=ÜC3=	Q0=LB	==šâ<
+B	mode_probJ(óž–>VY>Î“¶=A‘=É=†=qZ=+¬B=P~=<=
