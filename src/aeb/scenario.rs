@@ -473,11 +473,20 @@ fn tp_world(kind: Kind, rng: &mut Rng) -> (Ego, Vec<Obstacle>) {
 }
 
 /// The TP set: `scenarios` collision scenarios, kinds in turn, [`TP_TIMESTAMPS`] samples each.
-/// `progress` advances by one per scenario.
+/// `progress` advances by one per scenario. Scenarios are drawn on all available cores; each
+/// has its own random stream, so the set does not depend on their number.
 pub fn generate_tp(scenarios: usize, seed: u64, progress: Option<&ProgressBar>) -> AebSet {
-    let mut set = AebSet::default();
+    generate_tp_on(scenarios, seed, threads(), progress)
+}
+
+fn generate_tp_on(
+    scenarios: usize,
+    seed: u64,
+    threads: usize,
+    progress: Option<&ProgressBar>,
+) -> AebSet {
     let earliest = (HISTORY_LEN - 1) * TICKS_PER_HISTORY + TP_TIMESTAMPS * TICKS_PER_HISTORY;
-    for i in 0..scenarios {
+    let drawn = par_map(scenarios, threads, progress, |i| {
         let kind = Kind::TP[i % Kind::TP.len()];
         let mut rng = Rng::new(seed, 1, i as u64);
         let (ego, obstacles, n_c) = loop {
@@ -488,23 +497,70 @@ pub fn generate_tp(scenarios: usize, seed: u64, progress: Option<&ProgressBar>) 
             }
         };
         let collision_time = (n_c as f64 * TICK_S) as f32;
-        let id = set.scenarios.len() as u32;
-        set.scenarios.push(TpScenario {
+        let scenario = TpScenario {
             kind,
             collision_time,
             expert_time: collision_time - EXPERT_TTC_S,
-        });
-        for r in 0..TP_TIMESTAMPS {
-            let n0 = n_c - (TP_TIMESTAMPS - r) * TICKS_PER_HISTORY;
-            let mut s = sample_at(&ego, &obstacles, n0, kind).expect("TP horizon inside the run");
-            s.scenario = id;
-            set.samples.push(s);
-        }
+        };
+        let samples: Vec<Sample> = (0..TP_TIMESTAMPS)
+            .map(|r| {
+                let n0 = n_c - (TP_TIMESTAMPS - r) * TICKS_PER_HISTORY;
+                let mut s =
+                    sample_at(&ego, &obstacles, n0, kind).expect("TP horizon inside the run");
+                s.scenario = i as u32;
+                s
+            })
+            .collect();
+        (scenario, samples)
+    });
+    let mut set = AebSet::default();
+    for (scenario, samples) in drawn {
+        set.scenarios.push(scenario);
+        set.samples.extend(samples);
+    }
+    set
+}
+
+/// The threads the generators use: every available core.
+fn threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// `draw(i)` for `i` in `0..n`, in index order, on up to `threads` scoped threads (each a
+/// contiguous block of indices); `progress` advances by one per index.
+fn par_map<T: Send>(
+    n: usize,
+    threads: usize,
+    progress: Option<&ProgressBar>,
+    draw: impl Fn(usize) -> T + Sync,
+) -> Vec<T> {
+    let tick = |v: T| {
         if let Some(pb) = progress {
             pb.inc(1);
         }
+        v
+    };
+    let threads = threads.clamp(1, n.max(1));
+    if threads == 1 {
+        return (0..n).map(|i| tick(draw(i))).collect();
     }
-    set
+    let block = n.div_ceil(threads);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let (draw, tick) = (&draw, &tick);
+                scope.spawn(move || {
+                    (t * block..((t + 1) * block).min(n))
+                        .map(|i| tick(draw(i)))
+                        .collect::<Vec<T>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    })
 }
 
 /// Ego behaviour and the timestamp window of one FP draw.
@@ -883,10 +939,19 @@ fn fp_draw(kind: Kind, rng: &mut Rng) -> Option<Sample> {
 }
 
 /// The FP set: `samples` non-collision samples, kinds in turn. `progress` advances by one per
-/// sample.
+/// sample. Samples are drawn on all available cores; each has its own random stream, so the
+/// set does not depend on their number.
 pub fn generate_fp(samples: usize, seed: u64, progress: Option<&ProgressBar>) -> AebSet {
-    let mut set = AebSet::default();
-    for i in 0..samples {
+    generate_fp_on(samples, seed, threads(), progress)
+}
+
+fn generate_fp_on(
+    samples: usize,
+    seed: u64,
+    threads: usize,
+    progress: Option<&ProgressBar>,
+) -> AebSet {
+    let samples = par_map(samples, threads, progress, |i| {
         let kind = Kind::FP[i % Kind::FP.len()];
         let mut rng = Rng::new(seed, 2, i as u64);
         let mut s = loop {
@@ -895,17 +960,45 @@ pub fn generate_fp(samples: usize, seed: u64, progress: Option<&ProgressBar>) ->
             }
         };
         s.scenario = i as u32;
-        set.samples.push(s);
-        if let Some(pb) = progress {
-            pb.inc(1);
-        }
+        s
+    });
+    AebSet {
+        samples,
+        scenarios: Vec::new(),
     }
-    set
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn par_map_keeps_index_order_on_any_thread_count() {
+        for n in [0, 1, 5, 17] {
+            let want: Vec<usize> = (0..n).map(|i| i * i).collect();
+            for threads in [1, 2, 3, 4, 7, 40] {
+                let pb = ProgressBar::hidden();
+                assert_eq!(
+                    par_map(n, threads, Some(&pb), |i| i * i),
+                    want,
+                    "{n} on {threads}"
+                );
+                assert_eq!(pb.position(), n as u64, "one tick per index");
+            }
+        }
+    }
+
+    #[test]
+    fn sets_do_not_depend_on_the_thread_count() {
+        let (tp, fp) = (
+            generate_tp_on(5, 11, 1, None),
+            generate_fp_on(12, 11, 1, None),
+        );
+        for threads in [2, 3, 5] {
+            assert_eq!(generate_tp_on(5, 11, threads, None), tp, "TP on {threads}");
+            assert_eq!(generate_fp_on(12, 11, threads, None), fp, "FP on {threads}");
+        }
+    }
 
     #[test]
     fn tp_truth_collides_and_expert_time_is_set() {
