@@ -77,6 +77,42 @@ fn usage_errors_exit_2_and_bad_models_exit_1() {
 }
 
 #[test]
+fn keep_policy_for_names_a_role_of_the_models_once() {
+    let compare = |extra: &[&str]| {
+        let mut args = vec![
+            "compare",
+            "models/blind/encoder.onnx",
+            "--calib",
+            "data/calib/encoder.npz",
+            "--eval",
+            "data/eval/synth-heavy.npz",
+            "--every",
+            "100",
+        ];
+        args.extend_from_slice(extra);
+        blindc(&args)
+    };
+    let (code, text) = compare(&["--keep-policy-for", "decoder=heads"]);
+    assert_eq!(code, 2, "{text}");
+    assert!(
+        text.contains("`decoder`: the role is one of encoder, ar_head, flow_head"),
+        "{text}"
+    );
+    let (code, text) = compare(&["--keep-policy-for", "encoder"]);
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("expected ROLE=POLICY"), "{text}");
+    let (code, text) = compare(&["--keep-policy-for", "flow_head=heads"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("no flow_head among the models"), "{text}");
+    let (code, text) = compare(&["--keep-policy-for", "encoder=heads", "encoder=heads+gru"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(
+        text.contains("--keep-policy-for encoder: given twice"),
+        "{text}"
+    );
+}
+
+#[test]
 fn inspect_reports_folding_parameters_flops_and_metadata() {
     let (code, text) = blindc(&["inspect", "models/fixtures/legacy17/encoder.onnx"]);
     assert_eq!(code, 0, "{text}");

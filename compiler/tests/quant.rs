@@ -785,10 +785,43 @@ fn ar_pipeline(
         future: vec![None; n],
     };
     let p = Pipeline {
-        stages: [None, Some(Stage { f32: g, cal }), None],
+        stages: [
+            None,
+            Some(Stage {
+                f32: g,
+                cal,
+                policy: None,
+            }),
+            None,
+        ],
         cfg,
     };
     (p, eval)
+}
+
+/// A stage's own keep policy replaces the configuration's for that stage: the AR head's
+/// groups under an all-int8 configuration are gone when the stage keeps every layer f32.
+#[test]
+fn a_stage_policy_replaces_the_configurations_for_its_stage() {
+    let all_int8 = QuantConfig {
+        policy: KeepPolicy::NONE,
+        ..QuantConfig::default()
+    };
+    let (mut p, _) = ar_pipeline(all_int8, 2);
+    assert!(!p.groups().unwrap().is_empty());
+    let keep_all = KeepPolicy {
+        roles: KeepRoles::None,
+        first: usize::MAX,
+    };
+    if let Some(st) = p.stages[1].as_mut() {
+        st.policy = Some(keep_all);
+    }
+    assert_eq!(p.groups().unwrap(), Vec::new(), "every layer kept f32");
+    if let Some(st) = p.stages[1].as_mut() {
+        st.policy = Some(KeepPolicy::NONE);
+    }
+    p.cfg.policy = keep_all;
+    assert!(!p.groups().unwrap().is_empty(), "the stage's NONE wins");
 }
 
 /// Sensitivity rows reuse what a configuration did not change: each one-int8 and one-f32 row

@@ -218,6 +218,10 @@ struct CompareArgs {
     /// several give a table. Default: the `compile` default.
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::KeepPolicy::parse)]
     keep_policy: Vec<blind_compiler::quant::KeepPolicy>,
+    /// One graph's keep policy in place of --keep-policy, in every configuration: ROLE=POLICY
+    /// with ROLE encoder, ar_head or flow_head (e.g. encoder=heads+gru+first:12); repeatable.
+    #[arg(long = "keep-policy-for", value_name = "ROLE=POLICY", num_args = 1.., value_parser = parse_role_policy)]
+    keep_policy_for: Vec<(String, blind_compiler::quant::KeepPolicy)>,
     /// Keep the Linear layers whose node name contains NODE in f32 (repeatable), or `auto`:
     /// rank the layers by their one-int8 sensitivity and keep them in f32, most damaging
     /// first, until the targets hold (then drop the ones not needed).
@@ -756,6 +760,25 @@ fn compile(
 }
 
 /// The pipeline role of a graph: `encoder`, `ar_head` or `flow_head`.
+/// `ROLE=POLICY` of `--keep-policy-for`.
+fn parse_role_policy(
+    s: &str,
+) -> std::result::Result<(String, blind_compiler::quant::KeepPolicy), String> {
+    let (role, policy) = s
+        .split_once('=')
+        .ok_or_else(|| format!("`{s}`: expected ROLE=POLICY, e.g. encoder=heads+gru+first:12"))?;
+    if !blind_compiler::quant::sensitivity::ROLES.contains(&role) {
+        return Err(format!(
+            "`{role}`: the role is one of {}",
+            blind_compiler::quant::sensitivity::ROLES.join(", ")
+        ));
+    }
+    Ok((
+        role.to_string(),
+        blind_compiler::quant::KeepPolicy::parse(policy)?,
+    ))
+}
+
 fn role(g: &Graph) -> &'static str {
     match g.meta("blind.graph") {
         Some("encoder") => "encoder",
@@ -851,6 +874,25 @@ fn compare(a: &CompareArgs) -> Result<bool> {
     }
     let graphs: Vec<&Graph> = stages.iter().map(|s| &s.graph).collect();
     quant::unmatched_patterns(&graphs, &patterns)?;
+    for (i, (r, _)) in a.keep_policy_for.iter().enumerate() {
+        if !stages.iter().any(|s| s.role == r.as_str()) {
+            bail!("--keep-policy-for {r}: no {r} among the models");
+        }
+        if a.keep_policy_for[..i].iter().any(|(q, _)| q == r) {
+            bail!("--keep-policy-for {r}: given twice");
+        }
+    }
+    let policy_for = |r: &str| {
+        a.keep_policy_for
+            .iter()
+            .find(|(q, _)| q == r)
+            .map(|&(_, p)| p)
+    };
+    let for_label: String = a
+        .keep_policy_for
+        .iter()
+        .map(|(r, p)| format!("; {r}: {p}"))
+        .collect();
     let get = |r: &str| stages.iter().find(|s| s.role == r);
     let lead = get("encoder").unwrap_or(&stages[0]);
     let mut sets = Vec::new();
@@ -880,6 +922,7 @@ fn compare(a: &CompareArgs) -> Result<bool> {
                 get(r).map(|s| Stage {
                     f32: s.graph.clone(),
                     cal: s.cal.clone(),
+                    policy: policy_for(r),
                 })
             }),
             cfg,
@@ -931,7 +974,7 @@ fn compare(a: &CompareArgs) -> Result<bool> {
             let pb = progress_bar(combos.len(), "configurations");
             for c in combos {
                 let label = format!(
-                    "{}, {}, {}, {}, {}",
+                    "{}, {}, {}, {}, {}{for_label}",
                     c.method, c.act, c.granularity, c.weights, c.policy
                 );
                 rows_json.push(format!(
@@ -1100,6 +1143,7 @@ fn compare(a: &CompareArgs) -> Result<bool> {
             let mut q = st.graph.clone();
             let c = QuantConfig {
                 keep_f32: st.patterns.clone(),
+                policy: policy_for(st.role).unwrap_or(cfg.policy),
                 ..cfg.clone()
             };
             let rep = quant::apply(&mut q, &st.cal, &c, |_| false)?;

@@ -18,7 +18,7 @@ use crate::error::Result;
 use crate::ir::{Graph, Tensor};
 
 use super::compare::{self, Builds, EvalSet, Outcome, Targets, Task};
-use super::{Calibration, QuantConfig};
+use super::{Calibration, KeepPolicy, QuantConfig};
 
 /// The pipeline's stages, in order: encoder, AR head, flow head.
 pub const ROLES: [&str; 3] = ["encoder", "ar_head", "flow_head"];
@@ -27,6 +27,19 @@ pub const ROLES: [&str; 3] = ["encoder", "ar_head", "flow_head"];
 pub struct Stage {
     pub f32: Graph,
     pub cal: Calibration,
+    /// This graph's keep policy in place of the configuration's (`None`: the configuration's).
+    pub policy: Option<KeepPolicy>,
+}
+
+impl Stage {
+    /// The configuration this stage is quantised with: `cfg`, with the stage's own keep
+    /// policy where it has one.
+    fn cfg(&self, cfg: &QuantConfig) -> QuantConfig {
+        QuantConfig {
+            policy: self.policy.unwrap_or(cfg.policy),
+            ..cfg.clone()
+        }
+    }
 }
 
 /// The pipeline (any subset of the three stages) and the base configuration.
@@ -99,7 +112,7 @@ impl Pipeline {
         for (si, st) in self.stages.iter().enumerate() {
             let Some(st) = st else { continue };
             let mut q = st.f32.clone();
-            let rep = super::apply(&mut q, &st.cal, &self.cfg, |_| false)?;
+            let rep = super::apply(&mut q, &st.cal, &st.cfg(&self.cfg), |_| false)?;
             let int8: HashSet<&str> = rep
                 .layers
                 .iter()
@@ -143,7 +156,7 @@ impl Pipeline {
             return Ok(None);
         };
         let mut q = st.f32.clone();
-        super::apply(&mut q, &st.cal, &self.cfg, |n| f32.contains(n))?;
+        super::apply(&mut q, &st.cal, &st.cfg(&self.cfg), |n| f32.contains(n))?;
         Ok(Some(q))
     }
 
