@@ -190,10 +190,10 @@ pub fn exp_nonpos(x: f32) -> f32 {
 
 /// The exponential of attention's shifted scores: [`exp_nonpos`], and +0 for `x <`
 /// [`SCORE_LO`] = −40 (where [`exp_nonpos`] gives `e^x` down to `1.2e-38`). A key that far
-/// below the row's maximum holds less than `4.2e-18` of the row's probability, but such
-/// probabilities and their products with the values are subnormal floats, and x86 cores run each operation on a
-/// subnormal operand or result in microcode: on the trained encoder's peaked heads that was
-/// half of the attention's time. For `x ≥ SCORE_LO` the bits of [`exp_nonpos`].
+/// below the row's maximum holds less than `4.2e-18` of the row's probability, but the
+/// smallest such probabilities and their products with the values are subnormal floats, and
+/// x86 cores run each operation on a subnormal operand or result in microcode: on the trained
+/// encoder's peaked heads that was half of the attention's time. For `x ≥ SCORE_LO` the bits of [`exp_nonpos`].
 #[inline(always)]
 pub fn exp_score(x: f32) -> f32 {
     exp_nonpos_from(x, SCORE_LO)

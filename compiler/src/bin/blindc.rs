@@ -759,7 +759,6 @@ fn compile(
     Ok(true)
 }
 
-/// The pipeline role of a graph: `encoder`, `ar_head` or `flow_head`.
 /// `ROLE=POLICY` of `--keep-policy-for`.
 fn parse_role_policy(
     s: &str,
@@ -779,6 +778,7 @@ fn parse_role_policy(
     ))
 }
 
+/// The pipeline role of a graph: `encoder`, `ar_head` or `flow_head`.
 fn role(g: &Graph) -> &'static str {
     match g.meta("blind.graph") {
         Some("encoder") => "encoder",
