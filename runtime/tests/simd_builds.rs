@@ -4,8 +4,9 @@
 //! path is then checked bit for bit against its portable reference, as in the default build.
 //!
 //! Each configuration compiles in its own target folder (`target/simd-<name>`, debug, about a
-//! minute the first time). A configuration this CPU cannot execute is still compiled, and the
-//! test says on stderr that it did not run it.
+//! minute the first time), for the host triple named explicitly so that the features reach the
+//! tests and not the build scripts. A configuration this CPU cannot execute is still compiled,
+//! and the test says on stderr that it did not run it.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -55,12 +56,30 @@ fn workspace_target() -> PathBuf {
     }
 }
 
+/// The host's target triple (`rustc -vV`). The builds name it with `--target`: without one,
+/// cargo applies `RUSTFLAGS` to build scripts too, and a dependency's build script compiled
+/// for features this CPU lacks dies of an illegal instruction before any test is compiled.
+fn host_triple() -> String {
+    let rustc = std::env::var_os("RUSTC").unwrap_or_else(|| "rustc".into());
+    let out = Command::new(&rustc)
+        .arg("-vV")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {rustc:?} -vV: {e}"));
+    let text = String::from_utf8_lossy(&out.stdout);
+    text.lines()
+        .find_map(|l| l.strip_prefix("host: "))
+        .map(str::to_owned)
+        .unwrap_or_else(|| panic!("{rustc:?} -vV names no host:\n{text}"))
+}
+
 #[test]
 fn unit_tests_pass_with_each_simd_path() {
     let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let host = host_triple();
     for c in configs() {
         let mut cmd = Command::new(&cargo);
         cmd.args(["test", "--quiet", "-p", "blind-runtime", "--lib"])
+            .args(["--target", &host])
             .arg("--manifest-path")
             .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml"))
             .arg("--target-dir")
