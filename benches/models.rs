@@ -571,6 +571,31 @@ fn probe_int8_avx512vnni(iters: usize) -> i32 {
     out.iter().fold(0i32, |s, &x| s.wrapping_add(x))
 }
 
+/// AVX2: one `vpmaddwd` (16 i16 × i16 multiply-adds into 8 i32) and one `vpaddd` per
+/// accumulator and iteration: the pair the qgemm AVX2 tile is built on (its u8 and i8 operands
+/// widened to i16), 32 ops per accumulator and iteration (`peak_int8_ops(4)`). The product
+/// takes the accumulator as an operand, so it cannot be hoisted out of the loop; the `ACCS`
+/// independent chains cover its latency.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn probe_int8_avx2(iters: usize) -> i32 {
+    use std::arch::x86_64::*;
+    let b = _mm256_set1_epi32(black_box(0x0003_fffe));
+    let mut acc: [__m256i; ACCS] = std::array::from_fn(|i| _mm256_set1_epi32(i as i32));
+    for _ in 0..iters {
+        for x in &mut acc {
+            *x = _mm256_add_epi32(*x, _mm256_madd_epi16(*x, b));
+        }
+    }
+    let total = acc
+        .into_iter()
+        .fold(_mm256_setzero_si256(), |s, x| _mm256_add_epi32(s, x));
+    let mut out = [0i32; 8];
+    // SAFETY: `out` holds exactly one vector of i32.
+    unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), total) };
+    out.iter().fold(0i32, |s, &x| s.wrapping_add(x))
+}
+
 /// The x86 probes this CPU can run; false when none.
 #[cfg(target_arch = "x86_64")]
 fn x86_peaks(g: &mut BenchmarkGroup<'_, WallTime>) -> bool {
@@ -594,20 +619,28 @@ fn x86_peaks(g: &mut BenchmarkGroup<'_, WallTime>) -> bool {
     probed
 }
 
-/// The x86 int8 probe when this CPU has VNNI; false otherwise. (No AVX2 `vpmaddubsw` probe:
-/// with loop-invariant operands LLVM hoists those products out of the loop, and operands
-/// made loop-dependent make it a latency probe. The portable probe stands in.)
+/// The x86 int8 probes this CPU can run (AVX2 `vpmaddwd`, AVX-512 VNNI `vpdpbusd`); false
+/// when none.
 #[cfg(target_arch = "x86_64")]
 fn x86_int8_peaks(g: &mut BenchmarkGroup<'_, WallTime>) -> bool {
-    if !(is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vnni")) {
-        return false;
+    let mut probed = false;
+    if is_x86_feature_detected!("avx2") {
+        g.throughput(Throughput::Elements(peak_int8_ops(4)));
+        // SAFETY: avx2 was detected on this CPU just above.
+        g.bench_function("int8_avx2", |b| {
+            b.iter(|| unsafe { probe_int8_avx2(black_box(PEAK_ITERS)) })
+        });
+        probed = true;
     }
-    g.throughput(Throughput::Elements(peak_int8_ops(16)));
-    // SAFETY: avx512f and avx512vnni were detected on this CPU just above.
-    g.bench_function("int8_avx512vnni", |b| {
-        b.iter(|| unsafe { probe_int8_avx512vnni(black_box(PEAK_ITERS)) })
-    });
-    true
+    if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vnni") {
+        g.throughput(Throughput::Elements(peak_int8_ops(16)));
+        // SAFETY: avx512f and avx512vnni were detected on this CPU just above.
+        g.bench_function("int8_avx512vnni", |b| {
+            b.iter(|| unsafe { probe_int8_avx512vnni(black_box(PEAK_ITERS)) })
+        });
+        probed = true;
+    }
+    probed
 }
 
 /// `peak/<isa>` (f32) and `peak/int8_<isa>`: the report takes the fastest of each kind as this

@@ -33,10 +33,10 @@
 //! With `avx512f` and `avx512vnni` enabled at compile time (e.g. `-C target-cpu=native` on a
 //! machine that has them) the tile uses `vpdpbusd`, and two full panels side by side run as
 //! one function from the first group of `k` to the stored outputs (the epilogue applied from
-//! registers, lane for lane the operations of the portable one); otherwise portable loops
-//! that LLVM vectorises for the enabled features (`pmaddwd`-style widening on SSE2/AVX2).
-//! Both give the same bits; [`qgemm_portable`] is always compiled and the tests compare
-//! against it.
+//! registers, lane for lane the operations of the portable one). With `avx2` (and no VNNI) the
+//! tile widens both operands to 16 bits and multiplies them with `vpmaddwd` (see `mod avx2`);
+//! otherwise portable loops that LLVM vectorises for the enabled features. All give the same
+//! bits; [`qgemm_portable`] is always compiled and the tests compare against it.
 
 use crate::gemm::Act;
 use crate::norm::tree16;
@@ -1010,12 +1010,132 @@ fn tile_rows<const R: usize>(a: &[u8], kp: usize, panel: &[i8], acc: &mut [[i32;
     acc[..R].copy_from_slice(&t);
 }
 
-#[cfg(not(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "avx512vnni"
+#[cfg(not(any(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "avx512vnni"
+    ),
+    all(target_arch = "x86_64", target_feature = "avx2")
 )))]
 use tile_portable as tile_fast;
+
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
+))]
+use avx2::tile as tile_fast;
+
+/// The AVX2 tile: exact `u8 × i8` products through `vpmaddwd` on 16-bit operands.
+///
+/// AVX2's byte product `vpmaddubsw` saturates its pair sums at `i16` (two products of
+/// `255 · 127` overflow), so it cannot give the portable bits. Instead each group of four `k`
+/// steps of four columns (16 bytes of the panel) is sign-extended to sixteen `i16`
+/// (`vpmovsxbw`), the row's four activation bytes are zero-extended and broadcast to every
+/// 64-bit lane, and `vpmaddwd` sums the products two by two into eight exact `i32`: the first
+/// and the second half of each column's four products side by side. Those pairs are added once
+/// per tile (`vphaddd`). Rows run two at a time: eight accumulators, the panel group's four
+/// sign-extended registers and one activation register per row.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
+))]
+mod avx2 {
+    use super::{KG, MR, NR, tile_portable};
+    use core::arch::x86_64::*;
+
+    pub(super) fn tile(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+        let groups = panel.len() / (NR * KG);
+        let ok = (1..=MR).contains(&rows)
+            && groups * KG <= kp
+            && rows.checked_mul(kp).is_some_and(|l| l <= a.len());
+        if !ok {
+            // The portable tile's own bounds handling for a short operand.
+            return tile_portable(a, rows, kp, panel, acc);
+        }
+        let mut r = 0;
+        while r < rows {
+            // SAFETY: the build enables avx2 (cfg of this module); rows `r..r + 2` (or `r`) of
+            // `a` hold `kp ≥ 4 · groups` bytes each and `panel` holds `groups` groups of 64
+            // bytes (checked above).
+            unsafe {
+                if rows - r >= 2 {
+                    block::<2>(
+                        a.as_ptr().add(r * kp),
+                        kp,
+                        panel.as_ptr(),
+                        groups,
+                        &mut acc[r..],
+                    );
+                    r += 2;
+                } else {
+                    block::<1>(
+                        a.as_ptr().add(r * kp),
+                        kp,
+                        panel.as_ptr(),
+                        groups,
+                        &mut acc[r..],
+                    );
+                    r += 1;
+                }
+            }
+        }
+    }
+
+    /// Four activation bytes as four `u16`, in a `u64`.
+    #[inline(always)]
+    fn spread(w: u32) -> u64 {
+        let x = w as u64;
+        let x = (x | (x << 16)) & 0x0000_ffff_0000_ffff;
+        (x | (x << 8)) & 0x00ff_00ff_00ff_00ff
+    }
+
+    /// Rows `0..R` of `a` (stride `kp`) times the `groups` groups of the panel at `b`, into
+    /// `acc[0..R]`.
+    #[target_feature(enable = "avx2")]
+    unsafe fn block<const R: usize>(
+        a: *const u8,
+        kp: usize,
+        b: *const i8,
+        groups: usize,
+        acc: &mut [[i32; NR]],
+    ) {
+        let mut v = [[_mm256_setzero_si256(); 4]; R];
+        for g in 0..groups {
+            // SAFETY: group `g` of the panel and bytes `4g..4g + 4` of each row lie inside the
+            // operands (checked by `tile`).
+            let bp = unsafe { b.add(g * NR * KG) };
+            let bw = unsafe {
+                [
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.cast())),
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.add(16).cast())),
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.add(32).cast())),
+                    _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.add(48).cast())),
+                ]
+            };
+            for (r, vr) in v.iter_mut().enumerate() {
+                let word = unsafe { a.add(r * kp + g * KG).cast::<u32>().read_unaligned() };
+                let av = _mm256_set1_epi64x(spread(word) as i64);
+                for (x, &bq) in vr.iter_mut().zip(&bw) {
+                    *x = _mm256_add_epi32(*x, _mm256_madd_epi16(av, bq));
+                }
+            }
+        }
+        for (dst, vr) in acc.iter_mut().zip(v) {
+            // `vphaddd` adds neighbours within each 128-bit lane: columns 0, 1, 4, 5 | 2, 3,
+            // 6, 7 of the eight; the 64-bit permute puts them in order.
+            let lo = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[0], vr[1]), 0b11_01_10_00);
+            let hi = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[2], vr[3]), 0b11_01_10_00);
+            // SAFETY: `dst` is 16 i32 = 64 bytes; the stores are unaligned.
+            unsafe {
+                _mm256_storeu_si256(dst.as_mut_ptr().cast(), lo);
+                _mm256_storeu_si256(dst.as_mut_ptr().add(8).cast(), hi);
+            }
+        }
+    }
+}
 
 #[cfg(all(
     target_arch = "x86_64",
