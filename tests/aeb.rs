@@ -7,8 +7,11 @@ use std::process::Command;
 
 use blind::aeb::collision::{Footprint, OBS_TIMES, OrientedBox, trajectory_collides};
 use blind::aeb::scenario::ctrv_of;
-use blind::aeb::{AebSet, Flips, Kind, Policy, evaluate, generate_fp, generate_tp, io, tp_score};
+use blind::aeb::{
+    AebSet, Flips, Kind, Policy, evaluate, evaluate_on, generate_fp, generate_tp, io, tp_score,
+};
 use blind::baselines::{Ctrv, KCtrv};
+use blind::predictor::FlowPredictor;
 use blind::types::{Distribution, History, IntentModel, STEPS, Trajectory, VehicleType};
 
 fn committed() -> (AebSet, AebSet) {
@@ -131,6 +134,33 @@ fn generator_is_deterministic_to_the_byte() {
         io::read_set(&a.join("fp.npz")).unwrap(),
         generate_fp(40, 42, None)
     );
+}
+
+#[test]
+fn evaluation_on_threads_equals_one_thread() {
+    let (mut tp, mut fp) = committed();
+    // 16 samples spread over each set keep the flow head's cost small; the thread counts below
+    // split them into blocks differently.
+    let every = |v: &mut Vec<blind::aeb::Sample>| {
+        let step = v.len().div_ceil(16).max(1);
+        *v = v.iter().step_by(step).cloned().collect();
+    };
+    every(&mut tp.samples);
+    every(&mut fp.samples);
+    let n = (tp.samples.len() + fp.samples.len()) as u64;
+    let policies = Policy::sweep();
+    let make = || -> Box<dyn IntentModel> { Box::new(FlowPredictor::new(3)) };
+    let want = evaluate(make().as_mut(), 2, &tp, &fp, &policies, None);
+    assert!(
+        want.iter().any(|o| o.fp_triggers > 0) && want.iter().any(|o| o.tp_triggered > 0),
+        "the samples hold decisions of both kinds"
+    );
+    for threads in [2, 5] {
+        let pb = indicatif::ProgressBar::hidden();
+        let got = evaluate_on(&make, 2, &tp, &fp, &policies, threads, Some(&pb));
+        assert_eq!(got, want, "{threads} threads");
+        assert_eq!(pb.position(), n, "one tick per sample on {threads} threads");
+    }
 }
 
 #[test]

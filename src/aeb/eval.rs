@@ -152,6 +152,42 @@ fn query(
     }
 }
 
+/// Whether each policy fires, for the samples `range` of the TP samples followed by the FP
+/// samples: `policies.len()` flags per sample, in order. A TP sample naming no scenario of
+/// its set is not queried and fires nothing.
+fn decide(
+    model: &mut dyn IntentModel,
+    k: usize,
+    tp: &AebSet,
+    fp: &AebSet,
+    policies: &[Policy],
+    range: std::ops::Range<usize>,
+    progress: Option<&ProgressBar>,
+) -> Vec<bool> {
+    let mut dist = Distribution::default();
+    let (mut collides, mut weights) = (vec![], vec![]);
+    let mut out = Vec::with_capacity(range.len() * policies.len());
+    for i in range {
+        let Some(s) = tp
+            .samples
+            .get(i)
+            .or_else(|| fp.samples.get(i - tp.samples.len()))
+        else {
+            break;
+        };
+        if i < tp.samples.len() && s.scenario as usize >= tp.scenarios.len() {
+            out.extend(policies.iter().map(|_| false));
+        } else {
+            query(model, k, s, &mut dist, &mut collides, &mut weights);
+            out.extend(policies.iter().map(|p| p.fires(&collides, &weights)));
+        }
+        if let Some(pb) = progress {
+            pb.inc(1);
+        }
+    }
+    out
+}
+
 /// Evaluates `model` with `k` candidates on the TP and FP sets under every policy.
 ///
 /// A TP scenario triggers at its first timestamp (in time order) where the policy fires; its
@@ -164,6 +200,46 @@ pub fn evaluate(
     policies: &[Policy],
     progress: Option<&ProgressBar>,
 ) -> Vec<Outcome> {
+    let n = tp.samples.len() + fp.samples.len();
+    let fired = decide(model, k, tp, fp, policies, 0..n, progress);
+    outcomes(tp, fp, policies, &fired)
+}
+
+/// [`evaluate`] on up to `threads` threads, each with its own model from `make` and a
+/// contiguous block of the samples. A model's prediction depends only on the history (each
+/// of ours resets its state and seed on every call), so the outcomes are those of
+/// [`evaluate`] on any thread count.
+pub fn evaluate_on(
+    make: &(dyn Fn() -> Box<dyn IntentModel> + Sync),
+    k: usize,
+    tp: &AebSet,
+    fp: &AebSet,
+    policies: &[Policy],
+    threads: usize,
+    progress: Option<&ProgressBar>,
+) -> Vec<Outcome> {
+    let n = tp.samples.len() + fp.samples.len();
+    let threads = threads.clamp(1, n.max(1));
+    let block = n.div_ceil(threads);
+    let fired: Vec<bool> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let range = (t * block).min(n)..((t + 1) * block).min(n);
+                scope.spawn(move || decide(make().as_mut(), k, tp, fp, policies, range, progress))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    outcomes(tp, fp, policies, &fired)
+}
+
+/// The outcomes from the flags of [`decide`] over all samples.
+fn outcomes(tp: &AebSet, fp: &AebSet, policies: &[Policy], fired: &[bool]) -> Vec<Outcome> {
+    let np = policies.len().max(1);
+    let (tp_flags, fp_flags) = fired.split_at((tp.samples.len() * policies.len()).min(fired.len()));
     let mut out: Vec<Outcome> = policies
         .iter()
         .map(|&policy| Outcome {
@@ -178,27 +254,16 @@ pub fn evaluate(
             first_trigger: vec![None; tp.scenarios.len()],
         })
         .collect();
-    let mut dist = Distribution::default();
-    let (mut collides, mut weights) = (vec![], vec![]);
-
     // Each policy's first firing time per scenario goes straight into its outcome.
-    for s in &tp.samples {
-        let sc = s.scenario as usize;
-        if sc >= tp.scenarios.len() {
-            out.iter_mut().for_each(|o| o.fired.push(false));
-            continue;
-        }
-        query(model, k, s, &mut dist, &mut collides, &mut weights);
-        for (p, o) in policies.iter().zip(out.iter_mut()) {
-            let fired = p.fires(&collides, &weights);
-            o.fired.push(fired);
-            let slot = &mut o.first_trigger[sc];
-            if fired && slot.is_none_or(|t| s.time < t) {
+    for (s, flags) in tp.samples.iter().zip(tp_flags.chunks(np)) {
+        for (o, &f) in out.iter_mut().zip(flags) {
+            o.fired.push(f);
+            if let Some(slot) = o.first_trigger.get_mut(s.scenario as usize)
+                && f
+                && slot.is_none_or(|t| s.time < t)
+            {
                 *slot = Some(s.time);
             }
-        }
-        if let Some(pb) = progress {
-            pb.inc(1);
         }
     }
     for o in out.iter_mut() {
@@ -211,16 +276,11 @@ pub fn evaluate(
             bump(&mut o.by_kind, sc.kind, f64::from(score));
         }
     }
-    for s in &fp.samples {
-        query(model, k, s, &mut dist, &mut collides, &mut weights);
-        for (p, o) in policies.iter().zip(out.iter_mut()) {
-            let fired = p.fires(&collides, &weights);
-            o.fired.push(fired);
-            o.fp_triggers += usize::from(fired);
-            bump(&mut o.by_kind, s.kind, f64::from(u8::from(fired)));
-        }
-        if let Some(pb) = progress {
-            pb.inc(1);
+    for (s, flags) in fp.samples.iter().zip(fp_flags.chunks(np)) {
+        for (o, &f) in out.iter_mut().zip(flags) {
+            o.fired.push(f);
+            o.fp_triggers += usize::from(f);
+            bump(&mut o.by_kind, s.kind, f64::from(u8::from(f)));
         }
     }
     out

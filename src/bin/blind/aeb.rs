@@ -67,6 +67,10 @@ struct EvalArgs {
     /// Draw the TP/FP operating curve over the policies as a PNG here.
     #[arg(long)]
     curve: Option<PathBuf>,
+    /// Threads, each with its own copy of the model and a block of the samples (default:
+    /// every core). The results do not depend on it.
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -108,11 +112,15 @@ fn generate(a: GenerateArgs) -> Result<()> {
     Ok(())
 }
 
-fn model(name: &str, precision: Precision, flow_seed: u64) -> Result<Box<dyn IntentModel>> {
+/// Builds a method's model in a given build from the flow seed.
+type Maker = fn(Precision, u64) -> Box<dyn IntentModel>;
+
+/// The model builder of method `name`.
+fn maker(name: &str) -> Result<Maker> {
     Ok(match name {
-        "ctrv" => Box::new(KCtrv),
-        "ar" => precision.ar(),
-        "flow" => precision.flow(flow_seed),
+        "ctrv" => |_, _| Box::new(KCtrv),
+        "ar" => |p: Precision, _| p.ar(),
+        "flow" => |p: Precision, seed| p.flow(seed),
         other => bail!("unknown method `{other}` (expected ctrv, ar or flow)"),
     })
 }
@@ -200,27 +208,34 @@ fn eval(a: EvalArgs) -> Result<()> {
         .iter()
         .map(|p| Precision::from_name(p).context("--precision: f32 or int8"))
         .collect::<Result<_>>()?;
-    // (method, build, model): CTRV once, each learned head once per build.
+    // (method, build, builder): CTRV once, each learned head once per build.
     let mut models = Vec::new();
     for m in &a.methods {
+        let make = maker(m)?;
         if m == "ctrv" {
-            models.push((m.clone(), None, model(m, Precision::F32, a.flow_seed)?));
+            models.push((m.clone(), None, make));
             continue;
         }
         for &p in &precisions {
-            models.push((m.clone(), Some(p), model(m, p, a.flow_seed)?));
+            models.push((m.clone(), Some(p), make));
         }
     }
+    let threads = match a.threads {
+        Some(0) => bail!("--threads: must be at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
     let per_run = (tp.samples.len() + fp.samples.len()) as u64;
     let pb = bar(per_run * (models.len() * a.k.len()) as u64);
     let mut runs = Vec::new();
-    for (name, precision, m) in &mut models {
+    for &(ref name, precision, make) in &models {
+        let model = || make(precision.unwrap_or(Precision::F32), a.flow_seed);
         for &k in &a.k {
-            pb.set_message(format!("{} k={k}", label(name, *precision)));
-            let outcomes = aeb::evaluate(m.as_mut(), k, &tp, &fp, &policies, Some(&pb));
+            pb.set_message(format!("{} k={k}", label(name, precision)));
+            let outcomes = aeb::evaluate_on(&model, k, &tp, &fp, &policies, threads, Some(&pb));
             runs.push(Run {
                 method: name.clone(),
-                precision: *precision,
+                precision,
                 k,
                 outcomes,
             });
