@@ -219,19 +219,8 @@ pub fn evaluate_on(
     progress: Option<&ProgressBar>,
 ) -> Vec<Outcome> {
     let n = tp.samples.len() + fp.samples.len();
-    let threads = threads.clamp(1, n.max(1));
-    let block = n.div_ceil(threads);
-    let fired: Vec<bool> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                let range = (t * block).min(n)..((t + 1) * block).min(n);
-                scope.spawn(move || decide(make().as_mut(), k, tp, fp, policies, range, progress))
-            })
-            .collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-            .collect()
+    let fired = crate::par::par_blocks(n, threads, |range| {
+        decide(make().as_mut(), k, tp, fp, policies, range, progress)
     });
     outcomes(tp, fp, policies, &fired)
 }

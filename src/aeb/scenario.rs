@@ -523,7 +523,7 @@ fn generate_tp_on(
 
 /// The threads the generators use: every available core.
 fn threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
+    crate::par::cores()
 }
 
 /// `draw(i)` for `i` in `0..n`, in index order, on up to `threads` scoped threads (each a
@@ -534,31 +534,15 @@ fn par_map<T: Send>(
     progress: Option<&ProgressBar>,
     draw: impl Fn(usize) -> T + Sync,
 ) -> Vec<T> {
-    let tick = |v: T| {
-        if let Some(pb) = progress {
-            pb.inc(1);
-        }
-        v
-    };
-    let threads = threads.clamp(1, n.max(1));
-    if threads == 1 {
-        return (0..n).map(|i| tick(draw(i))).collect();
-    }
-    let block = n.div_ceil(threads);
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|t| {
-                let (draw, tick) = (&draw, &tick);
-                scope.spawn(move || {
-                    (t * block..((t + 1) * block).min(n))
-                        .map(|i| tick(draw(i)))
-                        .collect::<Vec<T>>()
-                })
+    crate::par::par_blocks(n, threads, |range| {
+        range
+            .map(|i| {
+                let v = draw(i);
+                if let Some(pb) = progress {
+                    pb.inc(1);
+                }
+                v
             })
-            .collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
             .collect()
     })
 }
