@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::baselines::{Ctrv, KCtrv};
 use crate::data::Dataset;
-use crate::metrics::{Accumulator, top_k};
+use crate::metrics::{Accumulator, WindowMetrics, top_k};
 use crate::predictor::Precision;
 use crate::types::{Distribution, HISTORY_LEN, History, Indicator, IntentModel, MAX_K, Trajectory};
 
@@ -213,41 +213,57 @@ impl From<&Dataset> for EvalSet {
     }
 }
 
-/// Scores `methods` (already built, in the order of `opts.methods`) on `set`. `on_window`
-/// is called after every window (for progress).
-pub fn evaluate_with(
+/// One window's results: which subsets it is in, and per method and `k` (method-major) its
+/// metrics (`None`: the model gave no candidate).
+type WindowResult = ([bool; 2], Vec<Option<WindowMetrics>>);
+
+/// The windows `idx` of `set` scored by `models` (in the order of `opts.methods`);
+/// `on_window` is called after each.
+fn score_windows(
     set: &EvalSet,
     opts: &EvalOptions,
     models: &mut [Box<dyn IntentModel>],
+    idx: &[usize],
     mut on_window: impl FnMut(),
-) -> Vec<Row> {
+) -> Vec<WindowResult> {
     let kmax = opts.ks.iter().copied().max().unwrap_or(1).min(MAX_K);
-    // acc[method][k index][subset]
-    let mut acc = vec![vec![[Accumulator::default(); 2]; opts.ks.len()]; models.len()];
     let mut dist = Box::new(Distribution::default());
-    for i in opts.windows(set.len()) {
+    let mut out = Vec::with_capacity(idx.len());
+    for &i in idx {
         let h = opts.prepare(&set.histories[i]);
         let truth = &set.futures[i];
-        let subsets = Subset::ALL.map(|s| s.contains(&h));
-        for (mi, (method, model)) in opts.methods.iter().zip(models.iter_mut()).enumerate() {
+        let mut metrics = Vec::with_capacity(models.len() * opts.ks.len());
+        for (method, model) in opts.methods.iter().zip(models.iter_mut()) {
             if method.prefix_consistent() {
                 model.predict(&h, kmax, &mut dist);
             }
-            for (ki, &k) in opts.ks.iter().enumerate() {
+            for &k in &opts.ks {
                 if !method.prefix_consistent() {
                     model.predict(&h, k, &mut dist);
                 }
-                let Some(m) = top_k(&dist, k, truth) else {
-                    continue;
-                };
-                for (si, &inside) in subsets.iter().enumerate() {
-                    if inside {
-                        acc[mi][ki][si].add(&m);
-                    }
+                metrics.push(top_k(&dist, k, truth));
+            }
+        }
+        out.push((Subset::ALL.map(|s| s.contains(&h)), metrics));
+        on_window();
+    }
+    out
+}
+
+/// The rows of `set` from its windows' results, summed in window order.
+fn rows_of(set: &EvalSet, opts: &EvalOptions, windows: &[WindowResult]) -> Vec<Row> {
+    let nk = opts.ks.len();
+    // acc[method][k index][subset]
+    let mut acc = vec![vec![[Accumulator::default(); 2]; nk]; opts.methods.len()];
+    for (subsets, metrics) in windows {
+        for (j, m) in metrics.iter().enumerate() {
+            let Some(m) = m else { continue };
+            for (si, &inside) in subsets.iter().enumerate() {
+                if inside {
+                    acc[j / nk][j % nk][si].add(m);
                 }
             }
         }
-        on_window();
     }
     let mut rows = Vec::new();
     for (si, subset) in Subset::ALL.iter().enumerate() {
@@ -271,14 +287,47 @@ pub fn evaluate_with(
     rows
 }
 
-/// [`evaluate_with`] on fresh models.
-pub fn evaluate(set: &EvalSet, opts: &EvalOptions, on_window: impl FnMut()) -> Vec<Row> {
-    let mut models: Vec<Box<dyn IntentModel>> = opts
-        .methods
+/// Scores `methods` (already built, in the order of `opts.methods`) on `set`. `on_window`
+/// is called after every window (for progress).
+pub fn evaluate_with(
+    set: &EvalSet,
+    opts: &EvalOptions,
+    models: &mut [Box<dyn IntentModel>],
+    on_window: impl FnMut(),
+) -> Vec<Row> {
+    let idx: Vec<usize> = opts.windows(set.len()).collect();
+    let windows = score_windows(set, opts, models, &idx, on_window);
+    rows_of(set, opts, &windows)
+}
+
+/// The models of `opts.methods`, fresh.
+fn models(opts: &EvalOptions) -> Vec<Box<dyn IntentModel>> {
+    opts.methods
         .iter()
         .map(|m| m.model(opts.precision, opts.seed))
-        .collect();
-    evaluate_with(set, opts, &mut models, on_window)
+        .collect()
+}
+
+/// [`evaluate_with`] on fresh models.
+pub fn evaluate(set: &EvalSet, opts: &EvalOptions, on_window: impl FnMut()) -> Vec<Row> {
+    evaluate_with(set, opts, &mut models(opts), on_window)
+}
+
+/// [`evaluate`] on up to `threads` threads, each with its own models and a contiguous block
+/// of the windows. The sums run in window order after all blocks are done, and each model's
+/// prediction depends only on its input, so the rows equal [`evaluate`]'s bit for bit on any
+/// thread count.
+pub fn evaluate_on(
+    set: &EvalSet,
+    opts: &EvalOptions,
+    threads: usize,
+    on_window: impl Fn() + Sync,
+) -> Vec<Row> {
+    let idx: Vec<usize> = opts.windows(set.len()).collect();
+    let windows = crate::par::par_blocks(idx.len(), threads, |range| {
+        score_windows(set, opts, &mut models(opts), &idx[range], &on_window)
+    });
+    rows_of(set, opts, &windows)
 }
 
 /// Writes `rows` as a pretty-printed JSON list.

@@ -1,7 +1,7 @@
 //! The open-loop evaluation: metrics on tiny sets with known answers, the JSON rows, and
 //! `blind eval` end to end on a small `.npz` written here.
 //!
-//! The shipped weights are random-init: the learned heads' numbers are not asserted, only
+//! The learned heads' numbers are not asserted here (they move with every retraining), only
 //! their presence, shape and determinism.
 
 use std::path::{Path, PathBuf};
@@ -103,6 +103,34 @@ fn stride_limit_and_indicator_off() {
     };
     assert_eq!(off.prepare(&h).indicator, [Indicator::Off; 12]);
     assert_eq!(EvalOptions::default().prepare(&h), h);
+}
+
+#[test]
+fn rows_do_not_depend_on_the_thread_count() {
+    let speeds = [0.0, 3.0, 7.5, 10.0, 13.0, 21.0, 30.0];
+    let set = EvalSet {
+        name: "speeds".into(),
+        histories: speeds.iter().map(|&v| cruising(v)).collect(),
+        futures: speeds
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| straight(v, i as f32 * 0.7 - 2.0))
+            .collect(),
+    };
+    let opts = EvalOptions {
+        methods: vec![Method::Ctrv, Method::KCtrv, Method::Ar, Method::Flow],
+        seed: 9,
+        ..EvalOptions::default()
+    };
+    let want = eval::evaluate(&set, &opts, || {});
+    for threads in [2, 3, 7] {
+        let ticks = std::sync::atomic::AtomicUsize::new(0);
+        let got = eval::evaluate_on(&set, &opts, threads, || {
+            ticks.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        });
+        assert_eq!(got, want, "{threads} threads");
+        assert_eq!(ticks.into_inner(), speeds.len(), "one call per window");
+    }
 }
 
 #[test]

@@ -56,6 +56,10 @@ pub struct Args {
     /// Force the turn indicator to Off in every history (to measure its effect).
     #[arg(long)]
     indicator_off: bool,
+    /// Threads, each with its own models and a block of the windows (default: every core).
+    /// The results do not depend on it.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    threads: Option<u64>,
     /// Write the rows as JSON: a list of {dataset, subset, method, k, windows, ade_m, fde_m,
     /// miss_rate}, miss_rate as a fraction in [0, 1].
     #[arg(long, value_name = "FILE")]
@@ -246,11 +250,15 @@ pub fn run(args: Args) -> Result<()> {
     if !plot::text_available() && args.plot.is_some() {
         eprintln!("note: no font found (set BLIND_PLOT_FONT to a .ttf file); figures have no text");
     }
+    let threads = args.threads.map_or_else(
+        || std::thread::available_parallelism().map_or(1, |n| n.get()),
+        |n| usize::try_from(n).unwrap_or(usize::MAX),
+    );
     let mut rows: Vec<Row> = Vec::new();
     for set in &sets {
         let total = opts.windows(set.len()).count() as u64;
         let bar = progress(total, &set.name);
-        rows.extend(eval::evaluate(set, &opts, || bar.inc(1)));
+        rows.extend(eval::evaluate_on(set, &opts, threads, || bar.inc(1)));
         bar.finish_and_clear();
         if let Some(dir) = &args.plot {
             let n = plot_examples(set, &opts, dir, args.plot_count)?;
