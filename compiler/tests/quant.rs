@@ -970,9 +970,12 @@ fn compare_prints_configurations_sensitivity_and_mixed_precision() {
             "missing {label}: {text}"
         );
     }
+    // A stage policy (here the same as the configuration's) is named in both headings.
     let (code, text) = run(&[
         "--keep-policy",
         "none",
+        "--keep-policy-for",
+        "ar_head=none",
         "--sensitivity",
         "--keep-f32",
         "auto",
@@ -982,6 +985,7 @@ fn compare_prints_configurations_sensitivity_and_mixed_precision() {
         text.contains("## Sensitivity (one group int8, the rest f32"),
         "{text}"
     );
+    assert_eq!(text.matches(", none; ar_head: none)").count(), 2, "{text}");
     // One row per group: the speed and curvature heads appear once, as groups of ten.
     let sens = text.split("## Mixed precision").next().unwrap_or("");
     assert_eq!(sens.matches(" (×10) |").count(), 2, "{text}");

@@ -1006,10 +1006,11 @@ fn compare(a: &CompareArgs) -> Result<bool> {
             };
             let _ = writeln!(
                 text,
-                "## Sensitivity ({what}; {}, {}, {}, {})\n\nGroups: the Linear layers sharing a weight. Budget: the largest share of a target's allowance used (> 100 %: missed).\n\n{}",
+                "## Sensitivity ({what}; {}, {}, {}, {}, {}{for_label})\n\nGroups: the Linear layers sharing a weight. Budget: the largest share of a target's allowance used (> 100 %: missed).\n\n{}",
                 p.cfg.method,
                 p.cfg.act,
                 p.cfg.granularity,
+                p.cfg.weights,
                 p.cfg.policy,
                 sens_header("group")
             );
@@ -1077,10 +1078,11 @@ fn compare(a: &CompareArgs) -> Result<bool> {
             pb.finish_and_clear();
             let _ = writeln!(
                 text,
-                "\n## Mixed precision (--keep-f32 auto; {}, {}, {}, {})\n\n{}",
+                "\n## Mixed precision (--keep-f32 auto; {}, {}, {}, {}, {}{for_label})\n\n{}",
                 p.cfg.method,
                 p.cfg.act,
                 p.cfg.granularity,
+                p.cfg.weights,
                 p.cfg.policy,
                 sens_header("configuration tried")
             );
