@@ -524,7 +524,7 @@ fn peak_int8_ops(lanes: usize) -> u64 {
     (2 * 4 * ACCS * lanes * PEAK_ITERS) as u64
 }
 
-/// Portable int8 probe, for targets without the one below: 16-lane i32 accumulators, each
+/// Portable int8 probe, for targets without those below: 16-lane i32 accumulators, each
 /// lane adding the dot product of its own four bytes (as u8) with four i8 weights, in plain
 /// Rust (what LLVM makes of it for the enabled features). The operands come from the
 /// accumulator itself, so nothing is loop-invariant and nothing can be hoisted.
