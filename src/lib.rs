@@ -12,7 +12,7 @@ pub mod eval;
 pub mod kinematics;
 pub mod metrics;
 pub mod npz;
-mod par;
+pub mod par;
 pub mod plot;
 pub mod predictor;
 pub mod types;

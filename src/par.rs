@@ -3,9 +3,14 @@
 
 use std::ops::Range;
 
-/// Every available core (1 when that cannot be told).
-pub(crate) fn cores() -> usize {
+/// Every available core (1 when that cannot be told): the default thread count.
+pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// The threads a `--threads N` option asks for: `N`, or every core without it.
+pub fn threads(n: Option<u64>) -> usize {
+    n.map_or_else(cores, |n| usize::try_from(n).unwrap_or(usize::MAX))
 }
 
 /// `work` over `0..n` split into up to `threads` contiguous blocks, one scoped thread each

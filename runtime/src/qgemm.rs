@@ -1060,26 +1060,13 @@ mod avx2 {
             // SAFETY: the build enables avx2 (cfg of this module); rows `r..r + 2` (or `r`) of
             // `a` hold `kp ≥ 4 · groups` bytes each and `panel` holds `groups` groups of 64
             // bytes (checked above).
-            unsafe {
-                if rows - r >= 2 {
-                    block::<2>(
-                        a.as_ptr().add(r * kp),
-                        kp,
-                        panel.as_ptr(),
-                        groups,
-                        &mut acc[r..],
-                    );
-                    r += 2;
-                } else {
-                    block::<1>(
-                        a.as_ptr().add(r * kp),
-                        kp,
-                        panel.as_ptr(),
-                        groups,
-                        &mut acc[r..],
-                    );
-                    r += 1;
-                }
+            let (ar, dst) = (unsafe { a.as_ptr().add(r * kp) }, &mut acc[r..]);
+            if rows - r >= 2 {
+                unsafe { block::<2>(ar, kp, panel.as_ptr(), groups, dst) };
+                r += 2;
+            } else {
+                unsafe { block::<1>(ar, kp, panel.as_ptr(), groups, dst) };
+                r += 1;
             }
         }
     }

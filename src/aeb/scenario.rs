@@ -476,7 +476,7 @@ fn tp_world(kind: Kind, rng: &mut Rng) -> (Ego, Vec<Obstacle>) {
 /// `progress` advances by one per scenario. Scenarios are drawn on all available cores; each
 /// has its own random stream, so the set does not depend on their number.
 pub fn generate_tp(scenarios: usize, seed: u64, progress: Option<&ProgressBar>) -> AebSet {
-    generate_tp_on(scenarios, seed, threads(), progress)
+    generate_tp_on(scenarios, seed, crate::par::cores(), progress)
 }
 
 fn generate_tp_on(
@@ -519,11 +519,6 @@ fn generate_tp_on(
         set.samples.extend(samples);
     }
     set
-}
-
-/// The threads the generators use: every available core.
-fn threads() -> usize {
-    crate::par::cores()
 }
 
 /// `draw(i)` for `i` in `0..n`, in index order, on up to `threads` scoped threads (each a
@@ -926,7 +921,7 @@ fn fp_draw(kind: Kind, rng: &mut Rng) -> Option<Sample> {
 /// sample. Samples are drawn on all available cores; each has its own random stream, so the
 /// set does not depend on their number.
 pub fn generate_fp(samples: usize, seed: u64, progress: Option<&ProgressBar>) -> AebSet {
-    generate_fp_on(samples, seed, threads(), progress)
+    generate_fp_on(samples, seed, crate::par::cores(), progress)
 }
 
 fn generate_fp_on(

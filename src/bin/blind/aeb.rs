@@ -69,8 +69,8 @@ struct EvalArgs {
     curve: Option<PathBuf>,
     /// Threads, each with its own copy of the model and a block of the samples (default:
     /// every core). The results do not depend on it.
-    #[arg(long)]
-    threads: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    threads: Option<u64>,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -220,11 +220,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             models.push((m.clone(), Some(p), make));
         }
     }
-    let threads = match a.threads {
-        Some(0) => bail!("--threads: must be at least 1"),
-        Some(n) => n,
-        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
-    };
+    let threads = blind::par::threads(a.threads);
     let per_run = (tp.samples.len() + fp.samples.len()) as u64;
     let pb = bar(per_run * (models.len() * a.k.len()) as u64);
     let mut runs = Vec::new();

@@ -250,10 +250,7 @@ pub fn run(args: Args) -> Result<()> {
     if !plot::text_available() && args.plot.is_some() {
         eprintln!("note: no font found (set BLIND_PLOT_FONT to a .ttf file); figures have no text");
     }
-    let threads = args.threads.map_or_else(
-        || std::thread::available_parallelism().map_or(1, |n| n.get()),
-        |n| usize::try_from(n).unwrap_or(usize::MAX),
-    );
+    let threads = blind::par::threads(args.threads);
     let mut rows: Vec<Row> = Vec::new();
     for set in &sets {
         let total = opts.windows(set.len()).count() as u64;
