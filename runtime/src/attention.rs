@@ -4,7 +4,7 @@
 //! runs `Q·Kᵀ` as register tiles, the softmax on the group's scores in a small stack buffer
 //! (whole vectors, all rows step by step) and `P·V` as register tiles, with no pass through the
 //! scratch. On AVX-512 builds, unmasked heads with 16-wide rows (BLInD's) instead put sixteen
-//! queries in the lanes of a register: the scores of a key are one vector, the softmax runs
+//! queries in the lanes of a register (eight on AVX2 + FMA builds): the scores of a key are one vector, the softmax runs
 //! down the keys with no reduction across lanes, keys and values are read in place, and only
 //! the query and output blocks are transposed. Longer heads run
 //! `Q·Kᵀ` and `P·V` as register-blocked products over a group of query rows held in the
@@ -549,15 +549,6 @@ struct FusedArgs<'a, 'm> {
 /// the more independent chains its softmax steps overlap.
 const FUSED_ROWS: usize = if MR >= 8 { 8 } else { 4 };
 
-/// The fewest queries a last, partial block of the lanes kernel (`wide::head_lanes`) takes;
-/// shorter tails run in the row groups, which cost in proportion to their rows.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "fma"
-))]
-const LANES_MIN_TAIL: usize = 8;
-
 /// One head of the fused kernel (short heads, see [`attention_scratch_len`]): the keys are
 /// transposed once into `kt` (`kt[p·head_dim + c][lane]` = key `16p + lane`, column `c`; zeros
 /// past `kv_len`), then each group of up to [`FUSED_ROWS`] query rows gets its scores from
@@ -568,18 +559,32 @@ const LANES_MIN_TAIL: usize = 8;
 fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], ol: Layout) -> bool {
     let d = a.d;
     #[cfg_attr(
-        not(all(
-            target_arch = "x86_64",
-            target_feature = "avx512f",
-            target_feature = "fma"
+        not(any(
+            all(
+                target_arch = "x86_64",
+                target_feature = "avx512f",
+                target_feature = "fma"
+            ),
+            all(
+                target_arch = "x86_64",
+                target_feature = "avx2",
+                target_feature = "fma"
+            )
         )),
         allow(unused_mut)
     )]
     let mut first = 0;
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
+    #[cfg(any(
+        all(
+            target_arch = "x86_64",
+            target_feature = "avx512f",
+            target_feature = "fma"
+        ),
+        all(
+            target_arch = "x86_64",
+            target_feature = "avx2",
+            target_feature = "fma"
+        )
     ))]
     if matches!(a.mask, Mask::None)
         && a.causal.is_none()
@@ -587,10 +592,11 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         && d.head_dim == NR
         && d.v_head_dim == NR
     {
-        // Whole blocks of sixteen queries in lanes; a short last block (the encoder's 37 = 2 ×
-        // 16 + 5) costs a lanes block as much as a full one and goes to the row groups below.
-        let tail = d.q_len % NR;
-        first = if tail >= LANES_MIN_TAIL {
+        // Whole blocks of `LANES` queries in lanes; a short last block costs a lanes block as
+        // much as a full one, and below `LANES_MIN_TAIL` queries it goes to the row groups
+        // below (AVX-512: the encoder's 37 = 2 × 16 + 5).
+        let tail = d.q_len % wide::LANES;
+        first = if tail >= wide::LANES_MIN_TAIL {
             d.q_len
         } else {
             d.q_len - tail
@@ -854,13 +860,267 @@ fn excluded_rows<const R: usize>(
 }
 
 /// [`softmax_panels`] as the build runs it.
-#[cfg(not(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "fma"
+#[cfg(not(any(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ),
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        target_feature = "fma"
+    )
 )))]
 mod wide {
     pub(super) use super::softmax_panels;
+}
+
+/// The lanes kernel of the AVX-512 module in 256-bit registers, eight queries per block, on
+/// AVX2 and FMA builds without AVX-512; [`softmax_panels`] as the generic body, which LLVM
+/// runs in 256-bit vectors.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    target_feature = "fma",
+    not(target_feature = "avx512f")
+))]
+mod wide {
+    pub(super) use super::softmax_panels;
+    use super::{FUSED_MAX, FusedArgs, Head, Layout, NR};
+    use crate::math::wide::exp_score_256;
+    use crate::strided::{sub, sub_mut};
+    use core::arch::x86_64::*;
+    use core::mem::MaybeUninit;
+
+    /// Queries per block of [`head_lanes`]: the lanes of a 256-bit register.
+    pub(super) const LANES: usize = 8;
+
+    /// The fewest queries a last, partial block of [`head_lanes`] takes; shorter tails run in
+    /// the row groups, which cost in proportion to their rows.
+    pub(super) const LANES_MIN_TAIL: usize = 4;
+
+    /// One head of the unmasked fused kernel with 16-wide query, key and value rows, eight
+    /// queries at a time in the lanes of a register: the kernel of the AVX-512 module (see
+    /// there), every query seeing the operations of [`super::row_at_a_time`] in their order.
+    /// `false` when an operand is too short.
+    #[inline(always)]
+    pub(super) fn head_lanes(
+        hd: &Head,
+        a: &FusedArgs,
+        q_end: usize,
+        out: &mut [f32],
+        ol: Layout,
+    ) -> bool {
+        let d = a.d;
+        let n = d.kv_len.min(FUSED_MAX);
+        let mut key_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
+        let mut val_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
+        for j in 0..n {
+            let (Some(k), Some(v)) = (
+                sub(hd.kh, j.wrapping_mul(hd.kl.row), NR).and_then(|x| x.first_chunk::<NR>()),
+                sub(hd.vh, j.wrapping_mul(hd.vl.row), NR).and_then(|x| x.first_chunk::<NR>()),
+            ) else {
+                return false;
+            };
+            key_rows[j].write(k);
+            val_rows[j].write(v);
+        }
+        // SAFETY: the loop wrote entries `0..n` (`n ≤ FUSED_MAX`) of both, and
+        // `MaybeUninit<T>` has the layout of `T`.
+        let (keys, vals): (&[&[f32; NR]], &[&[f32; NR]]) = unsafe {
+            (
+                core::slice::from_raw_parts(key_rows.as_ptr().cast(), n),
+                core::slice::from_raw_parts(val_rows.as_ptr().cast(), n),
+            )
+        };
+        let mut q0 = 0;
+        while q0 < q_end {
+            let nq = (q_end - q0).min(LANES);
+            let mut rows: [&[f32]; LANES] = [&[]; LANES];
+            for (i, row) in rows.iter_mut().enumerate().take(nq) {
+                let Some(x) = sub(a.q, a.ql.at(hd.b, hd.h, q0 + i), NR) else {
+                    return false;
+                };
+                *row = x;
+            }
+            let mut o = [[0.0f32; NR]; LANES];
+            // SAFETY: this module is compiled only when the build enables AVX2 and FMA.
+            let zero = unsafe { block(&rows, keys, vals, a.scale, &mut o) };
+            for (i, orow) in o.iter().enumerate().take(nq) {
+                let Some(dst) = sub_mut(out, ol.at(hd.b, hd.h, q0 + i), NR) else {
+                    return false;
+                };
+                if zero & (1 << i) != 0 {
+                    dst.fill(0.0);
+                } else {
+                    dst.copy_from_slice(orow);
+                }
+            }
+            q0 += nq;
+        }
+        true
+    }
+
+    /// The transpose of an 8 × 8 block held as eight rows.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        // Columns c | c + 4 of rows 0–3 (u0..u3) and of rows 4–7 (u4..u7).
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ]
+    }
+
+    /// [`crate::norm::tree16`]'s pairing on sixteen registers standing for the lanes of the
+    /// row layout: `f(l[i], l[i + w])` for `w` = 8, 4, 2, 1, every lane (query) at once.
+    #[inline(always)]
+    fn fold_pairs(mut l: [__m256; NR], f: impl Fn(__m256, __m256) -> __m256) -> __m256 {
+        let mut w = NR / 2;
+        while w > 0 {
+            for i in 0..w {
+                l[i] = f(l[i], l[i + w]);
+            }
+            w /= 2;
+        }
+        l[0]
+    }
+
+    /// Eight query rows (`rows`, empty past the block) against `keys` and `vals`: `o[i]` the
+    /// attention output of row `i`; returns the mask of rows whose maximum score is −inf and
+    /// which hold no NaN.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn block(
+        rows: &[&[f32]; LANES],
+        keys: &[&[f32; NR]],
+        vals: &[&[f32; NR]],
+        scale: f32,
+        o: &mut [[f32; NR]; LANES],
+    ) -> u8 {
+        let n = keys.len().min(FUSED_MAX);
+        let half = |h: usize| -> [__m256; 8] {
+            core::array::from_fn(|i| match rows[i].first_chunk::<NR>() {
+                // SAFETY: eight floats of the sixteen.
+                Some(x) => unsafe { _mm256_loadu_ps(x.as_ptr().add(h)) },
+                None => _mm256_setzero_ps(),
+            })
+        };
+        let (lo, hi) = (transpose8(half(0)), transpose8(half(8)));
+        let qt: [__m256; NR] = core::array::from_fn(|c| if c < 8 { lo[c] } else { hi[c - 8] });
+        let (sc, zero, ninf) = (
+            _mm256_set1_ps(scale),
+            _mm256_setzero_ps(),
+            _mm256_set1_ps(f32::NEG_INFINITY),
+        );
+        // Scores, scaled as in the row layout (`s·scale + 0`); only the first `n` are written
+        // and read. Four keys at a time, their sums advancing together: one key's 16 dependent
+        // multiply-adds, issued alone, leave the FMA units idle most of their latency.
+        let mut scores = [const { MaybeUninit::<__m256>::uninit() }; FUSED_MAX];
+        let (key4, key1) = keys[..n].as_chunks::<4>();
+        let (s4, s1) = scores[..n].as_chunks_mut::<4>();
+        for (sj, k) in s4.iter_mut().zip(key4) {
+            let mut t = [zero; 4];
+            for (c, &q) in qt.iter().enumerate() {
+                for (tg, kg) in t.iter_mut().zip(k) {
+                    *tg = _mm256_fmadd_ps(_mm256_set1_ps(kg[c]), q, *tg);
+                }
+            }
+            for (sg, tg) in sj.iter_mut().zip(t) {
+                sg.write(_mm256_add_ps(_mm256_mul_ps(tg, sc), zero));
+            }
+        }
+        for (sj, k) in s1.iter_mut().zip(key1) {
+            let mut t = zero;
+            for (c, &kc) in k.iter().enumerate() {
+                t = _mm256_fmadd_ps(_mm256_set1_ps(kc), qt[c], t);
+            }
+            sj.write(_mm256_add_ps(_mm256_mul_ps(t, sc), zero));
+        }
+        // SAFETY: the loop above wrote elements `0..n`, and `MaybeUninit<T>` has the layout of
+        // `T`.
+        let s: &mut [__m256] =
+            unsafe { core::slice::from_raw_parts_mut(scores.as_mut_ptr().cast(), n) };
+        // The maximum: lane `l` of the row layout takes keys `16p + l` in ascending `p` (the
+        // lanes past `n` in the partial panel take −inf), then the lanes fold pairwise.
+        let max_step = |m, x| _mm256_max_ps(m, x);
+        let panels = n.div_ceil(NR);
+        let full = n / NR;
+        let mut m = [ninf; NR];
+        for p in 0..panels {
+            for (l, ml) in m.iter_mut().enumerate() {
+                let j = p * NR + l;
+                *ml = max_step(*ml, if j < n { s[j] } else { ninf });
+            }
+        }
+        let mx = fold_pairs(m, max_step);
+        // A row whose maximum is −inf and which holds no NaN is zeros (see `all_excluded`).
+        let mut zero_rows = _mm256_cmp_ps::<_CMP_EQ_OQ>(mx, ninf);
+        if _mm256_movemask_ps(zero_rows) != 0 {
+            for sj in s.iter() {
+                zero_rows = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*sj, *sj), zero_rows);
+            }
+        }
+        // exp(s − max); the sum as the row layout's: lanes over the full panels from +0,
+        // folded pairwise, then the partial panel's keys one by one.
+        // Four keys' exponentials at a time, step by step (independent chains overlap).
+        let (quads, rest) = s.as_chunks_mut::<4>();
+        for q in quads {
+            *q = exp_score_256(q.map(|x| _mm256_sub_ps(x, mx)));
+        }
+        for sj in rest {
+            *sj = exp_score_256([_mm256_sub_ps(*sj, mx)])[0];
+        }
+        let mut lanes = [zero; NR];
+        for (j, sj) in s.iter().enumerate().take(full * NR) {
+            lanes[j % NR] = _mm256_add_ps(lanes[j % NR], *sj);
+        }
+        let mut sum = fold_pairs(lanes, |a, b| _mm256_add_ps(a, b));
+        for sj in s.iter().skip(full * NR) {
+            sum = _mm256_add_ps(sum, *sj);
+        }
+        let inv = _mm256_div_ps(_mm256_set1_ps(1.0), sum);
+        for sj in s.iter_mut() {
+            *sj = _mm256_andnot_ps(zero_rows, _mm256_mul_ps(*sj, inv));
+        }
+        // `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`, eight value columns at a time (eight accumulators).
+        for h in [0usize, 8] {
+            let mut acc = [zero; 8];
+            for (sj, v) in s.iter().zip(vals) {
+                for (ac, &vc) in acc.iter_mut().zip(&v[h..]) {
+                    *ac = _mm256_fmadd_ps(_mm256_set1_ps(vc), *sj, *ac);
+                }
+            }
+            for (orow, v) in o.iter_mut().zip(transpose8(acc)) {
+                // SAFETY: eight floats of the sixteen.
+                unsafe { _mm256_storeu_ps(orow.as_mut_ptr().add(h), v) };
+            }
+        }
+        _mm256_movemask_ps(zero_rows) as u8
+    }
 }
 
 /// [`softmax_panels`] in 512-bit registers (the generic body runs in 256-bit halves on cores
@@ -879,6 +1139,13 @@ mod wide {
     use crate::strided::{sub, sub_mut};
     use core::arch::x86_64::*;
     use core::mem::MaybeUninit;
+
+    /// Queries per block of [`head_lanes`]: the lanes of a 512-bit register.
+    pub(super) const LANES: usize = NR;
+
+    /// The fewest queries a last, partial block of [`head_lanes`] takes; shorter tails run in
+    /// the row groups, which cost in proportion to their rows.
+    pub(super) const LANES_MIN_TAIL: usize = 4;
 
     /// One head of the unmasked fused kernel with 16-wide query, key and value rows, sixteen
     /// queries at a time in the lanes of a register (keys and values read in place, no key

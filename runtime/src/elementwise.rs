@@ -462,14 +462,8 @@ pub fn unary(op: UnOp, x: &[f32], out: &mut [f32]) {
 /// `x[i] = op(x[i])`.
 pub fn unary_inplace(op: UnOp, x: &mut [f32]) {
     if op == UnOp::Gelu {
-        // Sixteen at a time (512-bit registers on AVX-512 builds), the same bits as `gelu`.
-        let (chunks, tail) = x.as_chunks_mut::<16>();
-        for c in chunks {
-            *c = crate::math::gelu16(*c);
-        }
-        for v in tail {
-            *v = gelu(*v);
-        }
+        // In vector registers where the build has them, the same bits as `gelu`.
+        crate::math::gelu_inplace(x);
         return;
     }
     per_unop!(op, |f| {

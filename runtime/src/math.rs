@@ -243,17 +243,41 @@ pub fn gelu16(x: [f32; 16]) -> [f32; 16] {
     wide::gelu16(x)
 }
 
+/// `x[i] = gelu(x[i])` for every element, the bits of [`gelu`]: 32 values at a time (four
+/// independent 256-bit chains on AVX2 builds), then 16, then one by one.
+#[inline]
+pub fn gelu_inplace(x: &mut [f32]) {
+    let (c32, rest) = x.as_chunks_mut::<32>();
+    for c in c32 {
+        *c = wide::gelu32(*c);
+    }
+    let (c16, tail) = rest.as_chunks_mut::<16>();
+    for c in c16 {
+        *c = gelu16(*c);
+    }
+    for v in tail {
+        *v = gelu(*v);
+    }
+}
+
 /// The exact GELU of one value: `0.5·x·(1 + erf(x/√2))`.
 #[inline(always)]
 pub fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + erf(x * core::f32::consts::FRAC_1_SQRT_2))
 }
 
-/// The scalar functions lane by lane, on builds without AVX-512.
-#[cfg(not(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "fma"
+/// The scalar functions lane by lane, on builds without AVX-512 or AVX2 + FMA.
+#[cfg(not(any(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ),
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        target_feature = "fma"
+    )
 )))]
 mod wide {
     #[inline(always)]
@@ -268,6 +292,11 @@ mod wide {
 
     #[inline(always)]
     pub(super) fn gelu16(x: [f32; 16]) -> [f32; 16] {
+        x.map(super::gelu)
+    }
+
+    #[inline(always)]
+    pub(super) fn gelu32(x: [f32; 32]) -> [f32; 32] {
         x.map(super::gelu)
     }
 }
@@ -299,6 +328,20 @@ pub(crate) mod wide {
     pub(super) fn gelu16(x: [f32; 16]) -> [f32; 16] {
         // SAFETY: as above.
         unsafe { gelu16_avx512(x) }
+    }
+
+    #[inline(always)]
+    pub(super) fn gelu32(x: [f32; 32]) -> [f32; 32] {
+        let mut o = [0.0f32; 32];
+        for (d, c) in o
+            .as_chunks_mut::<16>()
+            .0
+            .iter_mut()
+            .zip(x.as_chunks::<16>().0)
+        {
+            *d = gelu16(*c);
+        }
+        o
     }
 
     /// [`super::horner`] on sixteen lanes.
@@ -377,6 +420,141 @@ pub(crate) mod wide {
         // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
         unsafe { _mm512_storeu_ps(o.as_mut_ptr(), g) };
         o
+    }
+}
+
+/// The sixteen-lane functions in 256-bit registers (AVX2 + FMA builds without AVX-512: LLVM
+/// leaves the scalar functions' `vfmadd…ss` steps scalar), each the operations of its scalar
+/// function in their order. Each works on `N` registers at once, every step for all `N`
+/// before the next: one register's chain of dependent steps (about 70 cycles for GELU) is
+/// longer than the out-of-order window of a Zen core's floating-point scheduler reaches, so a
+/// loop of one-register calls ran at its latency, not at the units' rate.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    target_feature = "fma",
+    not(target_feature = "avx512f")
+))]
+pub(crate) mod wide {
+    use super::{C1, C2, ERF_P, ERF_Q, EXP_P, LOG2E, NONPOS_LO, ROUND, SCORE_LO};
+    use core::arch::x86_64::*;
+
+    /// `f` on the `N` eight-lane groups of `x` (`8·N` floats; `M` must be `8·N`).
+    #[inline(always)]
+    fn lanes<const M: usize, const N: usize>(
+        x: [f32; M],
+        f: impl Fn([__m256; N]) -> [__m256; N],
+    ) -> [f32; M] {
+        const { assert!(M == 8 * N) };
+        // SAFETY: this module is compiled only when the build enables AVX2 and FMA; group `i`
+        // is the 8 floats at `8i` of the `8N` of `x` and `o`.
+        unsafe {
+            let v = f(core::array::from_fn(|i| {
+                _mm256_loadu_ps(x.as_ptr().add(8 * i))
+            }));
+            let mut o = [0.0f32; M];
+            for (i, r) in v.iter().enumerate() {
+                _mm256_storeu_ps(o.as_mut_ptr().add(8 * i), *r);
+            }
+            o
+        }
+    }
+
+    #[inline(always)]
+    pub(super) fn exp_nonpos16(x: [f32; 16]) -> [f32; 16] {
+        // SAFETY (each closure): the build enables AVX2 and FMA (cfg above).
+        lanes(x, |v: [__m256; 2]| unsafe { exp_from(v, NONPOS_LO) })
+    }
+
+    #[inline(always)]
+    pub(super) fn exp_score16(x: [f32; 16]) -> [f32; 16] {
+        lanes(x, |v: [__m256; 2]| unsafe { exp_from(v, SCORE_LO) })
+    }
+
+    #[inline(always)]
+    pub(super) fn gelu16(x: [f32; 16]) -> [f32; 16] {
+        lanes(x, |v: [__m256; 2]| unsafe { gelu(v) })
+    }
+
+    #[inline(always)]
+    pub(super) fn gelu32(x: [f32; 32]) -> [f32; 32] {
+        lanes(x, |v: [__m256; 4]| unsafe { gelu(v) })
+    }
+
+    /// `f(a[i], b[i])` for each `i`.
+    #[inline(always)]
+    fn zip<const N: usize>(
+        a: [__m256; N],
+        b: [__m256; N],
+        f: impl Fn(__m256, __m256) -> __m256,
+    ) -> [__m256; N] {
+        core::array::from_fn(|i| f(a[i], b[i]))
+    }
+
+    /// [`super::horner`] on `N` registers.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn horner<const C: usize, const N: usize>(c: &[f32; C], x: [__m256; N]) -> [__m256; N] {
+        let (first, rest) = c.split_first().unwrap_or((&0.0, &[]));
+        rest.iter().fold([_mm256_set1_ps(*first); N], |p, &ci| {
+            zip(p, x, |p, x| _mm256_fmadd_ps(p, x, _mm256_set1_ps(ci)))
+        })
+    }
+
+    /// [`super::exp_score`] of the lanes of `N` registers, for kernels that hold their values
+    /// in registers.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn exp_score_256<const N: usize>(v: [__m256; N]) -> [__m256; N] {
+        exp_from(v, SCORE_LO)
+    }
+
+    /// [`super::exp_nonpos_from`]'s operations, in its order, on `N` registers.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn exp_from<const N: usize>(v: [__m256; N], lo: f32) -> [__m256; N] {
+        let s = _mm256_set1_ps;
+        // `clamp`: vmaxps/vminps return their second operand when either is NaN (and when both
+        // are zeros), so NaN and −0 pass through as in `f32::clamp`.
+        let xc = v.map(|x| _mm256_min_ps(_mm256_setzero_ps(), _mm256_max_ps(s(lo), x)));
+        let t = xc.map(|x| _mm256_fmadd_ps(x, s(LOG2E), s(ROUND)));
+        let kf = t.map(|t| _mm256_sub_ps(t, s(ROUND)));
+        let r1 = zip(kf, xc, |k, x| _mm256_fmadd_ps(k, s(-C1), x));
+        let r = zip(kf, r1, |k, r| _mm256_fmadd_ps(k, s(-C2), r));
+        let p = horner(&EXP_P, r);
+        let r2 = r.map(|r| _mm256_mul_ps(r, r));
+        let y = core::array::from_fn(|i| _mm256_add_ps(_mm256_fmadd_ps(p[i], r2[i], r[i]), s(1.0)));
+        let e = zip(y, t, |y, t| {
+            let bits = _mm256_add_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(127));
+            _mm256_mul_ps(y, _mm256_castsi256_ps(_mm256_slli_epi32::<23>(bits)))
+        });
+        // `x < lo` is false for NaN (ordered compare): NaN lanes keep their NaN.
+        zip(v, e, |x, e| {
+            _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(x, s(lo)), e)
+        })
+    }
+
+    /// [`super::gelu`]'s operations (and [`super::erf`]'s), in their order, on `N` registers.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn gelu<const N: usize>(v: [__m256; N]) -> [__m256; N] {
+        let s = _mm256_set1_ps;
+        let xs = v.map(|x| _mm256_mul_ps(x, s(core::f32::consts::FRAC_1_SQRT_2)));
+        let xc = xs.map(|x| _mm256_min_ps(s(4.0), _mm256_max_ps(s(-4.0), x)));
+        let x2 = xc.map(|x| _mm256_mul_ps(x, x));
+        let p = horner(&ERF_P, x2);
+        let q = horner(&ERF_Q, x2);
+        let num = zip(xc, p, |x, p| _mm256_mul_ps(x, p));
+        let y = zip(num, q, |n, q| _mm256_div_ps(n, q));
+        let y = y.map(|y| _mm256_min_ps(s(1.0), _mm256_max_ps(s(-1.0), y)));
+        // ±1 with the sign of xc where x2 ≥ 16.
+        let one = xc.map(|x| _mm256_or_ps(_mm256_and_ps(x, s(-0.0)), s(1.0)));
+        let e = core::array::from_fn(|i| {
+            _mm256_blendv_ps(y[i], one[i], _mm256_cmp_ps::<_CMP_GE_OQ>(x2[i], s(16.0)))
+        });
+        zip(v, e, |x, e| {
+            _mm256_mul_ps(_mm256_mul_ps(s(0.5), x), _mm256_add_ps(s(1.0), e))
+        })
     }
 }
 
@@ -745,6 +923,26 @@ mod tests {
             f32::INFINITY,
         ];
         check16("gelu16", gelu16, gelu, &extra);
+    }
+
+    #[test]
+    fn gelu_inplace_equals_gelu_element_by_element() {
+        // Lengths that end in each kind of chunk: 32s, a 16, a scalar tail.
+        let mut all = std::vec::Vec::new();
+        sweep(|x| all.push(x));
+        all.extend([0.0, -0.0, 5.656_854, -5.656_855, f32::NAN, f32::INFINITY]);
+        for len in [all.len(), 32 * 7 + 16 + 5, 31, 17, 3] {
+            let x = &all[all.len() - len..];
+            let mut got = x.to_vec();
+            gelu_inplace(&mut got);
+            for (&v, g) in x.iter().zip(got) {
+                let want = gelu(v);
+                assert!(
+                    g.to_bits() == want.to_bits() || (g.is_nan() && want.is_nan()),
+                    "gelu_inplace({v:e}) = {g:e}, gelu {want:e} (length {len})"
+                );
+            }
+        }
     }
 
     #[test]
