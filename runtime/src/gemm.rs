@@ -40,8 +40,10 @@
 //! activation (every tile of [`gemm_packed`] but a residual product with an activation) runs
 //! as one function on `core::arch` AVX-512 intrinsics: the accumulators stay in registers from
 //! the first step to the store, and the bounds are checked once per tile. Its operations are
-//! those of the generic tile, in their order.
-//! `k` is blocked by 256. `A` is read in place, never packed (its `R` rows, sixteen values of
+//! those of the generic tile, in their order. AVX2 + FMA builds without AVX-512 have the same
+//! for one full panel (`R × NR` in two 256-bit halves): two panels at three rows ran 15 %
+//! slower on a Zen core than one at six, which keeps twelve accumulators.
+//! `k` is blocked by 256 (not in the one-function tiles, whose accumulators stay in registers). `A` is read in place, never packed (its `R` rows, sixteen values of
 //! each per block of steps): at the BLInD sizes a tile meets only a few panels, and packing
 //! cost more than it saved. When `B` is larger than 24 KiB and there are several row tiles, the
 //! panels are taken in blocks of at most that size, every row tile passing over one block
@@ -779,6 +781,16 @@ where
         let Some(panel) = panel(p) else {
             return;
         };
+        #[cfg(all(
+            target_arch = "x86_64",
+            target_feature = "avx2",
+            target_feature = "fma",
+            not(target_feature = "avx512f")
+        ))]
+        if avx2::tile(&rows, panel, &dst(p), out) {
+            p += 1;
+            continue;
+        }
         let mut acc = [[0.0f32; NR]; R];
         let mut k0 = 0;
         while k0 < k {
@@ -964,6 +976,111 @@ pub(crate) mod wide {
                 }
                 _mm512_storeu_ps(dst, x0);
                 _mm512_storeu_ps(dst.add(NR), x1);
+            }
+        }
+    }
+}
+
+/// The one-panel tile in 256-bit registers (AVX2 + FMA builds without AVX-512), from the first
+/// step of `k` to the stored result, as the two-panel AVX-512 tile: the accumulators never
+/// leave the registers and every operand's bounds are checked once before the loop (the
+/// generic tile checks them every sixteen steps and reloads its accumulators from memory on
+/// each call, which at the BLInD sizes, 64 steps a tile, cost a fifth of the product). The
+/// multiply-adds and the epilogue's additions are those of [`Micro::run_rows`] and
+/// [`store_tile`], in their order, so the bits are the same.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    target_feature = "fma",
+    not(target_feature = "avx512f")
+))]
+mod avx2 {
+    use super::{Act, Dst, NR, at};
+    use core::arch::x86_64::*;
+
+    /// Runs the tile of `rows` (each as long as the panel) against panel `b` into `out`, as
+    /// [`super::tile_packed`] would, when the panel is full, the epilogue has no activation
+    /// (which [`super::gemm_packed`] applies after the product) and every operand holds what
+    /// the tile reads. `false`, with nothing written, otherwise.
+    #[inline(always)]
+    pub(super) fn tile<const R: usize>(
+        rows: &[&[f32]; R],
+        b: &[[f32; NR]],
+        d: &Dst,
+        out: &mut [f32],
+    ) -> bool {
+        let k = b.len();
+        let ep = d.ep;
+        let fits = |len: usize, s: Option<usize>| {
+            s.and_then(|s| s.checked_add(NR)).is_some_and(|e| e <= len)
+        };
+        let res_at = |r: usize| d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0));
+        let ok = rows.iter().all(|r| r.len() >= k)
+            && ep.act == Act::None
+            && d.c0.checked_add(NR).is_some_and(|e| e <= d.n)
+            && ep.bias.is_none_or(|b| fits(b.len(), Some(d.c0)))
+            && (0..R).all(|r| fits(out.len(), at(r, d.ldo, d.c0)))
+            && ep
+                .residual
+                .is_none_or(|x| (0..R).all(|r| fits(x.len(), res_at(r))));
+        if !ok {
+            return false;
+        }
+        // SAFETY: the build enables AVX2 and FMA (cfg above); every pointer the kernel reads
+        // or writes was checked above to lie inside its slice.
+        unsafe { tile_avx2(rows, b, d, out) };
+        true
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile_avx2<const R: usize>(
+        rows: &[&[f32]; R],
+        b: &[[f32; NR]],
+        d: &Dst,
+        out: &mut [f32],
+    ) {
+        let mut t0 = [_mm256_setzero_ps(); R];
+        let mut t1 = [_mm256_setzero_ps(); R];
+        let a = rows.map(|r| r.as_ptr());
+        for (kk, p) in b.iter().enumerate() {
+            // SAFETY: sixteen floats, eight at 0 and eight at 8.
+            let (v0, v1) = unsafe {
+                (
+                    _mm256_loadu_ps(p.as_ptr()),
+                    _mm256_loadu_ps(p.as_ptr().add(8)),
+                )
+            };
+            for ((x0, x1), ar) in t0.iter_mut().zip(t1.iter_mut()).zip(&a) {
+                // SAFETY: `kk <` the panel's length `≤` the row's length.
+                let x = _mm256_set1_ps(unsafe { *ar.add(kk) });
+                *x0 = _mm256_fmadd_ps(x, v0, *x0);
+                *x1 = _mm256_fmadd_ps(x, v1, *x1);
+            }
+        }
+        let ep = d.ep;
+        let o = out.as_mut_ptr();
+        for (r, (x0, x1)) in t0.into_iter().zip(t1).enumerate() {
+            let (mut x0, mut x1) = (x0, x1);
+            // SAFETY (all loads and stores below): offsets checked by `tile`.
+            unsafe {
+                if let Some(b) = ep.bias {
+                    let b = b.as_ptr().add(d.c0);
+                    x0 = _mm256_add_ps(x0, _mm256_loadu_ps(b));
+                    x1 = _mm256_add_ps(x1, _mm256_loadu_ps(b.add(8)));
+                }
+                if let Some(res) = ep.residual {
+                    let x = res.as_ptr().add((d.row0 + r) * d.n + d.c0);
+                    x0 = _mm256_add_ps(x0, _mm256_loadu_ps(x));
+                    x1 = _mm256_add_ps(x1, _mm256_loadu_ps(x.add(8)));
+                }
+                let dst = o.add(r * d.ldo + d.c0);
+                if ep.accumulate {
+                    x0 = _mm256_add_ps(x0, _mm256_loadu_ps(dst));
+                    x1 = _mm256_add_ps(x1, _mm256_loadu_ps(dst.add(8)));
+                }
+                _mm256_storeu_ps(dst, x0);
+                _mm256_storeu_ps(dst.add(8), x1);
             }
         }
     }
