@@ -81,6 +81,15 @@ pub fn layer_norm_stats(
         wide::layer_norm_rows(x, scale, bias, out, [mean, inv_std], rows, cols, epsilon);
         return;
     }
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        not(target_feature = "avx512f")
+    ))]
+    if cols.is_multiple_of(16) {
+        avx2::layer_norm_rows(x, scale, bias, out, [mean, inv_std], rows, cols, epsilon);
+        return;
+    }
     layer_norm_generic(x, scale, bias, out, [mean, inv_std], rows, cols, epsilon);
 }
 
@@ -454,6 +463,209 @@ pub(crate) mod wide {
                     y = _mm512_add_ps(y, _mm512_loadu_ps(b.as_ptr().add(16 * c)));
                 }
                 _mm512_storeu_ps(o.as_mut_ptr(), y);
+            }
+        }
+    }
+}
+
+/// [`layer_norm_stats`] in 256-bit registers (AVX2 builds without AVX-512; LLVM's code for the
+/// generic body took about 1.2 ns per element on a Zen core): each row's sixteen lane sums as
+/// two registers (lanes 0–7 and 8–15), folded in [`tree16`]'s pairs (the two registers, then
+/// the 128-bit halves, then within them), every other step as the generic body's.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    not(target_feature = "avx512f")
+))]
+mod avx2 {
+    use core::arch::x86_64::*;
+
+    /// Rows of [`stats8`], one per lane.
+    const WIDE: usize = 8;
+
+    /// The rows of [`super::layer_norm_stats`] when `cols` is a multiple of 16 (checked
+    /// contract as there; a row past the end of `x` or `out` is not normalised).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(super) fn layer_norm_rows(
+        x: &[f32],
+        scale: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+        [mut mean, mut inv_std]: [Option<&mut [f32]>; 2],
+        rows: usize,
+        cols: usize,
+        epsilon: f32,
+    ) {
+        let scale = scale.filter(|s| s.len() >= cols);
+        let bias = bias.filter(|b| b.len() >= cols);
+        let rows = rows.min(x.len() / cols).min(out.len() / cols);
+        let mut at = 0;
+        let (x, out) = (&x[..rows * cols], &mut out[..rows * cols]);
+        // Eight rows at a time, one per lane ([`stats8`]), then the rest side by side.
+        let wide_rows = rows / WIDE * WIDE;
+        let (xw, xn) = x.split_at(wide_rows * cols);
+        let (ow, on) = out.split_at_mut(wide_rows * cols);
+        let groups = xw
+            .chunks_exact(WIDE * cols)
+            .zip(ow.chunks_exact_mut(WIDE * cols))
+            .map(|(xg, og)| (xg, og, true))
+            .chain(
+                xn.chunks(WIDE * cols)
+                    .zip(on.chunks_mut(WIDE * cols))
+                    .map(|(xg, og)| (xg, og, false)),
+            );
+        for (xg, og, wide) in groups {
+            let mut xs: [&[[f32; 16]]; WIDE] = [&[]; WIDE];
+            for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
+                *xr = row.as_chunks::<16>().0;
+            }
+            let nr = xg.len() / cols;
+            // SAFETY: this module is compiled only when the build enables AVX2.
+            let (mu, is) = unsafe {
+                if wide {
+                    stats8(&xs, cols as f32, epsilon)
+                } else {
+                    stats(&xs, nr, cols as f32, epsilon)
+                }
+            };
+            for (r, or) in og.chunks_exact_mut(cols).enumerate() {
+                // SAFETY: as above; `or` has `cols` elements, `scale` and `bias` at least as
+                // many (filtered above).
+                unsafe { normalise(xs[r], mu[r], is[r], scale, bias, or) };
+                if let Some(mo) = mean.as_deref_mut().and_then(|mo| mo.get_mut(at)) {
+                    *mo = mu[r];
+                }
+                if let Some(so) = inv_std.as_deref_mut().and_then(|so| so.get_mut(at)) {
+                    *so = is[r];
+                }
+                at += 1;
+            }
+        }
+    }
+
+    /// [`super::tree16`] with `+` of the sixteen lanes `lo` (0–7) and `hi` (8–15).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn sum16(lo: __m256, hi: __m256) -> f32 {
+        let l8 = _mm256_add_ps(lo, hi);
+        let l4 = _mm_add_ps(_mm256_castps256_ps128(l8), _mm256_extractf128_ps::<1>(l8));
+        let l2 = _mm_add_ps(l4, _mm_movehl_ps(l4, l4));
+        let l1 = _mm_add_ss(l2, _mm_shuffle_ps::<0b01>(l2, l2));
+        _mm_cvtss_f32(l1)
+    }
+
+    /// The lane sums of `f` over a row's chunks: `(lanes 0–7, lanes 8–15)`, each lane in
+    /// ascending chunk order from +0.
+    #[inline(always)]
+    fn lanes(xr: &[[f32; 16]], f: impl Fn(__m256) -> __m256) -> (__m256, __m256) {
+        // SAFETY: the build enables AVX2 (module cfg); each load reads eight floats of a
+        // sixteen-float chunk.
+        unsafe {
+            xr.iter()
+                .fold((_mm256_setzero_ps(), _mm256_setzero_ps()), |(lo, hi), c| {
+                    (
+                        _mm256_add_ps(lo, f(_mm256_loadu_ps(c.as_ptr()))),
+                        _mm256_add_ps(hi, f(_mm256_loadu_ps(c.as_ptr().add(8)))),
+                    )
+                })
+        }
+    }
+
+    /// [`stats`] of eight rows, one per lane: each row's lane sums as there, folded by the
+    /// pairs of [`sum16`] across the rows at once (the two registers added, the eight rows'
+    /// results transposed, then lanes `l` and `l + 4`, `+ 2`, `+ 1`), and the divisions and
+    /// square roots of all eight rows in one instruction each (IEEE-exact, as the scalar
+    /// ones).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn stats8(xs: &[&[[f32; 16]]; WIDE], n: f32, epsilon: f32) -> ([f32; WIDE], [f32; WIDE]) {
+        let fold = |l: [__m256; WIDE]| {
+            // SAFETY: the build enables AVX2 (module cfg).
+            let t = unsafe { crate::gemm::avx2::transpose8(l) };
+            let w4: [__m256; 4] = core::array::from_fn(|i| _mm256_add_ps(t[i], t[i + 4]));
+            let w2 = [_mm256_add_ps(w4[0], w4[2]), _mm256_add_ps(w4[1], w4[3])];
+            _mm256_add_ps(w2[0], w2[1])
+        };
+        let nv = _mm256_set1_ps(n);
+        let sums: [__m256; WIDE] = core::array::from_fn(|r| {
+            let (lo, hi) = lanes(xs[r], |v| v);
+            _mm256_add_ps(lo, hi)
+        });
+        let mv = _mm256_div_ps(fold(sums), nv);
+        let mut mu = [0.0f32; WIDE];
+        // SAFETY: eight floats.
+        unsafe { _mm256_storeu_ps(mu.as_mut_ptr(), mv) };
+        let sq: [__m256; WIDE] = core::array::from_fn(|r| {
+            let m = _mm256_set1_ps(mu[r]);
+            let (lo, hi) = lanes(xs[r], |v| {
+                let d = _mm256_sub_ps(v, m);
+                _mm256_mul_ps(d, d)
+            });
+            _mm256_add_ps(lo, hi)
+        });
+        let var = _mm256_div_ps(fold(sq), nv);
+        let sd = _mm256_sqrt_ps(_mm256_add_ps(var, _mm256_set1_ps(epsilon)));
+        let mut is = [0.0f32; WIDE];
+        // SAFETY: eight floats.
+        unsafe { _mm256_storeu_ps(is.as_mut_ptr(), _mm256_div_ps(_mm256_set1_ps(1.0), sd)) };
+        (mu, is)
+    }
+
+    /// Mean and `1 / sqrt(var + epsilon)` of the first `nr` rows, each step for every row
+    /// before the next.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn stats<const R: usize>(
+        xs: &[&[[f32; 16]]; R],
+        nr: usize,
+        n: f32,
+        epsilon: f32,
+    ) -> ([f32; R], [f32; R]) {
+        let mut mu = [0.0f32; R];
+        for (m, xr) in mu.iter_mut().zip(xs).take(nr) {
+            let (lo, hi) = lanes(xr, |v| v);
+            *m = sum16(lo, hi) / n;
+        }
+        let mut is = [0.0f32; R];
+        for ((i, xr), &m) in is.iter_mut().zip(xs).zip(&mu).take(nr) {
+            let mv = _mm256_set1_ps(m);
+            let (lo, hi) = lanes(xr, |v| {
+                let d = _mm256_sub_ps(v, mv);
+                _mm256_mul_ps(d, d)
+            });
+            let var = sum16(lo, hi) / n;
+            *i = 1.0 / crate::math::sqrtf(var + epsilon);
+        }
+        (mu, is)
+    }
+
+    /// `out = (x − mean) · inv_std (· scale) (+ bias)`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn normalise(
+        xr: &[[f32; 16]],
+        m: f32,
+        i: f32,
+        scale: Option<&[f32]>,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let (mv, iv) = (_mm256_set1_ps(m), _mm256_set1_ps(i));
+        let halves = out.as_chunks_mut::<8>().0.iter_mut();
+        let xh = xr.iter().flat_map(|c| c.as_chunks::<8>().0);
+        for (h, (o, xc)) in halves.zip(xh).enumerate() {
+            // SAFETY: `xc` and `o` are eight floats; `scale` and `bias` hold column half `h`
+            // (their length is at least the row's, checked by the caller).
+            unsafe {
+                let mut y = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(xc.as_ptr()), mv), iv);
+                if let Some(s) = scale {
+                    y = _mm256_mul_ps(y, _mm256_loadu_ps(s.as_ptr().add(8 * h)));
+                }
+                if let Some(b) = bias {
+                    y = _mm256_add_ps(y, _mm256_loadu_ps(b.as_ptr().add(8 * h)));
+                }
+                _mm256_storeu_ps(o.as_mut_ptr(), y);
             }
         }
     }
