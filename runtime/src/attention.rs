@@ -601,7 +601,7 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         } else {
             d.q_len - tail
         };
-        if !wide::head_lanes(hd, a, first, out, ol) {
+        if !head_lanes::<{ wide::LANES }>(hd, a, first, out, ol, wide::block_lanes) {
             return false;
         }
         if first == d.q_len {
@@ -642,6 +642,86 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         }
     }
     ok
+}
+
+/// One head of the unmasked fused kernel with 16-wide query, key and value rows, `L`
+/// queries at a time in the lanes of a register (sixteen with AVX-512, eight with AVX2;
+/// `block` is the SIMD module's `block_lanes`) (keys and values read in place, no key
+/// transpose, no reductions across lanes): `Q` transposed per block, `sᵀ[j] = Σ_c k[j][c] ·
+/// qᵀ[c]`, the softmax of [`super::softmax_panels`] down the keys (its maximum and its sum
+/// in the lane order of the row layout, replayed key by key), `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`,
+/// transposed back. Every query sees the operations of [`super::row_at_a_time`] in their
+/// order. `false` when an operand is too short.
+#[cfg(any(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ),
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        target_feature = "fma"
+    )
+))]
+#[inline(always)]
+fn head_lanes<const L: usize>(
+    hd: &Head,
+    a: &FusedArgs,
+    q_end: usize,
+    out: &mut [f32],
+    ol: Layout,
+    block: impl Fn(&[&[f32]; L], &[&[f32; NR]], &[&[f32; NR]], f32, &mut [[f32; NR]; L]) -> u32,
+) -> bool {
+    let d = a.d;
+    let n = d.kv_len.min(FUSED_MAX);
+    // The first `n` entries are written, and only they are read (filling all `FUSED_MAX`
+    // took a seventh of a ten-key head).
+    let mut key_rows = [const { core::mem::MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
+    let mut val_rows = [const { core::mem::MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
+    for j in 0..n {
+        let (Some(k), Some(v)) = (
+            sub(hd.kh, j.wrapping_mul(hd.kl.row), NR).and_then(|x| x.first_chunk::<NR>()),
+            sub(hd.vh, j.wrapping_mul(hd.vl.row), NR).and_then(|x| x.first_chunk::<NR>()),
+        ) else {
+            return false;
+        };
+        key_rows[j].write(k);
+        val_rows[j].write(v);
+    }
+    // SAFETY: the loop wrote entries `0..n` (`n ≤ FUSED_MAX`) of both, and
+    // `MaybeUninit<T>` has the layout of `T`.
+    let (keys, vals): (&[&[f32; NR]], &[&[f32; NR]]) = unsafe {
+        (
+            core::slice::from_raw_parts(key_rows.as_ptr().cast(), n),
+            core::slice::from_raw_parts(val_rows.as_ptr().cast(), n),
+        )
+    };
+    let mut q0 = 0;
+    while q0 < q_end {
+        let nq = (q_end - q0).min(L);
+        let mut rows: [&[f32]; L] = [&[]; L];
+        for (i, row) in rows.iter_mut().enumerate().take(nq) {
+            let Some(x) = sub(a.q, a.ql.at(hd.b, hd.h, q0 + i), NR) else {
+                return false;
+            };
+            *row = x;
+        }
+        let mut o = [[0.0f32; NR]; L];
+        let zero = block(&rows, keys, vals, a.scale, &mut o);
+        for (i, orow) in o.iter().enumerate().take(nq) {
+            let Some(dst) = sub_mut(out, ol.at(hd.b, hd.h, q0 + i), NR) else {
+                return false;
+            };
+            if zero & (1 << i) != 0 {
+                dst.fill(0.0);
+            } else {
+                dst.copy_from_slice(orow);
+            }
+        }
+        q0 += nq;
+    }
+    true
 }
 
 /// Query rows `i0..i0 + R` of one head; `false` when an operand is too short.
@@ -887,10 +967,9 @@ mod wide {
 ))]
 mod wide {
     pub(super) use super::softmax_panels;
-    use super::{FUSED_MAX, FusedArgs, Head, Layout, NR};
+    use super::{FUSED_MAX, NR};
     use crate::gemm::avx2::transpose8;
     use crate::math::wide::exp_score_256;
-    use crate::strided::{sub, sub_mut};
     use core::arch::x86_64::*;
     use core::mem::MaybeUninit;
 
@@ -901,66 +980,17 @@ mod wide {
     /// the row groups, which cost in proportion to their rows.
     pub(super) const LANES_MIN_TAIL: usize = 4;
 
-    /// One head of the unmasked fused kernel with 16-wide query, key and value rows, eight
-    /// queries at a time in the lanes of a register: the kernel of the AVX-512 module (see
-    /// there), every query seeing the operations of [`super::row_at_a_time`] in their order.
-    /// `false` when an operand is too short.
+    /// [`block`] for [`super::head_lanes`].
     #[inline(always)]
-    pub(super) fn head_lanes(
-        hd: &Head,
-        a: &FusedArgs,
-        q_end: usize,
-        out: &mut [f32],
-        ol: Layout,
-    ) -> bool {
-        let d = a.d;
-        let n = d.kv_len.min(FUSED_MAX);
-        let mut key_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
-        let mut val_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
-        for j in 0..n {
-            let (Some(k), Some(v)) = (
-                sub(hd.kh, j.wrapping_mul(hd.kl.row), NR).and_then(|x| x.first_chunk::<NR>()),
-                sub(hd.vh, j.wrapping_mul(hd.vl.row), NR).and_then(|x| x.first_chunk::<NR>()),
-            ) else {
-                return false;
-            };
-            key_rows[j].write(k);
-            val_rows[j].write(v);
-        }
-        // SAFETY: the loop wrote entries `0..n` (`n ≤ FUSED_MAX`) of both, and
-        // `MaybeUninit<T>` has the layout of `T`.
-        let (keys, vals): (&[&[f32; NR]], &[&[f32; NR]]) = unsafe {
-            (
-                core::slice::from_raw_parts(key_rows.as_ptr().cast(), n),
-                core::slice::from_raw_parts(val_rows.as_ptr().cast(), n),
-            )
-        };
-        let mut q0 = 0;
-        while q0 < q_end {
-            let nq = (q_end - q0).min(LANES);
-            let mut rows: [&[f32]; LANES] = [&[]; LANES];
-            for (i, row) in rows.iter_mut().enumerate().take(nq) {
-                let Some(x) = sub(a.q, a.ql.at(hd.b, hd.h, q0 + i), NR) else {
-                    return false;
-                };
-                *row = x;
-            }
-            let mut o = [[0.0f32; NR]; LANES];
-            // SAFETY: this module is compiled only when the build enables AVX2 and FMA.
-            let zero = unsafe { block(&rows, keys, vals, a.scale, &mut o) };
-            for (i, orow) in o.iter().enumerate().take(nq) {
-                let Some(dst) = sub_mut(out, ol.at(hd.b, hd.h, q0 + i), NR) else {
-                    return false;
-                };
-                if zero & (1 << i) != 0 {
-                    dst.fill(0.0);
-                } else {
-                    dst.copy_from_slice(orow);
-                }
-            }
-            q0 += nq;
-        }
-        true
+    pub(super) fn block_lanes(
+        rows: &[&[f32]; LANES],
+        keys: &[&[f32; NR]],
+        vals: &[&[f32; NR]],
+        scale: f32,
+        o: &mut [[f32; NR]; LANES],
+    ) -> u32 {
+        // SAFETY: this module is compiled only when the build enables AVX2 and FMA.
+        u32::from(unsafe { block(rows, keys, vals, scale, o) })
     }
 
     /// [`crate::norm::tree16`]'s pairing on sixteen registers standing for the lanes of the
@@ -1100,11 +1130,10 @@ mod wide {
     target_feature = "fma"
 ))]
 mod wide {
-    use super::{FUSED_MAX, FUSED_PANELS, FusedArgs, Head, Layout, NR};
+    use super::{FUSED_PANELS, NR};
     use crate::gemm::wide::transpose16_avx512;
     use crate::math::wide::exp_score_512;
     use crate::norm::wide::tree16 as tree;
-    use crate::strided::{sub, sub_mut};
     use core::arch::x86_64::*;
     use core::mem::MaybeUninit;
 
@@ -1115,71 +1144,17 @@ mod wide {
     /// the row groups, which cost in proportion to their rows.
     pub(super) const LANES_MIN_TAIL: usize = 4;
 
-    /// One head of the unmasked fused kernel with 16-wide query, key and value rows, sixteen
-    /// queries at a time in the lanes of a register (keys and values read in place, no key
-    /// transpose, no reductions across lanes): `Q` transposed per block, `sᵀ[j] = Σ_c k[j][c] ·
-    /// qᵀ[c]`, the softmax of [`super::softmax_panels`] down the keys (its maximum and its sum
-    /// in the lane order of the row layout, replayed key by key), `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`,
-    /// transposed back. Every query sees the operations of [`super::row_at_a_time`] in their
-    /// order. `false` when an operand is too short.
+    /// [`block`] for [`super::head_lanes`].
     #[inline(always)]
-    pub(super) fn head_lanes(
-        hd: &Head,
-        a: &FusedArgs,
-        q_end: usize,
-        out: &mut [f32],
-        ol: Layout,
-    ) -> bool {
-        let d = a.d;
-        let n = d.kv_len.min(FUSED_MAX);
-        // The first `n` entries are written, and only they are read (filling all `FUSED_MAX`
-        // took a seventh of a ten-key head).
-        let mut key_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
-        let mut val_rows = [const { MaybeUninit::<&[f32; NR]>::uninit() }; FUSED_MAX];
-        for j in 0..n {
-            let (Some(k), Some(v)) = (
-                sub(hd.kh, j.wrapping_mul(hd.kl.row), NR).and_then(|x| x.first_chunk::<NR>()),
-                sub(hd.vh, j.wrapping_mul(hd.vl.row), NR).and_then(|x| x.first_chunk::<NR>()),
-            ) else {
-                return false;
-            };
-            key_rows[j].write(k);
-            val_rows[j].write(v);
-        }
-        // SAFETY: the loop wrote entries `0..n` (`n ≤ FUSED_MAX`) of both, and
-        // `MaybeUninit<T>` has the layout of `T`.
-        let (keys, vals): (&[&[f32; NR]], &[&[f32; NR]]) = unsafe {
-            (
-                core::slice::from_raw_parts(key_rows.as_ptr().cast(), n),
-                core::slice::from_raw_parts(val_rows.as_ptr().cast(), n),
-            )
-        };
-        let mut q0 = 0;
-        while q0 < q_end {
-            let nq = (q_end - q0).min(NR);
-            let mut rows: [&[f32]; NR] = [&[]; NR];
-            for (i, row) in rows.iter_mut().enumerate().take(nq) {
-                let Some(x) = sub(a.q, a.ql.at(hd.b, hd.h, q0 + i), NR) else {
-                    return false;
-                };
-                *row = x;
-            }
-            let mut o = [[0.0f32; NR]; NR];
-            // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
-            let zero = unsafe { block(&rows, keys, vals, a.scale, &mut o) };
-            for (i, orow) in o.iter().enumerate().take(nq) {
-                let Some(dst) = sub_mut(out, ol.at(hd.b, hd.h, q0 + i), NR) else {
-                    return false;
-                };
-                if zero & (1 << i) != 0 {
-                    dst.fill(0.0);
-                } else {
-                    dst.copy_from_slice(orow);
-                }
-            }
-            q0 += nq;
-        }
-        true
+    pub(super) fn block_lanes(
+        rows: &[&[f32]; LANES],
+        keys: &[&[f32; NR]],
+        vals: &[&[f32; NR]],
+        scale: f32,
+        o: &mut [[f32; NR]; LANES],
+    ) -> u32 {
+        // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
+        u32::from(unsafe { block(rows, keys, vals, scale, o) })
     }
 
     /// [`crate::norm::tree16`]'s pairing on sixteen registers standing for the lanes of the

@@ -819,7 +819,7 @@ where
     target_feature = "fma"
 ))]
 pub(crate) mod wide {
-    use super::{Act, Dst, NR, at};
+    use super::{Dst, NR};
     use core::arch::x86_64::*;
 
     /// Columns of a two-panel tile.
@@ -908,22 +908,7 @@ pub(crate) mod wide {
         d: &Dst,
         out: &mut [f32],
     ) -> bool {
-        let k = b0.len();
-        let ep = d.ep;
-        let fits = |len: usize, s: Option<usize>| {
-            s.and_then(|s| s.checked_add(W)).is_some_and(|e| e <= len)
-        };
-        let res_at = |r: usize| d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0));
-        let ok = b1.len() == k
-            && rows.iter().all(|r| r.len() >= k)
-            && ep.act == Act::None
-            && d.c0.checked_add(W).is_some_and(|e| e <= d.n)
-            && ep.bias.is_none_or(|b| fits(b.len(), Some(d.c0)))
-            && (0..R).all(|r| fits(out.len(), at(r, d.ldo, d.c0)))
-            && ep
-                .residual
-                .is_none_or(|x| (0..R).all(|r| fits(x.len(), res_at(r))));
-        if !ok {
+        if b1.len() != b0.len() || !super::tile_fits(rows, b0.len(), d, out.len(), W) {
             return false;
         }
         // SAFETY: the build enables AVX-512F and FMA (cfg above); every pointer the kernel
@@ -995,7 +980,7 @@ pub(crate) mod wide {
     not(target_feature = "avx512f")
 ))]
 pub(crate) mod avx2 {
-    use super::{Act, Dst, NR, at};
+    use super::{Dst, NR};
     use core::arch::x86_64::*;
 
     /// The transpose of an 8 × 8 block held as eight rows.
@@ -1042,21 +1027,7 @@ pub(crate) mod avx2 {
         d: &Dst,
         out: &mut [f32],
     ) -> bool {
-        let k = b.len();
-        let ep = d.ep;
-        let fits = |len: usize, s: Option<usize>| {
-            s.and_then(|s| s.checked_add(NR)).is_some_and(|e| e <= len)
-        };
-        let res_at = |r: usize| d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0));
-        let ok = rows.iter().all(|r| r.len() >= k)
-            && ep.act == Act::None
-            && d.c0.checked_add(NR).is_some_and(|e| e <= d.n)
-            && ep.bias.is_none_or(|b| fits(b.len(), Some(d.c0)))
-            && (0..R).all(|r| fits(out.len(), at(r, d.ldo, d.c0)))
-            && ep
-                .residual
-                .is_none_or(|x| (0..R).all(|r| fits(x.len(), res_at(r))));
-        if !ok {
+        if !super::tile_fits(rows, b.len(), d, out.len(), NR) {
             return false;
         }
         // SAFETY: the build enables AVX2 and FMA (cfg above); every pointer the kernel reads
@@ -1117,6 +1088,42 @@ pub(crate) mod avx2 {
             }
         }
     }
+}
+
+/// Whether a one-function tile (`wide::tile2`, `avx2::tile`) of `R` rows and `w` columns can
+/// run at `d`: every row holds `k` values, the epilogue has no activation, the columns lie
+/// inside `n`, and the bias, the output and the residual hold what the tile reads and writes.
+#[cfg(any(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ),
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        target_feature = "fma"
+    )
+))]
+fn tile_fits<const R: usize>(
+    rows: &[&[f32]; R],
+    k: usize,
+    d: &Dst,
+    out_len: usize,
+    w: usize,
+) -> bool {
+    let ep = d.ep;
+    let fits =
+        |len: usize, s: Option<usize>| s.and_then(|s| s.checked_add(w)).is_some_and(|e| e <= len);
+    let res_at = |r: usize| d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0));
+    rows.iter().all(|r| r.len() >= k)
+        && ep.act == Act::None
+        && d.c0.checked_add(w).is_some_and(|e| e <= d.n)
+        && ep.bias.is_none_or(|b| fits(b.len(), Some(d.c0)))
+        && (0..R).all(|r| fits(out_len, at(r, d.ldo, d.c0)))
+        && ep
+            .residual
+            .is_none_or(|x| (0..R).all(|r| fits(x.len(), res_at(r))))
 }
 
 /// Where a tile goes: rows `row0..` (global index, for the residual), columns `c0..c0 + NR`
