@@ -4,9 +4,9 @@
 //! runs `Q·Kᵀ` as register tiles, the softmax on the group's scores in a small stack buffer
 //! (whole vectors, all rows step by step) and `P·V` as register tiles, with no pass through the
 //! scratch. On AVX-512 builds, unmasked heads with 16-wide rows (BLInD's) instead put sixteen
-//! queries in the lanes of a register (eight on AVX2 + FMA builds): the scores of a key are one vector, the softmax runs
-//! down the keys with no reduction across lanes, keys and values are read in place, and only
-//! the query and output blocks are transposed. Longer heads run
+//! queries in the lanes of a register (eight on AVX2 + FMA builds): the scores of a key are
+//! one vector, the softmax runs down the keys with no reduction across lanes, keys and values
+//! are read in place, and only the query and output blocks are transposed. Longer heads run
 //! `Q·Kᵀ` and `P·V` as register-blocked products over a group of query rows held in the
 //! scratch, the masked softmax row by row in between. Both give the bits of the plain
 //! row-at-a-time loop (the tests compare them).
@@ -645,13 +645,13 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
 }
 
 /// One head of the unmasked fused kernel with 16-wide query, key and value rows, `L`
-/// queries at a time in the lanes of a register (sixteen with AVX-512, eight with AVX2;
-/// `block` is the SIMD module's `block_lanes`) (keys and values read in place, no key
+/// queries at a time in the lanes of a register: sixteen with AVX-512, eight with AVX2,
+/// `block` being the SIMD module's `block_lanes`. Keys and values are read in place (no key
 /// transpose, no reductions across lanes): `Q` transposed per block, `sᵀ[j] = Σ_c k[j][c] ·
-/// qᵀ[c]`, the softmax of [`super::softmax_panels`] down the keys (its maximum and its sum
-/// in the lane order of the row layout, replayed key by key), `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`,
-/// transposed back. Every query sees the operations of [`super::row_at_a_time`] in their
-/// order. `false` when an operand is too short.
+/// qᵀ[c]`, the softmax of [`softmax_panels`] down the keys (its maximum and its sum in the
+/// lane order of the row layout, replayed key by key), `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`,
+/// transposed back. Every query sees the operations of [`row_at_a_time`] in their order.
+/// `false` when an operand is too short.
 #[cfg(any(
     all(
         target_arch = "x86_64",

@@ -43,9 +43,10 @@
 //! those of the generic tile, in their order. AVX2 + FMA builds without AVX-512 have the same
 //! for one full panel (`R × NR` in two 256-bit halves): two panels at three rows ran 15 %
 //! slower on a Zen core than one at six, which keeps twelve accumulators.
-//! `k` is blocked by 256 (not in the one-function tiles, whose accumulators stay in registers). `A` is read in place, never packed (its `R` rows, sixteen values of
-//! each per block of steps): at the BLInD sizes a tile meets only a few panels, and packing
-//! cost more than it saved. When `B` is larger than 24 KiB and there are several row tiles, the
+//! `k` is blocked by 256 (not in the one-function tiles, whose accumulators stay in
+//! registers). `A` is read in place, never packed (its `R` rows, sixteen values of each per
+//! block of steps): at the BLInD sizes a tile meets only a few panels, and packing cost more
+//! than it saved. When `B` is larger than 24 KiB and there are several row tiles, the
 //! panels are taken in blocks of at most that size, every row tile passing over one block
 //! before the next, so that the block stays in the L1 data cache.
 
