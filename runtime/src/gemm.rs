@@ -41,8 +41,8 @@
 //! as one function on `core::arch` AVX-512 intrinsics: the accumulators stay in registers from
 //! the first step to the store, and the bounds are checked once per tile. Its operations are
 //! those of the generic tile, in their order. AVX2 + FMA builds without AVX-512 have the same
-//! for one full panel (`R × NR` in two 256-bit halves): two panels at three rows ran 15 %
-//! slower on a Zen core than one at six, which keeps twelve accumulators.
+//! for one full panel (`R × NR` in two 256-bit halves, six rows: twelve accumulators; two
+//! panels at three rows were slower on a Zen 1 core).
 //! `k` is blocked by 256 (not in the one-function tiles, whose accumulators stay in
 //! registers). `A` is read in place, never packed (its `R` rows, sixteen values of each per
 //! block of steps): at the BLInD sizes a tile meets only a few panels, and packing cost more
@@ -971,7 +971,7 @@ pub(crate) mod wide {
 /// step of `k` to the stored result, as the two-panel AVX-512 tile: the accumulators never
 /// leave the registers and every operand's bounds are checked once before the loop (the
 /// generic tile checks them every sixteen steps and reloads its accumulators from memory on
-/// each call, which at the BLInD sizes, 64 steps a tile, cost a fifth of the product). The
+/// each call, a cost that counts at the BLInD sizes, 64 steps a tile). The
 /// multiply-adds and the epilogue's additions are those of [`Micro::run_rows`] and
 /// [`store_tile`], in their order, so the bits are the same.
 #[cfg(all(

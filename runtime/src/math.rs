@@ -426,8 +426,7 @@ pub(crate) mod wide {
 /// The sixteen-lane functions in 256-bit registers (AVX2 + FMA builds without AVX-512, where
 /// the lane-by-lane `map` compiles to an out-of-line call per sixteen values), each the
 /// operations of its scalar function in their order, on `N` registers at once (every step
-/// for all `N` before the next, independent chains side by side). Measured on a Zen 1 core:
-/// GELU of 37 × 256 values 21 → 17 µs, the attention's softmax a part of its 1.4× gain.
+/// for all `N` before the next, independent chains side by side).
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx2",

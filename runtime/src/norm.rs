@@ -468,8 +468,8 @@ pub(crate) mod wide {
     }
 }
 
-/// [`layer_norm_stats`] in 256-bit registers (AVX2 builds without AVX-512; LLVM's code for the
-/// generic body took about 1.2 ns per element on a Zen core): each row's sixteen lane sums as
+/// [`layer_norm_stats`] in 256-bit registers (AVX2 builds without AVX-512, where LLVM's code
+/// for the generic body runs one row's statistics at a time): each row's sixteen lane sums as
 /// two registers (lanes 0–7 and 8–15), folded in [`tree16`]'s pairs (the two registers, then
 /// the 128-bit halves, then within them), every other step as the generic body's.
 #[cfg(all(
