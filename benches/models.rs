@@ -1,5 +1,6 @@
-//! Latency of the compiled BLInD graphs and pipelines in f32 and int8, of the reference
-//! interpreter on the same graphs, and this core's f32 FMA and int8 dot-product peaks.
+//! Latency of the compiled BLInD graphs and pipelines in f32 and int8, of tract and of the
+//! reference interpreter on the same graphs, and this core's f32 FMA and int8 dot-product
+//! peaks.
 //!
 //! `cargo bench --bench models` (add `-- --quick` for a faster, rougher run);
 //! `scripts/bench-report.sh` runs it next to onnxruntime and turns criterion's JSON
@@ -9,6 +10,11 @@
 //! With `BENCH_WORK_JSON=FILE` the bench also writes each case's FLOPs and the part of them
 //! done in int8 GEMMs (the generated `INT8_OPS` consts), which the report's int8 Orin estimate
 //! needs.
+
+// `tests/tract.rs` uses the rest of the module (the outputs, for the golden check).
+#[allow(dead_code)]
+#[path = "../tests/support/tract.rs"]
+mod tract;
 
 use std::hint::black_box;
 use std::path::PathBuf;
@@ -356,6 +362,69 @@ fn interpreter(c: &mut Criterion) {
     g.finish();
 }
 
+/// tract (`tract-onnx`, its optimised plan; see `tests/support/tract.rs`) on the same ONNX
+/// files and golden inputs. Like onnxruntime it runs the whole flow graph per Euler step (the
+/// cross-attention keys and values included) with the Euler update outside, so its flow
+/// pipeline's FLOPs are the encoder's plus 10 × the flow head's.
+fn tract(c: &mut Criterion) {
+    let load = |graph: &str| {
+        let plan = tract::load(&model_path(&format!("models/blind/{graph}.onnx")))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let inputs = plan
+            .inputs_of(&golden(graph))
+            .unwrap_or_else(|e| panic!("{graph}: {e}"));
+        (plan, inputs)
+    };
+    let (enc, enc_in) = load("encoder");
+    let (ar, ar_in) = load("ar_head");
+    let (flow, flow_in) = load("flow_head");
+    let flops = |graph: &str| passes::flops(&optimized(graph));
+    let (enc_f, ar_f, flow_f) = (flops("encoder"), flops("ar_head"), flops("flow_head"));
+
+    let mut g = group(c, "tract");
+    g.throughput(Throughput::Elements(enc_f));
+    g.bench_function("encoder", |b| b.iter(|| enc.run(enc_in.clone())));
+    g.throughput(Throughput::Elements(ar_f));
+    g.bench_function("ar_head", |b| b.iter(|| ar.run(ar_in.clone())));
+    g.throughput(Throughput::Elements(flow_f));
+    g.bench_function("flow_step", |b| b.iter(|| flow.run(flow_in.clone())));
+
+    let ar_tokens = ar.input("tokens");
+    g.throughput(Throughput::Elements(enc_f + ar_f));
+    g.bench_function("pipeline_ar", |b| {
+        b.iter(|| {
+            let mut ins = ar_in.clone();
+            ins[ar_tokens] = enc.run(enc_in.clone()).swap_remove(0);
+            ar.run(ins)
+        })
+    });
+    let (tok, x_t, t) = (flow.input("tokens"), flow.input("x_t"), flow.input("t"));
+    let base = flow_bases(flow_head::meta::SEED as u64);
+    let steps = flow_head::EULER_STEPS;
+    let value = |shape: Vec<usize>, v: Vec<f32>| {
+        tract::to_tract(&Tensor::from_vec(shape, v).unwrap()).unwrap()
+    };
+    g.throughput(Throughput::Elements(enc_f + steps as u64 * flow_f));
+    g.bench_function("pipeline_flow", |b| {
+        b.iter(|| {
+            let mut ins = flow_in.clone();
+            ins[tok] = enc.run(enc_in.clone()).swap_remove(0);
+            let mut x = base.to_vec();
+            for i in 0..steps {
+                ins[x_t] = value(vec![K, 10, 2], x.clone());
+                ins[t] = value(vec![K], vec![i as f32 / steps as f32; K]);
+                let v = flow.run(ins.clone());
+                let v = tract::elements::<f32>(&v[0]).unwrap();
+                for (x, v) in x.iter_mut().zip(v) {
+                    *x += 0.1 * *v;
+                }
+            }
+            black_box(x[0])
+        })
+    });
+    g.finish();
+}
+
 /// With `BENCH_WORK_JSON=FILE`: each module case's FLOPs and the part done in int8 GEMMs
 /// (`graph/<case>` and `pipeline/<case>` as in criterion's folders).
 fn work(_: &mut Criterion) {
@@ -688,6 +757,6 @@ fn config() -> Criterion {
 criterion_group! {
     name = benches;
     config = config();
-    targets = work, peak, graphs, pipelines, interpreter
+    targets = work, peak, graphs, pipelines, interpreter, tract
 }
 criterion_main!(benches);

@@ -1,4 +1,5 @@
-"""The bench table: criterion's JSON (ours, the interpreter, the peak probes) + bench_ort.py's JSON.
+"""The bench table: criterion's JSON (ours, tract, the interpreter, the peak probes) +
+bench_ort.py's JSON.
 
 Called by scripts/bench-report.sh after both have run; standard library only.
 Reads <criterion>/<group>/<case>/new/{estimates,benchmark}.json: median.point_estimate (ns)
@@ -19,6 +20,14 @@ CASES = [
     ("pipeline/ar", "interp/pipeline_ar", "AR pipeline (encoder + AR head)"),
     ("pipeline/flow", "interp/pipeline_flow", "flow pipeline (encoder + 10 flow steps)"),
 ]
+# tract's case for each of ours (f32 only: tract runs the ONNX files as they are).
+TRACT_CASES = {
+    "graph/encoder": "tract/encoder",
+    "graph/ar_head": "tract/ar_head",
+    "graph/flow_step": "tract/flow_step",
+    "pipeline/ar": "tract/pipeline_ar",
+    "pipeline/flow": "tract/pipeline_flow",
+}
 # Builds: case suffix in criterion and bench_ort.py.
 BUILDS = [("f32", ""), ("int8", "_int8")]
 # onnxruntime's int8 kinds (bench_ort.py: `<case>_int8_<kind>`): uint8 / int8 activations.
@@ -119,8 +128,8 @@ def main() -> int:
     head = [
         "| case | build | ours (median) | MFLOP | GFLOP/s | % peak | our f32 / ours "
         "| onnxruntime f32 | ort f32 / ours | onnxruntime int8 | ort int8 / ours "
-        "| interpreter | interp / ours | Orin A78AE est. | paper budget | verdict |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| tract f32 | tract / ours | interpreter | interp / ours | Orin A78AE est. | paper budget | verdict |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     rows = []
     missing = []
@@ -146,6 +155,10 @@ def main() -> int:
             if interp is None:
                 missing.append(interp_case + sfx)
             interp_ns = interp[0] if interp else None
+            tract = criterion_case(args.criterion, TRACT_CASES[case], args.since)
+            if tract is None and build == "f32":
+                missing.append(TRACT_CASES[case])
+            tract_ns = tract[0] if tract else None
             # % peak and the Orin estimate: the same fraction of peak there as here; for int8
             # builds the peak is the mix of the int8 peak (their int8 GEMM ops) and the f32
             # peak (the rest), see the notes.
@@ -175,6 +188,7 @@ def main() -> int:
                 f"| {fmt_time(ort_ns)} | {ratio(ort_ns, ns)} "
                 f"| {fmt_time(ort8_ns)}{f' ({ort8_kind})' if ort8_kind else ''} "
                 f"| {ratio(ort8_ns, ns)} "
+                f"| {fmt_time(tract_ns)} | {ratio(tract_ns, ns)} "
                 f"| {fmt_time(interp_ns)} | {ratio(interp_ns, ns)} "
                 f"| {fmt_time(orin_ns)} "
                 f"| {f'{budget / 1e6:.2f} ms' if budget else '—'} | {verdict} |"
@@ -194,7 +208,9 @@ def main() -> int:
         "Ours: criterion median ± median absolute deviation of its samples. MFLOP: the "
         "generated `FLOPS` consts (pipelines: their sums; int8 builds count an int8 "
         "multiply-add as 2 like an f32 one). x / ours > 1: ours is faster than x. "
-        "Interpreter: the compiler's reference interpreter on the same graphs (f32; int8: the "
+        "tract: tract-onnx's optimised plan on the same ONNX files and inputs (f32; the int8 "
+        "rows compare with the same f32 time), the whole flow graph per Euler step as "
+        "onnxruntime. Interpreter: the compiler's reference interpreter on the same graphs (f32; int8: the "
         "quantised graph the int8 module was generated from) and inputs; its flow pipeline runs "
         "the whole flow graph per Euler step.",
         "% peak, f32 builds: GFLOP/s over the f32 peak. int8 builds: the time the case would "
