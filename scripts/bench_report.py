@@ -77,25 +77,32 @@ def ratio(a, b) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--criterion", type=Path, required=True)
-    ap.add_argument("--ort", type=Path, required=True)
+    ap.add_argument(
+        "--criterion", type=Path, nargs="+", required=True, help="one folder per round"
+    )
+    ap.add_argument("--ort", type=Path, nargs="+", required=True, help="one file per round")
     ap.add_argument("--work", type=Path, help="the bench's BENCH_WORK_JSON file")
     ap.add_argument("--since", type=float, default=0.0, help="ignore results older (epoch s)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--context", default="", help="lines printed above the table")
-    ap.add_argument("--ours-cpu-per-wall", type=float, help="CPU/wall of the criterion run")
+    ap.add_argument(
+        "--ours-cpu-per-wall", type=float, help="CPU/wall of the criterion runs (the lowest)"
+    )
     args = ap.parse_args()
 
     # peak/<isa> (f32 FMA) and peak/int8_<isa> (int8 dot products), each its fastest sample.
     peaks, int8_peaks = {}, {}
-    peak_root = args.criterion / "peak"
-    if peak_root.is_dir():
+    for root in args.criterion:
+        peak_root = root / "peak"
+        if not peak_root.is_dir():
+            continue
         for probe in sorted(p.name for p in peak_root.iterdir()):
-            got = criterion_case(args.criterion, f"peak/{probe}", args.since)
+            got = criterion_case(root, f"peak/{probe}", args.since)
             if got and got[2]:
-                # ops per ns = Gops/s
-                rate = got[2] / fastest_sample(args.criterion, f"peak/{probe}")
-                (int8_peaks if probe.startswith("int8_") else peaks)[probe] = rate
+                # ops per ns = Gops/s; the fastest over the rounds
+                rate = got[2] / fastest_sample(root, f"peak/{probe}")
+                into = int8_peaks if probe.startswith("int8_") else peaks
+                into[probe] = max(rate, into.get(probe, 0.0))
     if not peaks:
         print("bench_report: no peak/* results from this run", file=sys.stderr)
         return 1
@@ -109,11 +116,35 @@ def main() -> int:
     if args.work and args.work.exists() and args.work.stat().st_mtime >= args.since:
         work = json.loads(args.work.read_text())
 
+    # Per case the smallest median over the rounds, on both sides: a round alternates
+    # onnxruntime and ours, so a slow period of a shared host slows one round of one side,
+    # and the minimum keeps the round it spared. `spread` is the largest max/min over rounds.
     ort = {}
     ort_meta = None
-    if args.ort.exists() and args.ort.stat().st_mtime >= args.since:
-        ort_meta = json.loads(args.ort.read_text())
-        ort = {k: v["median_ns"] for k, v in ort_meta["cases"].items()}
+    spread = {"onnxruntime": 1.0, "criterion": 1.0}
+    ort_rounds = [
+        json.loads(f.read_text())
+        for f in args.ort
+        if f.exists() and f.stat().st_mtime >= args.since
+    ]
+    if ort_rounds:
+        ort_meta = ort_rounds[0]
+        for meta in ort_rounds:
+            for k, v in meta["cases"].items():
+                ort.setdefault(k, []).append(v["median_ns"])
+        for k, v in ort.items():
+            spread["onnxruntime"] = max(spread["onnxruntime"], max(v) / min(v))
+        ort = {k: min(v) for k, v in ort.items()}
+    ort_cpu = [c.get("cpu_per_wall", 1.0) for m in ort_rounds for c in m["cases"].values()]
+
+    def measured(case: str):
+        """(median, mad, flops) of the round with the smallest median, or None."""
+        got = [g for r in args.criterion if (g := criterion_case(r, case, args.since))]
+        if not got:
+            return None
+        medians = [g[0] for g in got]
+        spread["criterion"] = max(spread["criterion"], max(medians) / min(medians))
+        return min(got)
 
     def ort_int8(case: str):
         """onnxruntime's faster int8 kind on this case: (ns, kind) or (None, None)."""
@@ -139,7 +170,7 @@ def main() -> int:
     for case, interp_case, label in CASES:
         f32_ns = None
         for build, sfx in BUILDS:
-            got = criterion_case(args.criterion, case + sfx, args.since)
+            got = measured(case + sfx)
             if got is None:
                 missing.append(case + sfx)
                 continue
@@ -151,11 +182,11 @@ def main() -> int:
             ort8_ns, ort8_kind = ort_int8(case)
             if ort8_kind:
                 int8_kinds.add(ort8_kind)
-            interp = criterion_case(args.criterion, interp_case + sfx, args.since)
+            interp = measured(interp_case + sfx)
             if interp is None:
                 missing.append(interp_case + sfx)
             interp_ns = interp[0] if interp else None
-            tract = criterion_case(args.criterion, TRACT_CASES[case], args.since)
+            tract = measured(TRACT_CASES[case])
             if tract is None and build == "f32":
                 missing.append(TRACT_CASES[case])
             tract_ns = tract[0] if tract else None
@@ -239,7 +270,6 @@ def main() -> int:
         )
     if ort_meta:
         s, t = ort_meta["session"], ort_meta["process_threads"]
-        cpu = [v.get("cpu_per_wall") for v in ort_meta["cases"].values()]
         notes.append(
             f"onnxruntime {ort_meta['onnxruntime']} {', '.join(ort_meta['providers'])}, "
             f"intra-op {s['intra_op_num_threads']}, inter-op {s['inter_op_num_threads']}, "
@@ -248,7 +278,7 @@ def main() -> int:
             f"process threads {t['before_sessions']} before the sessions "
             "(`import onnxruntime` starts one), "
             f"{t['while_timing']} while timing; CPU/wall per case "
-            f"{min(cpu)}–{max(cpu)}. Its times include the Python call overhead of "
+            f"{min(ort_cpu)}–{max(ort_cpu)}. Its times include the Python call overhead of "
             "`session.run` (and numpy's Euler update in the flow pipeline)."
         )
         kinds = {
@@ -268,14 +298,23 @@ def main() -> int:
         )
     else:
         notes.append("onnxruntime: not measured in this run (no venv or bench_ort.py failed).")
+    rounds = len(args.criterion)
+    if rounds > 1:
+        notes.append(
+            f"{rounds} rounds, each onnxruntime then ours; every time in the table is the "
+            "smallest of the rounds' medians (criterion's for ours, tract and the interpreter), "
+            "every peak the fastest sample of all rounds. Largest max/min over the rounds of "
+            f"one case: onnxruntime {spread['onnxruntime']:.2f}, criterion (ours, tract, "
+            f"interpreter) {spread['criterion']:.2f}."
+        )
     if not work:
         notes.append("No work file from the bench (BENCH_WORK_JSON): int8 % peak and Orin n/a.")
     shared = []
     if args.ours_cpu_per_wall is not None:
-        notes.append(f"CPU/wall of the criterion run: {args.ours_cpu_per_wall}.")
+        notes.append(f"CPU/wall of the criterion runs (the lowest): {args.ours_cpu_per_wall}.")
         if args.ours_cpu_per_wall < 0.9:
             shared.append("criterion")
-    if ort_meta and min(v.get("cpu_per_wall", 1.0) for v in ort_meta["cases"].values()) < 0.9:
+    if ort_cpu and min(ort_cpu) < 0.9:
         shared.append("onnxruntime")
     if shared:
         notes.append(
