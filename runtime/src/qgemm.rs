@@ -1031,12 +1031,17 @@ use avx2::tile as tile_fast;
 ///
 /// AVX2's byte product `vpmaddubsw` saturates its pair sums at `i16` (two products of
 /// `255 · 127` overflow), so it cannot give the portable bits. Instead each group of four `k`
-/// steps of four columns (16 bytes of the panel) is sign-extended to sixteen `i16`
-/// (`vpmovsxbw`), the row's four activation bytes are zero-extended and broadcast to every
-/// 64-bit lane, and `vpmaddwd` sums the products two by two into eight exact `i32`: the first
-/// and the second half of each column's four products side by side. Those pairs are added once
-/// per tile (`vphaddd`). Rows run two at a time: eight accumulators, the panel group's four
-/// sign-extended registers and one activation register per row.
+/// steps of four columns (16 bytes of the panel) is sign-extended to sixteen `i16`, each row's
+/// four activation bytes of the group are zero-extended to four `u16` (one `u64`), and
+/// `vpmaddwd` of the group's registers with that `u64` broadcast to every 64-bit lane sums the
+/// products two by two into eight exact `i32`: the first and the second half of each column's
+/// four products side by side. Those pairs are added once per chunk of `k` (`vphaddd`).
+///
+/// Both operands are widened once per tile, not once per pair of rows: up to [`CHUNK`] groups
+/// of the panel (`vpmovsxbw`) and of every row (`vpmovzxbw`, four groups per instruction) go to
+/// stack buffers, so that the inner loop is loads, `vpmaddwd` and `vpaddd` only (the
+/// activation broadcast is a `vpbroadcastq` from memory). Rows run two at a time: eight
+/// accumulators and the group's four panel registers.
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx2",
@@ -1045,6 +1050,11 @@ use avx2::tile as tile_fast;
 mod avx2 {
     use super::{KG, MR, NR, tile_portable};
     use core::arch::x86_64::*;
+    use core::mem::MaybeUninit;
+
+    /// Groups of four `k` steps widened per pass: 4 KiB of panel and 2 KiB of activations on
+    /// the stack; a longer `k` runs in several passes, each adding its sums to the tile's.
+    const CHUNK: usize = 32;
 
     pub(super) fn tile(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
         let groups = panel.len() / (NR * KG);
@@ -1055,68 +1065,118 @@ mod avx2 {
             // The portable tile's own bounds handling for a short operand.
             return tile_portable(a, rows, kp, panel, acc);
         }
-        let mut r = 0;
-        while r < rows {
-            // SAFETY: the build enables avx2 (cfg of this module); rows `r..r + 2` (or `r`) of
-            // `a` hold `kp ≥ 4 · groups` bytes each and `panel` holds `groups` groups of 64
-            // bytes (checked above).
-            let (ar, dst) = (unsafe { a.as_ptr().add(r * kp) }, &mut acc[r..]);
-            if rows - r >= 2 {
-                unsafe { block::<2>(ar, kp, panel.as_ptr(), groups, dst) };
-                r += 2;
-            } else {
-                unsafe { block::<1>(ar, kp, panel.as_ptr(), groups, dst) };
-                r += 1;
+        if groups == 0 {
+            for r in &mut acc[..rows] {
+                *r = [0; NR];
             }
+            return;
+        }
+        let mut bw = [MaybeUninit::<[__m256i; 4]>::uninit(); CHUNK];
+        let mut aw = [[MaybeUninit::<u64>::uninit(); CHUNK]; MR];
+        let mut g0 = 0;
+        while g0 < groups {
+            let ng = (groups - g0).min(CHUNK);
+            // SAFETY: the build enables avx2 (cfg of this module); groups `g0..g0 + ng` of the
+            // panel (64 bytes each) and bytes `4 · g0 .. 4 · (g0 + ng)` of rows `0..rows` of
+            // `a` (stride `kp ≥ 4 · groups`, `rows · kp ≤ a.len()`) lie inside the operands
+            // (checked above).
+            unsafe {
+                widen_panel(panel.as_ptr().add(g0 * NR * KG), ng, &mut bw);
+                for (r, awr) in aw.iter_mut().enumerate().take(rows) {
+                    widen_row(a.as_ptr().add(r * kp + g0 * KG), ng, awr);
+                }
+            }
+            // SAFETY: entries `0..ng` of `bw` and of rows `0..rows` of `aw` were written above;
+            // `MaybeUninit<T>` has the layout of `T`.
+            let bws =
+                unsafe { core::slice::from_raw_parts(bw.as_ptr().cast::<[__m256i; 4]>(), ng) };
+            let mut r = 0;
+            while r < rows {
+                let ar = aw[r..].as_ptr().cast::<[u64; CHUNK]>();
+                // SAFETY: as above; `block::<R>` reads rows `r..r + R < rows` of `aw`.
+                unsafe {
+                    if rows - r >= 2 {
+                        block::<2>(ar, bws, g0 == 0, &mut acc[r..]);
+                        r += 2;
+                    } else {
+                        block::<1>(ar, bws, g0 == 0, &mut acc[r..]);
+                        r += 1;
+                    }
+                }
+            }
+            g0 += ng;
         }
     }
 
-    /// Four activation bytes as four `u16`, in a `u64`.
-    #[inline(always)]
-    fn spread(w: u32) -> u64 {
-        let x = w as u64;
-        let x = (x | (x << 16)) & 0x0000_ffff_0000_ffff;
-        (x | (x << 8)) & 0x00ff_00ff_00ff_00ff
-    }
-
-    /// Rows `0..R` of `a` (stride `kp`) times the `groups` groups of the panel at `b`, into
-    /// `acc[0..R]`.
+    /// Sign-extends `ng ≤ CHUNK` groups of 64 panel bytes at `b` into `out[0..ng]`.
     #[target_feature(enable = "avx2")]
-    unsafe fn block<const R: usize>(
-        a: *const u8,
-        kp: usize,
-        b: *const i8,
-        groups: usize,
-        acc: &mut [[i32; NR]],
-    ) {
-        let mut v = [[_mm256_setzero_si256(); 4]; R];
-        for g in 0..groups {
-            // SAFETY: group `g` of the panel and bytes `4g..4g + 4` of each row lie inside the
-            // operands (checked by `tile`).
+    unsafe fn widen_panel(b: *const i8, ng: usize, out: &mut [MaybeUninit<[__m256i; 4]>; CHUNK]) {
+        for (g, o) in out.iter_mut().enumerate().take(ng) {
+            // SAFETY: the caller passes `ng` groups of 64 bytes at `b`.
             let bp = unsafe { b.add(g * NR * KG) };
-            let bw = unsafe {
+            o.write(unsafe {
                 [
                     _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.cast())),
                     _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.add(16).cast())),
                     _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.add(32).cast())),
                     _mm256_cvtepi8_epi16(_mm_loadu_si128(bp.add(48).cast())),
                 ]
-            };
+            });
+        }
+    }
+
+    /// Zero-extends the `4 · ng` activation bytes at `a` (`ng ≤ CHUNK`) into `out[0..ng]`,
+    /// four `u16` per group: four groups per `vpmovzxbw`, the last `ng % 4` one by one.
+    #[target_feature(enable = "avx2")]
+    unsafe fn widen_row(a: *const u8, ng: usize, out: &mut [MaybeUninit<u64>; CHUNK]) {
+        let whole = ng / 4 * 4;
+        for g in (0..whole).step_by(4) {
+            // SAFETY: the caller passes `4 · ng` bytes at `a` (16 from byte `4g`); `out` holds
+            // `CHUNK ≥ g + 4` entries of 8 bytes.
+            unsafe {
+                let w = _mm256_cvtepu8_epi16(_mm_loadu_si128(a.add(g * KG).cast()));
+                _mm256_storeu_si256(out.as_mut_ptr().add(g).cast(), w);
+            }
+        }
+        for (g, o) in out.iter_mut().enumerate().take(ng).skip(whole) {
+            // SAFETY: bytes `4g..4g + 4` lie inside the `4 · ng` the caller passes.
+            let w = unsafe { a.add(g * KG).cast::<u32>().read_unaligned() } as u64;
+            let w = (w | (w << 16)) & 0x0000_ffff_0000_ffff;
+            o.write((w | (w << 8)) & 0x00ff_00ff_00ff_00ff);
+        }
+    }
+
+    /// Rows `0..R` of the widened activations `aw` times the widened panel groups `bw`, stored
+    /// into `acc[0..R]` (`first`) or added to them.
+    #[target_feature(enable = "avx2")]
+    unsafe fn block<const R: usize>(
+        aw: *const [u64; CHUNK],
+        bw: &[[__m256i; 4]],
+        first: bool,
+        acc: &mut [[i32; NR]],
+    ) {
+        let mut v = [[_mm256_setzero_si256(); 4]; R];
+        for (g, bq) in bw.iter().enumerate() {
             for (r, vr) in v.iter_mut().enumerate() {
-                let word = unsafe { a.add(r * kp + g * KG).cast::<u32>().read_unaligned() };
-                let av = _mm256_set1_epi64x(spread(word) as i64);
-                for (x, &bq) in vr.iter_mut().zip(&bw) {
-                    *x = _mm256_add_epi32(*x, _mm256_madd_epi16(av, bq));
+                // SAFETY: the caller passes `R` rows of `aw` whose first `bw.len()` entries
+                // are written.
+                let av = _mm256_set1_epi64x(unsafe { (*aw.add(r))[g] } as i64);
+                for (x, &b) in vr.iter_mut().zip(bq) {
+                    *x = _mm256_add_epi32(*x, _mm256_madd_epi16(av, b));
                 }
             }
         }
         for (dst, vr) in acc.iter_mut().zip(v) {
             // `vphaddd` adds neighbours within each 128-bit lane: columns 0, 1, 4, 5 | 2, 3,
             // 6, 7 of the eight; the 64-bit permute puts them in order.
-            let lo = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[0], vr[1]), 0b11_01_10_00);
-            let hi = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[2], vr[3]), 0b11_01_10_00);
-            // SAFETY: `dst` is 16 i32 = 64 bytes; the stores are unaligned.
+            let mut lo = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[0], vr[1]), 0b11_01_10_00);
+            let mut hi = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[2], vr[3]), 0b11_01_10_00);
+            // SAFETY: `dst` is 16 i32 = 64 bytes; the loads and stores are unaligned.
             unsafe {
+                if !first {
+                    lo = _mm256_add_epi32(lo, _mm256_loadu_si256(dst.as_ptr().cast()));
+                    hi = _mm256_add_epi32(hi, _mm256_loadu_si256(dst.as_ptr().add(8).cast()));
+                }
                 _mm256_storeu_si256(dst.as_mut_ptr().cast(), lo);
                 _mm256_storeu_si256(dst.as_mut_ptr().add(8).cast(), hi);
             }
