@@ -593,10 +593,14 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         && d.v_head_dim == NR
     {
         // Whole blocks of `LANES` queries in lanes; a short last block costs a lanes block as
-        // much as a full one, and below `LANES_MIN_TAIL` queries it goes to the row groups
-        // below (AVX-512: the encoder's 37 = 2 × 16 + 5).
+        // much as a full one (`head_lanes` runs it over the last `LANES` queries when there
+        // are that many, recomputing some: the same bits). Below `LANES_MIN_TAIL` queries it
+        // goes to the row groups below (AVX-512: the encoder's 37 = 2 × 16 + 5), unless
+        // `TAIL_IN_LANES` and a full block precedes it (AVX2: the flow head's 10 = 8 + 2).
         let tail = d.q_len % wide::LANES;
-        first = if tail >= wide::LANES_MIN_TAIL {
+        first = if tail >= wide::LANES_MIN_TAIL
+            || (wide::TAIL_IN_LANES && tail > 0 && d.q_len >= wide::LANES)
+        {
             d.q_len
         } else {
             d.q_len - tail
@@ -699,6 +703,12 @@ fn head_lanes<const L: usize>(
     };
     let mut q0 = 0;
     while q0 < q_end {
+        // A partial last block after a full one takes the last `L` queries: every lane does
+        // useful work, and the queries computed twice get the same bits twice (each lane's
+        // operations depend only on its own query).
+        if q_end - q0 < L && q_end >= L {
+            q0 = q_end - L;
+        }
         let nq = (q_end - q0).min(L);
         let mut rows: [&[f32]; L] = [&[]; L];
         for (i, row) in rows.iter_mut().enumerate().take(nq) {
@@ -980,6 +990,11 @@ mod wide {
     /// the row groups, which cost in proportion to their rows.
     pub(super) const LANES_MIN_TAIL: usize = 4;
 
+    /// Whether a shorter tail after a full block runs as an overlapping lanes block rather
+    /// than in the row groups: faster on a Zen 3 core (the flow head's self-attention, ten
+    /// queries and ten keys per head, took 9 % less).
+    pub(super) const TAIL_IN_LANES: bool = true;
+
     /// [`block`] for [`super::head_lanes`].
     #[inline(always)]
     pub(super) fn block_lanes(
@@ -1143,6 +1158,10 @@ mod wide {
     /// The fewest queries a last, partial block of [`head_lanes`] takes; shorter tails run in
     /// the row groups, which cost in proportion to their rows.
     pub(super) const LANES_MIN_TAIL: usize = 4;
+
+    /// Whether a shorter tail after a full block runs as an overlapping lanes block (see the
+    /// AVX2 module): not measured on an AVX-512 core, so the row groups as before.
+    pub(super) const TAIL_IN_LANES: bool = false;
 
     /// [`block`] for [`super::head_lanes`].
     #[inline(always)]
@@ -1849,26 +1868,31 @@ mod tests {
     #[test]
     fn unmasked_special_scores_match_the_row_kernel() {
         let mut rng = Rng::new(44);
-        let d = dims(1, 1, 1, 20, 37, 16, 16);
-        let mut q: Vec<f32> = rng.vec(d.q_len * 16);
-        let mut k: Vec<f32> = rng.vec(d.kv_len * 16);
-        let v = rng.vec(d.kv_len * 16);
-        for j in 0..d.kv_len {
-            k[j * 16] = -1.0 - k[j * 16];
-        }
-        q[3 * 16..4 * 16].fill(0.0);
-        q[3 * 16] = f32::INFINITY;
-        q[5 * 16 + 7] = f32::NAN;
-        q[17 * 16] = f32::NEG_INFINITY;
-        let got = run4(&q, &k, &v, d, Mask::None, 0.25, None, 0.0);
-        let old = run_scratch(&q, &k, &v, d, Mask::None, 0.25, None, 0.0, 37, true);
-        assert!(got[3 * 16..4 * 16].iter().all(|&x| x == 0.0));
-        assert!(got[5 * 16..6 * 16].iter().all(|x| x.is_nan()));
-        for (i, (g, o)) in got.iter().zip(&old).enumerate() {
-            assert!(
-                g.to_bits() == o.to_bits() || (g.is_nan() && o.is_nan()),
-                "element {i}"
-            );
+        // Query counts whose last lanes block is partial and overlaps the one before it
+        // (AVX2: 8 lanes, AVX-512: 16), next to special rows.
+        for q_len in [20, 19, 10, 9] {
+            let d = dims(1, 1, 1, q_len, 37, 16, 16);
+            let mut q: Vec<f32> = rng.vec(d.q_len * 16);
+            let mut k: Vec<f32> = rng.vec(d.kv_len * 16);
+            let v = rng.vec(d.kv_len * 16);
+            for j in 0..d.kv_len {
+                k[j * 16] = -1.0 - k[j * 16];
+            }
+            let last = q_len - 3;
+            q[3 * 16..4 * 16].fill(0.0);
+            q[3 * 16] = f32::INFINITY;
+            q[5 * 16 + 7] = f32::NAN;
+            q[last * 16] = f32::NEG_INFINITY;
+            let got = run4(&q, &k, &v, d, Mask::None, 0.25, None, 0.0);
+            let old = run_scratch(&q, &k, &v, d, Mask::None, 0.25, None, 0.0, 37, true);
+            assert!(got[3 * 16..4 * 16].iter().all(|&x| x == 0.0));
+            assert!(got[5 * 16..6 * 16].iter().all(|x| x.is_nan()));
+            for (i, (g, o)) in got.iter().zip(&old).enumerate() {
+                assert!(
+                    g.to_bits() == o.to_bits() || (g.is_nan() && o.is_nan()),
+                    "q_len {q_len}, element {i}"
+                );
+            }
         }
     }
 
