@@ -595,8 +595,8 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         // Whole blocks of `LANES` queries in lanes; a short last block costs a lanes block as
         // much as a full one (`head_lanes` runs it over the last `LANES` queries when there
         // are that many, recomputing some: the same bits). Below `LANES_MIN_TAIL` queries it
-        // goes to the row groups below (AVX-512: the encoder's 37 = 2 × 16 + 5), unless
-        // `TAIL_IN_LANES` and a full block precedes it (AVX2: the flow head's 10 = 8 + 2).
+        // goes to the row groups below, unless `TAIL_IN_LANES` and a full block precedes it
+        // (AVX2: the flow head's 10 = 8 + 2).
         let tail = d.q_len % wide::LANES;
         first = if tail >= wide::LANES_MIN_TAIL
             || (wide::TAIL_IN_LANES && tail > 0 && d.q_len >= wide::LANES)
@@ -654,7 +654,9 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
 /// transpose, no reductions across lanes): `Q` transposed per block, `sᵀ[j] = Σ_c k[j][c] ·
 /// qᵀ[c]`, the softmax of [`softmax_panels`] down the keys (its maximum and its sum in the
 /// lane order of the row layout, replayed key by key), `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`,
-/// transposed back. Every query sees the operations of [`row_at_a_time`] in their order.
+/// transposed back (AVX2: `o[i] = Σ_j p[j][i] · v[j]` directly in the row layout, each
+/// probability broadcast from the stored scores). Every query sees the operations of
+/// [`row_at_a_time`] in their order.
 /// `false` when an operand is too short.
 #[cfg(any(
     all(
@@ -967,8 +969,9 @@ mod wide {
 }
 
 /// The lanes kernel of the AVX-512 module in 256-bit registers, eight queries per block, on
-/// AVX2 and FMA builds without AVX-512; [`softmax_panels`] as the generic body, which LLVM
-/// runs in 256-bit vectors.
+/// AVX2 and FMA builds without AVX-512 (but `P·V` in the row layout, which needs half the
+/// broadcasts and no transpose); [`softmax_panels`] as the generic body, which LLVM runs in
+/// 256-bit vectors.
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx2",
@@ -1119,17 +1122,35 @@ mod wide {
         for sj in s.iter_mut() {
             *sj = _mm256_andnot_ps(zero_rows, _mm256_mul_ps(*sj, inv));
         }
-        // `oᵀ[c] = Σ_j v[j][c] · pᵀ[j]`, eight value columns at a time (eight accumulators).
-        for h in [0usize, 8] {
-            let mut acc = [zero; 8];
-            for (sj, v) in s.iter().zip(vals) {
-                for (ac, &vc) in acc.iter_mut().zip(&v[h..]) {
-                    *ac = _mm256_fmadd_ps(_mm256_set1_ps(vc), *sj, *ac);
+        // `o[i] = Σ_j p[j][i] · v[j]` (ascending `j`) in the row layout, four queries at a
+        // time: each value row is two vectors, and each query's probability is lane `i` of
+        // `s[j]`, broadcast from where `s` lies (one broadcast per two multiply-adds, and no
+        // transpose of the result).
+        let p: &[[f32; LANES]] =
+            // SAFETY: `__m256` is eight `f32`, with at least their alignment.
+            unsafe { core::slice::from_raw_parts(s.as_ptr().cast(), s.len()) };
+        for (o4, i0) in o.chunks_exact_mut(4).zip((0..LANES).step_by(4)) {
+            let mut acc = [[zero; 2]; 4];
+            for (pj, v) in p.iter().zip(vals) {
+                // SAFETY: eight floats of the sixteen, twice.
+                let (v0, v1) = unsafe {
+                    (
+                        _mm256_loadu_ps(v.as_ptr()),
+                        _mm256_loadu_ps(v.as_ptr().add(8)),
+                    )
+                };
+                for (a, &pv) in acc.iter_mut().zip(&pj[i0..i0 + 4]) {
+                    let b = _mm256_set1_ps(pv);
+                    a[0] = _mm256_fmadd_ps(b, v0, a[0]);
+                    a[1] = _mm256_fmadd_ps(b, v1, a[1]);
                 }
             }
-            for (orow, v) in o.iter_mut().zip(transpose8(acc)) {
-                // SAFETY: eight floats of the sixteen.
-                unsafe { _mm256_storeu_ps(orow.as_mut_ptr().add(h), v) };
+            for (orow, a) in o4.iter_mut().zip(acc) {
+                // SAFETY: sixteen floats.
+                unsafe {
+                    _mm256_storeu_ps(orow.as_mut_ptr(), a[0]);
+                    _mm256_storeu_ps(orow.as_mut_ptr().add(8), a[1]);
+                }
             }
         }
         _mm256_movemask_ps(zero_rows) as u8
