@@ -169,6 +169,11 @@ def main() -> int:
     int8_kinds = set()
     for case, interp_case, label in CASES:
         f32_ns = None
+        # tract runs the f32 ONNX files: one time per case, for both builds' rows.
+        tract = measured(TRACT_CASES[case])
+        if tract is None:
+            missing.append(TRACT_CASES[case])
+        tract_ns = tract[0] if tract else None
         for build, sfx in BUILDS:
             got = measured(case + sfx)
             if got is None:
@@ -186,10 +191,6 @@ def main() -> int:
             if interp is None:
                 missing.append(interp_case + sfx)
             interp_ns = interp[0] if interp else None
-            tract = measured(TRACT_CASES[case])
-            if tract is None and build == "f32":
-                missing.append(TRACT_CASES[case])
-            tract_ns = tract[0] if tract else None
             # % peak and the Orin estimate: the same fraction of peak there as here; for int8
             # builds the peak is the mix of the int8 peak (their int8 GEMM ops) and the f32
             # peak (the rest), see the notes.

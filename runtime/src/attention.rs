@@ -994,8 +994,8 @@ mod wide {
     pub(super) const LANES_MIN_TAIL: usize = 4;
 
     /// Whether a shorter tail after a full block runs as an overlapping lanes block rather
-    /// than in the row groups: faster on a Zen 3 core (the flow head's self-attention, ten
-    /// queries and ten keys per head, took 9 % less).
+    /// than in the row groups: faster on a Zen 3 core for the flow head's self-attention (ten
+    /// queries and ten keys per head).
     pub(super) const TAIL_IN_LANES: bool = true;
 
     /// [`block`] for [`super::head_lanes`].

@@ -42,7 +42,7 @@
 //! the first step to the store, and the bounds are checked once per tile. Its operations are
 //! those of the generic tile, in their order. AVX2 + FMA builds without AVX-512 have the same
 //! for one full panel (`R × NR` in two 256-bit halves, six rows: twelve accumulators; two
-//! panels at three rows were slower on a Zen 1 core).
+//! panels at three rows were slower on an AMD Zen core).
 //! `k` is blocked by 256 (not in the one-function tiles, whose accumulators stay in
 //! registers). `A` is read in place, never packed (its `R` rows, sixteen values of each per
 //! block of steps): at the BLInD sizes a tile meets only a few panels, and packing cost more
