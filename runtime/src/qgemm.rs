@@ -303,7 +303,10 @@ fn finite(v: f32) -> f32 {
 /// step of [`quantize_row`] and [`quantize_row_mul`]).
 #[inline(always)]
 #[cfg_attr(
-    all(target_arch = "x86_64", target_feature = "avx512f"),
+    all(
+        target_arch = "x86_64",
+        any(target_feature = "avx512f", target_feature = "avx2")
+    ),
     allow(dead_code)
 )]
 fn quantize16_generic<const MUL: bool>(x: &[f32; 16], s: f32, zp: i8) -> [u8; 16] {
@@ -311,11 +314,173 @@ fn quantize16_generic<const MUL: bool>(x: &[f32; 16], s: f32, zp: i8) -> [u8; 16
 }
 
 /// The quantisation steps as the build runs them.
-#[cfg(not(all(target_arch = "x86_64", target_feature = "avx512f")))]
+#[cfg(not(any(
+    all(target_arch = "x86_64", target_feature = "avx512f"),
+    all(target_arch = "x86_64", target_feature = "avx2")
+)))]
 mod wide {
     pub(super) use super::quantize16_generic as quantize16;
     pub(super) use super::row_min_max_generic as row_min_max;
     pub(super) use super::rows_params_generic as rows_params;
+}
+
+/// [`quantize16_generic`] and [`rows_params_generic`] in 256-bit registers, each step the same
+/// operation lane for lane: LLVM keeps the generic quantisation's conversions and packs
+/// scalar-ish, and each row's parameters are a chain of dependent divisions that eight rows
+/// can share.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    not(target_feature = "avx512f")
+))]
+mod wide {
+    pub(super) use super::row_min_max_generic as row_min_max;
+    use core::arch::x86_64::*;
+
+    #[inline(always)]
+    pub(super) fn quantize16<const MUL: bool>(x: &[f32; 16], s: f32, zp: i8) -> [u8; 16] {
+        // SAFETY: this module is compiled only when the build enables AVX2.
+        unsafe { quantize16_avx2::<MUL>(x, s, zp) }
+    }
+
+    /// [`super::rows_params_generic`], eight rows at a time: each row's minimum and maximum
+    /// from lane-wise minima and maxima (a partial last chunk padded with zeros, which every
+    /// range includes; minima and maxima are exact, so the order cannot change them), then
+    /// the steps of [`super::row_params`] for the eight rows in the lanes of one register.
+    /// The rows past the last eight go through [`super::row_params`].
+    #[inline(always)]
+    pub(super) fn rows_params(x: &[f32], k: usize, asymmetric: bool, rows: &mut [f32]) {
+        let groups = x.len() / k.max(1) / 8;
+        let (head, tail) = x.split_at(groups * 8 * k);
+        let (rh, rt) = rows.split_at_mut((groups * 16).min(rows.len()));
+        for (g, r) in head.chunks_exact(8 * k).zip(rh.chunks_exact_mut(16)) {
+            // SAFETY: as above.
+            unsafe { params8_avx2(g, k, asymmetric, r) };
+        }
+        super::rows_params_generic(tail, k, asymmetric, rt);
+    }
+
+    /// Eight `k`-wide rows `x` (`k > 0`) → their `[scale, zero point]` pairs in `out` (16).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn params8_avx2(x: &[f32], k: usize, asymmetric: bool, out: &mut [f32]) {
+        const MAGIC: f32 = 12_582_912.0;
+        let s = _mm256_set1_ps;
+        let max = s(f32::MAX);
+        let (mut lo, mut hi) = ([0.0f32; 8], [0.0f32; 8]);
+        for ((row, l), h) in x.chunks_exact(k).zip(lo.iter_mut()).zip(hi.iter_mut()) {
+            let (chunks, tail) = row.as_chunks::<8>();
+            let mut pad = [0.0f32; 8];
+            pad[..tail.len()].copy_from_slice(tail);
+            let (mut vl, mut vh) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+            for c in chunks.iter().chain(core::iter::once(&pad)) {
+                // SAFETY: `c` holds the eight floats the load reads.
+                let v = unsafe { _mm256_loadu_ps(c.as_ptr()) };
+                // `finite`: |v| <= MAX ? v : 0 (NaN fails the comparison).
+                let abs = _mm256_andnot_ps(s(-0.0), v);
+                let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(abs, max), v);
+                vl = _mm256_min_ps(vl, v);
+                vh = _mm256_max_ps(vh, v);
+            }
+            (*l, *h) = (
+                reduce8(vl, |a, b| _mm_min_ps(a, b)),
+                reduce8(vh, |a, b| _mm_max_ps(a, b)),
+            );
+        }
+        // SAFETY: eight floats each.
+        let (lo, hi) = unsafe { (_mm256_loadu_ps(lo.as_ptr()), _mm256_loadu_ps(hi.as_ptr())) };
+        let (scale, zp) = if asymmetric {
+            let w = _mm256_sub_ps(hi, lo);
+            let ok = _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(w, _mm256_setzero_ps()),
+                _mm256_cmp_ps::<_CMP_LE_OQ>(w, max),
+            );
+            let scale = _mm256_div_ps(w, s(255.0));
+            // In [-128, 127.5]: lo / scale is in [-255, 0] (on the valid lanes).
+            let z = _mm256_sub_ps(s(-128.0), _mm256_div_ps(lo, scale));
+            let r = _mm256_sub_ps(_mm256_add_ps(z, s(MAGIC)), s(MAGIC));
+            let q = _mm256_min_epi32(
+                _mm256_max_epi32(_mm256_cvttps_epi32(r), _mm256_set1_epi32(-128)),
+                _mm256_set1_epi32(127),
+            );
+            (
+                _mm256_blendv_ps(s(1.0), scale, ok),
+                _mm256_and_ps(ok, _mm256_cvtepi32_ps(q)),
+            )
+        } else {
+            let m = _mm256_max_ps(hi, _mm256_sub_ps(_mm256_setzero_ps(), lo));
+            let ok = _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(m, _mm256_setzero_ps()),
+                _mm256_cmp_ps::<_CMP_LE_OQ>(m, max),
+            );
+            (
+                _mm256_blendv_ps(s(1.0), _mm256_div_ps(m, s(127.0)), ok),
+                _mm256_setzero_ps(),
+            )
+        };
+        let (mut sc, mut zq) = ([0.0f32; 8], [0.0f32; 8]);
+        // SAFETY: eight floats each.
+        unsafe {
+            _mm256_storeu_ps(sc.as_mut_ptr(), scale);
+            _mm256_storeu_ps(zq.as_mut_ptr(), zp);
+        }
+        for ((o, &a), &b) in out.chunks_exact_mut(2).zip(&sc).zip(&zq) {
+            o.copy_from_slice(&[a, b]);
+        }
+    }
+
+    /// The eight lanes of `v` reduced by `f` (a minimum or a maximum: any order gives the
+    /// same value).
+    #[inline(always)]
+    fn reduce8(v: __m256, f: impl Fn(__m128, __m128) -> __m128) -> f32 {
+        // SAFETY: this module is compiled only when the build enables AVX2.
+        unsafe {
+            let l = f(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+            let l = f(l, _mm_movehl_ps(l, l));
+            let l = f(l, _mm_shuffle_ps::<0b01>(l, l));
+            _mm_cvtss_f32(l)
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn quantize16_avx2<const MUL: bool>(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
+        const MAGIC: f32 = 12_582_912.0;
+        let s = _mm256_set1_ps;
+        let q = |x: __m256| {
+            let v = if MUL {
+                _mm256_mul_ps(x, s(scale))
+            } else {
+                _mm256_div_ps(x, s(scale))
+            };
+            // `v > -256 ? v : -256` and `v < 256 ? v : 256` (the operand order of maxps/minps:
+            // a NaN becomes -256).
+            let v = _mm256_min_ps(_mm256_max_ps(v, s(-256.0)), s(256.0));
+            let r = _mm256_sub_ps(_mm256_add_ps(v, s(MAGIC)), s(MAGIC));
+            let q = _mm256_add_epi32(_mm256_cvttps_epi32(r), _mm256_set1_epi32(i32::from(zp)));
+            let q = _mm256_min_epi32(
+                _mm256_max_epi32(q, _mm256_set1_epi32(-128)),
+                _mm256_set1_epi32(127),
+            );
+            _mm256_add_epi32(q, _mm256_set1_epi32(128))
+        };
+        // SAFETY: `x` holds the sixteen floats the loads read.
+        let (a, b) = unsafe {
+            (
+                _mm256_loadu_ps(x.as_ptr()),
+                _mm256_loadu_ps(x.as_ptr().add(8)),
+            )
+        };
+        // Every lane is in 0..=255, so the saturating packs are exact: to u16 (lanes a0-3 b0-3
+        // | a4-7 b4-7, per 128-bit half), the 64-bit permute restores the order, then to u8.
+        let t = _mm256_packus_epi32(q(a), q(b));
+        let t = _mm256_permute4x64_epi64::<0b11_01_10_00>(t);
+        let u = _mm_packus_epi16(_mm256_castsi256_si128(t), _mm256_extracti128_si256::<1>(t));
+        let mut out = [0u8; 16];
+        // SAFETY: sixteen bytes.
+        unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), u) };
+        out
+    }
 }
 
 /// [`quantize16_generic`] and [`row_min_max_generic`] in 512-bit registers (LLVM runs the
@@ -854,6 +1019,17 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
     // Without a residual after it, the activation runs once over the whole output (one call
     // that vectorises) instead of once per tile row.
     let late_act = p.ep.residual.is_none() && !p.ep.accumulate;
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
+    ))]
+    if tile == Tile::Fast && avx2::run(p, a, out, late_act) {
+        if late_act && let Some(o) = out.get_mut(..p.m * p.n) {
+            p.ep.act.apply_slice(o);
+        }
+        return;
+    }
     // Each tile call writes the accumulators of all its rows: no zeroing per tile.
     let mut acc = [[0i32; NR]; MR];
     let mut i0 = 0;
@@ -1037,23 +1213,211 @@ use avx2::tile as tile_fast;
 /// products two by two into eight exact `i32`: the first and the second half of each column's
 /// four products side by side. Those pairs are added once per chunk of `k` (`vphaddd`).
 ///
-/// Both operands are widened once per tile, not once per pair of rows: up to [`CHUNK`] groups
-/// of the panel (`vpmovsxbw`) and of every row (`vpmovzxbw`, four groups per instruction) go to
-/// stack buffers, so that the inner loop is loads, `vpmaddwd` and `vpaddd` only (the
-/// activation broadcast is a `vpbroadcastq` from memory). Rows run two at a time: eight
-/// accumulators and the group's four panel registers.
+/// Both operands are widened to stack buffers before the products, so that the inner loop is
+/// loads, `vpmaddwd` and `vpaddd` only (the activation broadcast is a `vpbroadcastq` from
+/// memory); rows run two at a time: eight accumulators and the group's four panel registers.
+/// For `k ≤ 256` (every BLInD layer) [`run`] takes the whole product: the panels are widened
+/// once for all the rows, as many at a time as fill 8 KiB, each pair of rows is widened once
+/// per such block of panels, and a full panel's epilogue runs from the registers (no
+/// accumulator round trip, no per-tile call). Longer `k` goes through [`tile`], which widens
+/// up to [`CHUNK`] groups of the panel and of every row of a tile per pass.
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx2",
     not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
 ))]
 mod avx2 {
-    use super::{KG, MR, NR, tile_portable};
+    use super::{KG, MR, NR, Problem, tile_portable};
+    use crate::gemm::{Act, row_tiles};
     use core::arch::x86_64::*;
     use core::mem::MaybeUninit;
 
-    /// Groups of four `k` steps widened per pass: 4 KiB of panel and 2 KiB of activations on
-    /// the stack; a longer `k` runs in several passes, each adding its sums to the tile's.
+    /// The most groups of four `k` steps [`run`] takes (`k ≤ 256`): the widened panel, 8 KiB,
+    /// is on the stack.
+    const MAXG: usize = 64;
+    /// Rows per block of [`run`]: eight accumulators and a panel group's four registers.
+    const RB: usize = 2;
+
+    /// The whole product of [`super::run`] (without the late activation, which the caller
+    /// applies), panel by panel: each panel is widened once for all the rows (not once per
+    /// row tile), then blocks of up to [`RB`] rows run over the whole `k` in registers, and a
+    /// full panel's epilogue without a per-tile activation runs from those registers: the
+    /// operations of [`super::epilogue`] lane for lane. A partial panel, or a per-tile
+    /// activation, goes through the accumulators and [`super::epilogue`]. `false`, with
+    /// nothing written, when `k` is longer than [`MAXG`] groups or an operand is shorter
+    /// than the product reads.
+    pub(super) fn run(p: &Problem, a: &[u8], out: &mut [f32], late_act: bool) -> bool {
+        let groups = p.kp / KG;
+        let panels = p.n.div_ceil(NR);
+        let panel_len = p.kp * NR;
+        let ok = (1..=MAXG).contains(&groups)
+            && p.kp.is_multiple_of(KG)
+            && p.m.checked_mul(p.kp).is_some_and(|l| l <= a.len())
+            && p.m.checked_mul(p.n).is_some_and(|l| l <= out.len())
+            && p.packed.len() >= panels * panel_len
+            && p.corr.len() >= panels * NR
+            && p.ep.scale.len() >= panels * NR
+            && p.ep.bias.is_none_or(|b| b.len() >= p.n)
+            && p.ep.residual.is_none_or(|r| r.len() >= p.m * p.n)
+            && p.rows.is_none_or(|r| r.len() >= 2 * p.m);
+        if !ok {
+            return false;
+        }
+        let in_registers = late_act || p.ep.act == Act::None;
+        // As many panels as fill the widened buffer share each widening of the rows.
+        let per_block = (MAXG / groups).max(1);
+        let mut bw = [MaybeUninit::<[__m256i; 4]>::uninit(); MAXG];
+        let mut aw = [[MaybeUninit::<u64>::uninit(); MAXG]; RB];
+        let mut acc = [[0i32; NR]; MR];
+        let mut first = 0;
+        while first < panels {
+            let count = (panels - first).min(per_block);
+            // SAFETY: the build enables avx2 (cfg of this module); panels `first..first +
+            // count` are `count · groups ≤ MAXG` groups of 64 bytes inside `p.packed`
+            // (checked above), contiguous.
+            unsafe {
+                widen_panel(
+                    p.packed.as_ptr().add(first * panel_len),
+                    count * groups,
+                    &mut bw,
+                )
+            };
+            // SAFETY: entries `0..count · groups` were written above; `MaybeUninit<T>` has
+            // the layout of `T`.
+            let bws = unsafe {
+                core::slice::from_raw_parts(bw.as_ptr().cast::<[__m256i; 4]>(), count * groups)
+            };
+            for (i0, rows) in row_tiles(p.m, RB) {
+                for (r, awr) in aw.iter_mut().enumerate().take(rows) {
+                    // SAFETY: row `i0 + r < m` has `kp = 4 · groups` bytes inside `a`.
+                    unsafe { widen_row(a.as_ptr().add((i0 + r) * p.kp), groups, awr) };
+                }
+                let ar = aw.as_ptr().cast::<[u64; MAXG]>();
+                for (j, bp) in bws.chunks_exact(groups).enumerate() {
+                    let c0 = (first + j) * NR;
+                    let direct = in_registers && c0 + NR <= p.n;
+                    // SAFETY: rows `0..rows` of `aw` hold `groups` widened entries; the
+                    // epilogue's offsets were checked above (rows `i0..i0 + rows < m`,
+                    // columns `c0..c0 + 16 ≤ n` when `direct`).
+                    unsafe {
+                        if rows >= 2 {
+                            let s = block_rows::<2>(ar, bp);
+                            finish(p, s, i0, c0, direct, &mut acc, late_act, out);
+                        } else {
+                            let s = block_rows::<1>(ar, bp);
+                            finish(p, s, i0, c0, direct, &mut acc, late_act, out);
+                        }
+                    }
+                }
+            }
+            first += count;
+        }
+        true
+    }
+
+    /// Rows `0..R` of the widened activations times the widened panel, over every group of
+    /// `bw`: each row's sixteen column sums in order, in two registers.
+    #[target_feature(enable = "avx2")]
+    unsafe fn block_rows<const R: usize>(
+        aw: *const [u64; MAXG],
+        bw: &[[__m256i; 4]],
+    ) -> [[__m256i; 2]; R] {
+        let mut v = [[_mm256_setzero_si256(); 4]; R];
+        for (g, bq) in bw.iter().enumerate() {
+            for (r, vr) in v.iter_mut().enumerate() {
+                // SAFETY: the caller passes `R` rows of `aw` whose first `bw.len()` entries
+                // are written.
+                let av = _mm256_set1_epi64x(unsafe { (*aw.add(r))[g] } as i64);
+                for (x, &b) in vr.iter_mut().zip(bq) {
+                    *x = _mm256_add_epi32(*x, _mm256_madd_epi16(av, b));
+                }
+            }
+        }
+        // `vphaddd` adds neighbours within each 128-bit lane: columns 0, 1, 4, 5 | 2, 3, 6, 7
+        // of the eight; the 64-bit permute puts them in order.
+        v.map(|vr| {
+            [
+                _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[0], vr[1]), 0b11_01_10_00),
+                _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[2], vr[3]), 0b11_01_10_00),
+            ]
+        })
+    }
+
+    /// The epilogue of rows `i0..i0 + R`, columns `c0..c0 + 16` from the sums `s`: in
+    /// registers when `direct` (a full panel, no per-tile activation), otherwise through
+    /// `acc` and [`super::epilogue`].
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2")]
+    unsafe fn finish<const R: usize>(
+        p: &Problem,
+        s: [[__m256i; 2]; R],
+        i0: usize,
+        c0: usize,
+        direct: bool,
+        acc: &mut [[i32; NR]; MR],
+        late_act: bool,
+        out: &mut [f32],
+    ) {
+        if !direct {
+            for (dst, sr) in acc.iter_mut().zip(s) {
+                // SAFETY: `dst` is 16 i32 = 64 bytes; the stores are unaligned.
+                unsafe {
+                    _mm256_storeu_si256(dst.as_mut_ptr().cast(), sr[0]);
+                    _mm256_storeu_si256(dst.as_mut_ptr().add(8).cast(), sr[1]);
+                }
+            }
+            super::epilogue(p, acc, i0, R, c0, !late_act, out);
+            return;
+        }
+        let ep = &p.ep;
+        // SAFETY (every load and store below): columns `c0..c0 + 16` of the correction,
+        // scale, bias, and of the residual and output rows `i0..i0 + R` (checked by [`run`]).
+        let (corr, scale, bias) = unsafe {
+            let (cp, sp) = (p.corr.as_ptr().add(c0), ep.scale.as_ptr().add(c0));
+            (
+                [
+                    _mm256_loadu_si256(cp.cast()),
+                    _mm256_loadu_si256(cp.add(8).cast()),
+                ],
+                [_mm256_loadu_ps(sp), _mm256_loadu_ps(sp.add(8))],
+                ep.bias.map(|b| {
+                    let bp = b.as_ptr().add(c0);
+                    [_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8))]
+                }),
+            )
+        };
+        for (r, sr) in s.into_iter().enumerate() {
+            let i = i0 + r;
+            // The zero point is an integer in [-128, 127] (written by the row parameters).
+            let (f, rs) = match p.rows.and_then(|rp| rp.get(2 * i..2 * i + 2)) {
+                Some(&[rs, rz]) => (128 + _mm_cvttss_si32(_mm_set_ss(rz)), rs),
+                _ => (1, 1.0),
+            };
+            let (fv, rsv) = (_mm256_set1_epi32(f), _mm256_set1_ps(rs));
+            let at = i * p.n + c0;
+            for h in 0..2 {
+                let d = _mm256_sub_epi32(sr[h], _mm256_mullo_epi32(fv, corr[h]));
+                let mut y = _mm256_mul_ps(_mm256_cvtepi32_ps(d), _mm256_mul_ps(rsv, scale[h]));
+                if let Some(b) = bias {
+                    y = _mm256_add_ps(y, b[h]);
+                }
+                unsafe {
+                    if let Some(res) = ep.residual {
+                        y = _mm256_add_ps(y, _mm256_loadu_ps(res.as_ptr().add(at + 8 * h)));
+                    }
+                    let o = out.as_mut_ptr().add(at + 8 * h);
+                    if ep.accumulate {
+                        y = _mm256_add_ps(_mm256_loadu_ps(o), y);
+                    }
+                    _mm256_storeu_ps(o, y);
+                }
+            }
+        }
+    }
+
+    /// Groups of four `k` steps widened per pass of [`tile`]: 4 KiB of panel and 2 KiB of
+    /// activations on the stack; a longer `k` runs in several passes, each adding its sums to
+    /// the tile's.
     const CHUNK: usize = 32;
 
     pub(super) fn tile(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
@@ -1108,9 +1472,13 @@ mod avx2 {
         }
     }
 
-    /// Sign-extends `ng ≤ CHUNK` groups of 64 panel bytes at `b` into `out[0..ng]`.
+    /// Sign-extends `ng ≤ N` groups of 64 panel bytes at `b` into `out[0..ng]`.
     #[target_feature(enable = "avx2")]
-    unsafe fn widen_panel(b: *const i8, ng: usize, out: &mut [MaybeUninit<[__m256i; 4]>; CHUNK]) {
+    unsafe fn widen_panel<const N: usize>(
+        b: *const i8,
+        ng: usize,
+        out: &mut [MaybeUninit<[__m256i; 4]>; N],
+    ) {
         for (g, o) in out.iter_mut().enumerate().take(ng) {
             // SAFETY: the caller passes `ng` groups of 64 bytes at `b`.
             let bp = unsafe { b.add(g * NR * KG) };
@@ -1125,14 +1493,15 @@ mod avx2 {
         }
     }
 
-    /// Zero-extends the `4 · ng` activation bytes at `a` (`ng ≤ CHUNK`) into `out[0..ng]`,
-    /// four `u16` per group: four groups per `vpmovzxbw`, the last `ng % 4` one by one.
+    /// Zero-extends the `4 · ng` activation bytes at `a` (`ng ≤ N`, `N` a multiple of 4) into
+    /// `out[0..ng]`, four `u16` per group: four groups per `vpmovzxbw`, the last `ng % 4` one
+    /// by one.
     #[target_feature(enable = "avx2")]
-    unsafe fn widen_row(a: *const u8, ng: usize, out: &mut [MaybeUninit<u64>; CHUNK]) {
+    unsafe fn widen_row<const N: usize>(a: *const u8, ng: usize, out: &mut [MaybeUninit<u64>; N]) {
         let whole = ng / 4 * 4;
         for g in (0..whole).step_by(4) {
             // SAFETY: the caller passes `4 · ng` bytes at `a` (16 from byte `4g`); `out` holds
-            // `CHUNK ≥ g + 4` entries of 8 bytes.
+            // `N ≥ g + 4` entries of 8 bytes.
             unsafe {
                 let w = _mm256_cvtepu8_epi16(_mm_loadu_si128(a.add(g * KG).cast()));
                 _mm256_storeu_si256(out.as_mut_ptr().add(g).cast(), w);
@@ -1620,6 +1989,8 @@ mod tests {
             (3, 64, 48),
             (6, 33, 20),
             (7, 16, 16),
+            // Longer than the whole-product path of the AVX2 build takes (k ≤ 256).
+            (5, 300, 40),
         ];
         for (i, &(m, k, n)) in shapes.iter().enumerate() {
             for (zp, act) in [(0, Act::None), (-3, Act::Gelu), (17, Act::Relu)] {
