@@ -372,15 +372,32 @@ mod wide {
             let (chunks, tail) = row.as_chunks::<8>();
             let mut pad = [0.0f32; 8];
             pad[..tail.len()].copy_from_slice(tail);
+            let rows = || chunks.iter().chain(core::iter::once(&pad));
+            // `v < lo ? v : lo` (and likewise the maximum) skips a NaN `v`, which `finite`
+            // reads as 0, already in the range; an infinity stays in its lane, and only then
+            // does the row run again with `finite`.
             let (mut vl, mut vh) = (_mm256_setzero_ps(), _mm256_setzero_ps());
-            for c in chunks.iter().chain(core::iter::once(&pad)) {
+            for c in rows() {
                 // SAFETY: `c` holds the eight floats the load reads.
                 let v = unsafe { _mm256_loadu_ps(c.as_ptr()) };
-                // `finite`: |v| <= MAX ? v : 0 (NaN fails the comparison).
+                vl = _mm256_min_ps(v, vl);
+                vh = _mm256_max_ps(v, vh);
+            }
+            let inf = |v: __m256| {
                 let abs = _mm256_andnot_ps(s(-0.0), v);
-                let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(abs, max), v);
-                vl = _mm256_min_ps(vl, v);
-                vh = _mm256_max_ps(vh, v);
+                _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(abs, max)) != 0
+            };
+            if inf(vl) || inf(vh) {
+                (vl, vh) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+                for c in rows() {
+                    // SAFETY: as above.
+                    let v = unsafe { _mm256_loadu_ps(c.as_ptr()) };
+                    // `finite`: |v| <= MAX ? v : 0 (NaN fails the comparison).
+                    let abs = _mm256_andnot_ps(s(-0.0), v);
+                    let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(abs, max), v);
+                    vl = _mm256_min_ps(vl, v);
+                    vh = _mm256_max_ps(vh, v);
+                }
             }
             (*l, *h) = (
                 reduce8(vl, |a, b| _mm_min_ps(a, b)),
@@ -445,7 +462,6 @@ mod wide {
     #[inline]
     #[target_feature(enable = "avx2")]
     fn quantize16_avx2<const MUL: bool>(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
-        const MAGIC: f32 = 12_582_912.0;
         let s = _mm256_set1_ps;
         let q = |x: __m256| {
             let v = if MUL {
@@ -456,13 +472,12 @@ mod wide {
             // `v > -256 ? v : -256` and `v < 256 ? v : 256` (the operand order of maxps/minps:
             // a NaN becomes -256).
             let v = _mm256_min_ps(_mm256_max_ps(v, s(-256.0)), s(256.0));
-            let r = _mm256_sub_ps(_mm256_add_ps(v, s(MAGIC)), s(MAGIC));
-            let q = _mm256_add_epi32(_mm256_cvttps_epi32(r), _mm256_set1_epi32(i32::from(zp)));
-            let q = _mm256_min_epi32(
-                _mm256_max_epi32(q, _mm256_set1_epi32(-128)),
-                _mm256_set1_epi32(127),
-            );
-            _mm256_add_epi32(q, _mm256_set1_epi32(128))
+            // `cvtps2dq` rounds half to even (the default rounding mode, which Rust assumes),
+            // as the magic-number steps of `round_to_i8` do on [-256, 256].
+            _mm256_add_epi32(
+                _mm256_cvtps_epi32(v),
+                _mm256_set1_epi32(i32::from(zp) + 128),
+            )
         };
         // SAFETY: `x` holds the sixteen floats the loads read.
         let (a, b) = unsafe {
@@ -471,8 +486,10 @@ mod wide {
                 _mm256_loadu_ps(x.as_ptr().add(8)),
             )
         };
-        // Every lane is in 0..=255, so the saturating packs are exact: to u16 (lanes a0-3 b0-3
-        // | a4-7 b4-7, per 128-bit half), the 64-bit permute restores the order, then to u8.
+        // `clamp(q + zp, -128, 127) + 128` is `q + zp + 128` saturated to 0..=255, what the
+        // two unsigned saturating packs do: to u16 (lanes a0-3 b0-3 | a4-7 b4-7, per 128-bit
+        // half; the lanes are in -256..=511), the 64-bit permute restores the order, then to
+        // u8.
         let t = _mm256_packus_epi32(q(a), q(b));
         let t = _mm256_permute4x64_epi64::<0b11_01_10_00>(t);
         let u = _mm_packus_epi16(_mm256_castsi256_si128(t), _mm256_extracti128_si256::<1>(t));
