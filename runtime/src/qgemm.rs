@@ -34,9 +34,11 @@
 //! machine that has them) the tile uses `vpdpbusd`, and two full panels side by side run as
 //! one function from the first group of `k` to the stored outputs (the epilogue applied from
 //! registers, lane for lane the operations of the portable one). With `avx2` (and no VNNI) the
-//! tile widens both operands to 16 bits and multiplies them with `vpmaddwd` (see `mod avx2`);
-//! otherwise portable loops that LLVM vectorises for the enabled features. All give the same
-//! bits; [`qgemm_portable`] is always compiled and the tests compare against it.
+//! products widen both operands to 16 bits and multiply them with `vpmaddwd`, and for `k ≤
+//! 256` run panel by panel over all the rows with the epilogue from registers (see `mod
+//! avx2`); the row parameters and the quantisation run in 256-bit registers too. Otherwise
+//! portable loops that LLVM vectorises for the enabled features. All give the same bits;
+//! [`qgemm_portable`] is always compiled and the tests compare against it.
 
 use crate::gemm::Act;
 use crate::norm::tree16;
