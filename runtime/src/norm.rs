@@ -652,20 +652,38 @@ mod avx2 {
         out: &mut [f32],
     ) {
         let (mv, iv) = (_mm256_set1_ps(m), _mm256_set1_ps(i));
-        let halves = out.as_chunks_mut::<8>().0.iter_mut();
-        let xh = xr.iter().flat_map(|c| c.as_chunks::<8>().0);
-        for (h, (o, xc)) in halves.zip(xh).enumerate() {
-            // SAFETY: `xc` and `o` are eight floats; `scale` and `bias` hold column half `h`
-            // (their length is at least the row's, checked by the caller).
-            unsafe {
-                let mut y = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(xc.as_ptr()), mv), iv);
-                if let Some(s) = scale {
-                    y = _mm256_mul_ps(y, _mm256_loadu_ps(s.as_ptr().add(8 * h)));
+        // A loop per form, over plain chunk indices: a `flat_map` over the chunks' halves
+        // kept its state on the stack, a store and a reload on every step's critical path.
+        let n = xr.len().min(out.len() / 16);
+        let (xp, op) = (xr.as_ptr().cast::<f32>(), out.as_mut_ptr());
+        // SAFETY (every closure call): `h < 2n`, so the eight floats at `8h` lie inside the
+        // row (`n` chunks of sixteen) and `out`; `scale` and `bias` are at least as long as
+        // the row (checked by the caller).
+        let y = |h: usize| unsafe {
+            _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(xp.add(8 * h)), mv), iv)
+        };
+        let ld = |v: &[f32], h: usize| unsafe { _mm256_loadu_ps(v.as_ptr().add(8 * h)) };
+        let st = |h: usize, v: __m256| unsafe { _mm256_storeu_ps(op.add(8 * h), v) };
+        match (scale, bias) {
+            (Some(s), Some(b)) => {
+                for h in 0..2 * n {
+                    st(h, _mm256_add_ps(_mm256_mul_ps(y(h), ld(s, h)), ld(b, h)));
                 }
-                if let Some(b) = bias {
-                    y = _mm256_add_ps(y, _mm256_loadu_ps(b.as_ptr().add(8 * h)));
+            }
+            (Some(s), None) => {
+                for h in 0..2 * n {
+                    st(h, _mm256_mul_ps(y(h), ld(s, h)));
                 }
-                _mm256_storeu_ps(o.as_mut_ptr(), y);
+            }
+            (None, Some(b)) => {
+                for h in 0..2 * n {
+                    st(h, _mm256_add_ps(y(h), ld(b, h)));
+                }
+            }
+            (None, None) => {
+                for h in 0..2 * n {
+                    st(h, y(h));
+                }
             }
         }
     }
@@ -832,6 +850,7 @@ mod tests {
                 (Some(&g[..]), Some(&b[..])),
                 (None, None),
                 (Some(&g[..]), None),
+                (None, Some(&b[..])),
             ] {
                 let mut got = vec![0.0; x.len()];
                 let (mut m, mut i) = (vec![0.0; rows], vec![0.0; rows]);
