@@ -249,7 +249,7 @@ pub fn gelu16(x: [f32; 16]) -> [f32; 16] {
 pub fn gelu_inplace(x: &mut [f32]) {
     let (c32, rest) = x.as_chunks_mut::<32>();
     for c in c32 {
-        *c = wide::gelu32(*c);
+        wide::gelu32_inplace(c);
     }
     let (c16, tail) = rest.as_chunks_mut::<16>();
     for c in c16 {
@@ -296,8 +296,8 @@ mod wide {
     }
 
     #[inline(always)]
-    pub(super) fn gelu32(x: [f32; 32]) -> [f32; 32] {
-        x.map(super::gelu)
+    pub(super) fn gelu32_inplace(x: &mut [f32; 32]) {
+        *x = x.map(super::gelu);
     }
 }
 
@@ -331,17 +331,10 @@ pub(crate) mod wide {
     }
 
     #[inline(always)]
-    pub(super) fn gelu32(x: [f32; 32]) -> [f32; 32] {
-        let mut o = [0.0f32; 32];
-        for (d, c) in o
-            .as_chunks_mut::<16>()
-            .0
-            .iter_mut()
-            .zip(x.as_chunks::<16>().0)
-        {
-            *d = gelu16(*c);
+    pub(super) fn gelu32_inplace(x: &mut [f32; 32]) {
+        for c in x.as_chunks_mut::<16>().0 {
+            *c = gelu16(*c);
         }
-        o
     }
 
     /// [`super::horner`] on sixteen lanes.
@@ -474,9 +467,20 @@ pub(crate) mod wide {
         lanes(x, |v: [__m256; 2]| unsafe { gelu(v) })
     }
 
+    /// Four registers at a time, loaded from and stored to `x` directly (through the array
+    /// copies of [`lanes`], a quarter slower).
     #[inline(always)]
-    pub(super) fn gelu32(x: [f32; 32]) -> [f32; 32] {
-        lanes(x, |v: [__m256; 4]| unsafe { gelu(v) })
+    pub(super) fn gelu32_inplace(x: &mut [f32; 32]) {
+        // SAFETY: the build enables AVX2 and FMA (cfg above); group `i` is the 8 floats at
+        // `8i` of the 32 of `x`.
+        unsafe {
+            let v = gelu::<4>(core::array::from_fn(|i| {
+                _mm256_loadu_ps(x.as_ptr().add(8 * i))
+            }));
+            for (i, r) in v.iter().enumerate() {
+                _mm256_storeu_ps(x.as_mut_ptr().add(8 * i), *r);
+            }
+        }
     }
 
     /// `f(a[i], b[i])` for each `i`.
