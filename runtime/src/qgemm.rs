@@ -260,6 +260,29 @@ fn rows_params_generic(x: &[f32], k: usize, asymmetric: bool, rows: &mut [f32]) 
     }
 }
 
+/// [`rows_params_generic`] of each whole group of `G` rows through `group` (the group's rows,
+/// its `2·G` parameters), the rows past the last whole group through the generic body.
+#[cfg(all(
+    target_arch = "x86_64",
+    any(target_feature = "avx512f", target_feature = "avx2")
+))]
+#[inline(always)]
+fn rows_params_by<const G: usize>(
+    x: &[f32],
+    k: usize,
+    asymmetric: bool,
+    rows: &mut [f32],
+    group: impl Fn(&[f32], &mut [f32]),
+) {
+    let groups = x.len() / k.max(1) / G;
+    let (head, tail) = x.split_at(groups * G * k);
+    let (rh, rt) = rows.split_at_mut((groups * 2 * G).min(rows.len()));
+    for (g, r) in head.chunks_exact(G * k).zip(rh.chunks_exact_mut(2 * G)) {
+        group(g, r);
+    }
+    rows_params_generic(tail, k, asymmetric, rt);
+}
+
 /// Lane-wise minima and maxima of `chunks` over 16 lanes that start at 0, non-finite elements
 /// read as 0. Each step is written `a < b ? a : b`, the operand order of one `minps` (likewise
 /// `maxps`). Not inlined: inlined next to the reduction, LLVM regroups the lanes into narrow
@@ -352,14 +375,10 @@ mod wide {
     /// The rows past the last eight go through [`super::row_params`].
     #[inline(always)]
     pub(super) fn rows_params(x: &[f32], k: usize, asymmetric: bool, rows: &mut [f32]) {
-        let groups = x.len() / k.max(1) / 8;
-        let (head, tail) = x.split_at(groups * 8 * k);
-        let (rh, rt) = rows.split_at_mut((groups * 16).min(rows.len()));
-        for (g, r) in head.chunks_exact(8 * k).zip(rh.chunks_exact_mut(16)) {
-            // SAFETY: as above.
-            unsafe { params8_avx2(g, k, asymmetric, r) };
-        }
-        super::rows_params_generic(tail, k, asymmetric, rt);
+        // SAFETY: as above.
+        super::rows_params_by::<8>(x, k, asymmetric, rows, |g, r| unsafe {
+            params8_avx2(g, k, asymmetric, r)
+        });
     }
 
     /// Eight `k`-wide rows `x` (`k > 0`) → their `[scale, zero point]` pairs in `out` (16).
@@ -530,14 +549,10 @@ mod wide {
     /// through [`super::row_params`].
     #[inline(always)]
     pub(super) fn rows_params(x: &[f32], k: usize, asymmetric: bool, rows: &mut [f32]) {
-        let groups = x.len() / k.max(1) / 16;
-        let (head, tail) = x.split_at(groups * 16 * k);
-        let (rh, rt) = rows.split_at_mut((groups * 32).min(rows.len()));
-        for (g, r) in head.chunks_exact(16 * k).zip(rh.chunks_exact_mut(32)) {
-            // SAFETY: as above.
-            unsafe { params16_avx512(g, k, asymmetric, r) };
-        }
-        super::rows_params_generic(tail, k, asymmetric, rt);
+        // SAFETY: as above.
+        super::rows_params_by::<16>(x, k, asymmetric, rows, |g, r| unsafe {
+            params16_avx512(g, k, asymmetric, r)
+        });
     }
 
     /// Sixteen `k`-wide rows `x` (`k > 0`) → their `[scale, zero point]` pairs in `out` (32).
