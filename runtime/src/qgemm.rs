@@ -349,10 +349,9 @@ mod wide {
     pub(super) use super::rows_params_generic as rows_params;
 }
 
-/// [`quantize16_generic`] and [`rows_params_generic`] in 256-bit registers, each step the same
-/// operation lane for lane: LLVM keeps the generic quantisation's conversions and packs
-/// scalar-ish, and each row's parameters are a chain of dependent divisions that eight rows
-/// can share.
+/// [`quantize16_generic`] and [`rows_params_generic`] in 256-bit registers, the same bits
+/// lane for lane: the generic quantisation measured slower on these builds, and each row's
+/// parameters are a chain of dependent divisions that eight rows can share.
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx2",
