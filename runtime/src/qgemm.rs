@@ -392,32 +392,24 @@ mod wide {
             let (chunks, tail) = row.as_chunks::<8>();
             let mut pad = [0.0f32; 8];
             pad[..tail.len()].copy_from_slice(tail);
-            let rows = || chunks.iter().chain(core::iter::once(&pad));
+            let pad = (!tail.is_empty()).then_some(&pad);
             // `v < lo ? v : lo` (and likewise the maximum) skips a NaN `v`, which `finite`
             // reads as 0, already in the range; an infinity stays in its lane, and only then
             // does the row run again with `finite`.
-            let (mut vl, mut vh) = (_mm256_setzero_ps(), _mm256_setzero_ps());
-            for c in rows() {
-                // SAFETY: `c` holds the eight floats the load reads.
-                let v = unsafe { _mm256_loadu_ps(c.as_ptr()) };
-                vl = _mm256_min_ps(v, vl);
-                vh = _mm256_max_ps(v, vh);
-            }
+            let (mut vl, mut vh) = fold8(chunks, pad, |(l, h), v| {
+                (_mm256_min_ps(v, l), _mm256_max_ps(v, h))
+            });
             let inf = |v: __m256| {
                 let abs = _mm256_andnot_ps(s(-0.0), v);
                 _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(abs, max)) != 0
             };
             if inf(vl) || inf(vh) {
-                (vl, vh) = (_mm256_setzero_ps(), _mm256_setzero_ps());
-                for c in rows() {
-                    // SAFETY: as above.
-                    let v = unsafe { _mm256_loadu_ps(c.as_ptr()) };
+                (vl, vh) = fold8(chunks, pad, |(l, h), v| {
                     // `finite`: |v| <= MAX ? v : 0 (NaN fails the comparison).
                     let abs = _mm256_andnot_ps(s(-0.0), v);
                     let v = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(abs, max), v);
-                    vl = _mm256_min_ps(vl, v);
-                    vh = _mm256_max_ps(vh, v);
-                }
+                    (_mm256_min_ps(l, v), _mm256_max_ps(h, v))
+                });
             }
             (*l, *h) = (
                 reduce8(vl, |a, b| _mm_min_ps(a, b)),
@@ -464,6 +456,27 @@ mod wide {
         for ((o, &a), &b) in out.chunks_exact_mut(2).zip(&sc).zip(&zq) {
             o.copy_from_slice(&[a, b]);
         }
+    }
+
+    /// `step` over the chunks of a row, then over its zero-padded tail if it has one (a
+    /// chunk of zeros changes no range, which starts at 0), from two zero registers: a plain
+    /// loop (a chained iterator compiles to a slower one).
+    #[inline(always)]
+    fn fold8(
+        chunks: &[[f32; 8]],
+        pad: Option<&[f32; 8]>,
+        step: impl Fn((__m256, __m256), __m256) -> (__m256, __m256),
+    ) -> (__m256, __m256) {
+        // SAFETY (the loads): this module is compiled only when the build enables AVX2; each
+        // chunk holds the eight floats its load reads.
+        let mut acc = unsafe { (_mm256_setzero_ps(), _mm256_setzero_ps()) };
+        for c in chunks {
+            acc = step(acc, unsafe { _mm256_loadu_ps(c.as_ptr()) });
+        }
+        if let Some(p) = pad {
+            acc = step(acc, unsafe { _mm256_loadu_ps(p.as_ptr()) });
+        }
+        acc
     }
 
     /// The eight lanes of `v` reduced by `f` (a minimum or a maximum: any order gives the
