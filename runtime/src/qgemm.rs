@@ -1347,10 +1347,10 @@ mod avx2 {
                     // columns `c0..c0 + 16 ≤ n` when `direct`).
                     unsafe {
                         if rows >= 2 {
-                            let s = block_rows::<2>(ar, bp);
+                            let s = block_rows::<2, MAXG>(ar, bp);
                             finish(p, s, i0, c0, direct, &mut acc, late_act, out);
                         } else {
-                            let s = block_rows::<1>(ar, bp);
+                            let s = block_rows::<1, MAXG>(ar, bp);
                             finish(p, s, i0, c0, direct, &mut acc, late_act, out);
                         }
                     }
@@ -1361,11 +1361,11 @@ mod avx2 {
         true
     }
 
-    /// Rows `0..R` of the widened activations times the widened panel, over every group of
-    /// `bw`: each row's sixteen column sums in order, in two registers.
+    /// Rows `0..R` of the widened activations (rows of `N` entries) times the widened panel,
+    /// over every group of `bw`: each row's sixteen column sums in order, in two registers.
     #[target_feature(enable = "avx2")]
-    unsafe fn block_rows<const R: usize>(
-        aw: *const [u64; MAXG],
+    unsafe fn block_rows<const R: usize, const N: usize>(
+        aw: *const [u64; N],
         bw: &[[__m256i; 4]],
     ) -> [[__m256i; 2]; R] {
         let mut v = [[_mm256_setzero_si256(); 4]; R];
@@ -1561,8 +1561,8 @@ mod avx2 {
         }
     }
 
-    /// Rows `0..R` of the widened activations `aw` times the widened panel groups `bw`, stored
-    /// into `acc[0..R]` (`first`) or added to them.
+    /// [`block_rows`] over one chunk of groups, stored into `acc[0..R]` (`first`) or added
+    /// to them.
     #[target_feature(enable = "avx2")]
     unsafe fn block<const R: usize>(
         aw: *const [u64; CHUNK],
@@ -1570,22 +1570,9 @@ mod avx2 {
         first: bool,
         acc: &mut [[i32; NR]],
     ) {
-        let mut v = [[_mm256_setzero_si256(); 4]; R];
-        for (g, bq) in bw.iter().enumerate() {
-            for (r, vr) in v.iter_mut().enumerate() {
-                // SAFETY: the caller passes `R` rows of `aw` whose first `bw.len()` entries
-                // are written.
-                let av = _mm256_set1_epi64x(unsafe { (*aw.add(r))[g] } as i64);
-                for (x, &b) in vr.iter_mut().zip(bq) {
-                    *x = _mm256_add_epi32(*x, _mm256_madd_epi16(av, b));
-                }
-            }
-        }
-        for (dst, vr) in acc.iter_mut().zip(v) {
-            // `vphaddd` adds neighbours within each 128-bit lane: columns 0, 1, 4, 5 | 2, 3,
-            // 6, 7 of the eight; the 64-bit permute puts them in order.
-            let mut lo = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[0], vr[1]), 0b11_01_10_00);
-            let mut hi = _mm256_permute4x64_epi64(_mm256_hadd_epi32(vr[2], vr[3]), 0b11_01_10_00);
+        // SAFETY: as for `block_rows` (the caller's contract).
+        let sums = unsafe { block_rows::<R, CHUNK>(aw, bw) };
+        for (dst, [mut lo, mut hi]) in acc.iter_mut().zip(sums) {
             // SAFETY: `dst` is 16 i32 = 64 bytes; the loads and stores are unaligned.
             unsafe {
                 if !first {
