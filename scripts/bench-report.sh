@@ -3,7 +3,7 @@
 # and int8 modules, tract, the reference interpreter, the peak probes), in one run on this
 # machine, then one table (stdout and target/bench/report.md).
 #
-#   bash scripts/bench-report.sh            # 2–3 min a round once built
+#   bash scripts/bench-report.sh            # 2–4 min a round once built
 #   bash scripts/bench-report.sh --quick    # arguments after the script go to criterion
 #   BENCH_CPU=1 bash scripts/bench-report.sh   # pin both sides to core 1 (taskset)
 #   BENCH_ROUNDS=3 bash scripts/bench-report.sh # 3 alternating rounds, the fastest of each case
