@@ -220,14 +220,7 @@ pub const fn row_params_len(m: usize) -> usize {
 /// A row of zeros (or a range that is not finite) gets scale 1 and zero point 0.
 pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
     const MAGIC: f32 = 12_582_912.0;
-    // Min and max are exact, so the lane order cannot change them; the range always includes 0.
-    let (chunks, tail) = x.as_chunks::<16>();
-    let (mut lo, mut hi) = wide::row_min_max(chunks);
-    for &v in tail {
-        let v = finite(v);
-        lo = if lo < v { lo } else { v };
-        hi = if hi > v { hi } else { v };
-    }
+    let (lo, hi) = row_range(x);
     if asymmetric {
         let w = hi - lo;
         if !(w > 0.0 && w.is_finite()) {
@@ -245,6 +238,149 @@ pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
         }
         (m / 127.0, 0)
     }
+}
+
+/// The minimum and maximum of the finite elements of `x` and 0 (non-finite elements read as 0).
+#[inline(always)]
+fn row_range(x: &[f32]) -> (f32, f32) {
+    // Min and max are exact, so the lane order cannot change them; the range always includes 0.
+    let (chunks, tail) = x.as_chunks::<16>();
+    let (mut lo, mut hi) = wide::row_min_max(chunks);
+    for &v in tail {
+        let v = finite(v);
+        lo = if lo < v { lo } else { v };
+        hi = if hi > v { hi } else { v };
+    }
+    (lo, hi)
+}
+
+/// The largest magnitude of a 16-bit activation of [`qgemm_dynamic16`].
+pub const Q16_MAX: i16 = 32_767;
+
+/// The scale of one row of [`qgemm_dynamic16`]: `max |x| / 32767` over its finite elements,
+/// 1 for a row without a finite nonzero element (symmetric: no zero point).
+pub fn row_scale16(x: &[f32]) -> f32 {
+    let (lo, hi) = row_range(x);
+    let m = if hi > -lo { hi } else { -lo };
+    if m > 0.0 && m.is_finite() {
+        m / Q16_MAX as f32
+    } else {
+        1.0
+    }
+}
+
+/// One activation of [`qgemm_dynamic16`] from its row's reciprocal scale `inv`:
+/// `clamp(round_half_even(x · inv), -32767, 32767)`; a NaN becomes -32767.
+#[inline(always)]
+pub fn quantize16(x: f32, inv: f32) -> i16 {
+    const MAGIC: f32 = 12_582_912.0;
+    const M: f32 = Q16_MAX as f32;
+    let v = x * inv;
+    // Comparisons, not `max`/`min`: a NaN fails both and becomes -32767.
+    let v = if v > -M { v } else { -M };
+    let v = if v < M { v } else { M };
+    let r = (v + MAGIC) - MAGIC;
+    // SAFETY: `r` is an integer in [-32767, 32767], so the conversion is exact and in range.
+    unsafe { r.to_int_unchecked::<i32>() as i16 }
+}
+
+/// Quantises `x` by [`quantize16`] into `out` as two little-endian bytes per activation,
+/// zero-filling `out` past `x`. No contract: the shorter of the two bounds what is quantised.
+pub fn quantize_row16(x: &[f32], inv: f32, out: &mut [u8]) {
+    let (pairs, _) = out.as_chunks_mut::<2>();
+    let n = x.len().min(pairs.len());
+    let (head, tail) = pairs.split_at_mut(n);
+    for (o, &v) in head.iter_mut().zip(x) {
+        *o = quantize16(v, inv).to_le_bytes();
+    }
+    tail.as_flattened_mut().fill(0);
+}
+
+/// The largest `k` of [`qgemm_dynamic16`]: `32767 · 128 · MAX_K16` fits in i32.
+pub const MAX_K16: usize = 512;
+
+/// Bytes of scratch [`qgemm_dynamic16`] needs: two per activation, `2 · m · ⌈k/4⌉·4`
+/// (saturating).
+pub const fn scratch16_len(m: usize, k: usize) -> usize {
+    scratch_len(m, k).saturating_mul(2)
+}
+
+/// `out [m][n] = epilogue(q · w)` with each row of `x` quantised to 16 bits at run time, int8
+/// weights (W8A16): row `i` gets the scale `s_i` of [`row_scale16`] and `q[i][k] =
+/// quantize16(x[i][k], 1 / s_i)`; `acc = Σ_k q[i][k] · w[k][j]` in i32 (exact: `k ≤`
+/// [`MAX_K16`]); then the epilogue of [`qgemm_dynamic`] with `x_scale · w_scale[j]` replaced
+/// by `s_i · ep.scale[j]` (`ep.scale` holds the weight's scales). 256 times the levels of the
+/// 8-bit rows for the same weight and the same integer products: on AVX2 builds both run on
+/// `vpmaddwd`, which multiplies 16-bit operands. `scratch` receives the rows, `rows` each
+/// row's `[scale, 0]`.
+///
+/// Contract: `k ≤ MAX_K16`, `x.len() ≥ m·k`, `packed.len() ≥ packed_len(k, n)`, `ep.scale` ≥
+/// `corr_len(n)`, `bias` ≥ `n`, `residual` ≥ `m·n`, `scratch.len() ≥ scratch16_len(m, k)`,
+/// `rows.len() ≥ row_params_len(m)`, `out.len() ≥ m·n`; otherwise nothing is written.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm_dynamic16(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    packed: &[i8],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    rows: &mut [f32],
+    out: &mut [f32],
+) {
+    dynamic16(x, [m, k, n], packed, ep, scratch, rows, out, Tile::Fast);
+}
+
+/// [`qgemm_dynamic16`] on the plain reference loops, whatever the target features.
+#[allow(clippy::too_many_arguments)]
+pub fn qgemm_dynamic16_portable(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    packed: &[i8],
+    n: usize,
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    rows: &mut [f32],
+    out: &mut [f32],
+) {
+    dynamic16(x, [m, k, n], packed, ep, scratch, rows, out, Tile::Portable);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn dynamic16(
+    x: &[f32],
+    [m, k, n]: [usize; 3],
+    packed: &[i8],
+    ep: QEpilogue,
+    scratch: &mut [u8],
+    rows: &mut [f32],
+    out: &mut [f32],
+    tile: Tile,
+) {
+    let room = scratch.len() >= scratch16_len(m, k);
+    let Some(p) = problem(x, [m, k, MAX_K16], packed, None, n, ep, room, out)
+        .filter(|_| rows.len() >= row_params_len(m))
+    else {
+        contract!(false);
+        return;
+    };
+    let row_bytes = 2 * p.kp;
+    for (i, r) in rows[..row_params_len(m)].chunks_exact_mut(2).enumerate() {
+        let (row, dst) = (
+            &x[i * k..(i + 1) * k],
+            &mut scratch[i * row_bytes..][..row_bytes],
+        );
+        let s = row_scale16(row);
+        quantize_row16(row, 1.0 / s, dst);
+        r.copy_from_slice(&[s, 0.0]);
+    }
+    let p = Problem {
+        rows: Some(rows),
+        ..p
+    };
+    run(&p, Acts::I16(scratch), out, tile);
 }
 
 /// [`row_params`] of each `k`-wide row of `x` (`k > 0`) into `rows` as `[scale, zero point]`
@@ -763,7 +899,8 @@ fn dynamic(
     out: &mut [f32],
     tile: Tile,
 ) {
-    let Some(p) = problem(x, m, k, packed, sums, n, ep, scratch, out)
+    let room = scratch.len() >= scratch_len(m, k);
+    let Some(p) = problem(x, [m, k, MAX_K], packed, Some(sums), n, ep, room, out)
         .filter(|_| rows.len() >= row_params_len(m))
     else {
         contract!(false);
@@ -798,7 +935,7 @@ fn dynamic(
         rows: Some(rows),
         ..p
     };
-    run(&p, scratch, out, tile);
+    run(&p, Acts::U8(scratch), out, tile);
 }
 
 /// How the activation is quantised on entry: one scale, or one per column of `x`.
@@ -828,8 +965,9 @@ struct Problem<'a> {
     n: usize,
     kp: usize,
     packed: &'a [i8],
-    /// The zero-point correction per column, or (with `rows`) the column sums `Σ_k w[k][j]`.
-    corr: &'a [i32],
+    /// The zero-point correction per column, or (with `rows`) the column sums `Σ_k w[k][j]`;
+    /// `None` for symmetric 16-bit rows ([`qgemm_dynamic16`]), which have no zero point.
+    corr: Option<&'a [i32]>,
     ep: QEpilogue<'a>,
     /// Dynamic per-row parameters `[scale, zero point]` per row ([`qgemm_dynamic`]).
     rows: Option<&'a [f32]>,
@@ -838,24 +976,23 @@ struct Problem<'a> {
 #[allow(clippy::too_many_arguments)]
 fn problem<'a>(
     x: &[f32],
-    m: usize,
-    k: usize,
+    [m, k, max_k]: [usize; 3],
     packed: &'a [i8],
-    corr: &'a [i32],
+    corr: Option<&'a [i32]>,
     n: usize,
     ep: QEpilogue<'a>,
-    scratch: &[u8],
+    scratch: bool,
     out: &[f32],
 ) -> Option<Problem<'a>> {
     let mn = m.checked_mul(n)?;
-    let ok = k <= MAX_K
+    let ok = k <= max_k
+        && scratch
         && x.len() >= m.checked_mul(k)?
         && packed.len() >= packed_len(k, n)
-        && corr.len() >= corr_len(n)
+        && corr.is_none_or(|c| c.len() >= corr_len(n))
         && ep.scale.len() >= corr_len(n)
         && ep.bias.is_none_or(|b| b.len() >= n)
         && ep.residual.is_none_or(|r| r.len() >= mn)
-        && scratch.len() >= scratch_len(m, k)
         && out.len() >= mn
         && packed_len(k, n) < usize::MAX;
     ok.then_some(Problem {
@@ -1024,12 +1161,15 @@ fn fixed(
         XScale::Tensor(_) => true,
         XScale::Channel(c) => c.len() >= k,
     };
-    let Some(p) = problem(x, m, k, packed, corr, n, ep, scratch, out).filter(|_| scales_ok) else {
+    let room = scratch.len() >= scratch_len(m, k);
+    let Some(p) =
+        problem(x, [m, k, MAX_K], packed, Some(corr), n, ep, room, out).filter(|_| scales_ok)
+    else {
         contract!(false);
         return;
     };
     quantize_rows(x, m, k, p.kp, scale, zp, scratch);
-    run(&p, scratch, out, tile);
+    run(&p, Acts::U8(scratch), out, tile);
 }
 
 fn quantize_rows(x: &[f32], m: usize, k: usize, kp: usize, scale: XScale, zp: i8, s: &mut [u8]) {
@@ -1051,15 +1191,36 @@ enum Tile {
     Fast,
 }
 
-/// A tile kernel: `rows` (1..=MR) quantised rows of `kp` bytes each (row `r` at `r · kp`) times
-/// one packed panel, into `acc[r][c]` (every element of rows `0..rows` written).
+/// A tile kernel: `rows` (1..=MR) quantised rows of `kp` activations each (row `r` at byte
+/// `r · kp`, or `2 · r · kp` for 16-bit rows) times one packed panel, into `acc[r][c]` (every
+/// element of rows `0..rows` written).
 type TileFn = fn(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]);
 
-fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
-    let tile_fn: TileFn = match tile {
-        Tile::Portable => tile_portable,
-        Tile::Fast => tile_fast,
+/// The quantised rows a product multiplies: `q + 128` as `u8` ([`qgemm`], [`qgemm_channels`],
+/// [`qgemm_dynamic`]), or `i16` as two little-endian bytes ([`qgemm_dynamic16`]).
+#[derive(Clone, Copy)]
+enum Acts<'a> {
+    U8(&'a [u8]),
+    I16(&'a [u8]),
+}
+
+impl<'a> Acts<'a> {
+    /// The bytes, and the bytes per activation.
+    fn bytes(self) -> (&'a [u8], usize) {
+        match self {
+            Acts::U8(a) => (a, 1),
+            Acts::I16(a) => (a, 2),
+        }
+    }
+}
+
+fn run(p: &Problem, acts: Acts, out: &mut [f32], tile: Tile) {
+    let tile_fn: TileFn = match (tile, acts) {
+        (Tile::Portable, Acts::U8(_)) => tile_portable,
+        (Tile::Fast, Acts::U8(_)) => tile_fast,
+        (_, Acts::I16(_)) => tile16_portable,
     };
+    let (a, width) = acts.bytes();
     let panel_len = p.kp * NR;
     let panels = p.n.div_ceil(NR);
     // Without a residual after it, the activation runs once over the whole output (one call
@@ -1070,7 +1231,7 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
         target_feature = "avx2",
         not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
     ))]
-    if tile == Tile::Fast && avx2::run(p, a, out, late_act) {
+    if tile == Tile::Fast && avx2::run(p, acts, out, late_act) {
         if late_act && let Some(o) = out.get_mut(..p.m * p.n) {
             p.ep.act.apply_slice(o);
         }
@@ -1081,7 +1242,7 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
     let mut i0 = 0;
     while i0 < p.m {
         let rows = (p.m - i0).min(MR);
-        let Some(a_tile) = a.get(i0 * p.kp..(i0 + rows) * p.kp) else {
+        let Some(a_tile) = a.get(width * i0 * p.kp..width * (i0 + rows) * p.kp) else {
             return;
         };
         let mut pi = 0;
@@ -1092,6 +1253,7 @@ fn run(p: &Problem, a: &[u8], out: &mut [f32], tile: Tile) {
                 target_feature = "avx512vnni"
             ))]
             if tile == Tile::Fast
+                && matches!(acts, Acts::U8(_))
                 && (late_act || p.ep.act == Act::None)
                 && vnni::tile2(p, a_tile, rows, i0, pi, out)
             {
@@ -1124,10 +1286,14 @@ fn epilogue(
     out: &mut [f32],
 ) {
     let w = (p.n - c0).min(NR);
+    let zeros = [0i32; NR];
     let (Some(corr), Some(scale)) = (
-        p.corr
-            .get(c0..c0 + NR)
-            .and_then(|c| <&[i32; NR]>::try_from(c).ok()),
+        match p.corr {
+            Some(c) => c
+                .get(c0..c0 + NR)
+                .and_then(|c| <&[i32; NR]>::try_from(c).ok()),
+            None => Some(&zeros),
+        },
         p.ep.scale
             .get(c0..c0 + NR)
             .and_then(|c| <&[f32; NR]>::try_from(c).ok()),
@@ -1201,29 +1367,61 @@ fn store(p: &Problem, v: &mut [f32], at: usize, o: &mut [f32]) {
 }
 
 fn tile_portable(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+    tile_portable_as::<false>(a, rows, kp, panel, acc);
+}
+
+/// [`tile_portable`] on 16-bit rows ([`qgemm_dynamic16`]): row `r` at byte `2 · r · kp`, each
+/// activation two little-endian bytes.
+fn tile16_portable(a: &[u8], rows: usize, kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+    tile_portable_as::<true>(a, rows, kp, panel, acc);
+}
+
+fn tile_portable_as<const WIDE: bool>(
+    a: &[u8],
+    rows: usize,
+    kp: usize,
+    panel: &[i8],
+    acc: &mut [[i32; NR]; MR],
+) {
     match rows {
-        8 => tile_rows::<8>(a, kp, panel, acc),
-        7 => tile_rows::<7>(a, kp, panel, acc),
-        6 => tile_rows::<6>(a, kp, panel, acc),
-        5 => tile_rows::<5>(a, kp, panel, acc),
-        4 => tile_rows::<4>(a, kp, panel, acc),
-        3 => tile_rows::<3>(a, kp, panel, acc),
-        2 => tile_rows::<2>(a, kp, panel, acc),
-        _ => tile_rows::<1>(a, kp, panel, acc),
+        8 => tile_rows::<8, WIDE>(a, kp, panel, acc),
+        7 => tile_rows::<7, WIDE>(a, kp, panel, acc),
+        6 => tile_rows::<6, WIDE>(a, kp, panel, acc),
+        5 => tile_rows::<5, WIDE>(a, kp, panel, acc),
+        4 => tile_rows::<4, WIDE>(a, kp, panel, acc),
+        3 => tile_rows::<3, WIDE>(a, kp, panel, acc),
+        2 => tile_rows::<2, WIDE>(a, kp, panel, acc),
+        _ => tile_rows::<1, WIDE>(a, kp, panel, acc),
     }
 }
 
-fn tile_rows<const R: usize>(a: &[u8], kp: usize, panel: &[i8], acc: &mut [[i32; NR]; MR]) {
+/// `R` rows of `u8` activations (`i16`, two little-endian bytes each, with `WIDE`) times one
+/// panel.
+fn tile_rows<const R: usize, const WIDE: bool>(
+    a: &[u8],
+    kp: usize,
+    panel: &[i8],
+    acc: &mut [[i32; NR]; MR],
+) {
+    let w = if WIDE { 2 } else { 1 };
     let mut t = [[0i32; NR]; R];
     for (g, b) in panel.chunks_exact(NR * KG).enumerate() {
         for (r, tr) in t.iter_mut().enumerate() {
-            let Some(a4) = a.get(r * kp + g * KG..r * kp + g * KG + KG) else {
+            let at = w * (r * kp + g * KG);
+            let Some(a4) = a.get(at..at + w * KG) else {
                 return;
             };
+            let av: [i32; KG] = core::array::from_fn(|q| {
+                if WIDE {
+                    i16::from_le_bytes([a4[2 * q], a4[2 * q + 1]]) as i32
+                } else {
+                    a4[q] as i32
+                }
+            });
             for (c, tc) in tr.iter_mut().enumerate() {
                 let mut s = 0i32;
                 for q in 0..KG {
-                    s += a4[q] as i32 * b[c * KG + q] as i32;
+                    s += av[q] * b[c * KG + q] as i32;
                 }
                 *tc = tc.wrapping_add(s);
             }
@@ -1273,7 +1471,7 @@ use avx2::tile as tile_fast;
     not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
 ))]
 mod avx2 {
-    use super::{KG, MR, NR, Problem, tile_portable};
+    use super::{Acts, KG, MR, NR, Problem, tile_portable};
     use crate::gemm::{Act, row_tiles};
     use core::arch::x86_64::*;
     use core::mem::MaybeUninit;
@@ -1292,16 +1490,17 @@ mod avx2 {
     /// activation, goes through the accumulators and [`super::epilogue`]. `false`, with
     /// nothing written, when `k` is longer than [`MAXG`] groups or an operand is shorter
     /// than the product reads.
-    pub(super) fn run(p: &Problem, a: &[u8], out: &mut [f32], late_act: bool) -> bool {
+    pub(super) fn run(p: &Problem, acts: Acts, out: &mut [f32], late_act: bool) -> bool {
+        let (a, width) = acts.bytes();
         let groups = p.kp / KG;
         let panels = p.n.div_ceil(NR);
         let panel_len = p.kp * NR;
         let ok = (1..=MAXG).contains(&groups)
             && p.kp.is_multiple_of(KG)
-            && p.m.checked_mul(p.kp).is_some_and(|l| l <= a.len())
+            && p.m.checked_mul(p.kp * width).is_some_and(|l| l <= a.len())
             && p.m.checked_mul(p.n).is_some_and(|l| l <= out.len())
             && p.packed.len() >= panels * panel_len
-            && p.corr.len() >= panels * NR
+            && p.corr.is_none_or(|c| c.len() >= panels * NR)
             && p.ep.scale.len() >= panels * NR
             && p.ep.bias.is_none_or(|b| b.len() >= p.n)
             && p.ep.residual.is_none_or(|r| r.len() >= p.m * p.n)
@@ -1335,8 +1534,15 @@ mod avx2 {
             };
             for (i0, rows) in row_tiles(p.m, RB) {
                 for (r, awr) in aw.iter_mut().enumerate().take(rows) {
-                    // SAFETY: row `i0 + r < m` has `kp = 4 · groups` bytes inside `a`.
-                    unsafe { widen_row(a.as_ptr().add((i0 + r) * p.kp), groups, awr) };
+                    // SAFETY: row `i0 + r < m` has `kp = 4 · groups` activations of `width`
+                    // bytes inside `a`.
+                    unsafe {
+                        let at = a.as_ptr().add((i0 + r) * p.kp * width);
+                        match acts {
+                            Acts::U8(_) => widen_row(at, groups, awr),
+                            Acts::I16(_) => copy_row16(at, groups, awr),
+                        }
+                    }
                 }
                 let ar = aw.as_ptr().cast::<[u64; MAXG]>();
                 for (j, bp) in bws.chunks_exact(groups).enumerate() {
@@ -1419,12 +1625,15 @@ mod avx2 {
         // SAFETY (every load and store below): columns `c0..c0 + 16` of the correction,
         // scale, bias, and of the residual and output rows `i0..i0 + R` (checked by [`run`]).
         let (corr, scale, bias) = unsafe {
-            let (cp, sp) = (p.corr.as_ptr().add(c0), ep.scale.as_ptr().add(c0));
+            let sp = ep.scale.as_ptr().add(c0);
             (
-                [
-                    _mm256_loadu_si256(cp.cast()),
-                    _mm256_loadu_si256(cp.add(8).cast()),
-                ],
+                p.corr.map(|c| {
+                    let cp = c.as_ptr().add(c0);
+                    [
+                        _mm256_loadu_si256(cp.cast()),
+                        _mm256_loadu_si256(cp.add(8).cast()),
+                    ]
+                }),
                 [_mm256_loadu_ps(sp), _mm256_loadu_ps(sp.add(8))],
                 ep.bias.map(|b| {
                     let bp = b.as_ptr().add(c0);
@@ -1442,7 +1651,10 @@ mod avx2 {
             let (fv, rsv) = (_mm256_set1_epi32(f), _mm256_set1_ps(rs));
             let at = i * p.n + c0;
             for h in 0..2 {
-                let d = _mm256_sub_epi32(sr[h], _mm256_mullo_epi32(fv, corr[h]));
+                let d = match corr {
+                    Some(c) => _mm256_sub_epi32(sr[h], _mm256_mullo_epi32(fv, c[h])),
+                    None => sr[h],
+                };
                 let mut y = _mm256_mul_ps(_mm256_cvtepi32_ps(d), _mm256_mul_ps(rsv, scale[h]));
                 if let Some(b) = bias {
                     y = _mm256_add_ps(y, b[h]);
@@ -1561,6 +1773,18 @@ mod avx2 {
         }
     }
 
+    /// The `ng ≤ N` groups of four 16-bit activations (two little-endian bytes each) at `a`
+    /// into `out[0..ng]` as they are: the layout [`widen_row`] makes of bytes.
+    #[target_feature(enable = "avx2")]
+    unsafe fn copy_row16<const N: usize>(a: *const u8, ng: usize, out: &mut [MaybeUninit<u64>; N]) {
+        for (g, o) in out.iter_mut().enumerate().take(ng) {
+            // SAFETY: the caller passes `8 · ng` bytes at `a`.
+            o.write(u64::from_le(unsafe {
+                a.add(8 * g).cast::<u64>().read_unaligned()
+            }));
+        }
+    }
+
     /// [`block_rows`] over one chunk of groups, stored into `acc[0..R]` (`first`) or added
     /// to them.
     #[target_feature(enable = "avx2")]
@@ -1628,7 +1852,7 @@ mod vnni {
             && p.kp.is_multiple_of(KG)
             && a.len() >= rows * p.kp
             && p.packed.len() >= (pi + 2) * panel_len
-            && p.corr.len() >= end
+            && p.corr.is_some_and(|c| c.len() >= end)
             && p.ep.scale.len() >= end
             && p.ep.bias.is_none_or(|b| b.len() >= end)
             && p.rows.is_none_or(|r| r.len() >= 2 * (i0 + rows))
@@ -1687,6 +1911,8 @@ mod vnni {
             }
         }
         let ep = &p.ep;
+        // `tile2` runs only with a correction.
+        let Some(corr) = p.corr else { return };
         for (r, (x0, x1)) in v0.into_iter().zip(v1).enumerate() {
             let i = i0 + r;
             let (f, rs) = match p.rows.and_then(|rp| rp.get(2 * i..2 * i + 2)) {
@@ -1699,7 +1925,7 @@ mod vnni {
                 // SAFETY: columns `c..c + 16` of the correction, scale, bias, residual and
                 // output row `i` (checked by `tile2`).
                 unsafe {
-                    let corr = _mm512_loadu_si512(p.corr.as_ptr().add(c).cast());
+                    let corr = _mm512_loadu_si512(corr.as_ptr().add(c).cast());
                     let d = _mm512_sub_epi32(x, _mm512_mullo_epi32(_mm512_set1_epi32(f), corr));
                     let sc = _mm512_mul_ps(
                         _mm512_set1_ps(rs),
@@ -1824,6 +2050,34 @@ mod tests {
                         * w[kk * n + j] as i32;
                 }
                 y[i * n + j] = acc as f32 * (s * w_scale[j]) + bias[j];
+            }
+            act.apply_slice(&mut y[i * n..(i + 1) * n]);
+        }
+        y
+    }
+
+    /// [`qgemm_dynamic16`] element by element, sums in i64.
+    #[allow(clippy::too_many_arguments)]
+    fn naive_dynamic16(
+        x: &[f32],
+        m: usize,
+        k: usize,
+        w: &[i8],
+        n: usize,
+        w_scale: &[f32],
+        bias: &[f32],
+        act: Act,
+    ) -> Vec<f32> {
+        let mut y = vec![0.0f32; m * n];
+        for i in 0..m {
+            let row = &x[i * k..(i + 1) * k];
+            let s = row_scale16(row);
+            for j in 0..n {
+                let mut acc = 0i64;
+                for kk in 0..k {
+                    acc += quantize16(row[kk], 1.0 / s) as i64 * w[kk * n + j] as i64;
+                }
+                y[i * n + j] = i32::try_from(acc).unwrap() as f32 * (s * w_scale[j]) + bias[j];
             }
             act.apply_slice(&mut y[i * n..(i + 1) * n]);
         }
@@ -1999,6 +2253,31 @@ mod tests {
                 "dynamic {asym}: portable vs naive, m={m} k={k} n={n}"
             );
         }
+        if k <= MAX_K16 {
+            // 16-bit rows: the same weight, its own quantisation and no zero point.
+            let mut want = naive_dynamic16(&xd, m, k, &w, n, &scale, &bias, act);
+            for (y, r) in want.iter_mut().zip(&residual) {
+                *y += r;
+            }
+            let mut s16 = vec![0u8; scratch16_len(m, k)];
+            let mut rows = vec![0.0f32; row_params_len(m)];
+            let mut fast = vec![f32::NAN; m * n];
+            ok(|| qgemm_dynamic16(&xd, m, k, &packed, n, ep, &mut s16, &mut rows, &mut fast));
+            let mut port = vec![f32::NAN; m * n];
+            ok(|| {
+                qgemm_dynamic16_portable(&xd, m, k, &packed, n, ep, &mut s16, &mut rows, &mut port)
+            });
+            assert_eq!(
+                bits(&fast),
+                bits(&port),
+                "dynamic16: fast vs portable, m={m} k={k} n={n}"
+            );
+            assert_eq!(
+                bits(&port),
+                bits(&want),
+                "dynamic16: portable vs naive, m={m} k={k} n={n}"
+            );
+        }
         if k > 1 {
             // The per-channel scales matter: one tensor scale gives other sums.
             let mut one = vec![f32::NAN; m * n];
@@ -2082,6 +2361,84 @@ mod tests {
             });
             assert_eq!(out, vec![79.0 * s; m]);
         }
+    }
+
+    /// 16-bit rows: the largest magnitude maps to ±32767, non-finite values saturate (NaN to
+    /// -32767), and the largest sums at `k = MAX_K16` stay exact on every tile.
+    #[test]
+    fn dynamic16_rows_saturate_and_stay_exact() {
+        let s = row_scale16(&[0.5, -3.0, f32::INFINITY, 2.0]);
+        assert_eq!(s, 3.0 / 32767.0);
+        let q = |v: f32| quantize16(v, 1.0 / s);
+        assert_eq!((q(-3.0), q(3.0), q(0.0)), (-32767, 32767, 0));
+        assert_eq!(
+            (q(f32::INFINITY), q(-1e30), q(f32::NAN)),
+            (32767, -32767, -32767)
+        );
+        assert_eq!(row_scale16(&[0.0; 5]), 1.0);
+        assert_eq!(row_scale16(&[f32::NAN, f32::NEG_INFINITY]), 1.0);
+        let mut out = [7u8; 8];
+        quantize_row16(&[-3.0, 1.5], 1.0 / s, &mut out);
+        assert_eq!(out, [1, 128, 0, 64, 0, 0, 0, 0]);
+        // Every activation ±32767 against weights of -128: |sum| = 32767 · 128 · 512.
+        let (m, k, n) = (3, MAX_K16, 17);
+        let x: Vec<f32> = (0..m * k)
+            .map(|i| if i < k || i % 3 == 0 { -1.0 } else { 1.0 })
+            .collect();
+        let w = vec![-128i8; k * n];
+        let mut packed = vec![0i8; packed_len(k, n)];
+        pack_b(&w, k, n, &mut packed);
+        let scale = vec![1.0f32; corr_len(n)];
+        let bias = vec![0.0f32; n];
+        let want = naive_dynamic16(&x, m, k, &w, n, &scale, &bias, Act::None);
+        assert_eq!(want[0], (32767i64 * 128 * 512) as i32 as f32 / 32767.0);
+        for f in [qgemm_dynamic16, qgemm_dynamic16_portable] {
+            let mut scratch = vec![0u8; scratch16_len(m, k)];
+            let mut rows = vec![0.0f32; row_params_len(m)];
+            let mut got = vec![f32::NAN; m * n];
+            let ep = scaled(&scale);
+            ok(|| f(&x, m, k, &packed, n, ep, &mut scratch, &mut rows, &mut got));
+            assert_eq!(got, want);
+        }
+        // Past MAX_K16 the contract fails and nothing is written.
+        let k = MAX_K16 + 1;
+        let mut packed = vec![0i8; packed_len(k, 1)];
+        pack_b(&vec![1i8; k], k, 1, &mut packed);
+        let (mut scratch, mut rows) = (vec![0u8; scratch16_len(1, k)], vec![0.0f32; 2]);
+        let mut got = [f32::NAN];
+        let scale = vec![1.0f32; corr_len(1)];
+        let x = vec![1.0f32; k];
+        violates(|| {
+            qgemm_dynamic16(
+                &x,
+                1,
+                k,
+                &packed,
+                1,
+                scaled(&scale),
+                &mut scratch,
+                &mut rows,
+                &mut got,
+            )
+        });
+        assert!(got[0].is_nan());
+        // Scratch of 8-bit rows is too short for 16-bit ones.
+        let (k, mut got) = (8, [f32::NAN]);
+        let mut short = vec![0u8; scratch_len(1, k)];
+        violates(|| {
+            qgemm_dynamic16(
+                &x[..k],
+                1,
+                k,
+                &packed,
+                1,
+                scaled(&scale),
+                &mut short,
+                &mut rows,
+                &mut got,
+            )
+        });
+        assert!(got[0].is_nan());
     }
 
     #[test]
