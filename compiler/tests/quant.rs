@@ -254,7 +254,7 @@ fn interpreter_sets(model: &str, q: &Graph, dir: &Path) -> Vec<PathBuf> {
 }
 
 /// The runtime kernel's output for one `QLinear` node's arguments, called with what the
-/// lowering passes it (`qgemm`, `qgemm_channels` or `qgemm_dynamic`).
+/// lowering passes it (`qgemm`, `qgemm_channels`, `qgemm_dynamic` or `qgemm_dynamic16`).
 fn kernel_output(op: &blind_compiler::ops::qlinear::QLinear, args: &[Option<Tensor>]) -> Vec<f32> {
     use blind_compiler::ops::qlinear::{self, RowQuant, channel_divisors, out_scales};
     use blind_runtime::qgemm;
@@ -272,6 +272,7 @@ fn kernel_output(op: &blind_compiler::ops::qlinear::QLinear, args: &[Option<Tens
     match op.rows {
         RowQuant::Static => qgemm::zero_point_correction(wv, k, nn, zp, &mut corr),
         RowQuant::Dynamic { .. } => qgemm::column_sums(wv, k, nn, &mut corr),
+        RowQuant::Dynamic16 => {}
     }
     let ws = arg(qlinear::W_SCALE).unwrap();
     let mut scale = out_scales(xs, ws.view::<f32>().unwrap(), nn);
@@ -297,6 +298,11 @@ fn kernel_output(op: &blind_compiler::ops::qlinear::QLinear, args: &[Option<Tens
     let mut scratch = vec![0u8; qgemm::scratch_len(m, k)];
     let mut out = vec![f32::NAN; m * nn];
     match (op.rows, arg(qlinear::X_CHANNEL_SCALE)) {
+        (RowQuant::Dynamic16, _) => {
+            let mut scratch = vec![0u8; qgemm::scratch16_len(m, k)];
+            let mut rows = vec![0.0f32; qgemm::row_params_len(m)];
+            qgemm::qgemm_dynamic16(&x, m, k, &packed, nn, ep, &mut scratch, &mut rows, &mut out);
+        }
         (RowQuant::Dynamic { asymmetric }, _) => {
             let mut rows = vec![0.0f32; qgemm::row_params_len(m)];
             qgemm::qgemm_dynamic(
@@ -349,7 +355,7 @@ fn kernel_output(op: &blind_compiler::ops::qlinear::QLinear, args: &[Option<Tens
 }
 
 /// Every QLinear of the quantised fixtures, in every form the quantiser makes (symmetric and
-/// asymmetric per tensor, per channel, dynamic rows), on the inputs it meets in the
+/// asymmetric per tensor, per channel, dynamic 8- and 16-bit rows), on the inputs it meets in the
 /// interpreter: the runtime kernel, called with what the lowering passes it, equals the
 /// reference evaluation bit for bit.
 #[test]
@@ -382,9 +388,14 @@ fn qgemm_kernel_equals_the_qlinear_reference_bit_for_bit() {
             granularity: Granularity::Row,
             ..QuantConfig::default()
         },
+        QuantConfig {
+            granularity: Granularity::Row16,
+            ..QuantConfig::default()
+        },
     ];
-    // Which forms were seen: zero point ≠ 0, channel scales, dynamic symmetric / asymmetric.
-    let mut seen = [false; 4];
+    // Which forms were seen: zero point ≠ 0, channel scales, dynamic symmetric / asymmetric,
+    // 16-bit rows.
+    let mut seen = [false; 5];
     for model in [
         "models/fixtures/legacy17/encoder.onnx",
         "models/fixtures/legacy17/flow_head.onnx",
@@ -431,12 +442,13 @@ fn qgemm_kernel_equals_the_qlinear_reference_bit_for_bit() {
                     .is_some_and(|c| c.is_some());
                 seen[2] |= op.rows == RowQuant::Dynamic { asymmetric: false };
                 seen[3] |= op.rows == RowQuant::Dynamic { asymmetric: true };
+                seen[4] |= op.rows == RowQuant::Dynamic16;
                 checked += 1;
             }
             assert!(checked > 0, "{model}");
         }
     }
-    assert_eq!(seen, [true; 4], "not every form was exercised");
+    assert_eq!(seen, [true; 5], "not every form was exercised");
 }
 
 /// Dynamic rows quantise by the reciprocal of the row's scale, in the reference and in the
@@ -476,8 +488,8 @@ fn dynamic_rows_quantise_by_the_reciprocal_of_their_scale() {
 fn generated_int8_code_matches_the_interpreter() {
     let work = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("quant-bench");
     let mut subjects = Vec::new();
-    // The default configuration on every graph, and the static forms (per channel with zero
-    // points; per tensor with every layer int8) on one each.
+    // The default configuration on every graph, the static forms (per channel with zero
+    // points; per tensor with every layer int8) and 16-bit rows on one each.
     let channel = QuantConfig {
         act: ActScheme::Asymmetric,
         granularity: Granularity::Channel(0.5),
@@ -487,6 +499,10 @@ fn generated_int8_code_matches_the_interpreter() {
         act: ActScheme::Symmetric,
         granularity: Granularity::Tensor,
         policy: KeepPolicy::NONE,
+        ..QuantConfig::default()
+    };
+    let row16 = QuantConfig {
+        granularity: Granularity::Row16,
         ..QuantConfig::default()
     };
     let default = QuantConfig::default();
@@ -515,6 +531,11 @@ fn generated_int8_code_matches_the_interpreter() {
             "models/fixtures/legacy17/ar_head.onnx",
             "ar_head_int8_tensor",
             &tensor,
+        ),
+        (
+            "models/fixtures/legacy17/flow_head.onnx",
+            "flow_head_int8_row16",
+            &row16,
         ),
     ] {
         let (_, q, _) = quantized(model, cfg);

@@ -203,9 +203,10 @@ struct CompareArgs {
     /// input is one-sided); several give a table. Default: the `compile` default.
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::ActScheme::parse)]
     act: Vec<blind_compiler::quant::ActScheme>,
-    /// Activation scale granularity: tensor, or channel[:ALPHA] (per-input-channel scales by
-    /// SmoothQuant smoothing, ALPHA default 0.5); several give a table. Default: the `compile`
-    /// default.
+    /// Activation scale granularity: row (each row's own 8-bit range at run time), row16 (the
+    /// same with 16-bit symmetric rows, int8 weights), tensor, or channel[:ALPHA]
+    /// (per-input-channel scales by SmoothQuant smoothing, ALPHA default 0.5); several give a
+    /// table. Default: the `compile` default.
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::Granularity::parse)]
     granularity: Vec<blind_compiler::quant::Granularity>,
     /// Weight rounding: nearest, or gptq (error-compensating against the calibration
@@ -271,8 +272,10 @@ struct QuantArgs {
     /// (asymmetric where calibration saw a one-sided input, e.g. after GELU).
     #[arg(long, default_value_t = QuantConfig::default().act, value_parser = blind_compiler::quant::ActScheme::parse)]
     act: blind_compiler::quant::ActScheme,
-    /// Activation scale granularity: tensor, or channel[:ALPHA] (per-input-channel scales by
-    /// SmoothQuant smoothing; ALPHA, default 0.5, is the share moved to the weights).
+    /// Activation scale granularity: row (each row's own 8-bit range found at run time), row16
+    /// (the same with 16-bit symmetric rows: int8 weights, 65,535 activation levels), tensor
+    /// (one calibrated range), or channel[:ALPHA] (per-input-channel scales by SmoothQuant
+    /// smoothing; ALPHA, default 0.5, is the share moved to the weights).
     #[arg(long, default_value_t = QuantConfig::default().granularity, value_parser = blind_compiler::quant::Granularity::parse)]
     granularity: blind_compiler::quant::Granularity,
     /// Weight rounding: nearest, or gptq (error-compensating against the calibration inputs'
@@ -707,11 +710,15 @@ fn compile(
                     blind_compiler::ops::qlinear::RowQuant::Dynamic { asymmetric: false } => {
                         "int8 (dynamic rows, symmetric)".to_string()
                     }
+                    blind_compiler::ops::qlinear::RowQuant::Dynamic16 => {
+                        "int8 weights (dynamic 16-bit rows, symmetric)".to_string()
+                    }
                     _ if l.zero_point != 0 => format!("int8 (zero point {})", l.zero_point),
                     _ => l.reason.to_string(),
                 };
                 let clip = match l.rows {
-                    blind_compiler::ops::qlinear::RowQuant::Dynamic { .. } => {
+                    blind_compiler::ops::qlinear::RowQuant::Dynamic { .. }
+                    | blind_compiler::ops::qlinear::RowQuant::Dynamic16 => {
                         "clip per row".to_string()
                     }
                     _ => format!("clip [{:>8.4}, {:>8.4}]", l.clip_lo, l.clip),

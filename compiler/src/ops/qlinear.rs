@@ -67,7 +67,17 @@ pub enum RowQuant {
     /// `x · (1 / s_row)`, in place of the division, and step 3 is
     /// `y = (acc as f32) · (s_row · w_scale[n])` with `acc = Σ_k (q[m, k] - zp_row) · w[k, n]`.
     Dynamic { asymmetric: bool },
+    /// Each row quantised to 16 bits at run time, symmetric
+    /// ([`blind_runtime::qgemm::qgemm_dynamic16`]): `s_row = max |x| / 32767` over the row's
+    /// finite elements, `q = clamp(round_half_even(x · (1 / s_row)), -32767, 32767)` (a NaN
+    /// becomes -32767), `acc = Σ_k q[m, k] · w[k, n]` (`K` ≤ [`MAX_K16`]), then step 3 as
+    /// for [`RowQuant::Dynamic`]. The activation constants are absent.
+    Dynamic16,
 }
+
+/// The largest reduction length of [`RowQuant::Dynamic16`]: `32767 · 128 · MAX_K16` stays
+/// inside i32.
+pub const MAX_K16: usize = blind_runtime::qgemm::MAX_K16;
 
 /// The activation's runtime counterpart (the reference applies the same functions).
 pub(crate) fn runtime_act(a: Act) -> blind_runtime::gemm::Act {
@@ -129,7 +139,7 @@ impl Operator for QLinear {
         let x = fact(inputs, X, "x")?;
         let w = fact(inputs, W, "w")?;
         let ws = fact(inputs, W_SCALE, "w_scale")?;
-        if let RowQuant::Dynamic { .. } = self.rows {
+        if self.rows != RowQuant::Static {
             for (slot, what) in [
                 (X_SCALE, "x_scale"),
                 (X_ZERO_POINT, "x_zero_point"),
@@ -161,6 +171,11 @@ impl Operator for QLinear {
         }
         if k > MAX_K {
             return Err(OpError::new(format!("K = {k} exceeds {MAX_K}")));
+        }
+        if self.rows == RowQuant::Dynamic16 && k > MAX_K16 {
+            return Err(OpError::new(format!(
+                "K = {k} exceeds {MAX_K16}, the longest product of 16-bit rows"
+            )));
         }
         if ws.ty.dtype != DType::F32 || (ws.ty.numel() != n && ws.ty.numel() != 1) {
             return Err(OpError::new(format!(
@@ -229,7 +244,7 @@ impl Operator for QLinear {
         let w = tensor(inputs, W, "w")?;
         let xs: f32 = match self.rows {
             RowQuant::Static => scalar_of(tensor(inputs, X_SCALE, "x_scale")?, "x_scale")?,
-            RowQuant::Dynamic { .. } => 1.0,
+            RowQuant::Dynamic { .. } | RowQuant::Dynamic16 => 1.0,
         };
         let zp: i8 = match opt_tensor(inputs, X_ZERO_POINT) {
             Some(z) => scalar_of(z, "x_zero_point")?,
@@ -272,19 +287,23 @@ impl Operator for QLinear {
                     row_scale[i] = s;
                     z
                 }
+                RowQuant::Dynamic16 => {
+                    row_scale[i] = blind_runtime::qgemm::row_scale16(row);
+                    0
+                }
             };
             let inv = 1.0 / row_scale[i];
             for (kk, (o, &v)) in qr.iter_mut().zip(row).enumerate() {
-                let q = match self.rows {
-                    RowQuant::Static => quantize_value(v, div[kk], zp),
-                    RowQuant::Dynamic { .. } => round_scaled(v * inv, zp),
+                *o = match self.rows {
+                    RowQuant::Static => quantize_value(v, div[kk], zp) as i32 - zp as i32,
+                    RowQuant::Dynamic { .. } => round_scaled(v * inv, zp) as i32 - zp as i32,
+                    RowQuant::Dynamic16 => blind_runtime::qgemm::quantize16(v, inv) as i32,
                 };
-                *o = q as i32 - zp as i32;
             }
         }
         let scales = match self.rows {
             RowQuant::Static => scales,
-            RowQuant::Dynamic { .. } => out_scales(1.0, ws, n),
+            RowQuant::Dynamic { .. } | RowQuant::Dynamic16 => out_scales(1.0, ws, n),
         };
         let mut y = vec![0.0f32; m * n];
         let mut acc = vec![0i32; n];
@@ -300,7 +319,9 @@ impl Operator for QLinear {
             for (j, out) in row.iter_mut().enumerate() {
                 let mut v = match self.rows {
                     RowQuant::Static => acc[j] as f32 * scales[j],
-                    RowQuant::Dynamic { .. } => acc[j] as f32 * (row_scale[i] * scales[j]),
+                    RowQuant::Dynamic { .. } | RowQuant::Dynamic16 => {
+                        acc[j] as f32 * (row_scale[i] * scales[j])
+                    }
                 };
                 if let Some(b) = bias {
                     v += b[j];
@@ -336,10 +357,11 @@ impl Operator for QLinear {
 }
 
 /// Lowering: one `rt::qgemm::qgemm` call (`qgemm_channels` with per-channel scales,
-/// `qgemm_dynamic` with dynamic rows). The weight is packed at compile time
-/// (`rt::qgemm::pack_b`), with its zero-point correction (dynamic: its column sums) and the
-/// combined output scales (dynamic: the weight's) stored next to it; the activation's quantised
-/// rows go to a u8 scratch buffer (dynamic: each row's parameters to an f32 one).
+/// `qgemm_dynamic` with dynamic rows, `qgemm_dynamic16` with 16-bit ones). The weight is
+/// packed at compile time (`rt::qgemm::pack_b`), with its zero-point correction (dynamic: its
+/// column sums; 16-bit rows: none) and the combined output scales (dynamic: the weight's)
+/// stored next to it; the activation's quantised rows go to a u8 scratch buffer (16-bit rows:
+/// two bytes each; dynamic: each row's parameters to an f32 one).
 mod lower {
     use proc_macro2::TokenStream;
     use quote::quote;
@@ -376,6 +398,10 @@ mod lower {
                     (DType::U8, qgemm::scratch_len(m, k)),
                     (DType::F32, qgemm::row_params_len(m)),
                 ],
+                (Ok((m, k, _)), RowQuant::Dynamic16) => vec![
+                    (DType::U8, qgemm::scratch16_len(m, k)),
+                    (DType::F32, qgemm::row_params_len(m)),
+                ],
                 (Err(_), _) => Vec::new(),
             }
         }
@@ -391,7 +417,7 @@ mod lower {
             let ws = konst(cx, W_SCALE, "w_scale")?;
             let xs: f32 = match self.rows {
                 RowQuant::Static => scalar_of(&konst(cx, X_SCALE, "x_scale")?, "x_scale")?,
-                RowQuant::Dynamic { .. } => 1.0,
+                RowQuant::Dynamic { .. } | RowQuant::Dynamic16 => 1.0,
             };
             let zp: i8 = match cx.view.has_input(X_ZERO_POINT) {
                 true => scalar_of(&konst(cx, X_ZERO_POINT, "x_zero_point")?, "x_zero_point")?,
@@ -409,6 +435,8 @@ mod lower {
                     qgemm::zero_point_correction(w.view::<i8>()?, k, n, zp, &mut corr)
                 }
                 RowQuant::Dynamic { .. } => qgemm::column_sums(w.view::<i8>()?, k, n, &mut corr),
+                // Symmetric rows: no zero point to correct.
+                RowQuant::Dynamic16 => corr.clear(),
             }
             let mut scales = out_scales(xs, ws.view::<f32>()?, n);
             scales.resize(qgemm::corr_len(n), 0.0);
@@ -417,7 +445,6 @@ mod lower {
             let scales = Tensor::from_vec(vec![scales.len()], scales)?;
             let x = cx.input(X)?;
             let wp = cx.weight(&packed);
-            let wc = cx.weight(&corr);
             let sc = cx.weight(&scales);
             let bias = cx.opt_input(BIAS)?;
             let act = match self.act {
@@ -439,6 +466,20 @@ mod lower {
                 residual: #residual,
                 accumulate: #accumulate,
             });
+            if self.rows == RowQuant::Dynamic16 {
+                let s = cx.scratch(0)?;
+                let rows = cx.scratch(1)?;
+                let o = cx.output(0)?;
+                let (ml, kl, nl) = (lit(m), lit(k), lit(n));
+                return Ok(quote!(rt::qgemm::qgemm_dynamic16(
+                    #x, #ml, #kl, #wp, #nl,
+                    #ep,
+                    #s,
+                    #rows,
+                    #o
+                )));
+            }
+            let wc = cx.weight(&corr);
             if let RowQuant::Dynamic { asymmetric } = self.rows {
                 let s = cx.scratch(0)?;
                 let rows = cx.scratch(1)?;

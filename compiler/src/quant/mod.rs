@@ -143,19 +143,25 @@ pub enum Granularity {
     /// (`blind_runtime::qgemm::row_params`); calibration only decides symmetric or asymmetric
     /// (with [`ActScheme::Auto`]) and the layer needs no activation constants.
     Row,
+    /// [`Granularity::Row`] with 16-bit symmetric rows (`blind_runtime::qgemm::row_scale16`:
+    /// 65,535 levels instead of 256; the weights stay int8, W8A16): the same integer products
+    /// on an AVX2 core, where the 8-bit rows are widened to 16 bits anyway. A layer with
+    /// `K` > `blind_runtime::qgemm::MAX_K16` gets 8-bit rows. `--act` does not apply.
+    Row16,
 }
 
 impl Granularity {
-    /// Parses `tensor`, `channel` (α = 0.5), `channel:A` or `row`.
+    /// Parses `tensor`, `channel` (α = 0.5), `channel:A`, `row` or `row16`.
     pub fn parse(s: &str) -> std::result::Result<Granularity, String> {
         match s {
             "tensor" => Ok(Granularity::Tensor),
             "row" => Ok(Granularity::Row),
+            "row16" => Ok(Granularity::Row16),
             "channel" => Ok(Granularity::Channel(0.5)),
             _ => match s.strip_prefix("channel:").map(str::parse::<f32>) {
                 Some(Ok(a)) if (0.0..=1.0).contains(&a) => Ok(Granularity::Channel(a)),
                 _ => Err(format!(
-                    "unknown granularity '{s}' (tensor, channel, channel:A with A in 0..=1, row)"
+                    "unknown granularity '{s}' (tensor, channel, channel:A with A in 0..=1, row, row16)"
                 )),
             },
         }
@@ -168,6 +174,7 @@ impl std::fmt::Display for Granularity {
             Granularity::Tensor => f.write_str("tensor"),
             Granularity::Channel(a) => write!(f, "channel:{a}"),
             Granularity::Row => f.write_str("row"),
+            Granularity::Row16 => f.write_str("row16"),
         }
     }
 }
@@ -890,7 +897,8 @@ pub fn apply(
         let aq = act_quant(smoothed.as_ref().unwrap_or(st), cfg);
         let int8 = reason == "int8";
         let rows = match cfg.granularity {
-            Granularity::Row if int8 => RowQuant::Dynamic {
+            Granularity::Row16 if int8 && k <= blind_runtime::qgemm::MAX_K16 => RowQuant::Dynamic16,
+            Granularity::Row | Granularity::Row16 if int8 => RowQuant::Dynamic {
                 asymmetric: asymmetric(st, cfg),
             },
             _ => RowQuant::Static,
