@@ -1123,3 +1123,45 @@ fn gptq_lowers_the_output_error_on_its_calibration_set() {
     let (en, eg) = (err(&near), err(&gptq));
     assert!(eg < en, "gptq {eg} vs nearest {en}");
 }
+
+/// `row16` quantises the layers `row` does, each with 16-bit rows, counts none of their
+/// products as int8 ops (8 × 8-bit products only), and lands closer to f32 than 8-bit rows.
+#[test]
+fn row16_takes_the_layers_of_row_with_16_bit_rows() {
+    use blind_compiler::ops::qlinear::RowQuant;
+    let model = "models/fixtures/legacy17/flow_head.onnx";
+    let (g, q8, r8) = quantized(model, &QuantConfig::default());
+    let row16 = QuantConfig {
+        granularity: Granularity::Row16,
+        ..QuantConfig::default()
+    };
+    let (_, q16, r16) = quantized(model, &row16);
+    let int8 = |r: &quant::QuantReport| -> Vec<String> {
+        r.layers
+            .iter()
+            .filter(|l| l.reason == "int8")
+            .map(|l| l.node.clone())
+            .collect()
+    };
+    assert!(!int8(&r8).is_empty());
+    assert_eq!(int8(&r8), int8(&r16));
+    for l in r16.layers.iter().filter(|l| l.reason == "int8") {
+        assert_eq!(l.rows, RowQuant::Dynamic16, "{}", l.node);
+    }
+    assert!(passes::int8_ops(&q8) > 0);
+    assert_eq!(passes::int8_ops(&q16), 0);
+    assert_eq!(count_qlinear(&q8), count_qlinear(&q16));
+    let set = goldens(model, &g);
+    let run = |q: &Graph| Interpreter::new(q).unwrap().run(&set.samples[0]).unwrap();
+    let (f, a, b) = (run(&g), run(&q8), run(&q16));
+    let err = |x: &Tensor| -> f64 {
+        let (x, y) = (x.to_f64_vec(), f[0].to_f64_vec());
+        x.iter().zip(&y).map(|(p, q)| (p - q).powi(2)).sum()
+    };
+    assert!(
+        err(&b[0]) < err(&a[0]) / 4.0,
+        "{} vs {}",
+        err(&b[0]),
+        err(&a[0])
+    );
+}

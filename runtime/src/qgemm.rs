@@ -9,10 +9,14 @@
 //!    factors folded into the weight by the compiler); everything after is the same.
 //!    [`qgemm_dynamic`]'s rows multiply by the reciprocal of their own scale instead,
 //!    `x · (1 / scale)` ([`quantize_mul`]): one division per row, not one per element.
+//!    [`qgemm_dynamic16`] quantises each row to 16 bits instead, symmetric
+//!    ([`row_scale16`], [`quantize16`]): 65,535 levels and no zero point, with the same int8
+//!    weights, for `k ≤` [`MAX_K16`].
 //! 2. The dot products are exact integer sums in i32 (`K ≤` [`MAX_K`]), so tiling, vector width
 //!    and summation order cannot change them. The kernels compute `Σ (q + 128) · w` on `u8 × i8`
 //!    (what AVX-512 VNNI's `vpdpbusd` multiplies) and subtract the correction
-//!    `(128 + zp) · Σ_k w[k][j]` computed at pack time ([`zero_point_correction`]).
+//!    `(128 + zp) · Σ_k w[k][j]` computed at pack time ([`zero_point_correction`]); the 16-bit
+//!    rows' `Σ q · w` on `i16 × i8` needs none.
 //! 3. Epilogue, in this order: `(acc as f32) · scale[j]` (one f32 multiply; `scale[j] = x_scale
 //!    · w_scale[j]` is computed by the compiler), `+ bias[j]`, the activation (the same
 //!    functions as [`crate::gemm::Act`]), `+ residual[i][j]`, `+ out[i][j]` (with
@@ -36,8 +40,11 @@
 //! registers, lane for lane the operations of the portable one). With `avx2` (and no VNNI) the
 //! products widen both operands to 16 bits and multiply them with `vpmaddwd`, and for `k ≤
 //! 256` run panel by panel over all the rows with the epilogue from registers (see `mod
-//! avx2`); the row parameters and the quantisation run in 256-bit registers too. Otherwise
-//! portable loops that LLVM vectorises for the enabled features. All give the same bits;
+//! avx2`); the row parameters and the quantisation run in 256-bit registers too. The 16-bit
+//! rows of [`qgemm_dynamic16`] skip the widening and run the same AVX2 products (on every
+//! AVX2 build, VNNI ones included: `vpdpbusd` multiplies bytes only; `k ≤ 256`) or the
+//! portable tile.
+//! Otherwise portable loops that LLVM vectorises for the enabled features. All give the same bits;
 //! [`qgemm_portable`] is always compiled and the tests compare against it.
 
 use crate::gemm::Act;
@@ -1226,12 +1233,16 @@ fn run(p: &Problem, acts: Acts, out: &mut [f32], tile: Tile) {
     // Without a residual after it, the activation runs once over the whole output (one call
     // that vectorises) instead of once per tile row.
     let late_act = p.ep.residual.is_none() && !p.ep.accumulate;
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx2",
-        not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
-    ))]
-    if tile == Tile::Fast && avx2::run(p, acts, out, late_act) {
+    // On VNNI builds only the 16-bit rows, which `vpdpbusd` cannot multiply.
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    if tile == Tile::Fast
+        && (matches!(acts, Acts::I16(_))
+            || !cfg!(all(
+                target_feature = "avx512f",
+                target_feature = "avx512vnni"
+            )))
+        && avx2::run(p, acts, out, late_act)
+    {
         if late_act && let Some(o) = out.get_mut(..p.m * p.n) {
             p.ep.act.apply_slice(o);
         }
@@ -1465,11 +1476,15 @@ use avx2::tile as tile_fast;
 /// per such block of panels, and a full panel's epilogue runs from the registers (no
 /// accumulator round trip, no per-tile call). Longer `k` goes through [`tile`], which widens
 /// up to [`CHUNK`] groups of the panel and of every row of a tile per pass.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx2",
-    not(all(target_feature = "avx512f", target_feature = "avx512vnni"))
-))]
+///
+/// The 16-bit rows of [`super::qgemm_dynamic16`] are already what the widening makes; [`run`]
+/// takes them as they are, on AVX-512 VNNI builds too (`vpdpbusd` multiplies bytes only), where
+/// the 8-bit products take the VNNI tile instead and [`tile`] goes unused.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+#[cfg_attr(
+    all(target_feature = "avx512f", target_feature = "avx512vnni"),
+    allow(dead_code)
+)]
 mod avx2 {
     use super::{Acts, KG, MR, NR, Problem, tile_portable};
     use crate::gemm::{Act, row_tiles};

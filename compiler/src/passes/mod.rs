@@ -248,12 +248,15 @@ pub fn flops(g: &Graph) -> u64 {
         .sum()
 }
 
-/// The part of [`flops`] done in int8 GEMMs: `2 · M · N · K` per `QLinear` (the integer
-/// multiply-adds; its dequantising epilogue counts as f32 work).
+/// The part of [`flops`] done in int8 GEMMs: `2 · M · N · K` per `QLinear` with 8-bit rows
+/// (the integer multiply-adds; its dequantising epilogue counts as f32 work). A `QLinear` with
+/// 16-bit rows counts as f32 work too: its products are not 8 × 8 bits, so a core's int8
+/// dot-product rate does not apply to them.
 pub fn int8_ops(g: &Graph) -> u64 {
+    use crate::ops::qlinear::RowQuant;
     g.nodes
         .iter()
-        .filter(|n| matches!(n.op, Op::QLinear(_)))
+        .filter(|n| matches!(&n.op, Op::QLinear(q) if q.rows != RowQuant::Dynamic16))
         .map(|n| {
             let k = n
                 .inputs

@@ -1,0 +1,113 @@
+//! The matrix products of BLInD's layers on their own, one shape at a time, in the three forms
+//! the compiler emits for a `Linear`: f32 (`gemm_packed`), int8 weights with 8-bit dynamic
+//! rows (`qgemm_dynamic`, the default int8 build) and with 16-bit rows (`qgemm_dynamic16`,
+//! `--granularity row16`). Same inputs, same bias epilogue; criterion's throughput is the
+//! product's `2 · M · N · K`.
+//!
+//! `cargo bench --bench kernels` (add `-- --quick` for a faster, rougher run). Build with the
+//! target features the firmware uses to see its kernels (e.g. `RUSTFLAGS="-C
+//! target-cpu=native"`).
+
+use std::hint::black_box;
+
+use blind_runtime::gemm::{self, Epilogue};
+use blind_runtime::qgemm::{self, QEpilogue};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+
+/// `(M, K, N)` of the flow step's FFN (both layers) and of the encoder's QKV projection.
+const SHAPES: [(usize, usize, usize); 3] = [(100, 64, 256), (100, 256, 64), (37, 64, 192)];
+
+/// A deterministic value in [-1, 1) (SplitMix64).
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+fn products(c: &mut Criterion) {
+    let mut g = c.benchmark_group("linear");
+    for (m, k, n) in SHAPES {
+        let x = values(m * k, 1);
+        let w = values(k * n, 2);
+        let bias = values(n, 3);
+        g.throughput(Throughput::Elements((2 * m * n * k) as u64));
+        let shape = format!("{m}x{k}x{n}");
+
+        let mut wp = vec![0.0f32; gemm::packed_len(k, n)];
+        gemm::pack_b(&w, k, n, &mut wp);
+        let mut out = vec![0.0f32; m * n];
+        g.bench_function(format!("f32/{shape}"), |b| {
+            b.iter(|| {
+                gemm::gemm_packed(black_box(&x), m, k, &wp, n, Epilogue::bias(&bias), &mut out)
+            })
+        });
+
+        // Symmetric per-channel int8 weights, as the quantiser makes them.
+        let mut w8 = vec![0i8; k * n];
+        let mut ws = vec![0.0f32; qgemm::corr_len(n)];
+        for j in 0..n {
+            let mx = (0..k).map(|i| w[i * n + j].abs()).fold(0.0f32, f32::max);
+            ws[j] = mx / 127.0;
+            for i in 0..k {
+                w8[i * n + j] = (w[i * n + j] / ws[j]).round() as i8;
+            }
+        }
+        let mut packed = vec![0i8; qgemm::packed_len(k, n)];
+        qgemm::pack_b(&w8, k, n, &mut packed);
+        let mut sums = vec![0i32; qgemm::corr_len(n)];
+        qgemm::column_sums(&w8, k, n, &mut sums);
+        let ep = QEpilogue {
+            scale: &ws,
+            bias: Some(&bias),
+            act: gemm::Act::None,
+            residual: None,
+            accumulate: false,
+        };
+        let mut rows = vec![0.0f32; qgemm::row_params_len(m)];
+        let mut s8 = vec![0u8; qgemm::scratch_len(m, k)];
+        g.bench_function(format!("int8-rows8/{shape}"), |b| {
+            b.iter(|| {
+                qgemm::qgemm_dynamic(
+                    black_box(&x),
+                    m,
+                    k,
+                    true,
+                    &packed,
+                    &sums,
+                    n,
+                    ep,
+                    &mut s8,
+                    &mut rows,
+                    &mut out,
+                )
+            })
+        });
+        let mut s16 = vec![0u8; qgemm::scratch16_len(m, k)];
+        g.bench_function(format!("int8-rows16/{shape}"), |b| {
+            b.iter(|| {
+                qgemm::qgemm_dynamic16(
+                    black_box(&x),
+                    m,
+                    k,
+                    &packed,
+                    n,
+                    ep,
+                    &mut s16,
+                    &mut rows,
+                    &mut out,
+                )
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, products);
+criterion_main!(benches);
