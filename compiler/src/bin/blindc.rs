@@ -695,7 +695,10 @@ fn compile(
                 model.display(),
                 report.samples,
                 report.method,
-                report.act,
+                match report.granularity {
+                    blind_compiler::quant::Granularity::Row16 => "16-bit symmetric".to_string(),
+                    _ => report.act.to_string(),
+                },
                 report.granularity,
                 report.weights,
                 report.policy,
