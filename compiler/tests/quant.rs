@@ -18,6 +18,8 @@ use blind_compiler::quant::{
 use blind_compiler::testset::{self, Tolerance};
 use blind_compiler::verify::{self, Bench, Subject};
 
+mod common;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
@@ -1163,5 +1165,108 @@ fn row16_takes_the_layers_of_row_with_16_bit_rows() {
         "{} vs {}",
         err(&b[0]),
         err(&a[0])
+    );
+}
+
+/// 16-bit rows take products up to `K = MAX_K16` (their i32 sums stay exact) and reject longer
+/// ones by name; 8-bit rows take the longer one.
+#[test]
+fn sixteen_bit_rows_reject_longer_products() {
+    use blind_compiler::ir::{DType, TensorType};
+    use blind_compiler::ops::linear::Act;
+    use blind_compiler::ops::qlinear::{self, MAX_K16, QLinear, RowQuant};
+    use blind_compiler::ops::{Fact, Operator};
+    let infer = |rows: RowQuant, k: usize| {
+        let x = TensorType::new(DType::F32, vec![2, k]).unwrap();
+        let w = TensorType::new(DType::I8, vec![k, 3]).unwrap();
+        let ws = TensorType::new(DType::F32, vec![3]).unwrap();
+        let mut facts: Vec<Option<Fact>> = vec![None; qlinear::SLOTS];
+        facts[qlinear::X] = Some(Fact {
+            ty: &x,
+            value: None,
+        });
+        facts[qlinear::W] = Some(Fact {
+            ty: &w,
+            value: None,
+        });
+        facts[qlinear::W_SCALE] = Some(Fact {
+            ty: &ws,
+            value: None,
+        });
+        QLinear {
+            act: Act::None,
+            rows,
+        }
+        .infer(&facts)
+        .map(|t| t[0].shape.clone())
+        .map_err(|e| e.to_string())
+    };
+    assert_eq!(infer(RowQuant::Dynamic16, MAX_K16), Ok(vec![2, 3]));
+    let err = infer(RowQuant::Dynamic16, MAX_K16 + 1).unwrap_err();
+    assert!(
+        err.contains("exceeds 512") && err.contains("16-bit rows"),
+        "{err}"
+    );
+    let dynamic = RowQuant::Dynamic { asymmetric: true };
+    assert_eq!(infer(dynamic, MAX_K16 + 1), Ok(vec![2, 3]));
+}
+
+/// `row16` gives a layer longer than `MAX_K16` 8-bit rows (its 16-bit sums could overflow i32)
+/// and the shorter ones 16-bit rows.
+#[test]
+fn row16_gives_longer_products_8_bit_rows() {
+    use blind_compiler::ops::qlinear::{MAX_K16, RowQuant};
+    use common::{f32_tensor, model_of, node, value_info};
+    let (k_long, n) = (MAX_K16 as i64 + 88, 32i64);
+    let vals = |len: i64, seed: u32| -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 8) as f32)
+            .map(|v| v / (1u32 << 24) as f32 - 0.5)
+            .collect()
+    };
+    let g = onnx::proto::GraphProto {
+        name: Some("two".into()),
+        node: vec![
+            node("MatMul", "long", &["x", "w1"], &["h"]),
+            node("Add", "long_bias", &["h", "b1"], &["hb"]),
+            node("MatMul", "short", &["hb", "w2"], &["y"]),
+        ],
+        initializer: vec![
+            f32_tensor("w1", &[k_long, n], &vals(k_long * n, 1)),
+            f32_tensor("b1", &[n], &vals(n, 2)),
+            f32_tensor("w2", &[n, 16], &vals(n * 16, 3)),
+        ],
+        input: vec![value_info("x", 1, &[Some(4), Some(k_long)])],
+        output: vec![value_info("y", 1, &[Some(4), Some(16)])],
+        ..Default::default()
+    };
+    let m = model_of(8, 17, g);
+    let mut g = import::import(
+        &m,
+        &onnx::Source::bytes("two.onnx"),
+        &ImportOptions::default(),
+    )
+    .unwrap();
+    passes::optimize(&mut g).unwrap();
+    let x = Tensor::from_vec(vec![4, k_long as usize], vals(4 * k_long, 4)).unwrap();
+    let set = CalibSet {
+        source: "two".into(),
+        samples: vec![vec![x]],
+    };
+    let cfg = QuantConfig {
+        granularity: Granularity::Row16,
+        policy: KeepPolicy::NONE,
+        ..QuantConfig::default()
+    };
+    let report = quant::quantize_graph(&mut g, &set, &cfg, |_, _| {}).unwrap();
+    let rows: Vec<(usize, RowQuant)> = report.layers.iter().map(|l| (l.k, l.rows)).collect();
+    assert_eq!(
+        rows,
+        [
+            (k_long as usize, RowQuant::Dynamic { asymmetric: true }),
+            (n as usize, RowQuant::Dynamic16)
+        ],
+        "{:?}",
+        report.layers
     );
 }

@@ -695,10 +695,7 @@ fn compile(
                 model.display(),
                 report.samples,
                 report.method,
-                match report.granularity {
-                    blind_compiler::quant::Granularity::Row16 => "16-bit symmetric".to_string(),
-                    _ => report.act.to_string(),
-                },
+                blind_compiler::quant::act_label(report.act, report.granularity),
                 report.granularity,
                 report.weights,
                 report.policy,
@@ -985,7 +982,11 @@ fn compare(a: &CompareArgs) -> Result<bool> {
             for c in combos {
                 let label = format!(
                     "{}, {}, {}, {}, {}{for_label}",
-                    c.method, c.act, c.granularity, c.weights, c.policy
+                    c.method,
+                    blind_compiler::quant::act_label(c.act, c.granularity),
+                    c.granularity,
+                    c.weights,
+                    c.policy
                 );
                 rows_json.push(format!(
                     "{{\"method\":{},\"act\":{},\"granularity\":{},\"weights\":{},\"policy\":{},\"task\":{{}}}}",
@@ -1018,7 +1019,7 @@ fn compare(a: &CompareArgs) -> Result<bool> {
                 text,
                 "## Sensitivity ({what}; {}, {}, {}, {}, {}{for_label})\n\nGroups: the Linear layers sharing a weight. Budget: the largest share of a target's allowance used (> 100 %: missed).\n\n{}",
                 p.cfg.method,
-                p.cfg.act,
+                blind_compiler::quant::act_label(p.cfg.act, p.cfg.granularity),
                 p.cfg.granularity,
                 p.cfg.weights,
                 p.cfg.policy,
@@ -1090,7 +1091,7 @@ fn compare(a: &CompareArgs) -> Result<bool> {
                 text,
                 "\n## Mixed precision (--keep-f32 auto; {}, {}, {}, {}, {}{for_label})\n\n{}",
                 p.cfg.method,
-                p.cfg.act,
+                blind_compiler::quant::act_label(p.cfg.act, p.cfg.granularity),
                 p.cfg.granularity,
                 p.cfg.weights,
                 p.cfg.policy,
@@ -1166,7 +1167,7 @@ fn compare(a: &CompareArgs) -> Result<bool> {
                 rep.layers.len(),
                 rep.samples,
                 rep.method,
-                rep.act,
+                blind_compiler::quant::act_label(rep.act, rep.granularity),
                 rep.granularity,
                 rep.weights,
                 rep.policy

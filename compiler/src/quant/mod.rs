@@ -179,6 +179,15 @@ impl std::fmt::Display for Granularity {
     }
 }
 
+/// How a report names the activations of a configuration: its [`ActScheme`], or "16-bit
+/// symmetric" for [`Granularity::Row16`], which the scheme does not apply to.
+pub fn act_label(act: ActScheme, granularity: Granularity) -> String {
+    match granularity {
+        Granularity::Row16 => "16-bit symmetric".to_string(),
+        _ => act.to_string(),
+    }
+}
+
 /// The smoothing factors of [`Granularity::Channel`] for input statistics `st` and weight
 /// `w [K, N]`; 1 for a channel whose activation or weight row is all zero.
 pub fn smoothing(st: &calibrate::TensorStats, w: &Tensor, alpha: f32) -> Vec<f32> {
