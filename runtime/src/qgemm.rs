@@ -373,15 +373,17 @@ fn dynamic16(
         contract!(false);
         return;
     };
-    let row_bytes = 2 * p.kp;
-    for (i, r) in rows[..row_params_len(m)].chunks_exact_mut(2).enumerate() {
-        let (row, dst) = (
-            &x[i * k..(i + 1) * k],
-            &mut scratch[i * row_bytes..][..row_bytes],
-        );
-        let s = row_scale16(row);
-        quantize_row16(row, 1.0 / s, dst);
-        r.copy_from_slice(&[s, 0.0]);
+    let params = rows.chunks_exact_mut(2).take(m);
+    if k == 0 {
+        // No columns: every row's sum is 0 whatever its scale.
+        params.for_each(|r| r.copy_from_slice(&[1.0, 0.0]));
+    } else {
+        let dsts = scratch.chunks_exact_mut(2 * p.kp);
+        for ((row, dst), r) in x.chunks_exact(k).zip(dsts).zip(params) {
+            let s = row_scale16(row);
+            quantize_row16(row, 1.0 / s, dst);
+            r.copy_from_slice(&[s, 0.0]);
+        }
     }
     let p = Problem {
         rows: Some(rows),
@@ -2414,6 +2416,20 @@ mod tests {
             let ep = scaled(&scale);
             ok(|| f(&x, m, k, &packed, n, ep, &mut scratch, &mut rows, &mut got));
             assert_eq!(got, want);
+        }
+        // No columns: the bias alone, every row's scale 1.
+        let (bias, scale) = ([0.5f32, -1.0, 2.0], vec![1.0f32; corr_len(3)]);
+        let ep = QEpilogue {
+            bias: Some(&bias),
+            ..scaled(&scale)
+        };
+        for f in [qgemm_dynamic16, qgemm_dynamic16_portable] {
+            let (mut rows, mut got) = (vec![f32::NAN; 4], vec![f32::NAN; 6]);
+            ok(|| f(&[], 2, 0, &[], 3, ep, &mut [], &mut rows, &mut got));
+            assert_eq!(
+                (rows, got),
+                (vec![1.0, 0.0, 1.0, 0.0], [bias, bias].concat())
+            );
         }
         // Past MAX_K16 the contract fails and nothing is written.
         let k = MAX_K16 + 1;
