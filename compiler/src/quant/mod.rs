@@ -6,7 +6,8 @@
 //!
 //! - the activation's parameters ([`Granularity`]): static per tensor (a clipping range from
 //!   calibration, [`Method`]), static per input channel (SmoothQuant smoothing), or dynamic per
-//!   row (each row's own range at run time); symmetric or asymmetric ([`ActScheme`]);
+//!   row (each row's own range at run time), 8-bit symmetric or asymmetric ([`ActScheme`]) or
+//!   16-bit symmetric ([`Granularity::Row16`], int8 weights times 16-bit rows);
 //! - the weights' rounding ([`WeightRounding`]): to nearest, or GPTQ against the calibration
 //!   inputs;
 //! - which layers stay f32 by their role ([`KeepPolicy`]) or name (`keep_f32`).
