@@ -10,6 +10,8 @@
 
 use std::hint::black_box;
 
+use blind_compiler::ir::Tensor;
+use blind_compiler::quant::quantize::quantize_weight;
 use blind_runtime::gemm::{self, Epilogue};
 use blind_runtime::qgemm::{self, QEpilogue};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
@@ -49,20 +51,16 @@ fn products(c: &mut Criterion) {
             })
         });
 
-        // Symmetric per-channel int8 weights, as the quantiser makes them.
-        let mut w8 = vec![0i8; k * n];
-        let mut ws = vec![0.0f32; qgemm::corr_len(n)];
-        for j in 0..n {
-            let mx = (0..k).map(|i| w[i * n + j].abs()).fold(0.0f32, f32::max);
-            ws[j] = mx / 127.0;
-            for i in 0..k {
-                w8[i * n + j] = (w[i * n + j] / ws[j]).round() as i8;
-            }
-        }
+        // Symmetric per-channel int8 weights, by the quantiser itself.
+        let wt = Tensor::from_vec(vec![k, n], w.clone()).unwrap();
+        let (w8, ws) = quantize_weight(&wt).unwrap();
+        let w8 = w8.view::<i8>().unwrap();
+        let mut ws = ws.view::<f32>().unwrap().to_vec();
+        ws.resize(qgemm::corr_len(n), 0.0);
         let mut packed = vec![0i8; qgemm::packed_len(k, n)];
-        qgemm::pack_b(&w8, k, n, &mut packed);
+        qgemm::pack_b(w8, k, n, &mut packed);
         let mut sums = vec![0i32; qgemm::corr_len(n)];
-        qgemm::column_sums(&w8, k, n, &mut sums);
+        qgemm::column_sums(w8, k, n, &mut sums);
         let ep = QEpilogue {
             scale: &ws,
             bias: Some(&bias),

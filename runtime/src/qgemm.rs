@@ -59,6 +59,10 @@ pub const MR: usize = 8;
 /// The largest `k`: `255 · 128 · MAX_K` fits in i32.
 pub const MAX_K: usize = 65_536;
 
+/// 1.5 · 2^23: adding and subtracting it rounds an `|v| ≤ 2^22` to an integer, ties to even
+/// (in the default rounding mode), in every quantisation step of this module.
+const MAGIC: f32 = 12_582_912.0;
+
 const fn round_up(v: usize, to: usize) -> usize {
     v.div_ceil(to).saturating_mul(to)
 }
@@ -132,8 +136,6 @@ pub fn quantize_mul(x: f32, inv: f32, zp: i8) -> i8 {
 /// The steps of [`quantize`] after the division.
 #[inline(always)]
 fn round_to_i8(v: f32, zp: i8) -> i8 {
-    // 1.5 · 2^23: adding and subtracting it rounds |v| ≤ 2^22 to an integer, ties to even.
-    const MAGIC: f32 = 12_582_912.0;
     // Comparisons, not `max`/`min`: a NaN fails both and becomes -256, and each is one vector
     // max/min instruction.
     let v = if v > -256.0 { v } else { -256.0 };
@@ -226,7 +228,6 @@ pub const fn row_params_len(m: usize) -> usize {
 ///
 /// A row of zeros (or a range that is not finite) gets scale 1 and zero point 0.
 pub fn row_params(x: &[f32], asymmetric: bool) -> (f32, i8) {
-    const MAGIC: f32 = 12_582_912.0;
     let (lo, hi) = row_range(x);
     if asymmetric {
         let w = hi - lo;
@@ -280,7 +281,6 @@ pub fn row_scale16(x: &[f32]) -> f32 {
 /// `clamp(round_half_even(x · inv), -32767, 32767)`; a NaN becomes -32767.
 #[inline(always)]
 pub fn quantize16(x: f32, inv: f32) -> i16 {
-    const MAGIC: f32 = 12_582_912.0;
     const M: f32 = Q16_MAX as f32;
     let v = x * inv;
     // Comparisons, not `max`/`min`: a NaN fails both and becomes -32767.
@@ -503,6 +503,7 @@ mod wide {
     not(target_feature = "avx512f")
 ))]
 mod wide {
+    use super::MAGIC;
     pub(super) use super::row_min_max_generic as row_min_max;
     use core::arch::x86_64::*;
 
@@ -529,7 +530,6 @@ mod wide {
     #[inline]
     #[target_feature(enable = "avx2")]
     fn params8_avx2(x: &[f32], k: usize, asymmetric: bool, out: &mut [f32]) {
-        const MAGIC: f32 = 12_582_912.0;
         let s = _mm256_set1_ps;
         let max = s(f32::MAX);
         let (mut lo, mut hi) = ([0.0f32; 8], [0.0f32; 8]);
@@ -683,6 +683,7 @@ mod wide {
 /// operation, lane for lane.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
 mod wide {
+    use super::MAGIC;
     use crate::norm::wide::{tree16, tree16_rows};
     use core::arch::x86_64::*;
 
@@ -716,7 +717,6 @@ mod wide {
     #[inline]
     #[target_feature(enable = "avx512f")]
     fn params16_avx512(x: &[f32], k: usize, asymmetric: bool, out: &mut [f32]) {
-        const MAGIC: f32 = 12_582_912.0;
         let s = _mm512_set1_ps;
         let max = s(f32::MAX);
         let mut lo = [_mm512_setzero_ps(); 16];
@@ -769,7 +769,6 @@ mod wide {
     #[inline]
     #[target_feature(enable = "avx512f")]
     fn quantize16_avx512<const MUL: bool>(x: &[f32; 16], scale: f32, zp: i8) -> [u8; 16] {
-        const MAGIC: f32 = 12_582_912.0;
         let s = _mm512_set1_ps;
         // SAFETY: `x` holds the sixteen floats the load reads.
         let x = unsafe { _mm512_loadu_ps(x.as_ptr()) };
@@ -990,12 +989,12 @@ fn problem<'a>(
     corr: Option<&'a [i32]>,
     n: usize,
     ep: QEpilogue<'a>,
-    scratch: bool,
+    room: bool,
     out: &[f32],
 ) -> Option<Problem<'a>> {
     let mn = m.checked_mul(n)?;
     let ok = k <= max_k
-        && scratch
+        && room
         && x.len() >= m.checked_mul(k)?
         && packed.len() >= packed_len(k, n)
         && corr.is_none_or(|c| c.len() >= corr_len(n))
@@ -1299,13 +1298,12 @@ fn epilogue(
     out: &mut [f32],
 ) {
     let w = (p.n - c0).min(NR);
-    let zeros = [0i32; NR];
     let (Some(corr), Some(scale)) = (
         match p.corr {
             Some(c) => c
                 .get(c0..c0 + NR)
                 .and_then(|c| <&[i32; NR]>::try_from(c).ok()),
-            None => Some(&zeros),
+            None => Some(&[0; NR]),
         },
         p.ep.scale
             .get(c0..c0 + NR)

@@ -429,22 +429,25 @@ mod lower {
             let (m, k, n) = dims(&cx.view)?;
             let mut packed = vec![0i8; qgemm::packed_len(k, n)];
             qgemm::pack_b(w.view::<i8>()?, k, n, &mut packed);
-            let mut corr = vec![0i32; qgemm::corr_len(n)];
-            match self.rows {
-                RowQuant::Static => {
-                    qgemm::zero_point_correction(w.view::<i8>()?, k, n, zp, &mut corr)
+            // The zero-point correction (dynamic rows: the column sums); symmetric 16-bit rows
+            // have no zero point to correct.
+            let wv = w.view::<i8>()?;
+            let corr = (self.rows != RowQuant::Dynamic16).then(|| {
+                let mut c = vec![0i32; qgemm::corr_len(n)];
+                match self.rows {
+                    RowQuant::Static => qgemm::zero_point_correction(wv, k, n, zp, &mut c),
+                    _ => qgemm::column_sums(wv, k, n, &mut c),
                 }
-                RowQuant::Dynamic { .. } => qgemm::column_sums(w.view::<i8>()?, k, n, &mut corr),
-                // Symmetric rows: no zero point to correct.
-                RowQuant::Dynamic16 => corr.clear(),
-            }
+                c
+            });
             let mut scales = out_scales(xs, ws.view::<f32>()?, n);
             scales.resize(qgemm::corr_len(n), 0.0);
             let packed = Tensor::from_vec(vec![packed.len()], packed)?;
-            let corr = Tensor::from_vec(vec![corr.len()], corr)?;
+            let corr = corr.map(|c| Tensor::from_vec(vec![c.len()], c)).transpose()?;
             let scales = Tensor::from_vec(vec![scales.len()], scales)?;
             let x = cx.input(X)?;
             let wp = cx.weight(&packed);
+            let wc = corr.map(|c| cx.weight(&c));
             let sc = cx.weight(&scales);
             let bias = cx.opt_input(BIAS)?;
             let act = match self.act {
@@ -466,33 +469,29 @@ mod lower {
                 residual: #residual,
                 accumulate: #accumulate,
             });
-            if self.rows == RowQuant::Dynamic16 {
+            let (ml, kl, nl) = (lit(m), lit(k), lit(n));
+            if self.rows != RowQuant::Static {
                 let s = cx.scratch(0)?;
                 let rows = cx.scratch(1)?;
                 let o = cx.output(0)?;
-                let (ml, kl, nl) = (lit(m), lit(k), lit(n));
-                return Ok(quote!(rt::qgemm::qgemm_dynamic16(
-                    #x, #ml, #kl, #wp, #nl,
-                    #ep,
-                    #s,
-                    #rows,
-                    #o
-                )));
+                return Ok(match (self.rows, wc) {
+                    (RowQuant::Dynamic { asymmetric }, Some(wc)) => quote!(rt::qgemm::qgemm_dynamic(
+                        #x, #ml, #kl, #asymmetric, #wp, #wc, #nl,
+                        #ep,
+                        #s,
+                        #rows,
+                        #o
+                    )),
+                    _ => quote!(rt::qgemm::qgemm_dynamic16(
+                        #x, #ml, #kl, #wp, #nl,
+                        #ep,
+                        #s,
+                        #rows,
+                        #o
+                    )),
+                });
             }
-            let wc = cx.weight(&corr);
-            if let RowQuant::Dynamic { asymmetric } = self.rows {
-                let s = cx.scratch(0)?;
-                let rows = cx.scratch(1)?;
-                let o = cx.output(0)?;
-                let (ml, kl, nl) = (lit(m), lit(k), lit(n));
-                return Ok(quote!(rt::qgemm::qgemm_dynamic(
-                    #x, #ml, #kl, #asymmetric, #wp, #wc, #nl,
-                    #ep,
-                    #s,
-                    #rows,
-                    #o
-                )));
-            }
+            let wc = wc.ok_or_else(|| OpError::new("static rows need a zero-point correction"))?;
             // Per-channel divisors go to the weight blob; one scale is a literal.
             let (kernel, xsl) = match cx.view.has_input(X_CHANNEL_SCALE) {
                 true => {
@@ -505,7 +504,6 @@ mod lower {
             };
             let s = cx.scratch(0)?;
             let o = cx.output(0)?;
-            let (ml, kl, nl) = (lit(m), lit(k), lit(n));
             let zpl = proc_macro2::Literal::i8_suffixed(zp);
             Ok(quote!(rt::qgemm::#kernel(
                 #x, #ml, #kl, #xsl, #zpl, #wp, #wc, #nl,

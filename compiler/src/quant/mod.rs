@@ -147,7 +147,7 @@ pub enum Granularity {
     /// [`Granularity::Row`] with 16-bit symmetric rows (`blind_runtime::qgemm::row_scale16`:
     /// 65,535 levels instead of 256; the weights stay int8, W8A16): the same integer products
     /// on an AVX2 core, where the 8-bit rows are widened to 16 bits anyway. A layer with
-    /// `K` > `blind_runtime::qgemm::MAX_K16` gets 8-bit rows. `--act` does not apply.
+    /// `K` > [`MAX_K16`](crate::ops::qlinear::MAX_K16) gets 8-bit rows. `--act` does not apply.
     Row16,
 }
 
@@ -907,7 +907,7 @@ pub fn apply(
         let aq = act_quant(smoothed.as_ref().unwrap_or(st), cfg);
         let int8 = reason == "int8";
         let rows = match cfg.granularity {
-            Granularity::Row16 if int8 && k <= blind_runtime::qgemm::MAX_K16 => RowQuant::Dynamic16,
+            Granularity::Row16 if int8 && k <= crate::ops::qlinear::MAX_K16 => RowQuant::Dynamic16,
             Granularity::Row | Granularity::Row16 if int8 => RowQuant::Dynamic {
                 asymmetric: asymmetric(st, cfg),
             },
