@@ -1,8 +1,13 @@
-//! The matrix products of BLInD's layers on their own, one shape at a time, in the three forms
-//! the compiler emits for a `Linear`: f32 (`gemm_packed`), int8 weights with 8-bit dynamic
-//! rows (`qgemm_dynamic`, the default int8 build) and with 16-bit rows (`qgemm_dynamic16`,
-//! `--granularity row16`). Same inputs, same bias epilogue; criterion's throughput is the
-//! product's `2 · M · N · K`.
+//! The kernels of BLInD's layers on their own, one shape at a time:
+//!
+//! - `linear/*`: the matrix products in the three forms the compiler emits for a `Linear`:
+//!   f32 (`gemm_packed`), int8 weights with 8-bit dynamic rows (`qgemm_dynamic`, the default
+//!   int8 build) and with 16-bit rows (`qgemm_dynamic16`, `--granularity row16`). Same inputs,
+//!   same bias epilogue; criterion's throughput is the product's `2 · M · N · K`.
+//! - `attention/*`: the fused attention calls of the generated modules, with their layouts:
+//!   the encoder's self-attention (37 tokens), the flow step's cross-attention (10 candidates ×
+//!   10 waypoints against the 37 tokens) and its self-attention (10 waypoints per candidate).
+//!   Throughput: `4 · queries · keys · head_dim` per head (the two products).
 //!
 //! `cargo bench --bench kernels` (add `-- --quick` for a faster, rougher run). Build with the
 //! target features the firmware uses to see its kernels (e.g. `RUSTFLAGS="-C
@@ -12,6 +17,7 @@ use std::hint::black_box;
 
 use blind_compiler::ir::Tensor;
 use blind_compiler::quant::quantize::quantize_weight;
+use blind_runtime::attention::{self, AttnDims, Layout, Mask};
 use blind_runtime::gemm::{self, Epilogue};
 use blind_runtime::qgemm::{self, QEpilogue};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
@@ -107,5 +113,92 @@ fn products(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, products);
+/// One attention call as the generated code makes it: `q`, `k`, `v` in their layouts (`kv`
+/// a QKV row block when `packed`), `dims`, the scale `1/√16`.
+struct AttnCase {
+    name: &'static str,
+    dims: AttnDims,
+    q: Layout,
+    kv: Layout,
+    /// Q, K and V are column blocks 0, 64 and 128 of one `[rows, 192]` tensor.
+    packed: bool,
+}
+
+fn attention_calls(c: &mut Criterion) {
+    let dims = |batch, q_len, kv_len| AttnDims {
+        batch,
+        q_heads: 4,
+        kv_heads: 4,
+        q_len,
+        kv_len,
+        head_dim: 16,
+        v_head_dim: 16,
+    };
+    let qkv = |rows: usize| Layout {
+        batch: rows * 192,
+        head: 16,
+        row: 192,
+    };
+    let cases = [
+        AttnCase {
+            name: "encoder-self-37x37",
+            dims: dims(1, 37, 37),
+            q: qkv(37),
+            kv: qkv(37),
+            packed: true,
+        },
+        AttnCase {
+            name: "flow-cross-100x37",
+            dims: dims(10, 10, 37),
+            q: Layout::blhd(4, 10, 16),
+            kv: Layout::blhd(4, 37, 16).broadcast(),
+            packed: false,
+        },
+        AttnCase {
+            name: "flow-self-10x(10x10)",
+            dims: dims(10, 10, 10),
+            q: qkv(10),
+            kv: qkv(10),
+            packed: true,
+        },
+    ];
+    let mut g = c.benchmark_group("attention");
+    for case in cases {
+        let d = case.dims;
+        let rows = d.batch * d.q_len;
+        let (q, k, v) = if case.packed {
+            let x = values(rows * 192, 4);
+            (x.clone(), x[64..].to_vec(), x[128..].to_vec())
+        } else {
+            (values(rows * 64, 4), values(37 * 64, 5), values(37 * 64, 6))
+        };
+        let mut out = vec![0.0f32; rows * 64];
+        let mut scores = vec![0.0f32; attention::attention_scratch_len(&d)];
+        let work = 4 * d.batch * d.q_heads * d.q_len * d.kv_len * d.head_dim;
+        g.throughput(Throughput::Elements(work as u64));
+        g.bench_function(case.name, |b| {
+            b.iter(|| {
+                attention::attention(
+                    black_box(&q),
+                    case.q,
+                    &k,
+                    case.kv,
+                    &v,
+                    case.kv,
+                    &mut out,
+                    Layout::blhd(4, d.q_len, 16),
+                    Mask::None,
+                    &mut scores,
+                    d,
+                    0.25,
+                    None,
+                    0.0,
+                )
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, products, attention_calls);
 criterion_main!(benches);

@@ -1891,7 +1891,7 @@ mod tests {
         let mut rng = Rng::new(44);
         // Query counts whose last lanes block is partial and overlaps the one before it
         // (AVX2: 8 lanes, AVX-512: 16), next to special rows.
-        for q_len in [20, 19, 10, 9] {
+        for q_len in [20, 19, 10, 9, 13, 30] {
             let d = dims(1, 1, 1, q_len, 37, 16, 16);
             let mut q: Vec<f32> = rng.vec(d.q_len * 16);
             let mut k: Vec<f32> = rng.vec(d.kv_len * 16);
