@@ -10,8 +10,9 @@
 //!   [`kinematics::integrate`] turns them into waypoints.
 //! - **Flow**: candidate 0 starts from a zero base, candidates 1..9 from N(0,1) bases drawn
 //!   from a PCG64 stream seeded with the predictor's seed (reset on every call, so the output
-//!   depends only on the history and the seed), then 10 Euler steps t = 0, 0.1, …, 0.9 of the
-//!   `flow_head` velocity field, scaled by `flow_head::meta::TRAJ_SCALE` to metres. Weights are
+//!   depends only on the history and the seed), then 10 Euler steps of the `flow_head`
+//!   velocity field at `flow_head::EULER_TIMES` (t_i = 1 − (1 − i/10)², the model's
+//!   `blind.euler_schedule`), scaled by `flow_head::meta::TRAJ_SCALE` to metres. Weights are
 //!   uniform, 1/k.
 //!
 //! For both, the candidates for `k` are the first `k` of those for [`MAX_K`]: the evaluation
@@ -199,8 +200,9 @@ pub trait Build: 'static {
     fn encode(e: &mut Self::Encoder, h: &History, tokens: &mut Tokens);
     /// The AR head's top-10 decode of `tokens`.
     fn decode(a: &mut Self::ArHead, tokens: &Tokens, out: &mut ArModes);
-    /// The generated flow sampler (`flow_head::sample`): `EULER_STEPS` Euler steps from
-    /// `bases`, the token-only part of the head run once; `out` in `traj_scale` units.
+    /// The generated flow sampler (`flow_head::sample`): the `EULER_STEPS` Euler steps of
+    /// `EULER_TIMES` and `EULER_DT` from `bases`, the token-only part of the head run once;
+    /// `out` in `traj_scale` units.
     fn sample(f: &mut Self::FlowHead, tokens: &Tokens, bases: &FlowState, out: &mut FlowState);
 }
 

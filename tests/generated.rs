@@ -141,6 +141,18 @@ fn metadata_travels_as_typed_consts() {
     assert_eq!(ar_head::meta::CURVATURE_BIN_CENTERS.len(), 256);
     assert_eq!(ar_head::meta::K, 10);
     assert_eq!(flow_head::meta::EULER_STEPS, 10);
+    // The sampler's grid, t_i = 1 − (1 − i/10)², from `blind.euler_schedule`.
+    assert_eq!(flow_head::meta::EULER_SCHEDULE, "power:2");
+    for (i, (&t, &dt)) in flow_head::EULER_TIMES
+        .iter()
+        .zip(&flow_head::EULER_DT)
+        .enumerate()
+    {
+        let u = |i: usize| 1.0 - (1.0 - i as f64 / 10.0).powi(2);
+        assert!(
+            (f64::from(t) - u(i)).abs() < 1e-7 && (f64::from(dt) - (u(i + 1) - u(i))).abs() < 1e-7
+        );
+    }
     assert_eq!(flow_head::meta::TRAJ_SCALE, [40.0, 5.0]);
     assert!((ar_head::meta::SPEED_BIN_CENTERS[0] - 0.3125).abs() < 1e-6);
     // Bin 0 decodes to standstill, every other bin to its centre.
@@ -155,8 +167,8 @@ fn metadata_travels_as_typed_consts() {
 }
 
 /// `sample` (the token-only part hoisted out of the Euler loop) gives bit for bit what ten
-/// `run`s of the whole graph give, and matches the reference interpreter's Euler loop over the
-/// ONNX graph.
+/// `run`s of the whole graph give at its grid's times and steps, and matches the reference
+/// interpreter's Euler loop over the ONNX graph.
 #[test]
 fn flow_sampler_equals_the_euler_loop_over_run() {
     use blind_compiler::interp::Interpreter;
@@ -177,11 +189,12 @@ fn flow_sampler_equals_the_euler_loop_over_run() {
     inputs.tokens = tok;
     inputs.x_t = bases;
     let mut out = Box::new(flow_head::Outputs::zeroed());
-    for i in 0..flow_head::EULER_STEPS {
-        inputs.t = [i as f32 / flow_head::EULER_STEPS as f32; 10];
+    let grid = flow_head::EULER_TIMES.iter().zip(&flow_head::EULER_DT);
+    for (&t, &dt) in grid.clone() {
+        inputs.t = [t; 10];
         flow_head::run(&mut arena, &inputs, &mut out);
         for (x, v) in inputs.x_t.iter_mut().zip(out.velocity.iter()) {
-            *x += 0.1 * *v;
+            *x += dt * *v;
         }
     }
     assert_eq!(got.map(f32::to_bits), inputs.x_t.map(f32::to_bits));
@@ -196,16 +209,16 @@ fn flow_sampler_equals_the_euler_loop_over_run() {
     blind_compiler::passes::simplify(&mut g).unwrap();
     let interp = Interpreter::new(&g).unwrap();
     let mut x = bases.to_vec();
-    for i in 0..10 {
+    for (&t, &dt) in grid {
         let outs = interp
             .run(&[
                 f32s(&[1, 37, 64], tokens),
                 f32s(&[10, 10, 2], &x),
-                f32s(&[10], &[i as f32 / 10.0; 10]),
+                f32s(&[10], &[t; 10]),
             ])
             .unwrap();
         for (x, v) in x.iter_mut().zip(outs[0].view::<f32>().unwrap()) {
-            *x += 0.1 * *v;
+            *x += dt * *v;
         }
     }
     let worst = x

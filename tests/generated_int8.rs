@@ -268,7 +268,7 @@ fn flow_head_int8_matches_the_interpreter() {
         );
     }
     // The sampler against the interpreter's Euler loop over the same quantised graph: one
-    // int8 step per velocity evaluation, carried on by later steps at dt = 0.1.
+    // int8 step per velocity evaluation, carried on by later steps.
     let set = &sets("flow_head")[1];
     let b = bases();
     let got = run_sample!(flow_head_int8, set, &b);
@@ -280,12 +280,15 @@ fn flow_head_int8_matches_the_interpreter() {
     };
     let mut ins = testset::inputs_for(&q, set).unwrap();
     let mut x = b.to_vec();
-    for i in 0..flow_head_int8::EULER_STEPS {
+    for (&t, &dt) in flow_head_int8::EULER_TIMES
+        .iter()
+        .zip(&flow_head_int8::EULER_DT)
+    {
         ins[pos("x_t")] = tensor(&[10, 10, 2], &x);
-        ins[pos("t")] = tensor(&[10], &[i as f32 / 10.0; 10]);
+        ins[pos("t")] = tensor(&[10], &[t; 10]);
         let v = interp.run(&ins).unwrap();
         for (x, v) in x.iter_mut().zip(v[0].view::<f32>().unwrap()) {
-            *x += 0.1 * *v;
+            *x += dt * *v;
         }
     }
     let worst = max_abs(&x, &got);

@@ -205,8 +205,8 @@ pub fn compile_int8(
 
 /// Generates an optimised (and possibly quantised) graph: flow heads get the sampler.
 pub fn generate(g: &crate::ir::Graph, module: &str) -> Result<Generated> {
-    match codegen::sampler::euler_steps(g)? {
-        Some(steps) => codegen::sampler::generate(g, module, steps),
+    match codegen::sampler::euler_grid(g)? {
+        Some(grid) => codegen::sampler::generate(g, module, &grid),
         None => codegen::generate(g, &Options::new(module)),
     }
 }

@@ -38,7 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     enc = ort.InferenceSession(os.path.join(args.models, "encoder.onnx"))
     flow = ort.InferenceSession(os.path.join(args.models, "flow_head.onnx"))
     rng = np.random.default_rng(args.seed)
-    k, steps = bm.K, bm.EULER_STEPS
+    meta = flow.get_modelmeta().custom_metadata_map
+    k = bm.K
+    grid = bm.euler_grid(int(meta["blind.euler_steps"]), meta.get("blind.euler_schedule", "uniform"))
     for code, name in KINDS.items():
         idx = np.where(z["kind"] == code)[0]
         if len(idx) == 0:
@@ -53,9 +55,9 @@ def main(argv: list[str] | None = None) -> int:
             })[0]
             x = rng.standard_normal((k, bm.STEPS, 2)).astype(np.float32)
             x[0] = 0.0
-            for s in range(steps):
-                t = np.full(k, s / steps, np.float32)
-                x = x + (1.0 / steps) * flow.run(None, {"tokens": tokens, "x_t": x, "t": t})[0]
+            for ti, dt in grid:
+                t = np.full(k, ti, np.float32)
+                x = x + np.float32(dt) * flow.run(None, {"tokens": tokens, "x_t": x, "t": t})[0]
             y_end = x[:, -1, 1] * bm.TRAJ_SCALE[1]
             ty = float(z["future"][i, -1, 1])
             side = 1.0 if ty >= 0 else -1.0

@@ -125,6 +125,7 @@ def metadata(key: str, exporter: str, opset: int, trained: bool = False) -> dict
                 "blind.step_s": repr(bm.STEP_S),
                 "blind.horizon_s": repr(bm.HORIZON_S),
                 "blind.euler_steps": str(bm.EULER_STEPS),
+                "blind.euler_schedule": bm.EULER_SCHEDULE,
                 "blind.traj_scale": json.dumps(list(bm.TRAJ_SCALE)),
                 "blind.flow_convention": "x_t=(1-t)*x0+t*x1, x0 base (zero for candidate 0, "
                 "else N(0,1)), x1 = trajectory/traj_scale; velocity ~ x1-x0; Euler t=0->1",

@@ -1309,12 +1309,12 @@ fn calib_set(
     }
     if let Some(f) = flow_head {
         let g = load_optimized(f, &opts)?;
-        let steps = blind_compiler::codegen::sampler::euler_steps(&g)?
+        let grid = blind_compiler::codegen::sampler::euler_grid(&g)?
             .with_context(|| format!("{}: no 'blind.euler_steps' metadata", f.display()))?;
         let n = flow_histories.min(tokens.len());
         write(
             "flow_head.npz",
-            &cs::flow_arrays(&g, &tokens[..n], steps, seed)?,
+            &cs::flow_arrays(&g, &tokens[..n], &grid, seed)?,
         )?;
     }
     Ok(true)

@@ -1,7 +1,9 @@
 //! The rectified-flow sampler: for a flow head (metadata `blind.euler_steps`, inputs `tokens`,
 //! `x_t`, `t`, output `velocity` shaped like `x_t`) the module also gets
 //! `sample(arena, tokens, bases, out)`, which integrates `x` from the bases over `t = 0 → 1` in
-//! `EULER_STEPS` Euler steps (`x += velocity(x, t) / EULER_STEPS` at `t = i / EULER_STEPS`).
+//! `EULER_STEPS` Euler steps: `x += EULER_DT[i] · velocity(x, EULER_TIMES[i])`. The times are
+//! the [`EulerGrid`] of the metadata `blind.euler_schedule`: `uniform` (the default,
+//! `t_i = i / N`) or `power:P` (`t_i = 1 − (1 − i/N)^P`, steps shrinking towards `t = 1`).
 //!
 //! The graph is split by [`passes::hoist`] at `tokens`: what depends only on the tokens (the
 //! cross-attention keys and values) is the `prelude` module, run once per `sample`; the rest is
@@ -22,6 +24,88 @@ const TOKENS: &str = "tokens";
 const STATE: &str = "x_t";
 const TIME: &str = "t";
 const VELOCITY: &str = "velocity";
+
+/// How the Euler steps divide `t = 0 → 1` (metadata `blind.euler_schedule`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Schedule {
+    /// `t_i = i / N`.
+    Uniform,
+    /// `t_i = 1 − (1 − i/N)^P`: `P > 1` takes long steps near the base and short ones near
+    /// the data, where a rectified flow's velocity changes fastest.
+    Power(f64),
+}
+
+impl Schedule {
+    /// Parses `uniform` or `power:P` (`0 < P ≤ 16`; `power:1` is `uniform`).
+    pub fn parse(s: &str) -> Option<Schedule> {
+        let s = s.trim();
+        if s == "uniform" {
+            return Some(Schedule::Uniform);
+        }
+        let p: f64 = s.strip_prefix("power:")?.trim().parse().ok()?;
+        if !(p > 0.0 && p <= 16.0) {
+            return None;
+        }
+        Some(if p == 1.0 {
+            Schedule::Uniform
+        } else {
+            Schedule::Power(p)
+        })
+    }
+}
+
+/// The sampler's Euler steps: step `i` evaluates the velocity at `times[i]` and advances `x`
+/// by `dts[i]` times it; the `dts` add up to 1 (in exact arithmetic).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EulerGrid {
+    pub times: Vec<f32>,
+    pub dts: Vec<f32>,
+}
+
+impl EulerGrid {
+    /// `steps` steps of `schedule`. Uniform: `t_i = i as f32 / N as f32` and `dt = 1 / N` in
+    /// f32, as a loop would compute them; otherwise each time and step computed in f64 and
+    /// rounded once.
+    pub fn new(steps: usize, schedule: Schedule) -> EulerGrid {
+        let n = steps.max(1);
+        match schedule {
+            Schedule::Uniform => EulerGrid {
+                times: (0..n).map(|i| i as f32 / n as f32).collect(),
+                dts: vec![1.0 / n as f32; n],
+            },
+            Schedule::Power(p) => {
+                let t = |i: usize| 1.0 - (1.0 - i as f64 / n as f64).powf(p);
+                EulerGrid {
+                    times: (0..n).map(|i| t(i) as f32).collect(),
+                    dts: (0..n).map(|i| (t(i + 1) - t(i)) as f32).collect(),
+                }
+            }
+        }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.times.len()
+    }
+}
+
+/// The Euler grid when `g` is a flow head this generator knows (see the module docs):
+/// [`euler_steps`] steps of the metadata's `blind.euler_schedule` (uniform without it).
+pub fn euler_grid(g: &Graph) -> Result<Option<EulerGrid>> {
+    let Some(steps) = euler_steps(g)? else {
+        return Ok(None);
+    };
+    let schedule = match g.meta("blind.euler_schedule") {
+        None => Schedule::Uniform,
+        Some(raw) => Schedule::parse(raw).ok_or_else(|| Error::Model {
+            model: g.source.clone(),
+            msg: format!(
+                "flow sampler (metadata 'blind.euler_schedule' = '{raw}'): expected 'uniform' \
+                 or 'power:P' with 0 < P <= 16"
+            ),
+        })?,
+    };
+    Ok(Some(EulerGrid::new(steps, schedule)))
+}
 
 /// The Euler step count when `g` is a flow head this generator knows (see the module docs);
 /// `Ok(None)` for any other graph; an error when the metadata is there but the graph does not
@@ -87,9 +171,10 @@ fn find(g: &Graph, list: &[ValueId], name: &str) -> Result<proc_macro2::Ident> {
     Ok(names::field(g, v, list))
 }
 
-/// Generates the module with the sampler for a flow head (`steps` from [`euler_steps`]). Falls
+/// Generates the module with the sampler for a flow head (`grid` from [`euler_grid`]). Falls
 /// back to the plain module when nothing depends on the tokens alone.
-pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
+pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> {
+    let steps = grid.steps();
     let Some(split) = hoist::split(g, &[TOKENS])? else {
         return super::generate(g, &Options::new(module));
     };
@@ -123,7 +208,8 @@ pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
     );
     let steps_l = lit(steps);
     let steps_u64 = proc_macro2::Literal::u64_suffixed(steps as u64);
-    let dt = super::lower::f32_lit(1.0 / steps as f32);
+    let times = grid.times.iter().map(|&t| super::lower::f32_lit(t));
+    let dts = grid.dts.iter().map(|&d| super::lower::f32_lit(d));
     let shape_of = |g: &Graph, list: &[ValueId], name: &str| {
         list.iter()
             .copied()
@@ -161,6 +247,12 @@ pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
 
         /// Euler steps of [`sample`].
         pub const EULER_STEPS: usize = #steps_l;
+
+        /// The time at which step `i` of [`sample`] evaluates the velocity.
+        pub const EULER_TIMES: [f32; #steps_l] = [#(#times),*];
+
+        /// The size of step `i` of [`sample`] (the steps add up to 1).
+        pub const EULER_DT: [f32; #steps_l] = [#(#dts),*];
 
         /// Bytes of the static arena `run` and `sample` work in (both parts' arenas and the
         /// hoisted values).
@@ -244,17 +336,16 @@ pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
         }
 
         /// Integrates every candidate from `bases` (`x` at `t = 0`) to `t = 1` in
-        /// [`EULER_STEPS`] Euler steps, `x += velocity(x, t) / EULER_STEPS` at
-        /// `t = i / EULER_STEPS`, and writes the result to `out`. The token-only part runs
-        /// once.
+        /// [`EULER_STEPS`] Euler steps, `x += EULER_DT[i] · velocity(x, EULER_TIMES[i])`, and
+        /// writes the result to `out`. The token-only part runs once.
         pub fn sample(arena: &mut Arena, tokens: &[f32; #ntok], bases: &[f32; #nx], out: &mut [f32; #nx]) {
             run_prelude(arena, tokens);
             arena.step_inputs.#x_t = *bases;
-            for i in 0..EULER_STEPS {
-                arena.step_inputs.#t = [i as f32 / EULER_STEPS as f32; #nt];
+            for (&t, &dt) in EULER_TIMES.iter().zip(EULER_DT.iter()) {
+                arena.step_inputs.#t = [t; #nt];
                 step::run(&mut arena.step, &arena.step_inputs, &mut arena.step_outputs);
                 for (x, v) in arena.step_inputs.#x_t.iter_mut().zip(arena.step_outputs.#velocity.iter()) {
-                    *x += #dt * *v;
+                    *x += dt * *v;
                 }
             }
             *out = arena.step_inputs.#x_t;
@@ -300,4 +391,87 @@ pub fn generate(g: &Graph, module: &str, steps: usize) -> Result<Generated> {
         extra_files: vec![(Generated::weights_file(&step_module), step.weights)],
         report,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedules_parse() {
+        for (raw, want) in [
+            ("uniform", Some(Schedule::Uniform)),
+            (" power:2 ", Some(Schedule::Power(2.0))),
+            ("power:1.5", Some(Schedule::Power(1.5))),
+            ("power:1", Some(Schedule::Uniform)),
+            ("power:16", Some(Schedule::Power(16.0))),
+            ("power:0", None),
+            ("power:-1", None),
+            ("power:17", None),
+            ("power:NaN", None),
+            ("power:inf", None),
+            ("power:", None),
+            ("linear", None),
+            ("", None),
+        ] {
+            assert_eq!(Schedule::parse(raw), want, "{raw:?}");
+        }
+    }
+
+    #[test]
+    fn uniform_grid_is_the_plain_loop() {
+        let g = EulerGrid::new(10, Schedule::Uniform);
+        for (i, (&t, &dt)) in g.times.iter().zip(&g.dts).enumerate() {
+            assert_eq!(t.to_bits(), (i as f32 / 10.0).to_bits());
+            assert_eq!(dt.to_bits(), 0.1f32.to_bits());
+        }
+        assert_eq!(g.steps(), 10);
+    }
+
+    #[test]
+    fn power_grid_shrinks_towards_one_and_sums_to_one() {
+        let g = EulerGrid::new(10, Schedule::Power(2.0));
+        let want = [0.0, 0.19, 0.36, 0.51, 0.64, 0.75, 0.84, 0.91, 0.96, 0.99];
+        for (&t, w) in g.times.iter().zip(want) {
+            assert!((t - w).abs() < 1e-6, "{t} vs {w}");
+        }
+        for w in g.dts.windows(2) {
+            assert!(w[0] > w[1] && w[1] > 0.0, "{:?}", g.dts);
+        }
+        for (i, &dt) in g.dts.iter().enumerate() {
+            let next = g.times.get(i + 1).copied().unwrap_or(1.0);
+            assert!((g.times[i] + dt - next).abs() < 1e-6);
+        }
+        let sum: f64 = g.dts.iter().map(|&d| f64::from(d)).sum();
+        assert!((sum - 1.0).abs() < 1e-6, "{sum}");
+    }
+
+    /// The schedule comes from the graph's metadata; a bad value names the model, the key and
+    /// the value.
+    #[test]
+    fn the_grid_follows_the_metadata() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/blind/flow_head.onnx");
+        let mut g = crate::import::load(&path, &Default::default()).unwrap();
+        crate::passes::optimize(&mut g).unwrap();
+        g.metadata.retain(|(k, _)| k != "blind.euler_schedule");
+        let grid = euler_grid(&g).unwrap().unwrap();
+        assert_eq!(grid, EulerGrid::new(10, Schedule::Uniform));
+        g.metadata
+            .push(("blind.euler_schedule".into(), "power:2".into()));
+        let grid = euler_grid(&g).unwrap().unwrap();
+        assert_eq!(grid, EulerGrid::new(10, Schedule::Power(2.0)));
+        g.metadata.retain(|(k, _)| k != "blind.euler_schedule");
+        g.metadata
+            .push(("blind.euler_schedule".into(), "cosine".into()));
+        let err = euler_grid(&g).unwrap_err().to_string();
+        for part in [
+            "flow_head.onnx",
+            "blind.euler_schedule",
+            "'cosine'",
+            "power:P",
+        ] {
+            assert!(err.contains(part), "{err}");
+        }
+    }
 }

@@ -99,12 +99,13 @@ pub fn tokens_arrays(tokens: &[Tensor]) -> Result<Vec<(String, Tensor)>> {
     Ok(vec![stack("tokens", tokens)?])
 }
 
-/// The flow head's calibration arrays `tokens`, `x_t`, `t`: for each of `tokens`, the
-/// `steps` Euler steps of the sampler from one set of bases (seeded by `seed` and the index).
+/// The flow head's calibration arrays `tokens`, `x_t`, `t`: for each of `tokens`, the Euler
+/// steps of the sampler (`grid`, see [`crate::codegen::sampler::euler_grid`]) from one set of
+/// bases (seeded by `seed` and the index).
 pub fn flow_arrays(
     flow: &Graph,
     tokens: &[Tensor],
-    steps: usize,
+    grid: &crate::codegen::sampler::EulerGrid,
     seed: u64,
 ) -> Result<Vec<(String, Tensor)>> {
     let bad = |msg: String| Error::Model {
@@ -120,7 +121,7 @@ pub fn flow_arrays(
     let (Some(xty), Some(tty)) = (ty(ix), ty(itime)) else {
         return Err(bad("untyped inputs".into()));
     };
-    if xty.dtype != DType::F32 || tty.dtype != DType::F32 || steps == 0 {
+    if xty.dtype != DType::F32 || tty.dtype != DType::F32 || grid.steps() == 0 {
         return Err(bad("x_t and t must be f32 and steps > 0".into()));
     }
     let k = xty.shape.first().copied().unwrap_or(1).max(1);
@@ -132,8 +133,8 @@ pub fn flow_arrays(
         let mut x: Vec<f32> = (0..xty.numel())
             .map(|i| if i < per { 0.0 } else { rng.sample() })
             .collect();
-        for s in 0..steps {
-            let tv = vec![s as f32 / steps as f32; tty.numel()];
+        for (&t, &dt) in grid.times.iter().zip(&grid.dts) {
+            let tv = vec![t; tty.numel()];
             let xt = Tensor::from_vec(xty.shape.clone(), x.clone()).map_err(&bad)?;
             let tt = Tensor::from_vec(tty.shape.clone(), tv).map_err(&bad)?;
             let mut inputs = vec![Tensor::scalar(0.0f32); 3];
@@ -147,7 +148,7 @@ pub fn flow_arrays(
                 .filter(|v| v.len() == x.len())
                 .ok_or_else(|| bad("velocity is not shaped like x_t".into()))?;
             for (xi, vi) in x.iter_mut().zip(v) {
-                *xi += vi / steps as f32;
+                *xi += dt * vi;
             }
             tok_rows.push(tok.clone());
             x_rows.push(xt);

@@ -21,6 +21,7 @@ use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
+use crate::codegen::sampler::{EulerGrid, Schedule};
 use crate::error::{Error, Result};
 use crate::interp::Interpreter;
 use crate::ir::{DType, Graph, Tensor, ValueId};
@@ -415,14 +416,14 @@ impl ArMeta {
 }
 
 /// The flow head's sampler, as the predictor runs it: candidate 0 from a zero base, the others
-/// from Gaussian bases seeded per sample, `steps` Euler steps at t = s / steps.
+/// from Gaussian bases seeded per sample, the Euler steps of the graph's [`EulerGrid`].
 struct Sampler {
     it: usize,
     ix: usize,
     itime: usize,
     x_shape: Vec<usize>,
     t_shape: Vec<usize>,
-    steps: usize,
+    grid: EulerGrid,
     k: usize,
     per: usize,
 }
@@ -440,7 +441,8 @@ impl Sampler {
         let (Some(xty), Some(tty)) = (ty(ix), ty(itime)) else {
             return Err(bad(g, "untyped inputs"));
         };
-        let steps = crate::codegen::sampler::euler_steps(g)?.unwrap_or(10);
+        let grid = crate::codegen::sampler::euler_grid(g)?
+            .unwrap_or_else(|| EulerGrid::new(10, Schedule::Uniform));
         let k = xty.shape.first().copied().unwrap_or(1).max(1);
         Ok(Sampler {
             it,
@@ -450,7 +452,7 @@ impl Sampler {
             k,
             x_shape: xty.shape,
             t_shape: tty.shape,
-            steps,
+            grid,
         })
     }
 
@@ -465,7 +467,7 @@ impl Sampler {
         let n: usize = self.t_shape.iter().product();
         let tt = Tensor::from_vec(
             self.t_shape.clone(),
-            vec![step as f32 / self.steps as f32; n],
+            vec![self.grid.times.get(step).copied().unwrap_or(1.0); n],
         )
         .map_err(|m| bad(g, &m))?;
         let mut v = vec![Tensor::scalar(0.0f32); 3];
@@ -475,14 +477,16 @@ impl Sampler {
         Ok(v)
     }
 
-    fn advance(&self, g: &Graph, x: &mut [f32], out: &[Tensor]) -> Result<()> {
+    /// `x += dt · velocity` for step `step` (as the generated `sample`).
+    fn advance(&self, g: &Graph, x: &mut [f32], out: &[Tensor], step: usize) -> Result<()> {
         let v = out
             .first()
             .and_then(|v| v.view::<f32>().ok())
             .filter(|v| v.len() == x.len())
             .ok_or_else(|| bad(g, "no velocity shaped like x_t"))?;
+        let dt = self.grid.dts.get(step).copied().unwrap_or(0.0);
         for (xi, vi) in x.iter_mut().zip(v) {
-            *xi += vi / self.steps as f32;
+            *xi += dt * vi;
         }
         Ok(())
     }
@@ -490,9 +494,9 @@ impl Sampler {
     /// The whole trajectory of one build, from `x` (the base).
     fn run(&self, g: &Graph, tokens: &Tensor, mut x: Vec<f32>) -> Result<Vec<f32>> {
         let interp = Interpreter::new(g)?;
-        for s in 0..self.steps {
+        for s in 0..self.grid.steps() {
             let out = interp.run(&self.inputs(g, tokens, &x, s)?)?;
-            self.advance(g, &mut x, &out)?;
+            self.advance(g, &mut x, &out, s)?;
         }
         Ok(x)
     }
@@ -836,7 +840,7 @@ pub fn compare(
         if let (Some(p), Some(acc), Some(s)) = (flow, flow_acc.as_mut(), sampler.as_ref()) {
             let base = s.base(seed, si);
             let (mut xa, mut xb) = (base.clone(), base);
-            for step in 0..s.steps {
+            for step in 0..s.grid.steps() {
                 let (ra, rb, _, _) = run_pair(
                     p,
                     &s.inputs(&p.f32, &ta, &xa, step)?,
@@ -844,8 +848,8 @@ pub fn compare(
                     acc,
                     (None, None),
                 )?;
-                s.advance(&p.f32, &mut xa, &ra)?;
-                s.advance(&p.f32, &mut xb, &rb)?;
+                s.advance(&p.f32, &mut xa, &ra, step)?;
+                s.advance(&p.f32, &mut xb, &rb, step)?;
             }
             oa.flow = Some(xa);
             ob.flow = Some(xb);
