@@ -151,3 +151,21 @@ fn a_closed_stdout_ends_quietly() {
         out.status
     );
 }
+
+/// `compile` of a flow head names its sampler's time grid (the model's `blind.euler_schedule`).
+#[test]
+fn compile_reports_the_flow_sampler_grid() {
+    let out = std::env::temp_dir().join(format!("blindc-cli-sampler-{}", std::process::id()));
+    let dir = out.to_string_lossy().into_owned();
+    let (code, text) = blindc(&["compile", "models/blind/flow_head.onnx", "-o", &dir]);
+    let _ = std::fs::remove_dir_all(&out);
+    assert_eq!(code, 0, "{text}");
+    assert!(
+        text.contains("  sampler     10 Euler steps at t = 0, 0.19, 0.36, …, 0.99"),
+        "{text}"
+    );
+    let (code, text) = blindc(&["compile", "models/blind/encoder.onnx", "-o", &dir]);
+    let _ = std::fs::remove_dir_all(&out);
+    assert_eq!(code, 0, "{text}");
+    assert!(!text.contains("  sampler  "), "{text}");
+}

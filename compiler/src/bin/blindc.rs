@@ -762,6 +762,9 @@ fn compile(
             r.kernel_calls,
             r.flops as f64 / 1e6
         );
+        if let Some(s) = &r.sampler {
+            say!("  sampler     {s}");
+        }
     }
     Ok(true)
 }

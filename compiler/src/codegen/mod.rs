@@ -59,6 +59,8 @@ pub struct Report {
     pub flops: u64,
     pub kernel_calls: usize,
     pub lines: usize,
+    /// For a flow head: its sampler's Euler steps, in words.
+    pub sampler: Option<String>,
 }
 
 /// A generated module.
@@ -228,6 +230,7 @@ pub fn generate(g: &Graph, opts: &Options) -> Result<Generated> {
         flops: passes::flops(g),
         kernel_calls,
         lines: source.lines().count(),
+        sampler: None,
     };
     Ok(Generated {
         source,

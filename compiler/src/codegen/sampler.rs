@@ -88,6 +88,22 @@ impl EulerGrid {
     }
 }
 
+impl std::fmt::Display for EulerGrid {
+    /// `10 Euler steps at t = 0, 0.19, 0.36, …, 0.99`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let t: Vec<String> = self.times.iter().map(|t| format!("{t:.3}")).collect();
+        let t: Vec<&str> = t
+            .iter()
+            .map(|s| s.trim_end_matches('0').trim_end_matches('.'))
+            .collect();
+        let shown = match t.as_slice() {
+            [a, b, c, _, .., last] => format!("{a}, {b}, {c}, …, {last}"),
+            all => all.join(", "),
+        };
+        write!(f, "{} Euler steps at t = {shown}", self.steps())
+    }
+}
+
 /// The Euler grid when `g` is a flow head this generator knows (see the module docs):
 /// [`euler_steps`] steps of the metadata's `blind.euler_schedule` (uniform without it).
 pub fn euler_grid(g: &Graph) -> Result<Option<EulerGrid>> {
@@ -384,6 +400,7 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
         flops: a.flops + b.flops,
         kernel_calls: a.kernel_calls + b.kernel_calls,
         lines: source.lines().count(),
+        sampler: Some(grid.to_string()),
     };
     Ok(Generated {
         source,
@@ -415,6 +432,26 @@ mod tests {
             ("", None),
         ] {
             assert_eq!(Schedule::parse(raw), want, "{raw:?}");
+        }
+    }
+
+    #[test]
+    fn grids_read_as_words() {
+        for (grid, want) in [
+            (
+                EulerGrid::new(10, Schedule::Power(2.0)),
+                "10 Euler steps at t = 0, 0.19, 0.36, …, 0.99",
+            ),
+            (
+                EulerGrid::new(10, Schedule::Uniform),
+                "10 Euler steps at t = 0, 0.1, 0.2, …, 0.9",
+            ),
+            (
+                EulerGrid::new(3, Schedule::Uniform),
+                "3 Euler steps at t = 0, 0.333, 0.667",
+            ),
+        ] {
+            assert_eq!(grid.to_string(), want);
         }
     }
 
