@@ -58,8 +58,8 @@ impl Schedule {
 /// by `dts[i]` times it; the `dts` add up to 1 (in exact arithmetic).
 #[derive(Clone, Debug, PartialEq)]
 pub struct EulerGrid {
-    pub times: Vec<f32>,
-    pub dts: Vec<f32>,
+    times: Vec<f32>,
+    dts: Vec<f32>,
 }
 
 impl EulerGrid {
@@ -85,6 +85,16 @@ impl EulerGrid {
 
     pub fn steps(&self) -> usize {
         self.times.len()
+    }
+
+    /// The times at which the steps evaluate the velocity.
+    pub fn times(&self) -> &[f32] {
+        &self.times
+    }
+
+    /// The step sizes, as many as [`EulerGrid::times`].
+    pub fn dts(&self) -> &[f32] {
+        &self.dts
     }
 }
 

@@ -133,7 +133,7 @@ pub fn flow_arrays(
         let mut x: Vec<f32> = (0..xty.numel())
             .map(|i| if i < per { 0.0 } else { rng.sample() })
             .collect();
-        for (&t, &dt) in grid.times.iter().zip(&grid.dts) {
+        for (&t, &dt) in grid.times().iter().zip(grid.dts()) {
             let tv = vec![t; tty.numel()];
             let xt = Tensor::from_vec(xty.shape.clone(), x.clone()).map_err(&bad)?;
             let tt = Tensor::from_vec(tty.shape.clone(), tv).map_err(&bad)?;

@@ -467,7 +467,7 @@ impl Sampler {
         let n: usize = self.t_shape.iter().product();
         let tt = Tensor::from_vec(
             self.t_shape.clone(),
-            vec![self.grid.times.get(step).copied().unwrap_or(1.0); n],
+            vec![self.grid.times().get(step).copied().unwrap_or(1.0); n],
         )
         .map_err(|m| bad(g, &m))?;
         let mut v = vec![Tensor::scalar(0.0f32); 3];
@@ -484,7 +484,7 @@ impl Sampler {
             .and_then(|v| v.view::<f32>().ok())
             .filter(|v| v.len() == x.len())
             .ok_or_else(|| bad(g, "no velocity shaped like x_t"))?;
-        let dt = self.grid.dts.get(step).copied().unwrap_or(0.0);
+        let dt = self.grid.dts().get(step).copied().unwrap_or(0.0);
         for (xi, vi) in x.iter_mut().zip(v) {
             *xi += dt * vi;
         }
