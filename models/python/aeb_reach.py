@@ -13,13 +13,14 @@ way. It runs the ONNX graphs with onnxruntime and draws the Gaussian bases with 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
 import numpy as np
 import onnxruntime as ort
 
-import blind_model as bm
+import euler
 
 KINDS = {11: "lane-change", 13: "curve-roadside"}
 
@@ -38,9 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     enc = ort.InferenceSession(os.path.join(args.models, "encoder.onnx"))
     flow = ort.InferenceSession(os.path.join(args.models, "flow_head.onnx"))
     rng = np.random.default_rng(args.seed)
+    # The sampler's contract from the flow head's metadata (models/README.md).
     meta = flow.get_modelmeta().custom_metadata_map
-    k = bm.K
-    grid = bm.euler_grid(int(meta["blind.euler_steps"]), meta.get("blind.euler_schedule", "uniform"))
+    k, steps = int(meta["blind.k"]), int(meta["blind.steps"])
+    traj_scale = json.loads(meta["blind.traj_scale"])
+    grid = euler.euler_grid(int(meta["blind.euler_steps"]), meta.get("blind.euler_schedule", "uniform"))
     for code, name in KINDS.items():
         idx = np.where(z["kind"] == code)[0]
         if len(idx) == 0:
@@ -53,12 +56,12 @@ def main(argv: list[str] | None = None) -> int:
                 "indicator": z["indicator"][i : i + 1].astype(np.int64),
                 "vehicle_type": z["vehicle_type"][i : i + 1].astype(np.int64),
             })[0]
-            x = rng.standard_normal((k, bm.STEPS, 2)).astype(np.float32)
+            x = rng.standard_normal((k, steps, 2)).astype(np.float32)
             x[0] = 0.0
             for ti, dt in grid:
                 t = np.full(k, ti, np.float32)
                 x = x + np.float32(dt) * flow.run(None, {"tokens": tokens, "x_t": x, "t": t})[0]
-            y_end = x[:, -1, 1] * bm.TRAJ_SCALE[1]
+            y_end = x[:, -1, 1] * traj_scale[1]
             ty = float(z["future"][i, -1, 1])
             side = 1.0 if ty >= 0 else -1.0
             true_y.append(abs(ty))

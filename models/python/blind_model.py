@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 import torch
+
+import euler
 import torch.nn.functional as F
 from torch import nn
 
@@ -322,7 +324,7 @@ class FlowHead(nn.Module):
 
     Convention: x_t = (1 - t) x0 + t x1 with x0 the base (zero or Gaussian) and
     x1 the data (trajectory / TRAJ_SCALE); velocity estimates x1 - x0; the
-    sampler integrates t = 0 -> 1 in EULER_STEPS Euler steps of euler_grid().
+    sampler integrates t = 0 -> 1 in EULER_STEPS Euler steps of euler.euler_grid.
     """
 
     TIME_FREQ_MAX = 1000.0  # sinusoidal features of t * 1000, DiT style
@@ -533,24 +535,14 @@ def _self_attend(att: Attention, h: torch.Tensor) -> torch.Tensor:
     return att(h.reshape(b * p, l, D_MODEL), h.reshape(b * p, l, D_MODEL)).reshape(b, p, l, D_MODEL)
 
 
-def euler_grid(steps: int = EULER_STEPS, schedule: str = EULER_SCHEDULE) -> list[tuple[float, float]]:
-    """(t_i, dt_i) of the sampler's Euler steps: "uniform" (t_i = i/N) or "power:P"
-    (t_i = 1 - (1 - i/N)^P), the compiler's EulerGrid (which rounds each to f32)."""
-    if schedule == "uniform":
-        return [(i / steps, 1.0 / steps) for i in range(steps)]
-    p = float(schedule.removeprefix("power:"))
-    t = [1.0 - (1.0 - i / steps) ** p for i in range(steps + 1)]
-    return [(t[i], t[i + 1] - t[i]) for i in range(steps)]
-
-
 @torch.no_grad()
 def flow_sample_batched(flow: FlowHead, tokens: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
-    """The sampler: Euler t = 0 -> 1 in EULER_STEPS steps of euler_grid() from bases
+    """The sampler: Euler t = 0 -> 1 in EULER_STEPS steps of euler.euler_grid from bases
     x0 [B,P,T,2]; returns trajectories in metres [B,P,T,2]."""
     b, p = x0.shape[:2]
     mem_kv = flow_memory(flow, tokens)
     x = x0.clone()
-    for ti, dt in euler_grid():
+    for ti, dt in euler.euler_grid(EULER_STEPS, EULER_SCHEDULE):
         t = torch.full((b, p), ti)
         x = x + dt * flow_velocity_batched(flow, mem_kv, x, t)
     return x * torch.tensor(TRAJ_SCALE)
