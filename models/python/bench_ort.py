@@ -35,6 +35,8 @@ import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 from onnx import numpy_helper  # noqa: E402
 
+import euler  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[2]
 MODELS = ROOT / "models" / "blind"
 QDQ = ROOT / "models" / "fixtures" / "qdq"
@@ -133,8 +135,9 @@ def main() -> None:
     enc, ar, flow = session("encoder"), session("ar_head"), session("flow_head")
     meta = flow.get_modelmeta().custom_metadata_map
     k, steps = int(meta["blind.k"]), int(meta["blind.steps"])
-    euler = int(meta["blind.euler_steps"])
-    dt = np.float32(1.0 / euler)
+    # The sampler's grid, as the generated `sample` steps it (t and dt rounded to f32).
+    grid = [(np.float32(t), np.float32(d)) for t, d in euler.euler_grid(
+        int(meta["blind.euler_steps"]), meta.get("blind.euler_schedule", "uniform"))]
     base = flow_bases(int(meta["blind.seed"]), k, steps)
 
     enc_in, ar_in, flow_in = golden("encoder"), golden("ar_head"), golden("flow_head")
@@ -150,8 +153,8 @@ def main() -> None:
         def flow_pipeline():
             tok = enc.run(["tokens"], enc_in)[0]
             x = base.copy()
-            for step in range(euler):
-                t = np.full(k, step / euler, dtype=np.float32)
+            for ti, dt in grid:
+                t = np.full(k, ti, dtype=np.float32)
                 v = flow.run(["velocity"], {"tokens": tok, "x_t": x, "t": t})[0]
                 x += dt * v
             return x
