@@ -18,10 +18,10 @@ import math
 
 import numpy as np
 import torch
-
-import euler
 import torch.nn.functional as F
 from torch import nn
+
+import euler
 
 # ---------------------------------------------------------------------------
 # Contract constants
@@ -38,9 +38,9 @@ MODES = 16  # M intent modes
 K = 10  # decoded modes (AR) / flow candidates
 EULER_STEPS = 10
 # The sampler's time grid (ONNX metadata blind.euler_schedule, read by the compiler):
-# t_i = 1 - (1 - i/N)^2, long steps near the base and short ones near the data. On the
-# validation sets it lowers the flow head's minFDE@10 by 6-19 % against t_i = i/N (same 10
-# velocity evaluations); see models/README.md.
+# t_i = 1 - (1 - i/N)^2, long steps near the base and short ones near the data. With the
+# same 10 velocity evaluations it lowers the compiled flow head's minFDE@10 by 10-21 % against
+# t_i = i/N on the evaluation sets (models/README.md, models/training/README.md).
 EULER_SCHEDULE = "power:2"
 N_SPEED_BINS = 64
 N_CURV_BINS = 256
