@@ -31,7 +31,8 @@ pub enum Schedule {
     /// `t_i = i / N`.
     Uniform,
     /// `t_i = 1 − (1 − i/N)^P`: `P > 1` takes long steps near the base and short ones near
-    /// the data, where a rectified flow's velocity changes fastest.
+    /// the data (for the shipped flow head, `power:2` spreads the candidates as 40 uniform
+    /// steps do; see `models/README.md`).
     Power(f64),
 }
 
