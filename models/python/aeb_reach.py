@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = flow.get_modelmeta().custom_metadata_map
     k, steps = int(meta["blind.k"]), int(meta["blind.steps"])
     traj_scale = json.loads(meta["blind.traj_scale"])
-    grid = euler.euler_grid(int(meta["blind.euler_steps"]), meta.get("blind.euler_schedule", "uniform"))
+    grid = euler.model_grid(meta)
     for code, name in KINDS.items():
         idx = np.where(z["kind"] == code)[0]
         if len(idx) == 0:
@@ -58,9 +58,7 @@ def main(argv: list[str] | None = None) -> int:
             })[0]
             x = rng.standard_normal((k, steps, 2)).astype(np.float32)
             x[0] = 0.0
-            for ti, dt in grid:
-                t = np.full(k, ti, np.float32)
-                x = x + np.float32(dt) * flow.run(None, {"tokens": tokens, "x_t": x, "t": t})[0]
+            x = euler.sample_ort(flow, tokens, x, grid)
             y_end = x[:, -1, 1] * traj_scale[1]
             ty = float(z["future"][i, -1, 1])
             side = 1.0 if ty >= 0 else -1.0

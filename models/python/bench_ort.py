@@ -135,9 +135,7 @@ def main() -> None:
     enc, ar, flow = session("encoder"), session("ar_head"), session("flow_head")
     meta = flow.get_modelmeta().custom_metadata_map
     k, steps = int(meta["blind.k"]), int(meta["blind.steps"])
-    # The sampler's grid, as the generated `sample` steps it (t and dt rounded to f32).
-    grid = [(np.float32(t), np.float32(d)) for t, d in euler.euler_grid(
-        int(meta["blind.euler_steps"]), meta.get("blind.euler_schedule", "uniform"))]
+    grid = euler.model_grid(meta)
     base = flow_bases(int(meta["blind.seed"]), k, steps)
 
     enc_in, ar_in, flow_in = golden("encoder"), golden("ar_head"), golden("flow_head")
@@ -152,12 +150,7 @@ def main() -> None:
 
         def flow_pipeline():
             tok = enc.run(["tokens"], enc_in)[0]
-            x = base.copy()
-            for ti, dt in grid:
-                t = np.full(k, ti, dtype=np.float32)
-                v = flow.run(["velocity"], {"tokens": tok, "x_t": x, "t": t})[0]
-                x += dt * v
-            return x
+            return euler.sample_ort(flow, tok, base, grid)
 
         return {
             f"graph/encoder{suffix}": lambda: enc.run(None, enc_in),

@@ -1,7 +1,10 @@
 """The flow sampler's Euler time grid, without torch (the compiler's EulerGrid, which rounds
-each time and step to f32; ONNX metadata blind.euler_steps and blind.euler_schedule)."""
+each time and step to f32; ONNX metadata blind.euler_steps and blind.euler_schedule), and the
+sampler on an onnxruntime session for the scripts that run the ONNX graphs."""
 
 from __future__ import annotations
+
+import numpy as np
 
 
 def euler_grid(steps: int, schedule: str) -> list[tuple[float, float]]:
@@ -17,3 +20,23 @@ def euler_grid(steps: int, schedule: str) -> list[tuple[float, float]]:
         raise ValueError(f"Euler schedule '{schedule}': P must be in (0, 16]")
     t = [1.0 - (1.0 - i / steps) ** p for i in range(steps + 1)]
     return [(t[i], t[i + 1] - t[i]) for i in range(steps)]
+
+
+def model_grid(meta: dict[str, str], steps: int | None = None) -> list[tuple[np.float32, np.float32]]:
+    """The grid of an ONNX flow head's metadata (blind.euler_steps, or `steps`, and
+    blind.euler_schedule, uniform without it), each time and step rounded to f32 as the
+    generated `sample` holds them."""
+    n = steps or int(meta["blind.euler_steps"])
+    schedule = meta.get("blind.euler_schedule", "uniform")
+    return [(np.float32(t), np.float32(d)) for t, d in euler_grid(n, schedule)]
+
+
+def sample_ort(flow, tokens: np.ndarray, x: np.ndarray, grid) -> np.ndarray:
+    """The sampler on an onnxruntime session of the flow head: x += dt * velocity(x, t) over
+    `grid` (pairs of f32 t, dt), from the bases `x` [K, steps, 2]; returns the end state
+    (in traj_scale units)."""
+    k = x.shape[0]
+    for t, dt in grid:
+        v = flow.run(["velocity"], {"tokens": tokens, "x_t": x, "t": np.full(k, t, np.float32)})[0]
+        x = x + dt * v
+    return x

@@ -75,13 +75,10 @@ def main(argv: list[str] | None = None) -> int:
             for i in idx
         ]
         for s in schedules:
-            grid = [(np.float32(t), np.float32(d)) for t, d in euler.euler_grid(n_steps, s)]
+            grid = euler.model_grid({"blind.euler_schedule": s}, n_steps)
             fde1, fde, spread = [], [], []
             for w, i in enumerate(idx):
-                x = bases[w].copy()
-                for t, dt in grid:
-                    v = flow.run(None, {"tokens": tokens[w], "x_t": x, "t": np.full(k, t, np.float32)})[0]
-                    x = x + dt * v
+                x = euler.sample_ort(flow, tokens[w], bases[w], grid)
                 end = (x * scale)[:, -1]
                 d = np.linalg.norm(end - z["future"][i, -1], axis=-1)
                 fde1.append(d[0])
