@@ -64,7 +64,7 @@ pub struct EulerGrid {
 }
 
 impl EulerGrid {
-    /// `steps` steps of `schedule`. Uniform: `t_i = i as f32 / N as f32` and `dt = 1 / N` in
+    /// `steps` steps of `schedule` (at least one: 0 is taken as 1). Uniform: `t_i = i as f32 / N as f32` and `dt = 1 / N` in
     /// f32, as a loop would compute them; otherwise each time and step computed in f64 and
     /// rounded once.
     pub fn new(steps: usize, schedule: Schedule) -> EulerGrid {
