@@ -21,7 +21,8 @@ pub struct Split {
 }
 
 /// Splits `g` (simplified, nodes in execution order) at the inputs named `fixed`. Returns
-/// `None` when nothing but the inputs themselves would be hoisted.
+/// `None` when nothing but the inputs themselves would be hoisted, or when a step node or a
+/// graph output reads a fixed input itself (the step would lose that input).
 pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
     let mut invariant = vec![false; g.values.len()];
     for name in fixed {
@@ -54,21 +55,20 @@ pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
     // or a graph output reads.
     let produced =
         |v: ValueId| invariant[v] && g.values[v].konst.is_none() && !g.inputs.contains(&v);
-    let mut hoisted: Vec<ValueId> = Vec::new();
-    let reads = g
+    // What the step reads: its nodes' inputs and the graph's outputs.
+    let reads: Vec<ValueId> = g
         .nodes
         .iter()
         .enumerate()
         .filter(|(ni, _)| !node_inv[*ni])
         .flat_map(|(_, n)| n.inputs.iter().flatten().copied())
-        .chain(g.outputs.iter().copied());
-    for v in reads {
+        .chain(g.outputs.iter().copied())
+        .collect();
+    let mut hoisted: Vec<ValueId> = Vec::new();
+    for &v in &reads {
         if produced(v) && !hoisted.contains(&v) {
             hoisted.push(v);
         }
-    }
-    if hoisted.is_empty() {
-        return Ok(None);
     }
     let fixed_ids: Vec<ValueId> = g
         .inputs
@@ -76,6 +76,10 @@ pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
         .copied()
         .filter(|&i| fixed.contains(&g.values[i].name.as_str()))
         .collect();
+    let step_reads_fixed = reads.iter().any(|v| fixed_ids.contains(v));
+    if hoisted.is_empty() || step_reads_fixed {
+        return Ok(None);
+    }
 
     let mut prelude = g.clone();
     prelude.inputs = fixed_ids.clone();
@@ -117,4 +121,58 @@ pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
         step,
         hoisted: hoisted.len(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ir::{DType, TensorType};
+    use crate::ops::Op;
+    use crate::ops::add::Add;
+    use crate::ops::sin::Sin;
+
+    /// `y = sin(a) + b`, and with `direct` also `+ a` (a step node reading `a` itself).
+    fn graph(direct: bool) -> Graph {
+        let mut g = Graph::default();
+        let f = || Some(TensorType::new(DType::F32, vec![4]).unwrap());
+        let a = g.add_value("a".into(), f());
+        let b = g.add_value("b".into(), f());
+        g.inputs = vec![a, b];
+        let sa = g.push_node("sin", Op::Sin(Sin), vec![Some(a)], 1)[0];
+        let mut y = g.push_node("add", Op::Add(Add), vec![Some(sa), Some(b)], 1)[0];
+        if direct {
+            y = g.push_node("add2", Op::Add(Add), vec![Some(y), Some(a)], 1)[0];
+        }
+        g.outputs = vec![y];
+        crate::passes::simplify(&mut g).unwrap();
+        g
+    }
+
+    #[test]
+    fn splits_at_the_fixed_input() {
+        let s = split(&graph(false), &["a"]).unwrap().unwrap();
+        assert_eq!(s.hoisted, 1);
+        let names = |g: &Graph, ids: &[ValueId]| -> Vec<String> {
+            ids.iter().map(|&v| g.values[v].name.clone()).collect()
+        };
+        assert_eq!(names(&s.prelude, &s.prelude.inputs), ["a"]);
+        assert_eq!(names(&s.prelude, &s.prelude.outputs), ["hoisted_0"]);
+        assert_eq!(names(&s.step, &s.step.inputs), ["b", "hoisted_0"]);
+        assert_eq!(s.prelude.nodes.len(), 1);
+        assert_eq!(s.step.nodes.len(), 1);
+    }
+
+    #[test]
+    fn no_split_when_the_step_reads_the_fixed_input_itself() {
+        // Without the check the step would lose its input `a` and still read it.
+        assert!(split(&graph(true), &["a"]).unwrap().is_none());
+        // Nothing to hoist: `b`'s only reader also reads `sin(a)`.
+        assert!(split(&graph(false), &["b"]).unwrap().is_none());
+    }
+
+    #[test]
+    fn an_unknown_input_is_an_error() {
+        let e = split(&graph(false), &["c"]).err().unwrap().to_string();
+        assert!(e.contains("no input 'c'"), "{e}");
+    }
 }
