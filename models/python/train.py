@@ -71,6 +71,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="how the AR loss picks each window's best mode: by the ADE of every mode's greedy decode "
                         "(free, default: what the mode predicts at inference) or of its teacher-forced soft-expected "
                         "decode (teacher)")
+    p.add_argument("--lateral-weight", type=float, default=1.0,
+                   help="weight of the lateral (ego y) error in the AR mode selection's ADE (default 1: the plain "
+                        "ADE); above 1, a mode that gets the lateral path right wins over one that gets only the "
+                        "speed right")
     p.add_argument("--flow-pairs", type=int, default=4, help="(t, noise) pairs per window for the flow loss (default 4)")
     p.add_argument("--flow-weight", type=float, default=1.0)
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
@@ -121,8 +125,13 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tup
             k = torch.softmax(c_all, -1) @ CURV_CENTERS  # soft-expected curvature
             del s_all, c_all
         wp = bm.integrate_arcs(v, k)  # [B,M,T,2]
-        err = (wp - b.future.unsqueeze(1)).norm(dim=-1).mean(-1)  # [B,M] ADE
-        best = err.argmin(dim=1)  # [B]
+        diff = wp - b.future.unsqueeze(1)  # [B,M,T,2], ego frame: x ahead, y to the left
+        err = diff.norm(dim=-1).mean(-1)  # [B,M] ADE
+        if args.lateral_weight != 1.0:
+            w = torch.tensor([1.0, args.lateral_weight])
+            best = (diff * w).norm(dim=-1).mean(-1).argmin(dim=1)  # [B]
+        else:
+            best = err.argmin(dim=1)  # [B]
     rows = torch.arange(n)
     s_sel, c_sel = bm.ar_teacher_forced(ar, ctx, best.unsqueeze(1), b.speed_bin, b.curvature_bin)
     speed_ce = F.cross_entropy(s_sel.reshape(-1, bm.N_SPEED_BINS), b.speed_bin.reshape(-1))
