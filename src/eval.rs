@@ -2,7 +2,7 @@
 //! (the paper's Table I), for the CTRV baselines and the compiled AR and flow heads.
 //!
 //! - **Methods** ([`Method`]): `ctrv`, `k-ctrv`, `ar`, `flow` (flow seeded by
-//!   [`EvalOptions::seed`]).
+//!   [`EvalOptions::seed`], its bases scaled by [`EvalOptions::flow_base_scale`]).
 //! - **Subsets** ([`Subset`]): `all` windows, and `moving` ones (speed at "now" ≥
 //!   [`MOVING_MIN_SPEED`] = 2 m/s).
 //! - **k**: [`EvalOptions::ks`], by default 1, 5, 10. CTRV, AR and flow are predicted once at
@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::baselines::{Ctrv, KCtrv};
 use crate::data::Dataset;
 use crate::metrics::{Accumulator, WindowMetrics, top_k};
-use crate::predictor::Precision;
+use crate::predictor::{MAX_BASE_SCALE, Precision};
 use crate::types::{Distribution, HISTORY_LEN, History, Indicator, IntentModel, MAX_K, Trajectory};
 
 /// The k of Table I.
@@ -65,6 +65,15 @@ impl Method {
             Self::KCtrv => Box::new(KCtrv),
             Self::Ar => precision.ar(),
             Self::Flow => precision.flow(seed),
+        }
+    }
+
+    /// [`Method::model`] as `opts` asks for it (build, flow seed and base scale); `None` when
+    /// the base scale is out of range (see [`EvalOptions::validate`]).
+    pub fn model_for(self, opts: &EvalOptions) -> Option<Box<dyn IntentModel>> {
+        match self {
+            Self::Flow => opts.precision.flow_scaled(opts.seed, opts.flow_base_scale),
+            m => Some(m.model(opts.precision, opts.seed)),
         }
     }
 
@@ -111,6 +120,9 @@ pub struct EvalOptions {
     pub limit: Option<usize>,
     /// The flow sampler's seed.
     pub seed: u64,
+    /// The standard deviation of the flow sampler's Gaussian bases (1: as trained; see
+    /// [`crate::predictor::FlowPredictor::set_base_scale`]).
+    pub flow_base_scale: f32,
     /// Which build of the models the AR and flow heads run.
     pub precision: Precision,
     /// Force every indicator sample to `Off`.
@@ -125,6 +137,7 @@ impl Default for EvalOptions {
             stride: 1,
             limit: None,
             seed: 0,
+            flow_base_scale: 1.0,
             precision: Precision::F32,
             indicator_off: false,
         }
@@ -161,6 +174,12 @@ impl EvalOptions {
         }
         if self.methods.is_empty() {
             return Err("no method to evaluate".into());
+        }
+        let s = self.flow_base_scale;
+        if !(s.is_finite() && s > 0.0 && s <= MAX_BASE_SCALE) {
+            return Err(format!(
+                "flow base scale {s} is outside (0, {MAX_BASE_SCALE}]"
+            ));
         }
         Ok(())
     }
@@ -300,11 +319,15 @@ pub fn evaluate_with(
     rows_of(set, opts, &windows)
 }
 
-/// The models of `opts.methods`, fresh.
+/// The models of `opts.methods`, fresh. A base scale that [`EvalOptions::validate`] rejects
+/// is taken as 1.
 fn models(opts: &EvalOptions) -> Vec<Box<dyn IntentModel>> {
     opts.methods
         .iter()
-        .map(|m| m.model(opts.precision, opts.seed))
+        .map(|m| {
+            m.model_for(opts)
+                .unwrap_or_else(|| m.model(opts.precision, opts.seed))
+        })
         .collect()
 }
 
@@ -425,6 +448,13 @@ mod tests {
             ..EvalOptions::default()
         };
         assert!(bad.validate().unwrap_err().contains("k = 11"));
+        for s in [0.0, -1.0, 4.5, f32::NAN] {
+            let bad = EvalOptions {
+                flow_base_scale: s,
+                ..EvalOptions::default()
+            };
+            assert!(bad.validate().unwrap_err().contains("base scale"), "{s}");
+        }
         assert!(EvalOptions::default().validate().is_ok());
     }
 

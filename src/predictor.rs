@@ -365,6 +365,7 @@ pub type FlowState = [f32; flow_head::X_T_SHAPE[0] * flow_head::X_T_SHAPE[1] * 2
 /// uniform weights. `FlowPredictor` runs the f32 modules, `FlowPredictor<Int8>` the int8 ones.
 pub struct FlowPredictor<B: Build = F32> {
     seed: u64,
+    base_scale: f32,
     encoder: B::Encoder,
     head: B::FlowHead,
     tokens: Box<Tokens>,
@@ -382,11 +383,18 @@ impl FlowPredictor {
     /// Fills `x` with the bases: zeros for candidate 0, N(0,1) for the others, drawn in
     /// row-major order from a PCG64 stream seeded with `seed`.
     pub fn bases(seed: u64, x: &mut FlowState) {
+        Self::bases_scaled(seed, 1.0, x);
+    }
+
+    /// [`FlowPredictor::bases`] with every Gaussian value multiplied by `scale` (N(0, scale²)
+    /// bases; `1` gives the same bits as `bases`).
+    pub fn bases_scaled(seed: u64, scale: f32, x: &mut FlowState) {
         let per_candidate = flow_head::X_T_SHAPE[1] * 2;
         let mut rng = Pcg64::seed_from_u64(seed);
         x[..per_candidate].fill(0.0);
         for v in x[per_candidate..].iter_mut() {
-            *v = StandardNormal.sample(&mut rng);
+            let z: f32 = StandardNormal.sample(&mut rng);
+            *v = scale * z;
         }
     }
 }
@@ -396,6 +404,7 @@ impl<B: Build> FlowPredictor<B> {
     pub fn with_seed(seed: u64) -> Self {
         Self {
             seed,
+            base_scale: 1.0,
             encoder: B::encoder(),
             head: B::flow_head(),
             tokens: Box::new([0.0; TOKENS_LEN]),
@@ -411,7 +420,28 @@ impl<B: Build> FlowPredictor<B> {
     pub fn set_seed(&mut self, seed: u64) {
         self.seed = seed;
     }
+
+    /// The standard deviation of the Gaussian bases (1 unless set).
+    pub fn base_scale(&self) -> f32 {
+        self.base_scale
+    }
+
+    /// Draws the bases of candidates 1..K-1 from N(0, scale²) instead of the N(0, 1) the head
+    /// was trained from: above 1 the candidates spread wider (candidate 0, from the zero base,
+    /// does not change). An operating-point control for downstream users such as the AEB
+    /// trigger, not part of the model. `false`, with the scale unchanged, unless `scale` is
+    /// finite and in (0, 4].
+    pub fn set_base_scale(&mut self, scale: f32) -> bool {
+        let ok = scale.is_finite() && scale > 0.0 && scale <= MAX_BASE_SCALE;
+        if ok {
+            self.base_scale = scale;
+        }
+        ok
+    }
 }
+
+/// The largest base scale [`FlowPredictor::set_base_scale`] takes.
+pub const MAX_BASE_SCALE: f32 = 4.0;
 
 impl<B: Build> IntentModel for FlowPredictor<B> {
     fn name(&self) -> &'static str {
@@ -421,7 +451,7 @@ impl<B: Build> IntentModel for FlowPredictor<B> {
     fn predict(&mut self, history: &History, k: usize, out: &mut Distribution) {
         let (h, _) = sanitize(history);
         B::encode(&mut self.encoder, &h, &mut self.tokens);
-        FlowPredictor::bases(self.seed, &mut self.bases);
+        FlowPredictor::bases_scaled(self.seed, self.base_scale, &mut self.bases);
         B::sample(&mut self.head, &self.tokens, &self.bases, &mut self.state);
         let k = k.min(MAX_K).min(flow_head::meta::K);
         let scale = flow_head::meta::TRAJ_SCALE;
@@ -473,6 +503,20 @@ impl Precision {
         match self {
             Self::F32 => Box::new(FlowPredictor::<F32>::with_seed(seed)),
             Self::Int8 => Box::new(FlowPredictor::<Int8>::with_seed(seed)),
+        }
+    }
+
+    /// [`Precision::flow`] with N(0, `base_scale`²) bases
+    /// ([`FlowPredictor::set_base_scale`]); `None` when the scale is not finite and in (0, 4].
+    pub fn flow_scaled(self, seed: u64, base_scale: f32) -> Option<Box<dyn IntentModel>> {
+        fn make<B: Build + 'static>(seed: u64, s: f32) -> Option<Box<dyn IntentModel>> {
+            let mut f = FlowPredictor::<B>::with_seed(seed);
+            f.set_base_scale(s)
+                .then(|| Box::new(f) as Box<dyn IntentModel>)
+        }
+        match self {
+            Self::F32 => make::<F32>(seed, base_scale),
+            Self::Int8 => make::<Int8>(seed, base_scale),
         }
     }
 }

@@ -396,4 +396,36 @@ fn cli_generate_and_eval() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("tp.npz") && !err.contains("panicked"), "{err}");
+    // A base scale outside (0, 4]: an error naming the flag.
+    for bad in ["0", "-1", "5", "NaN"] {
+        let out = Command::new(bin)
+            .args([
+                "aeb",
+                "eval",
+                "--methods",
+                "flow",
+                "--flow-base-scale",
+                bad,
+                "--sets",
+            ])
+            .arg(&d)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{bad}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("--flow-base-scale") && !err.contains("panicked"),
+            "{bad}: {err}"
+        );
+    }
+    // A valid one is named above the table.
+    let out = Command::new(bin)
+        .args(["aeb", "eval", "--methods", "flow", "--k", "10"])
+        .args(["--flow-base-scale", "1.2", "--sets"])
+        .arg(&d)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("Flow bases: N(0, 1.2²)"), "{stdout}");
 }

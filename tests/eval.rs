@@ -325,4 +325,5 @@ fn cli_errors_name_the_file_or_option() {
     assert!(run(&["--data", p, "--methods", "lstm"]).contains("unknown method `lstm`"));
     assert!(run(&["--data", p, "--k", "0"]).contains("k = 0"));
     assert!(run(&["--data", p, "--stride", "0"]).contains("stride"));
+    assert!(run(&["--data", p, "--flow-base-scale", "0"]).contains("flow base scale 0"));
 }

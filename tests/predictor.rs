@@ -173,6 +173,52 @@ fn flow_bases_are_zero_then_standard_normal() {
     assert_eq!(x, y);
 }
 
+/// The base scale multiplies the Gaussian bases exactly (1 gives the default bits), leaves
+/// candidate 0 alone, spreads the others, and is refused outside (0, 4].
+#[test]
+fn flow_base_scale_scales_the_bases_and_spreads_the_candidates() {
+    let (mut x, mut y, mut z) = ([0.0; 200], [0.0; 200], [0.0; 200]);
+    FlowPredictor::bases(3, &mut x);
+    FlowPredictor::bases_scaled(3, 1.0, &mut y);
+    FlowPredictor::bases_scaled(3, 2.0, &mut z);
+    assert_eq!(x.map(f32::to_bits), y.map(f32::to_bits));
+    assert_eq!(x.map(|v| (2.0 * v).to_bits()), z.map(f32::to_bits));
+
+    let h = history();
+    let mut f = FlowPredictor::new(7);
+    assert_eq!(f.base_scale(), 1.0);
+    for bad in [0.0, -1.0, 4.5, f32::NAN, f32::INFINITY] {
+        assert!(!f.set_base_scale(bad), "{bad}");
+        assert_eq!(f.base_scale(), 1.0);
+    }
+    assert!(f.set_base_scale(1.0));
+    let d1 = predict(&mut FlowPredictor::new(7), &h, 10);
+    assert_eq!(bits(&predict(&mut f, &h, 10)), bits(&d1));
+    assert!(f.set_base_scale(1.5));
+    let wide = predict(&mut f, &h, 10);
+    assert_eq!(wide.trajectories[0], d1.trajectories[0], "zero base");
+    // Mean distance of the final points to their centroid.
+    let spread = |d: &Distribution| {
+        let ends: Vec<[f32; 2]> = d.trajectories[..10].iter().map(|t| t[STEPS - 1]).collect();
+        let c = ends
+            .iter()
+            .fold([0.0f32; 2], |a, e| [a[0] + e[0] / 10.0, a[1] + e[1] / 10.0]);
+        ends.iter()
+            .map(|e| ((e[0] - c[0]).powi(2) + (e[1] - c[1]).powi(2)).sqrt())
+            .sum::<f32>()
+            / 10.0
+    };
+    assert!(
+        spread(&wide) > spread(&d1),
+        "{} vs {}",
+        spread(&wide),
+        spread(&d1)
+    );
+    assert!(Precision::F32.flow_scaled(7, 0.0).is_none());
+    let mut g = Precision::F32.flow_scaled(7, 1.5).unwrap();
+    assert_eq!(bits(&predict(g.as_mut(), &h, 10)), bits(&wide));
+}
+
 #[test]
 fn sanitize_fixes_and_counts() {
     let h = history();

@@ -57,6 +57,11 @@ struct EvalArgs {
     /// Seed of the flow sampler's Gaussian bases.
     #[arg(long, default_value_t = 0)]
     flow_seed: u64,
+    /// Standard deviation of the flow sampler's Gaussian bases, in (0, 4]: 1 is what the head
+    /// was trained on; above 1 the candidates spread wider, which moves the flow rows along
+    /// their TP/FP operating curve.
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+    flow_base_scale: f32,
     /// Builds of the models for AR and flow, comma separated: f32, int8. With both, the
     /// decisions that flip between them are counted.
     #[arg(long, value_delimiter = ',', default_value = "f32", value_parser = ["f32", "int8"])]
@@ -112,15 +117,18 @@ fn generate(a: GenerateArgs) -> Result<()> {
     Ok(())
 }
 
-/// Builds a method's model in a given build from the flow seed.
-type Maker = fn(Precision, u64) -> Box<dyn IntentModel>;
+/// Builds a method's model in a given build from the flow seed and base scale (a scale
+/// outside (0, 4], which `eval` rejects first, is taken as 1).
+type Maker = fn(Precision, u64, f32) -> Box<dyn IntentModel>;
 
 /// The model builder of method `name`.
 fn maker(name: &str) -> Result<Maker> {
     Ok(match name {
-        "ctrv" => |_, _| Box::new(KCtrv),
-        "ar" => |p: Precision, _| p.ar(),
-        "flow" => |p: Precision, seed| p.flow(seed),
+        "ctrv" => |_, _, _| Box::new(KCtrv),
+        "ar" => |p: Precision, _, _| p.ar(),
+        "flow" => {
+            |p: Precision, seed, scale| p.flow_scaled(seed, scale).unwrap_or_else(|| p.flow(seed))
+        }
         other => bail!("unknown method `{other}` (expected ctrv, ar or flow)"),
     })
 }
@@ -195,6 +203,13 @@ fn eval(a: EvalArgs) -> Result<()> {
     if a.k.is_empty() || a.k.iter().any(|&k| k == 0 || k > blind::types::MAX_K) {
         bail!("--k: each value must be in 1..={}", blind::types::MAX_K);
     }
+    let scale = a.flow_base_scale;
+    if !(scale.is_finite() && scale > 0.0 && scale <= blind::predictor::MAX_BASE_SCALE) {
+        bail!(
+            "--flow-base-scale {scale}: must be in (0, {}]",
+            blind::predictor::MAX_BASE_SCALE
+        );
+    }
     let (tp, fp) = load(&a.sets)?;
     if a.methods.iter().any(|m| m != "ctrv") {
         crate::kernels::note_slow_build();
@@ -225,7 +240,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     let pb = bar(per_run * (models.len() * a.k.len()) as u64);
     let mut runs = Vec::new();
     for &(ref name, precision, make) in &models {
-        let model = || make(precision.unwrap_or(Precision::F32), a.flow_seed);
+        let model = || make(precision.unwrap_or(Precision::F32), a.flow_seed, scale);
         for &k in &a.k {
             pb.set_message(format!("{} k={k}", label(name, precision)));
             let outcomes = aeb::evaluate_on(&model, k, &tp, &fp, &policies, threads, Some(&pb));
@@ -244,6 +259,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         tp.scenarios.len(),
         fp.samples.len()
     );
+    if scale != 1.0 && a.methods.iter().any(|m| m == "flow") {
+        println!("Flow bases: N(0, {scale}²), not the N(0, 1) the head was trained on");
+    }
     print!("{:<12}", "Method");
     for k in &a.k {
         print!(" {:>15}", format!("k={k}"));

@@ -50,6 +50,10 @@ pub struct Args {
     /// Seed of the flow sampler's Gaussian bases.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Standard deviation of the flow sampler's Gaussian bases, in (0, 4]: 1 is what the head
+    /// was trained on; above 1 the candidates spread wider.
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+    flow_base_scale: f32,
     /// Which build of the models the AR and flow heads run: f32, or the int8 quantisation.
     #[arg(long, default_value = "f32", value_parser = ["f32", "int8"])]
     precision: String,
@@ -135,6 +139,7 @@ fn options(args: &Args) -> Result<EvalOptions> {
         stride: usize::try_from(args.stride).unwrap_or(usize::MAX),
         limit: args.limit,
         seed: args.seed,
+        flow_base_scale: args.flow_base_scale,
         precision: Precision::from_name(&args.precision).context("--precision: f32 or int8")?,
         indicator_off: args.indicator_off,
     };
@@ -183,7 +188,9 @@ fn plot_windows(set: &EvalSet, opts: &EvalOptions, count: usize) -> Vec<usize> {
 fn plot_examples(set: &EvalSet, opts: &EvalOptions, dir: &Path, count: usize) -> Result<usize> {
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let mut ar = Method::Ar.model(opts.precision, opts.seed);
-    let mut flow = Method::Flow.model(opts.precision, opts.seed);
+    let mut flow = Method::Flow
+        .model_for(opts)
+        .context("--flow-base-scale: outside (0, 4]")?;
     let mut ctrv = Method::Ctrv.model(opts.precision, opts.seed);
     let (mut da, mut df, mut dc) = (
         Box::new(Distribution::default()),
@@ -219,7 +226,14 @@ fn plot_examples(set: &EvalSet, opts: &EvalOptions, dir: &Path, count: usize) ->
                 dist: &da,
             },
             Panel {
-                title: format!("flow, 10 samples (seed {})", opts.seed),
+                title: if opts.flow_base_scale == 1.0 {
+                    format!("flow, 10 samples (seed {})", opts.seed)
+                } else {
+                    format!(
+                        "flow, 10 samples (seed {}, bases x{})",
+                        opts.seed, opts.flow_base_scale
+                    )
+                },
                 dist: &df,
             },
         ];
