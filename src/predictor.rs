@@ -13,7 +13,8 @@
 //!   depends only on the history and the seed), then 10 Euler steps of the `flow_head`
 //!   velocity field at `flow_head::EULER_TIMES` (t_i = 1 − (1 − i/10)², the model's
 //!   `blind.euler_schedule`), scaled by `flow_head::meta::TRAJ_SCALE` to metres. Weights are
-//!   uniform, 1/k.
+//!   uniform, 1/k. [`FlowPredictor::set_base_scale`] draws the bases from N(0, s²) instead
+//!   (wider candidates; an operating point for downstream users, see `docs/aeb.md`).
 //!
 //! For both, the candidates for `k` are the first `k` of those for [`MAX_K`]: the evaluation
 //! may predict once and score every k on prefixes.
