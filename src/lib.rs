@@ -22,7 +22,7 @@ pub mod models {
     //! `ARENA_BYTES`, `WEIGHT_BYTES`, `FLOPS`, the input/output shapes and `meta::*` (the
     //! model's metadata).
 
-    /// `encoder.onnx`: history → `tokens` [1,37,64].
+    /// `encoder.onnx`: history → `tokens` `[1,37,64]`.
     pub mod encoder {
         include!(concat!(env!("OUT_DIR"), "/encoder.rs"));
     }

@@ -30,19 +30,19 @@
 //!
 //! | array | dtype | shape | meaning |
 //! |---|---|---|---|
-//! | `speed` | f32 | [N,12] | history speed (m/s), oldest first, 10 Hz; last = "now" |
-//! | `curvature` | f32 | [N,12] | history rear-axle curvature (1/m, left positive) |
-//! | `indicator` | u8 | [N,12] | 0 off, 1 left, 2 right |
-//! | `vehicle_type` | u8 | [N] | ego type: 0 car, 1 van, 2 truck, 3 bus ([`collision::Footprint`]) |
-//! | `n_obstacles` | u8 | [N] | valid obstacles, ≤ `MAX_OBS` = 4 |
-//! | `obstacles` | f32 | [N,4,11,5] | per obstacle and time 0, 0.2, …, 2.0 s: box centre x, y (m), heading (rad), length, width (m), in the ego frame of "now"; rows past `n_obstacles` are zero |
-//! | `future` | f32 | [N,10,2] | the driver's actual rear-axle waypoints at 0.2…2.0 s |
-//! | `kind` | u8 | [N] | [`scenario::Kind`] code: 1 CCRs, 2 CCRm, 3 CCRb, 4 crossing; 10 junction turn, 11 lane change, 12 queue stop, 13 curve roadside, 14 indicator turn |
-//! | `scenario` | i32 | [N] | TP: index into the per-scenario arrays; FP: the row index |
-//! | `time` | f32 | [N] | scenario time of "now" (s) |
-//! | `collision_time` | f32 | [S] | first footprint contact of the true motion (s) |
-//! | `expert_time` | f32 | [S] | the expert's brake time, `collision_time − 2.0` (s) |
-//! | `scenario_kind` | u8 | [S] | kind code per scenario |
+//! | `speed` | f32 | `[N,12]` | history speed (m/s), oldest first, 10 Hz; last = "now" |
+//! | `curvature` | f32 | `[N,12]` | history rear-axle curvature (1/m, left positive) |
+//! | `indicator` | u8 | `[N,12]` | 0 off, 1 left, 2 right |
+//! | `vehicle_type` | u8 | `[N]` | ego type: 0 car, 1 van, 2 truck, 3 bus ([`collision::Footprint`]) |
+//! | `n_obstacles` | u8 | `[N]` | valid obstacles, ≤ `MAX_OBS` = 4 |
+//! | `obstacles` | f32 | `[N,4,11,5]` | per obstacle and time 0, 0.2, …, 2.0 s: box centre x, y (m), heading (rad), length, width (m), in the ego frame of "now"; rows past `n_obstacles` are zero |
+//! | `future` | f32 | `[N,10,2]` | the driver's actual rear-axle waypoints at 0.2…2.0 s |
+//! | `kind` | u8 | `[N]` | [`scenario::Kind`] code: 1 CCRs, 2 CCRm, 3 CCRb, 4 crossing; 10 junction turn, 11 lane change, 12 queue stop, 13 curve roadside, 14 indicator turn |
+//! | `scenario` | i32 | `[N]` | TP: index into the per-scenario arrays; FP: the row index |
+//! | `time` | f32 | `[N]` | scenario time of "now" (s) |
+//! | `collision_time` | f32 | `[S]` | first footprint contact of the true motion (s) |
+//! | `expert_time` | f32 | `[S]` | the expert's brake time, `collision_time − 2.0` (s) |
+//! | `scenario_kind` | u8 | `[S]` | kind code per scenario |
 //!
 //! The ego frame has x forward, y left, origin at the rear axle "now". The files are
 //! deflated npz with fixed entry timestamps: one seed gives byte-identical files.

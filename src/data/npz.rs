@@ -2,16 +2,16 @@
 //!
 //! | array | dtype | shape | meaning |
 //! |---|---|---|---|
-//! | `speed` | f32 | [N,12] | history speed, m/s, oldest first (the last is "now") |
-//! | `curvature` | f32 | [N,12] | history curvature, 1/m, left positive |
-//! | `indicator` | i64 | [N,12] | 0 off, 1 left, 2 right |
-//! | `vehicle_type` | i64 | [N] | 0 car, 1 van, 2 truck, 3 bus |
-//! | `future` | f32 | [N,10,2] | ego-frame waypoints (x forward, y left, m) at 0.2 … 2.0 s |
-//! | `future_speed` | f32 | [N,10] | per-step arc speed of `future`, m/s |
-//! | `future_curvature` | f32 | [N,10] | per-step arc curvature of `future`, 1/m |
-//! | `group` | i64 | [N] | track / scenario-file id, for splits |
-//! | `behaviour` | i64 | [N] | [`Behaviour`] code, −1 for real data |
-//! | `name` | u8 | [L] | the dataset's name, UTF-8 |
+//! | `speed` | f32 | `[N,12]` | history speed, m/s, oldest first (the last is "now") |
+//! | `curvature` | f32 | `[N,12]` | history curvature, 1/m, left positive |
+//! | `indicator` | i64 | `[N,12]` | 0 off, 1 left, 2 right |
+//! | `vehicle_type` | i64 | `[N]` | 0 car, 1 van, 2 truck, 3 bus |
+//! | `future` | f32 | `[N,10,2]` | ego-frame waypoints (x forward, y left, m) at 0.2 … 2.0 s |
+//! | `future_speed` | f32 | `[N,10]` | per-step arc speed of `future`, m/s |
+//! | `future_curvature` | f32 | `[N,10]` | per-step arc curvature of `future`, 1/m |
+//! | `group` | i64 | `[N]` | track / scenario-file id, for splits |
+//! | `behaviour` | i64 | `[N]` | [`Behaviour`] code, −1 for real data |
+//! | `name` | u8 | `[L]` | the dataset's name, UTF-8 |
 //!
 //! `future_speed`/`future_curvature` are `kinematics::speed_curvature_of(future, 0.05, ..)`, so
 //! `kinematics::integrate` of them reproduces `future`. They are not clipped: on real tracks,

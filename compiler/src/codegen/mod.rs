@@ -350,7 +350,7 @@ fn module_items(
             let rt_ty = rust_type(ty.dtype);
             let n = lit(ty.numel());
             let d = doc(&format!(
-                " `{}`: {} {} (row-major, flattened).",
+                " `{}`: {} `{}` (row-major, flattened).",
                 g.values[v].name,
                 ty.dtype,
                 crate::ir::ShapeDisplay(&ty.shape)
