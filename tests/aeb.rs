@@ -418,14 +418,19 @@ fn cli_generate_and_eval() {
             "{bad}: {err}"
         );
     }
-    // A valid one is named above the table.
+    // A valid one is named above the table and in the JSON.
     let out = Command::new(bin)
         .args(["aeb", "eval", "--methods", "flow", "--k", "10"])
-        .args(["--flow-base-scale", "1.2", "--sets"])
+        .args(["--flow-base-scale", "1.2", "--json"])
+        .arg(&json)
+        .arg("--sets")
         .arg(&d)
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     assert!(stdout.contains("Flow bases: N(0, 1.2²)"), "{stdout}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["flow_base_scale"].as_f64(), Some(f64::from(1.2f32)));
 }

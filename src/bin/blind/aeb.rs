@@ -332,6 +332,8 @@ fn eval(a: EvalArgs) -> Result<()> {
             "tp_timestamps": tp.samples.len(),
             "fp_samples": fp.samples.len(),
             "table_policy": table_policy.to_string(),
+            "flow_seed": a.flow_seed,
+            "flow_base_scale": scale,
             "flips": flips.iter().map(|(method, k, f)| json!({
                 "method": method,
                 "k": k,

@@ -188,9 +188,13 @@ fn plot_windows(set: &EvalSet, opts: &EvalOptions, count: usize) -> Vec<usize> {
 fn plot_examples(set: &EvalSet, opts: &EvalOptions, dir: &Path, count: usize) -> Result<usize> {
     std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let mut ar = Method::Ar.model(opts.precision, opts.seed);
-    let mut flow = Method::Flow
-        .model_for(opts)
-        .context("--flow-base-scale: outside (0, 4]")?;
+    let mut flow = Method::Flow.model_for(opts).with_context(|| {
+        format!(
+            "--flow-base-scale {}: outside (0, {}]",
+            opts.flow_base_scale,
+            blind::predictor::MAX_BASE_SCALE
+        )
+    })?;
     let mut ctrv = Method::Ctrv.model(opts.precision, opts.seed);
     let (mut da, mut df, mut dc) = (
         Box::new(Distribution::default()),
