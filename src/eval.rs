@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::baselines::{Ctrv, KCtrv};
 use crate::data::Dataset;
 use crate::metrics::{Accumulator, WindowMetrics, top_k};
-use crate::predictor::{MAX_BASE_SCALE, Precision};
+use crate::predictor::{MAX_BASE_SCALE, Precision, base_scale_ok};
 use crate::types::{Distribution, HISTORY_LEN, History, Indicator, IntentModel, MAX_K, Trajectory};
 
 /// The k of Table I.
@@ -176,7 +176,7 @@ impl EvalOptions {
             return Err("no method to evaluate".into());
         }
         let s = self.flow_base_scale;
-        if !(s.is_finite() && s > 0.0 && s <= MAX_BASE_SCALE) {
+        if !base_scale_ok(s) {
             return Err(format!(
                 "flow base scale {s} is outside (0, {MAX_BASE_SCALE}]"
             ));

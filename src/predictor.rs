@@ -433,7 +433,7 @@ impl<B: Build> FlowPredictor<B> {
     /// trigger, not part of the model. `false`, with the scale unchanged, unless `scale` is
     /// finite and in (0, 4].
     pub fn set_base_scale(&mut self, scale: f32) -> bool {
-        let ok = scale.is_finite() && scale > 0.0 && scale <= MAX_BASE_SCALE;
+        let ok = base_scale_ok(scale);
         if ok {
             self.base_scale = scale;
         }
@@ -443,6 +443,11 @@ impl<B: Build> FlowPredictor<B> {
 
 /// The largest base scale [`FlowPredictor::set_base_scale`] takes.
 pub const MAX_BASE_SCALE: f32 = 4.0;
+
+/// Whether [`FlowPredictor::set_base_scale`] takes `scale`: finite and in (0, [`MAX_BASE_SCALE`]].
+pub fn base_scale_ok(scale: f32) -> bool {
+    scale.is_finite() && scale > 0.0 && scale <= MAX_BASE_SCALE
+}
 
 impl<B: Build> IntentModel for FlowPredictor<B> {
     fn name(&self) -> &'static str {

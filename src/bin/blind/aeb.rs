@@ -204,7 +204,7 @@ fn eval(a: EvalArgs) -> Result<()> {
         bail!("--k: each value must be in 1..={}", blind::types::MAX_K);
     }
     let scale = a.flow_base_scale;
-    if !(scale.is_finite() && scale > 0.0 && scale <= blind::predictor::MAX_BASE_SCALE) {
+    if !blind::predictor::base_scale_ok(scale) {
         bail!(
             "--flow-base-scale {scale}: must be in (0, {}]",
             blind::predictor::MAX_BASE_SCALE
