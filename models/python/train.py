@@ -67,10 +67,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--warmup", type=float, default=0.03, help="linear warm-up share of the steps, then cosine to 1%% of the peak")
-    p.add_argument("--select", choices=("free", "teacher"), default="free",
+    p.add_argument("--select", choices=("free", "teacher", "anchor"), default="free",
                    help="how the AR loss picks each window's best mode: by the ADE of every mode's greedy decode "
-                        "(free, default: what the mode predicts at inference) or of its teacher-forced soft-expected "
-                        "decode (teacher)")
+                        "(free, default: what the mode predicts at inference), of its teacher-forced soft-expected "
+                        "decode (teacher), or of its anchor (anchor: one fixed trajectory per mode, k-means "
+                        "centres of the training futures, see anchor_trajectories)")
     p.add_argument("--lateral-weight", type=float, default=1.0,
                    help="weight of the lateral (ego y) error in the AR mode selection's ADE (default 1: the plain "
                         "ADE); above 1, a mode that gets the lateral path right wins over one that gets only the "
@@ -106,7 +107,63 @@ CURV_CENTERS = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float32)
 TRAJ_SCALE = torch.tensor(bm.TRAJ_SCALE)
 
 
-def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+class Anchors:
+    """One fixed future trajectory per AR mode, for ``--select anchor``.
+
+    A window's future is compared with constant-speed straight driving from its speed at
+    "now": the longitudinal deviation x_t - v0 t and the lateral offset y_t, each divided by
+    its standard deviation over the training set, so that a lateral metre is not outweighed
+    by the larger longitudinal spread. The anchors are k-means centres (k-means++ seeding,
+    fixed seed) of these 2T-vectors; a window's mode is the nearest centre. The greedy
+    decodes of the modes start out alike (the lateral paths of a collapsed head agree to the
+    centimetre), so selecting on them cannot pull modes apart; fixed anchors assign the lane
+    changes, turns and curve entries of each side to their own modes from the first step.
+    """
+
+    def __init__(self, centres: torch.Tensor, scale: torch.Tensor) -> None:
+        self.centres, self.scale = centres, scale  # [M,2T] normalised, [2]
+        self.t = torch.arange(1, bm.STEPS + 1, dtype=torch.float32) * bm.STEP_S
+
+    @staticmethod
+    def fit(w: dataset.Windows, modes: int, seed: int, iters: int = 40) -> "Anchors":
+        fut, v0 = w.future.double(), w.speed[:, -1].double()
+        t = torch.arange(1, bm.STEPS + 1, dtype=torch.float64) * bm.STEP_S
+        dx, y = fut[..., 0] - v0[:, None] * t, fut[..., 1]
+        scale = torch.stack((dx.std(), y.std()))
+        f = torch.cat((dx / scale[0], y / scale[1]), dim=1)  # [N,2T]
+        g = torch.Generator().manual_seed(seed)
+        c = f[torch.randint(len(f), (1,), generator=g)]
+        for _ in range(modes - 1):  # k-means++ seeding
+            d = torch.cdist(f, c).min(dim=1).values ** 2
+            c = torch.cat((c, f[torch.multinomial(d / d.sum(), 1, generator=g)]))
+        for _ in range(iters):
+            a = torch.cdist(f, c).argmin(dim=1)
+            for j in range(modes):
+                if bool((a == j).any()):
+                    c[j] = f[a == j].mean(dim=0)
+        return Anchors(c.float(), scale.float())
+
+    def nearest(self, v0: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+        dx = future[..., 0] - v0[:, None] * self.t
+        f = torch.cat((dx / self.scale[0], future[..., 1] / self.scale[1]), dim=1)
+        return torch.cdist(f, self.centres).argmin(dim=1)
+
+    def trajectories(self, v0: torch.Tensor) -> torch.Tensor:
+        """[B] speeds at "now" -> the anchors' waypoints [B,M,T,2]."""
+        t = bm.STEPS
+        dx = self.centres[:, :t] * self.scale[0]
+        y = self.centres[:, t:] * self.scale[1]
+        x = v0[:, None, None] * self.t + dx.unsqueeze(0)
+        return torch.stack((x, y.unsqueeze(0).expand_as(x)), dim=-1)
+
+    def summary(self) -> list[dict[str, float]]:
+        t = bm.STEPS
+        return [{"dx_end_m": round(float(c[t - 1] * self.scale[0]), 2), "y_end_m": round(float(c[-1] * self.scale[1]), 2)}
+                for c in self.centres]
+
+
+def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator,
+           anchors: "Anchors | None" = None) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
     tokens = enc(b.speed, b.curvature, b.indicator, b.vehicle_type)
     n = tokens.shape[0]
 
@@ -115,7 +172,12 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tup
     ctx, mode_logits = bm.ar_context(ar, tokens)
     with torch.no_grad():
         all_modes = torch.arange(bm.MODES).expand(n, bm.MODES)
-        if args.select == "free":
+        if args.select == "anchor":
+            wp = anchors.trajectories(b.speed[:, -1])  # [B,M,T,2]
+            diff = wp - b.future.unsqueeze(1)
+            err = diff.norm(dim=-1).mean(-1)
+            best = anchors.nearest(b.speed[:, -1], b.future)
+        elif args.select == "free":
             # What the mode predicts at inference: its greedy decode's bin values.
             sb, cb = bm.ar_greedy_modes(ar, ctx, all_modes)
             v, k = SPEED_VALUES[sb], CURV_CENTERS[cb]  # [B,M,T]
@@ -124,14 +186,15 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator) -> tup
             v = torch.softmax(s_all, -1) @ SPEED_VALUES  # [B,M,T] soft-expected speed
             k = torch.softmax(c_all, -1) @ CURV_CENTERS  # soft-expected curvature
             del s_all, c_all
-        wp = bm.integrate_arcs(v, k)  # [B,M,T,2]
-        diff = wp - b.future.unsqueeze(1)  # [B,M,T,2], ego frame: x ahead, y to the left
-        err = diff.norm(dim=-1).mean(-1)  # [B,M] ADE
-        if args.lateral_weight != 1.0:
-            w = torch.tensor([1.0, args.lateral_weight])
-            best = (diff * w).norm(dim=-1).mean(-1).argmin(dim=1)  # [B]
-        else:
-            best = err.argmin(dim=1)  # [B]
+        if args.select != "anchor":
+            wp = bm.integrate_arcs(v, k)  # [B,M,T,2]
+            diff = wp - b.future.unsqueeze(1)  # [B,M,T,2], ego frame: x ahead, y to the left
+            err = diff.norm(dim=-1).mean(-1)  # [B,M] ADE
+            if args.lateral_weight != 1.0:
+                w = torch.tensor([1.0, args.lateral_weight])
+                best = (diff * w).norm(dim=-1).mean(-1).argmin(dim=1)  # [B]
+            else:
+                best = err.argmin(dim=1)  # [B]
     rows = torch.arange(n)
     s_sel, c_sel = bm.ar_teacher_forced(ar, ctx, best.unsqueeze(1), b.speed_bin, b.curvature_bin)
     speed_ce = F.cross_entropy(s_sel.reshape(-1, bm.N_SPEED_BINS), b.speed_bin.reshape(-1))
@@ -304,6 +367,10 @@ def main(argv: list[str] | None = None) -> int:
     print("train:", ", ".join(f"{p.name} {len(p)}" for p in parts), f"= {len(train)} windows")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
+    anchors = Anchors.fit(train, bm.MODES, args.seed) if args.select == "anchor" else None
+    if anchors is not None:
+        print("anchors (deviation from constant speed, lateral offset at 2 s, m):",
+              ", ".join(f"({a['dx_end_m']:+.1f}, {a['y_end_m']:+.1f})" for a in anchors.summary()))
 
     models = bm.build_models(args.seed, args.init)
     enc, ar, flow = models["encoder"].train(), models["ar_head"].train(), models["flow_head"].train()
@@ -343,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
             perm, pos = torch.randperm(len(train), generator=data_gen), 0
         b = train.take(perm[pos : pos + args.batch])
         pos += args.batch
-        loss, stats, best = losses(enc, ar, flow, b, args, noise_gen)
+        loss, stats, best = losses(enc, ar, flow, b, args, noise_gen, anchors)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(params, args.clip)
@@ -398,6 +465,7 @@ def main(argv: list[str] | None = None) -> int:
         "val_files": [os.path.relpath(f) for f in val_files],
         "args": {k: v for k, v in vars(args).items()},
         "wall_s": round(wall, 1),
+        "anchors": anchors.summary() if anchors is not None else None,
         "final_train": final_train,
         "final_val": res,
     }
