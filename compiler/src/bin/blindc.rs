@@ -204,8 +204,8 @@ struct CompareArgs {
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::ActScheme::parse)]
     act: Vec<blind_compiler::quant::ActScheme>,
     /// Activation scale granularity: row (each row's own 8-bit range at run time), row16 (the
-    /// same with 16-bit symmetric rows, int8 weights), tensor, or channel[:ALPHA]
-    /// (per-input-channel scales by SmoothQuant smoothing, ALPHA default 0.5); several give a
+    /// same with 16-bit symmetric rows, int8 weights), tensor, channel or
+    /// channel:ALPHA (per-input-channel scales by SmoothQuant smoothing, ALPHA default 0.5); several give a
     /// table. Default: the `compile` default.
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::Granularity::parse)]
     granularity: Vec<blind_compiler::quant::Granularity>,
@@ -274,7 +274,7 @@ struct QuantArgs {
     act: blind_compiler::quant::ActScheme,
     /// Activation scale granularity: row (each row's own 8-bit range found at run time), row16
     /// (the same with 16-bit symmetric rows: int8 weights, 65,535 activation levels), tensor
-    /// (one calibrated range), or channel[:ALPHA] (per-input-channel scales by SmoothQuant
+    /// (one calibrated range), channel or channel:ALPHA (per-input-channel scales by SmoothQuant
     /// smoothing; ALPHA, default 0.5, is the share moved to the weights).
     #[arg(long, default_value_t = QuantConfig::default().granularity, value_parser = blind_compiler::quant::Granularity::parse)]
     granularity: blind_compiler::quant::Granularity,

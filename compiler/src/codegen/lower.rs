@@ -544,7 +544,7 @@ pub fn around(shape: &[usize], axis: usize) -> (usize, usize, usize) {
     (outer, len, inner)
 }
 
-/// A constant broadcast to `shape` (e.g. a LayerNorm scale of shape [1] over [64]).
+/// A constant broadcast to `shape` (e.g. a LayerNorm scale of shape `[1]` over `[64]`).
 pub fn expanded(t: &Tensor, shape: &[usize]) -> OpResult<Tensor> {
     if t.shape() == shape {
         return Ok(t.clone());

@@ -1,6 +1,6 @@
 //! `GruGates` (internal, made by the `gru_input` rewrite): one GRU step whose input products
-//! are given. Inputs: `gates` [B, 3H] = `x·Wᵀ + Wb` in the ONNX gate order z, r, h; the state
-//! `h` [B, H]; the constant `R` [3H, H]; an optional constant `Rb` [3H]. Output `h'` [B, H]:
+//! are given. Inputs: `gates` `[B, 3H]` = `x·Wᵀ + Wb` in the ONNX gate order z, r, h; the state
+//! `h` `[B, H]`; the constant `R` `[3H, H]`; an optional constant `Rb` `[3H]`. Output `h'` `[B, H]`:
 //!
 //! ```text
 //! z = σ(gates_z + h·R_zᵀ + Rb_z)        r likewise

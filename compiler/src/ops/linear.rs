@@ -1,6 +1,6 @@
 //! `Linear` (fused, made by the `linear` rewrite): `act(x · W + b) + r`, one GEMM with its
-//! epilogue. Inputs: `x` [.., K], the constant weight `W` [K, N], an optional constant bias `b`
-//! [N] and an optional residual `r` of the output's shape. The reference evaluation runs the
+//! epilogue. Inputs: `x` `[.., K]`, the constant weight `W` `[K, N]`, an optional constant bias
+//! `b` `[N]` and an optional residual `r` of the output's shape. The reference evaluation runs the
 //! ops it replaces (MatMul, Add, the activation, Add) one after the other, so the fused graph
 //! evaluates exactly like the unfused one.
 

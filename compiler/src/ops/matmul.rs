@@ -3,8 +3,8 @@
 //! broadcast. Integer products wrap.
 //!
 //! This file also holds the numeric helpers the other dense ops (`Gemm`, `Attention`, `GRU`,
-//! `Softmax`, `LayerNormalization`) share: [`Dot`] (dot products accumulated in the element type,
-//! or in f64 when [`EvalCtx::accumulate_f64`] asks for it) and [`Float`].
+//! `Softmax`, `LayerNormalization`) share: `Dot` (dot products accumulated in the element type,
+//! or in f64 when [`EvalCtx::accumulate_f64`] asks for it) and `Float`.
 
 use super::common::{broadcast_index, broadcast_shapes, check_dtype, fact, tensor};
 use super::{EvalCtx, Fact, OpError, OpResult, Operator, ParseCtx, ParseOp};

@@ -250,7 +250,7 @@ impl TensorStats {
 
     /// The asymmetric range `[lo, hi]` (`lo ≤ 0 ≤ hi`) that `method` picks: min and max, the
     /// `100 - P` and `P` percentiles of the signed values, or the range minimising the squared
-    /// error of [`ActQuant::asymmetric`] (each end searched over [`ASYM_STEPS`] fractions of
+    /// error of [`ActQuant::asymmetric`] (each end searched over `ASYM_STEPS` fractions of
     /// the observed one, upper end, then lower, then upper again).
     pub fn range(&self, method: Method) -> (f32, f32) {
         if self.vals.is_empty() {

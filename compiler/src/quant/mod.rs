@@ -374,19 +374,19 @@ const PASS_THROUGH: &[&str] = &[
 ];
 
 /// The `Linear` nodes (indices) of [`KeepRoles::Heads`]: those from which an `ArgMax`,
-/// a `TopK` or a graph output is reached through [`PASS_THROUGH`] ops only.
+/// a `TopK` or a graph output is reached through `PASS_THROUGH` ops only.
 pub fn head_layers(g: &Graph) -> Vec<usize> {
     layers_reaching(g, &["ArgMax", "TopK"], true)
 }
 
 /// The `Linear` nodes (indices) from which a `GRU` or `GruGates` is reached through
-/// [`PASS_THROUGH`] ops only (see [`KeepRoles::HeadsAndRecurrent`]).
+/// `PASS_THROUGH` ops only (see [`KeepRoles::HeadsAndRecurrent`]).
 pub fn recurrent_layers(g: &Graph) -> Vec<usize> {
     layers_reaching(g, &["GRU", "GruGates"], false)
 }
 
 /// The `Linear` nodes from whose output a node of one of `ops` (or, with `outputs`, a graph
-/// output) is reached through [`PASS_THROUGH`] ops only.
+/// output) is reached through `PASS_THROUGH` ops only.
 fn layers_reaching(g: &Graph, ops: &[&str], outputs: bool) -> Vec<usize> {
     let consumers = g.consumers();
     let mut out = Vec::new();
