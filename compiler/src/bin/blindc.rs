@@ -204,8 +204,8 @@ struct CompareArgs {
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::ActScheme::parse)]
     act: Vec<blind_compiler::quant::ActScheme>,
     /// Activation scale granularity: row (each row's own 8-bit range at run time), row16 (the
-    /// same with 16-bit symmetric rows, int8 weights), tensor, channel or
-    /// channel:ALPHA (per-input-channel scales by SmoothQuant smoothing, ALPHA default 0.5); several give a
+    /// same with 16-bit symmetric rows, int8 weights), tensor, channel or channel:ALPHA
+    /// (per-input-channel scales by SmoothQuant smoothing, ALPHA default 0.5); several give a
     /// table. Default: the `compile` default.
     #[arg(long, num_args = 1.., value_parser = blind_compiler::quant::Granularity::parse)]
     granularity: Vec<blind_compiler::quant::Granularity>,
