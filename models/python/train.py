@@ -10,7 +10,10 @@ window's best mode. With --select free (the default) a mode's reconstruction
 is its greedy decode, what it predicts at inference; with --select teacher it
 is the teacher-forced decode's soft-expected speeds and curvatures
 (softmax-weighted bin values), which follow the ground truth whatever the
-mode and so barely tell the modes apart. The best mode is then decoded teacher
+mode and so barely tell the modes apart; with --select anchor it is a fixed
+anchor trajectory per mode (k-means centres of the training futures relative to
+constant-speed straight driving, class Anchors), which assigns each kind of
+lateral manoeuvre to modes of its own. The best mode is then decoded teacher
 forced (previous ground-truth speed / curvature bins as inputs, start rows at
 step 0, curvature logits conditioned on the step's ground-truth speed bin);
 only its speed and curvature cross-entropies propagate, and it is the label
