@@ -48,8 +48,9 @@ const UNFUSED: Tolerance = Tolerance {
 
 /// Against onnxruntime's fused integer kernels, which requantize with their own rounding, the
 /// interpreter may be as far off as onnxruntime's two executions are from each other (its
-/// fused vs its unfused outputs, measured per fixture from the committed sets: 7.2e-2 for the
-/// encoders, 1.3e-1 for the flow heads, 0 for the AR heads), plus this much.
+/// fused vs its unfused outputs, measured per fixture from the committed sets: 3.7e-1 for the
+/// static encoders, 3.2e-1 and 1.2 for the flow heads, 0 and 3.4e-2 for the AR heads), plus
+/// this much.
 const FUSED_MARGIN: f64 = 1e-2;
 
 fn root() -> PathBuf {

@@ -206,8 +206,9 @@ def main() -> int:
     os.makedirs(OUT_DIR)
     encoder = session(os.path.join(MODELS_DIR, "blind", "encoder.onnx"))
     calib = feeds_for(CALIB_HISTORY_SEED, CALIB_FLOW_SEED, CALIB_SETS, encoder)
-    # Golden candidates: make_goldens.py's seeds, a few spare for the AR head's filter.
-    golden = feeds_for(mg.HISTORY_SEED, mg.FLOW_SEED, 3 * mg.N_SETS, encoder)
+    # Golden candidates: make_goldens.py's seeds, and spares for the AR head's filter: on the
+    # trained u8 head onnxruntime's fused and unfused executions decode alike on ~3 % of them.
+    golden = feeds_for(mg.HISTORY_SEED, mg.FLOW_SEED, 64 * mg.N_SETS, encoder)
     with tempfile.TemporaryDirectory() as tmp:
         for graph in GRAPHS:
             src = os.path.join(MODELS_DIR, "blind", f"{graph}.onnx")
@@ -235,10 +236,16 @@ def main() -> int:
             os.path.join(tmp, "d.onnx"),
             op_types_to_quantize=["MatMul"],
             per_channel=True,
+            # 7-bit weights: onnxruntime's uint8 x int8 MatMulInteger kernel on x86 without
+            # VNNI adds pairs of products in saturating 16-bit lanes (vpmaddubsw), so with
+            # full-range weights its result is not the exact integer product the op defines
+            # (measured on stage 3's encoder: off by up to 17,869 in the first QKV product,
+            # where the interpreter equals NumPy's exact sum). 255 * 63 * 2 fits in 16 bits.
+            reduce_range=True,
             weight_type=QuantType.QInt8,
         )
         shutil.copy(os.path.join(tmp, "d.onnx"), out)
-        clean(out, "encoder", "quantize_dynamic, per-channel int8 weights, MatMul")
+        clean(out, "encoder", "quantize_dynamic, per-channel 7-bit int8 weights (reduce_range), MatMul")
         msg = write_goldens(out, golden["encoder"][: mg.N_SETS])
         print(f"   {os.path.relpath(out, MODELS_DIR)}: {op_histogram(out)}; {msg}")
     return 0
