@@ -74,11 +74,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="how the AR loss picks each window's best mode: by the ADE of every mode's greedy decode "
                         "(free, default: what the mode predicts at inference), of its teacher-forced soft-expected "
                         "decode (teacher), or of its anchor (anchor: one fixed trajectory per mode, k-means "
-                        "centres of the training futures, see anchor_trajectories)")
+                        "centres of the training futures, see class Anchors)")
     p.add_argument("--lateral-weight", type=float, default=1.0,
                    help="weight of the lateral (ego y) error in the AR mode selection's ADE (default 1: the plain "
                         "ADE); above 1, a mode that gets the lateral path right wins over one that gets only the "
-                        "speed right")
+                        "speed right; only with --select free or teacher)")
     p.add_argument("--flow-pairs", type=int, default=4, help="(t, noise) pairs per window for the flow loss (default 4)")
     p.add_argument("--flow-weight", type=float, default=1.0)
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
@@ -98,7 +98,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "to --resume with other settings")
     p.add_argument("--out", default="models/training/blind_weights.pt", help="trained weights (for export.py --weights)")
     p.add_argument("--report-dir", default="models/training", help="metrics.json, log.jsonl and curves.png go here")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.select == "anchor" and args.lateral_weight != 1.0:
+        p.error("--lateral-weight weighs the decodes' errors; --select anchor does not decode")
+    return args
 
 
 # ---------------------------------------------------------------------------
