@@ -131,10 +131,14 @@ class Anchors:
         self.t = torch.arange(1, bm.STEPS + 1, dtype=torch.float32) * bm.STEP_S
 
     @staticmethod
+    def deviation(v0: torch.Tensor, future: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B] speeds at "now", [B,T,2] futures -> x_t - v0 t and y_t, each [B,T]."""
+        t = torch.arange(1, bm.STEPS + 1, dtype=future.dtype) * bm.STEP_S
+        return future[..., 0] - v0[:, None].to(future.dtype) * t, future[..., 1]
+
+    @staticmethod
     def fit(w: dataset.Windows, modes: int, seed: int, iters: int = 40) -> "Anchors":
-        fut, v0 = w.future.double(), w.speed[:, -1].double()
-        t = torch.arange(1, bm.STEPS + 1, dtype=torch.float64) * bm.STEP_S
-        dx, y = fut[..., 0] - v0[:, None] * t, fut[..., 1]
+        dx, y = Anchors.deviation(w.speed[:, -1].double(), w.future.double())
         scale = torch.stack((dx.std(), y.std()))
         f = torch.cat((dx / scale[0], y / scale[1]), dim=1)  # [N,2T]
         g = torch.Generator().manual_seed(seed)
@@ -150,8 +154,8 @@ class Anchors:
         return Anchors(c.float(), scale.float())
 
     def nearest(self, v0: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
-        dx = future[..., 0] - v0[:, None] * self.t
-        f = torch.cat((dx / self.scale[0], future[..., 1] / self.scale[1]), dim=1)
+        dx, y = Anchors.deviation(v0, future)
+        f = torch.cat((dx / self.scale[0], y / self.scale[1]), dim=1)
         return torch.cdist(f, self.centres).argmin(dim=1)
 
     def trajectories(self, v0: torch.Tensor) -> torch.Tensor:
@@ -177,7 +181,7 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator,
     # mode, then the best mode is decoded teacher forced with gradients.
     ctx, mode_logits = bm.ar_context(ar, tokens)
     with torch.no_grad():
-        all_modes = torch.arange(bm.MODES).expand(n, bm.MODES)
+        all_modes = torch.arange(bm.MODES).expand(n, bm.MODES)  # free and teacher
         if args.select == "anchor":
             wp = anchors.trajectories(b.speed[:, -1])  # [B,M,T,2]
             diff = wp - b.future.unsqueeze(1)
