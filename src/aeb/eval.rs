@@ -275,9 +275,56 @@ fn outcomes(tp: &AebSet, fp: &AebSet, policies: &[Policy], fired: &[bool]) -> Ve
     out
 }
 
+/// The calibration rule of `blind aeb calibrate`: given `(TP score %, FP rate %)` per setting
+/// of a grid, ordered from the setting the model was trained with outward, the index of the
+/// setting with the lowest FP rate among those whose TP score is at least `min_tp_pct`; ties go
+/// to the earlier setting. `None` when no setting reaches `min_tp_pct` (or a score is NaN).
+pub fn pick_operating_point(grid: &[(f64, f64)], min_tp_pct: f64) -> Option<usize> {
+    let mut best: Option<usize> = None;
+    for (i, &(tp, fp)) in grid.iter().enumerate() {
+        if tp.is_nan() || fp.is_nan() || tp < min_tp_pct {
+            continue;
+        }
+        if best.is_none_or(|b| fp < grid[b].1) {
+            best = Some(i);
+        }
+    }
+    best
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn operating_point_rule() {
+        let grid = [
+            (100.0, 12.0),
+            (99.0, 10.0),
+            (98.0, 9.0),
+            (96.0, 7.0),
+            (97.5, 8.0),
+        ];
+        assert_eq!(
+            pick_operating_point(&grid, 97.5),
+            Some(4),
+            "lowest FP at the bound"
+        );
+        assert_eq!(pick_operating_point(&grid, 98.5), Some(1));
+        assert_eq!(pick_operating_point(&grid, 95.0), Some(3));
+        assert_eq!(pick_operating_point(&grid, 100.5), None);
+        let ties = [(99.0, 8.0), (98.0, 8.0)];
+        assert_eq!(
+            pick_operating_point(&ties, 97.0),
+            Some(0),
+            "a tie keeps the earlier"
+        );
+        assert_eq!(
+            pick_operating_point(&[(f64::NAN, 1.0), (99.0, 5.0)], 90.0),
+            Some(1)
+        );
+        assert_eq!(pick_operating_point(&[], 0.0), None);
+    }
 
     #[test]
     fn score_shape() {

@@ -54,6 +54,6 @@ pub mod plot;
 pub mod policy;
 pub mod scenario;
 
-pub use eval::{Flips, Outcome, evaluate, evaluate_on, tp_score};
+pub use eval::{Flips, Outcome, evaluate, evaluate_on, pick_operating_point, tp_score};
 pub use policy::Policy;
 pub use scenario::{AebSet, Kind, Sample, generate_fp, generate_tp};

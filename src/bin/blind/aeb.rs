@@ -23,6 +23,9 @@ enum Command {
     Generate(GenerateArgs),
     /// TP score / FP rate per method and k (Table II), and the operating curve over policies.
     Eval(EvalArgs),
+    /// Choose the flow base scale on a calibration set by a fixed rule: the lowest FP rate
+    /// among the scales that keep the TP score at or above `--min-tp`.
+    Calibrate(CalibrateArgs),
 }
 
 #[derive(Parser, Debug)]
@@ -78,10 +81,50 @@ struct EvalArgs {
     threads: Option<u64>,
 }
 
+#[derive(Parser, Debug)]
+struct CalibrateArgs {
+    /// Directory with `tp.npz` and `fp.npz` of a calibration set: drawn with another seed than
+    /// the sets the chosen scale is then evaluated on (e.g. `blind aeb generate --tp 60 --fp
+    /// 2400 --seed 2 -o target/aeb-cal`).
+    #[arg(long)]
+    sets: PathBuf,
+    /// Scales to try, comma separated, in (0, 4]; list the trained scale 1 first: of two
+    /// scales with the same FP rate the earlier one is chosen.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "1,1.05,1.1,1.15,1.2,1.25,1.3,1.35,1.4,1.45,1.5",
+        allow_negative_numbers = true
+    )]
+    scales: Vec<f32>,
+    /// The lowest TP score (%) a chosen scale may have on the calibration set.
+    #[arg(long, default_value_t = 97.5, allow_negative_numbers = true)]
+    min_tp: f64,
+    /// Candidate count of the flow head.
+    #[arg(long, default_value_t = 10)]
+    k: usize,
+    /// Trigger policy: all, any or w<θ>.
+    #[arg(long, default_value = "all")]
+    policy: String,
+    /// Seed of the flow sampler's Gaussian bases (keep the one the evaluation uses).
+    #[arg(long, default_value_t = 0)]
+    flow_seed: u64,
+    /// Build of the flow model: f32 or int8.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "int8"])]
+    precision: String,
+    /// Write the grid and the choice as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Threads (default: every core). The results do not depend on it.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    threads: Option<u64>,
+}
+
 pub fn run(args: Args) -> Result<()> {
     match args.command {
         Command::Generate(a) => generate(a),
         Command::Eval(a) => eval(a),
+        Command::Calibrate(a) => calibrate(a),
     }
 }
 
@@ -391,6 +434,110 @@ fn eval(a: EvalArgs) -> Result<()> {
         aeb::plot::operating_curve(path, &curves)?;
     }
     Ok(())
+}
+
+fn calibrate(a: CalibrateArgs) -> Result<()> {
+    let policy = Policy::parse(&a.policy).with_context(|| {
+        format!(
+            "--policy `{}`: expected all, any or w<θ in (0,1]>",
+            a.policy
+        )
+    })?;
+    if a.k == 0 || a.k > blind::types::MAX_K {
+        bail!("--k {}: must be in 1..={}", a.k, blind::types::MAX_K);
+    }
+    if a.scales.is_empty() {
+        bail!("--scales: give at least one scale");
+    }
+    if let Some(s) = a
+        .scales
+        .iter()
+        .find(|&&s| !blind::predictor::base_scale_ok(s))
+    {
+        bail!(
+            "--scales: {s} is outside (0, {}]",
+            blind::predictor::MAX_BASE_SCALE
+        );
+    }
+    if !a.min_tp.is_finite() {
+        bail!("--min-tp {}: must be a number", a.min_tp);
+    }
+    let precision = Precision::from_name(&a.precision).context("--precision: f32 or int8")?;
+    let (tp, fp) = load(&a.sets)?;
+    crate::kernels::note_slow_build();
+    let make = maker("flow")?;
+    let threads = blind::par::threads(a.threads);
+    let pb = bar((tp.samples.len() + fp.samples.len()) as u64 * a.scales.len() as u64);
+    let mut grid = Vec::with_capacity(a.scales.len());
+    for &scale in &a.scales {
+        pb.set_message(format!("scale {scale}"));
+        let model = || make(precision, a.flow_seed, scale);
+        let outcomes = aeb::evaluate_on(&model, a.k, &tp, &fp, &[policy], threads, Some(&pb));
+        let o = pick(&outcomes, policy);
+        grid.push((o.tp_score_pct(), o.fp_rate_pct(), o.tp_triggered));
+    }
+    pb.finish_and_clear();
+    let points: Vec<(f64, f64)> = grid.iter().map(|g| (g.0, g.1)).collect();
+    let chosen = aeb::pick_operating_point(&points, a.min_tp);
+
+    println!(
+        "Flow base scale on {} ({} TP scenarios, {} FP samples), {} flow k={}, policy `{policy}`, flow seed {}:",
+        a.sets.display(),
+        tp.scenarios.len(),
+        fp.samples.len(),
+        precision.name(),
+        a.k,
+        a.flow_seed
+    );
+    println!(
+        "{:>6} {:>13} {:>12} {:>13}",
+        "scale", "TP score (%)", "FP rate (%)", "TP triggered"
+    );
+    for (i, (&scale, g)) in a.scales.iter().zip(&grid).enumerate() {
+        println!(
+            "{scale:>6} {:>13.1} {:>12.2} {:>13}{}",
+            g.0,
+            g.1,
+            format!("{}/{}", g.2, tp.scenarios.len()),
+            if chosen == Some(i) { "  <- chosen" } else { "" }
+        );
+    }
+    if let Some(path) = &a.json {
+        let doc = json!({
+            "sets": a.sets.display().to_string(),
+            "tp_scenarios": tp.scenarios.len(),
+            "fp_samples": fp.samples.len(),
+            "precision": precision.name(),
+            "k": a.k,
+            "policy": policy.to_string(),
+            "flow_seed": a.flow_seed,
+            "min_tp_pct": a.min_tp,
+            "grid": a.scales.iter().zip(&grid).map(|(&scale, g)| json!({
+                "flow_base_scale": scale,
+                "tp_score_pct": g.0,
+                "fp_rate_pct": g.1,
+                "tp_triggered": g.2,
+            })).collect::<Vec<_>>(),
+            "chosen_flow_base_scale": chosen.map(|i| a.scales[i]),
+        });
+        let text = serde_json::to_string_pretty(&doc)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    match chosen {
+        Some(i) => {
+            println!(
+                "Chosen: --flow-base-scale {} (the lowest FP rate with a TP score of at least {} %); evaluate it on other sets with `blind aeb eval --flow-base-scale {}`.",
+                a.scales[i], a.min_tp, a.scales[i]
+            );
+            Ok(())
+        }
+        None => bail!(
+            "no scale of --scales keeps the TP score at or above --min-tp {} % on {} (best {:.1} %)",
+            a.min_tp,
+            a.sets.display(),
+            points.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max)
+        ),
+    }
 }
 
 /// Per learned method and k evaluated in both builds, where their `policy` decisions differ.
