@@ -433,4 +433,51 @@ fn cli_generate_and_eval() {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["flow_base_scale"].as_f64(), Some(f64::from(1.2f32)));
+    // Calibration: the grid in the JSON, the choice by its rule (lowest FP rate among the
+    // scales with a TP score >= --min-tp, the earlier of a tie), marked in the table.
+    let cal = d.join("cal.json");
+    let out = Command::new(bin)
+        .args(["aeb", "calibrate", "--scales", "1,1.5", "--min-tp", "0"])
+        .arg("--json")
+        .arg(&cal)
+        .arg("--sets")
+        .arg(&d)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
+    let grid = v["grid"].as_array().unwrap();
+    assert_eq!(grid.len(), 2);
+    let fp = |i: usize| grid[i]["fp_rate_pct"].as_f64().unwrap();
+    let want = if fp(1) < fp(0) { 1.5 } else { 1.0 };
+    assert_eq!(v["chosen_flow_base_scale"].as_f64(), Some(want), "{v}");
+    assert_eq!(stdout.matches("<- chosen").count(), 1, "{stdout}");
+    // A TP floor of 100 %: chosen only if scale 1 scores it, otherwise an error.
+    let out = Command::new(bin)
+        .args(["aeb", "calibrate", "--scales", "1", "--min-tp", "100"])
+        .arg("--sets")
+        .arg(&d)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let full = grid[0]["tp_score_pct"].as_f64().unwrap() >= 100.0;
+    assert_eq!(out.status.success(), full, "{err}");
+    assert!(full || err.contains("no scale"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    for (flag, bad) in [("--scales", "0"), ("--scales", "5"), ("--min-tp", "101")] {
+        let out = Command::new(bin)
+            .args(["aeb", "calibrate", flag, bad, "--sets"])
+            .arg(&d)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flag} {bad}");
+        assert!(err.contains(flag) && !err.contains("panicked"), "{err}");
+    }
 }

@@ -459,8 +459,8 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
             blind::predictor::MAX_BASE_SCALE
         );
     }
-    if !a.min_tp.is_finite() {
-        bail!("--min-tp {}: must be a number", a.min_tp);
+    if !(0.0..=100.0).contains(&a.min_tp) {
+        bail!("--min-tp {}: must be a TP score in [0, 100] %", a.min_tp);
     }
     let precision = Precision::from_name(&a.precision).context("--precision: f32 or int8")?;
     let (tp, fp) = load(&a.sets)?;
