@@ -319,8 +319,8 @@ pub fn evaluate_with(
     rows_of(set, opts, &windows)
 }
 
-/// The models of `opts.methods`, fresh. A base scale that [`EvalOptions::validate`] rejects
-/// is taken as 1.
+/// The models of `opts.methods`, fresh, for options that [`EvalOptions::validate`] accepted
+/// (a base scale it would reject is taken as 1).
 fn models(opts: &EvalOptions) -> Vec<Box<dyn IntentModel>> {
     opts.methods
         .iter()
@@ -331,26 +331,33 @@ fn models(opts: &EvalOptions) -> Vec<Box<dyn IntentModel>> {
         .collect()
 }
 
-/// [`evaluate_with`] on fresh models.
-pub fn evaluate(set: &EvalSet, opts: &EvalOptions, on_window: impl FnMut()) -> Vec<Row> {
-    evaluate_with(set, opts, &mut models(opts), on_window)
+/// [`evaluate_with`] on fresh models; an error from [`EvalOptions::validate`] when `opts`
+/// are not valid.
+pub fn evaluate(
+    set: &EvalSet,
+    opts: &EvalOptions,
+    on_window: impl FnMut(),
+) -> Result<Vec<Row>, String> {
+    opts.validate()?;
+    Ok(evaluate_with(set, opts, &mut models(opts), on_window))
 }
 
 /// [`evaluate`] on up to `threads` threads, each with its own models and a contiguous block
 /// of the windows. The sums run in window order after all blocks are done, and each model's
 /// prediction depends only on its input, so the rows equal [`evaluate`]'s bit for bit on any
-/// thread count.
+/// thread count. The same error as [`evaluate`] for options that are not valid.
 pub fn evaluate_on(
     set: &EvalSet,
     opts: &EvalOptions,
     threads: usize,
     on_window: impl Fn() + Sync,
-) -> Vec<Row> {
+) -> Result<Vec<Row>, String> {
+    opts.validate()?;
     let idx: Vec<usize> = opts.windows(set.len()).collect();
     let windows = crate::par::par_blocks(idx.len(), threads, |range| {
         score_windows(set, opts, &mut models(opts), &idx[range], &on_window)
     });
-    rows_of(set, opts, &windows)
+    Ok(rows_of(set, opts, &windows))
 }
 
 /// Writes `rows` as a pretty-printed JSON list.

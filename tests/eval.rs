@@ -58,7 +58,7 @@ fn ctrv_on_known_windows() {
         methods: vec![Method::Ctrv, Method::KCtrv],
         ..EvalOptions::default()
     };
-    let rows = eval::evaluate(&tiny_set(), &opts, || {});
+    let rows = eval::evaluate(&tiny_set(), &opts, || {}).unwrap();
     assert_eq!(rows.len(), 2 * 2 * 3);
     // all: ADE (0 + 3 + 0.1) / 3, FDE (0 + 3 + 1) / 3, one miss in three.
     let r = row(&rows, "all", "ctrv", 1);
@@ -90,7 +90,7 @@ fn stride_limit_and_indicator_off() {
         ..EvalOptions::default()
     };
     let mut calls = 0;
-    let rows = eval::evaluate(&set, &opts, || calls += 1);
+    let rows = eval::evaluate(&set, &opts, || calls += 1).unwrap();
     assert_eq!(calls, 1);
     assert_eq!(row(&rows, "all", "ctrv", 1).windows, 1);
     assert!(close(row(&rows, "all", "ctrv", 1).ade_m, 0.0));
@@ -122,12 +122,13 @@ fn rows_do_not_depend_on_the_thread_count() {
         seed: 9,
         ..EvalOptions::default()
     };
-    let want = eval::evaluate(&set, &opts, || {});
+    let want = eval::evaluate(&set, &opts, || {}).unwrap();
     for threads in [2, 3, 7] {
         let ticks = std::sync::atomic::AtomicUsize::new(0);
         let got = eval::evaluate_on(&set, &opts, threads, || {
             ticks.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        });
+        })
+        .unwrap();
         assert_eq!(got, want, "{threads} threads");
         assert_eq!(ticks.into_inner(), speeds.len(), "one call per window");
     }
@@ -141,8 +142,8 @@ fn learned_heads_give_finite_deterministic_rows() {
         seed: 5,
         ..EvalOptions::default()
     };
-    let a = eval::evaluate(&set, &opts, || {});
-    let b = eval::evaluate(&set, &opts, || {});
+    let a = eval::evaluate(&set, &opts, || {}).unwrap();
+    let b = eval::evaluate(&set, &opts, || {}).unwrap();
     assert_eq!(a, b);
     for r in &a {
         assert!(
@@ -164,12 +165,12 @@ fn json_rows_have_the_documented_schema() {
         methods: vec![Method::Ctrv],
         ..EvalOptions::default()
     };
-    let mut rows = eval::evaluate(&tiny_set(), &opts, || {});
+    let mut rows = eval::evaluate(&tiny_set(), &opts, || {}).unwrap();
     let empty = EvalSet {
         name: "empty".into(),
         ..EvalSet::default()
     };
-    rows.extend(eval::evaluate(&empty, &opts, || {}));
+    rows.extend(eval::evaluate(&empty, &opts, || {}).unwrap());
     let mut buf = Vec::new();
     eval::write_json(&rows, &mut buf).unwrap();
     let v: serde_json::Value = serde_json::from_slice(&buf).unwrap();
@@ -326,4 +327,23 @@ fn cli_errors_name_the_file_or_option() {
     assert!(run(&["--data", p, "--k", "0"]).contains("k = 0"));
     assert!(run(&["--data", p, "--stride", "0"]).contains("stride"));
     assert!(run(&["--data", p, "--flow-base-scale", "0"]).contains("flow base scale 0"));
+}
+
+#[test]
+fn invalid_options_are_errors_not_defaults() {
+    // A flow base scale outside (0, 4] is not quietly replaced by 1.
+    let opts = EvalOptions {
+        methods: vec![Method::Ctrv, Method::Flow],
+        flow_base_scale: 0.0,
+        ..EvalOptions::default()
+    };
+    let e = eval::evaluate(&tiny_set(), &opts, || {}).unwrap_err();
+    assert!(e.contains("base scale"), "{e}");
+    let e = eval::evaluate_on(&tiny_set(), &opts, 2, || {}).unwrap_err();
+    assert!(e.contains("base scale"), "{e}");
+    let opts = EvalOptions {
+        ks: vec![0],
+        ..EvalOptions::default()
+    };
+    assert!(eval::evaluate(&tiny_set(), &opts, || {}).is_err());
 }

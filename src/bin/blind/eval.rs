@@ -273,7 +273,9 @@ pub fn run(args: Args) -> Result<()> {
     for set in &sets {
         let total = opts.windows(set.len()).count() as u64;
         let bar = progress(total, &set.name);
-        rows.extend(eval::evaluate_on(set, &opts, threads, || bar.inc(1)));
+        rows.extend(
+            eval::evaluate_on(set, &opts, threads, || bar.inc(1)).map_err(anyhow::Error::msg)?,
+        );
         bar.finish_and_clear();
         if let Some(dir) = &args.plot {
             let n = plot_examples(set, &opts, dir, args.plot_count)?;
