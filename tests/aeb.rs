@@ -1,6 +1,9 @@
 //! AEB evaluation: geometry, policies, scoring, generator and the `blind aeb` command, on the
 //! committed sets in `data/aeb/` and on freshly generated ones.
 
+#[path = "support/cli.rs"]
+mod cli;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -358,12 +361,7 @@ fn cli_generate_and_eval() {
         .arg(&png)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = cli::stdout_ok(&out);
     assert!(
         stdout.contains("CTRV top-k") && stdout.contains("k=5"),
         "{stdout}"
@@ -444,12 +442,7 @@ fn cli_generate_and_eval() {
         .arg(&d)
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = cli::stdout_ok(&out);
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
     let grid = v["grid"].as_array().unwrap();

@@ -4,6 +4,9 @@
 //! The learned heads' numbers are not asserted here (they move with every retraining), only
 //! their presence, shape and determinism.
 
+#[path = "support/cli.rs"]
+mod cli;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -249,12 +252,7 @@ fn cli_writes_table_json_and_figures() {
         .args(["--plot-count", "2", "--seed", "3"])
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = cli::stdout_ok(&out);
     for m in ["ctrv", "k-ctrv", "ar", "flow"] {
         assert!(stdout.contains(&format!("{m:<8} tiny-npz")), "{stdout}");
     }

@@ -190,6 +190,11 @@ fn label(method: &str, precision: Option<Precision>) -> String {
     }
 }
 
+/// A `--policy` value.
+fn parse_policy(s: &str) -> Result<Policy> {
+    Policy::parse(s).with_context(|| format!("--policy `{s}`: expected all, any or w<θ in (0,1]>"))
+}
+
 fn load(dir: &Path) -> Result<(AebSet, AebSet)> {
     let tp = io::read_set(&dir.join("tp.npz"))?;
     let fp = io::read_set(&dir.join("fp.npz"))?;
@@ -237,12 +242,7 @@ impl Run {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    let table_policy = Policy::parse(&a.policy).with_context(|| {
-        format!(
-            "--policy `{}`: expected all, any or w<θ in (0,1]>",
-            a.policy
-        )
-    })?;
+    let table_policy = parse_policy(&a.policy)?;
     if a.k.is_empty() || a.k.iter().any(|&k| k == 0 || k > blind::types::MAX_K) {
         bail!("--k: each value must be in 1..={}", blind::types::MAX_K);
     }
@@ -437,12 +437,7 @@ fn eval(a: EvalArgs) -> Result<()> {
 }
 
 fn calibrate(a: CalibrateArgs) -> Result<()> {
-    let policy = Policy::parse(&a.policy).with_context(|| {
-        format!(
-            "--policy `{}`: expected all, any or w<θ in (0,1]>",
-            a.policy
-        )
-    })?;
+    let policy = parse_policy(&a.policy)?;
     if a.k == 0 || a.k > blind::types::MAX_K {
         bail!("--k {}: must be in 1..={}", a.k, blind::types::MAX_K);
     }
