@@ -40,3 +40,21 @@ def sample_ort(flow, tokens: np.ndarray, x: np.ndarray, grid) -> np.ndarray:
         v = flow.run(["velocity"], {"tokens": tokens, "x_t": x, "t": np.full(k, t, np.float32)})[0]
         x = x + dt * v
     return x
+
+
+def sample_ort_midpoint(flow, tokens: np.ndarray, x: np.ndarray, evals: int, schedule: str) -> np.ndarray:
+    """The explicit midpoint rule (second order) with `evals` velocity evaluations (even): the
+    `evals / 2` intervals (t, h) of `schedule`, each x += h * velocity(x + h/2 * velocity(x, t),
+    t + h/2). No evaluation at t = 1. In f32 like `sample_ort`; not what the compiler generates."""
+    if evals < 2 or evals % 2:
+        raise ValueError(f"midpoint: {evals} velocity evaluations (need an even count >= 2)")
+    k = x.shape[0]
+
+    def vel(x, t):
+        return flow.run(["velocity"], {"tokens": tokens, "x_t": x, "t": np.full(k, t, np.float32)})[0]
+
+    for t, h in euler_grid(evals // 2, schedule):
+        t, h = np.float32(t), np.float32(h)
+        xm = x + np.float32(0.5) * h * vel(x, t)
+        x = x + h * vel(xm, t + np.float32(0.5) * h)
+    return x
