@@ -7,8 +7,8 @@ and prints FDE of candidate 0, minFDE and miss rate (no final point within 2 m) 
 candidates, and their spread (mean distance of the final points to their centroid). The
 number of velocity evaluations is the model's blind.euler_steps for every schedule unless
 --steps overrides it; --solvers midpoint runs the second-order midpoint rule on the same
-number of evaluations instead (not what the compiler generates). Use it to choose blind.euler_schedule for a new checkpoint; keep the sets
-you report on out of the choice.
+number of evaluations instead (not what the compiler generates). Use it to choose
+blind.euler_schedule for a new checkpoint; keep the sets you report on out of the choice.
 
     models/python/.venv/bin/python models/python/flow_grid.py --data data/eval/synth-urban.npz \\
         --schedules uniform,power:2,power:3
