@@ -430,7 +430,7 @@ fn cli_generate_and_eval() {
     assert!(stdout.contains("Flow bases: N(0, 1.2²)"), "{stdout}");
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    assert_eq!(v["flow_base_scale"].as_f64(), Some(f64::from(1.2f32)));
+    assert_eq!(v["flow_base_scale"].as_f64(), Some(1.2));
     // Calibration: the grid in the JSON, the choice by its rule (lowest FP rate among the
     // scales with a TP score >= --min-tp, the earlier of a tie), marked in the table.
     let cal = d.join("cal.json");
@@ -447,6 +447,7 @@ fn cli_generate_and_eval() {
         serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
     let grid = v["grid"].as_array().unwrap();
     assert_eq!(grid.len(), 2);
+    assert_eq!(grid[1]["flow_base_scale"].as_f64(), Some(1.5));
     let fp = |i: usize| grid[i]["fp_rate_pct"].as_f64().unwrap();
     let want = if fp(1) < fp(0) { 1.5 } else { 1.0 };
     assert_eq!(v["chosen_flow_base_scale"].as_f64(), Some(want), "{v}");

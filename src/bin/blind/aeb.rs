@@ -376,7 +376,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             "fp_samples": fp.samples.len(),
             "table_policy": table_policy.to_string(),
             "flow_seed": a.flow_seed,
-            "flow_base_scale": scale,
+            "flow_base_scale": json_f32(scale),
             "flips": flips.iter().map(|(method, k, f)| json!({
                 "method": method,
                 "k": k,
@@ -508,12 +508,12 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
             "flow_seed": a.flow_seed,
             "min_tp_pct": a.min_tp,
             "grid": a.scales.iter().zip(&grid).map(|(&scale, g)| json!({
-                "flow_base_scale": scale,
+                "flow_base_scale": json_f32(scale),
                 "tp_score_pct": g.0,
                 "fp_rate_pct": g.1,
                 "tp_triggered": g.2,
             })).collect::<Vec<_>>(),
-            "chosen_flow_base_scale": chosen.map(|i| a.scales[i]),
+            "chosen_flow_base_scale": chosen.map(|i| json_f32(a.scales[i])),
         });
         let text = serde_json::to_string_pretty(&doc)?;
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
@@ -533,6 +533,12 @@ fn calibrate(a: CalibrateArgs) -> Result<()> {
             points.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max)
         ),
     }
+}
+
+/// An f32 option value as the JSON number it was written as (`1.2`, not the f32's
+/// `1.2000000476837158`).
+fn json_f32(x: f32) -> f64 {
+    x.to_string().parse().unwrap_or(f64::from(x))
 }
 
 /// Per learned method and k evaluated in both builds, where their `policy` decisions differ.
