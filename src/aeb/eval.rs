@@ -278,7 +278,8 @@ fn outcomes(tp: &AebSet, fp: &AebSet, policies: &[Policy], fired: &[bool]) -> Ve
 /// The calibration rule of `blind aeb calibrate`: given `(TP score %, FP rate %)` per setting
 /// of a grid, ordered from the setting the model was trained with outward, the index of the
 /// setting with the lowest FP rate among those whose TP score is at least `min_tp_pct`; ties go
-/// to the earlier setting. `None` when no setting reaches `min_tp_pct` (or a score is NaN).
+/// to the earlier setting; a setting with a NaN score is skipped. `None` when no setting reaches
+/// `min_tp_pct`.
 pub fn pick_operating_point(grid: &[(f64, f64)], min_tp_pct: f64) -> Option<usize> {
     let mut best: Option<usize> = None;
     for (i, &(tp, fp)) in grid.iter().enumerate() {
