@@ -31,14 +31,17 @@ def model_grid(meta: dict[str, str], steps: int | None = None) -> list[tuple[np.
     return [(np.float32(t), np.float32(d)) for t, d in euler_grid(n, schedule)]
 
 
+def velocity(flow, tokens: np.ndarray, x: np.ndarray, t) -> np.ndarray:
+    """One evaluation of the flow head on an onnxruntime session: every candidate of `x` at t."""
+    return flow.run(["velocity"], {"tokens": tokens, "x_t": x, "t": np.full(x.shape[0], t, np.float32)})[0]
+
+
 def sample_ort(flow, tokens: np.ndarray, x: np.ndarray, grid) -> np.ndarray:
     """The sampler on an onnxruntime session of the flow head: x += dt * velocity(x, t) over
     `grid` (pairs of f32 t, dt), from the bases `x` [K, steps, 2]; returns the end state
     (in traj_scale units)."""
-    k = x.shape[0]
     for t, dt in grid:
-        v = flow.run(["velocity"], {"tokens": tokens, "x_t": x, "t": np.full(k, t, np.float32)})[0]
-        x = x + dt * v
+        x = x + dt * velocity(flow, tokens, x, t)
     return x
 
 
@@ -48,13 +51,8 @@ def sample_ort_midpoint(flow, tokens: np.ndarray, x: np.ndarray, evals: int, sch
     t + h/2). No evaluation at t = 1. In f32 like `sample_ort`; not what the compiler generates."""
     if evals < 2 or evals % 2:
         raise ValueError(f"midpoint: {evals} velocity evaluations (need an even count >= 2)")
-    k = x.shape[0]
-
-    def vel(x, t):
-        return flow.run(["velocity"], {"tokens": tokens, "x_t": x, "t": np.full(k, t, np.float32)})[0]
-
     for t, h in euler_grid(evals // 2, schedule):
         t, h = np.float32(t), np.float32(h)
-        xm = x + np.float32(0.5) * h * vel(x, t)
-        x = x + h * vel(xm, t + np.float32(0.5) * h)
+        xm = x + np.float32(0.5) * h * velocity(flow, tokens, x, t)
+        x = x + h * velocity(flow, tokens, xm, t + np.float32(0.5) * h)
     return x
