@@ -8,7 +8,8 @@ use blind::kinematics;
 use blind::models::{ar_head, encoder, encoder_int8, flow_head_int8};
 use blind::predictor::{
     ArModes, ArPredictor, FlowPredictor, InputError, InputIssues, Int8, MAX_CURVATURE,
-    MAX_SPEED_MPS, Precision, Tokens, ar_mode_values, curvature_of_bin, sanitize, speed_of_bin,
+    MAX_SPEED_MPS, Precision, Tokens, ar_mode_values, curvature_of_bin, history_seed, sanitize,
+    speed_of_bin,
 };
 use blind::types::{Distribution, History, Indicator, IntentModel, MAX_K, STEPS, VehicleType};
 
@@ -173,6 +174,52 @@ fn flow_bases_are_zero_then_standard_normal() {
     assert_eq!(x, y);
 }
 
+/// Each history gets bases of its own, a function of the seed and of the history the encoder
+/// sees (after sanitising): one bit of any input field changes them.
+#[test]
+fn flow_bases_follow_the_seed_and_the_sanitised_history() {
+    let h = history();
+    let key = history_seed(7, &h);
+    assert_eq!(key, history_seed(7, &h));
+    let mut changed = vec![history_seed(8, &h)];
+    for i in [0, 11] {
+        let mut g = h;
+        g.speed[i] = f32::from_bits(g.speed[i].to_bits() + 1);
+        changed.push(history_seed(7, &g));
+        let mut g = h;
+        g.curvature[i] = -g.curvature[i] - 1e-6;
+        changed.push(history_seed(7, &g));
+        let mut g = h;
+        g.indicator[i] = Indicator::Right;
+        changed.push(history_seed(7, &g));
+    }
+    let mut g = h;
+    g.vehicle_type = VehicleType::Car;
+    changed.push(history_seed(7, &g));
+    for (n, k) in changed.iter().enumerate() {
+        assert_ne!(*k, key, "change {n}");
+    }
+
+    // The predictor hashes what the encoder sees: a NaN speed and the sample that replaces
+    // it give the same candidates.
+    let mut bad = h;
+    bad.speed[5] = f32::NAN;
+    let (fixed, issues) = sanitize(&bad);
+    assert_eq!(issues.non_finite_speed, 1);
+    let mut f = FlowPredictor::new(7);
+    assert_eq!(
+        bits(&predict(&mut f, &bad, 10)),
+        bits(&predict(&mut f, &fixed, 10))
+    );
+    // Two histories, two sets of bases: candidate 0 (zero base) depends on the history only
+    // through the encoder, the others also through their bases.
+    let (mut xa, mut xb) = ([0.0; 200], [0.0; 200]);
+    FlowPredictor::bases(history_seed(7, &h), &mut xa);
+    FlowPredictor::bases(history_seed(7, &fixed), &mut xb);
+    assert_eq!(xa[..20], xb[..20]);
+    assert!(xa[20..].iter().zip(&xb[20..]).all(|(a, b)| a != b));
+}
+
 /// The base scale multiplies the Gaussian bases exactly (1 gives the default bits), leaves
 /// candidate 0 alone, spreads the others, and is refused outside (0, 4].
 #[test]
@@ -319,7 +366,7 @@ fn int8_predictors_run_the_int8_modules() {
     encoder_int8::run(&mut ea, &ei, &mut eo);
     let tokens: Box<Tokens> = Box::new(eo.tokens);
     let mut bases = [0.0; 200];
-    FlowPredictor::bases(5, &mut bases);
+    FlowPredictor::bases(history_seed(5, &sanitize(&h).0), &mut bases);
     let mut x = [0.0; 200];
     flow_head_int8::sample(
         &mut Box::new(flow_head_int8::Arena::new()),
