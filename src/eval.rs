@@ -118,7 +118,8 @@ pub struct EvalOptions {
     pub stride: usize,
     /// ... and at most this many of them.
     pub limit: Option<usize>,
-    /// The flow sampler's seed.
+    /// The flow sampler's seed (each window's bases come from it and the window's history,
+    /// [`crate::predictor::history_seed`]).
     pub seed: u64,
     /// The standard deviation of the flow sampler's Gaussian bases (1: as trained; see
     /// [`crate::predictor::FlowPredictor::set_base_scale`]).

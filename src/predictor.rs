@@ -452,9 +452,9 @@ impl<B: Build> FlowPredictor<B> {
 ///
 /// Why not one set of bases for every history: nine Gaussian bases in 20 dimensions are a
 /// small sample, and with the same nine for every history the open-loop and AEB results were
-/// those of that one draw. On the NGSIM validation windows, the flow head's minFDE@10 with one
-/// fixed set ranged over 0.45–0.65 m between seeds 0–3 (every 4th window), against 0.47 m with
-/// fresh bases per window.
+/// those of that one draw. On the NGSIM validation windows the flow head's minFDE@10 with one
+/// fixed set ranged over 0.45–0.68 m between seeds 0–7 (MR@10 3.8–8.8 %), and with bases per
+/// history over 0.51–0.52 m (4.7–4.9 %) between seeds 0–3 (`models/training/README.md`).
 pub fn history_seed(seed: u64, h: &History) -> u64 {
     const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
     const PRIME: u64 = 0x0000_0100_0000_01b3;

@@ -57,7 +57,8 @@ struct EvalArgs {
     /// Policy of the table: all, any or w<θ> (e.g. w0.5).
     #[arg(long, default_value = "all")]
     policy: String,
-    /// Seed of the flow sampler's Gaussian bases.
+    /// Seed of the flow sampler's Gaussian bases (each sample draws its own from this seed and
+    /// its history).
     #[arg(long, default_value_t = 0)]
     flow_seed: u64,
     /// Standard deviation of the flow sampler's Gaussian bases, in (0, 4]: 1 is what the head

@@ -47,7 +47,8 @@ pub struct Args {
     /// At most N windows per dataset (after --stride).
     #[arg(long, value_name = "N")]
     limit: Option<usize>,
-    /// Seed of the flow sampler's Gaussian bases.
+    /// Seed of the flow sampler's Gaussian bases (each window draws its own from this seed and
+    /// its history).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Standard deviation of the flow sampler's Gaussian bases, in (0, 4]: 1 is what the head
