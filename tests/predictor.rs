@@ -175,7 +175,7 @@ fn flow_bases_are_zero_then_standard_normal() {
 }
 
 /// Each history gets bases of its own, a function of the seed and of the history the encoder
-/// sees (after sanitising): one bit of any input field changes them.
+/// sees (after sanitising): a change of any one input value changes them.
 #[test]
 fn flow_bases_follow_the_seed_and_the_sanitised_history() {
     let h = history();
