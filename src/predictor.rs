@@ -13,8 +13,8 @@
 //!   (sanitised) history: the output depends only on the history and the seed, and every
 //!   history gets bases of its own (one fixed set of nine bases for every history made the
 //!   quality of a predictor a draw of its seed, see [`history_seed`]), then 10 Euler steps of
-//!   the `flow_head` velocity field at `flow_head::EULER_TIMES` (t_i = 1 − (1 − i/10)², the model's
-//!   `blind.euler_schedule`), scaled by `flow_head::meta::TRAJ_SCALE` to metres. Weights are
+//!   the `flow_head` velocity field at `flow_head::EULER_TIMES` (t_i = 1 − (1 − i/10)², the
+//!   model's `blind.euler_schedule`), scaled by `flow_head::meta::TRAJ_SCALE` to metres. Weights are
 //!   uniform, 1/k. [`FlowPredictor::set_base_scale`] draws the bases from N(0, s²) instead
 //!   (wider candidates; an operating point for downstream users, see `docs/aeb.md`).
 //!

@@ -86,13 +86,17 @@ def main(argv: list[str] | None = None) -> int:
             for i in idx
         ]
         for solver, s in [(solver, s) for solver in solvers for s in schedules]:
-            grid = euler.model_grid({"blind.euler_schedule": s}, n_steps)
+            if solver == "midpoint":
+                def run(tok, base, s=s):
+                    return euler.sample_ort_midpoint(flow, tok, base, n_steps, s)
+            else:
+                grid = euler.model_grid({"blind.euler_schedule": s}, n_steps)
+
+                def run(tok, base, grid=grid):
+                    return euler.sample_ort(flow, tok, base, grid)
             fde1, fde, spread = [], [], []
             for w, i in enumerate(idx):
-                if solver == "midpoint":
-                    x = euler.sample_ort_midpoint(flow, tokens[w], bases[w], n_steps, s)
-                else:
-                    x = euler.sample_ort(flow, tokens[w], bases[w], grid)
+                x = run(tokens[w], bases[w])
                 end = (x * scale)[:, -1]
                 d = np.linalg.norm(end - z["future"][i, -1], axis=-1)
                 fde1.append(d[0])
