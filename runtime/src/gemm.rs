@@ -1037,7 +1037,11 @@ pub(crate) mod avx2 {
         true
     }
 
-    #[inline]
+    // Not inlined: inside the driver's loops LLVM ran out of general registers and rebuilt
+    // the six row pointers from a spilled stride on every step of `k` (14 loads per 12
+    // multiply-adds); on its own the loop keeps them in registers (a 100 × 64 × 256 product
+    // took 29 % less time).
+    #[inline(never)]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile_avx2<const R: usize>(
         rows: &[&[f32]; R],
