@@ -748,6 +748,17 @@ where
     };
     let panel = |p: usize| p.checked_mul(k).and_then(|s| sub(g.panels, s, k));
     let mut p = t.panels.start;
+    // The full panels in one call where the build has the AVX2 tile; the rest (a panel that
+    // `n` cuts short, an epilogue with an activation) below.
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        target_feature = "fma",
+        not(target_feature = "avx512f")
+    ))]
+    {
+        p = avx2::tiles(&rows, g.panels, k, p..panels, &dst(p), out);
+    }
     while p < panels {
         if TWO_PANELS && p + 1 < panels {
             let (Some(panel0), Some(panel1)) = (panel(p), panel(p + 1)) else {
@@ -782,16 +793,6 @@ where
         let Some(panel) = panel(p) else {
             return;
         };
-        #[cfg(all(
-            target_arch = "x86_64",
-            target_feature = "avx2",
-            target_feature = "fma",
-            not(target_feature = "avx512f")
-        ))]
-        if avx2::tile(&rows, panel, &dst(p), out) {
-            p += 1;
-            continue;
-        }
         let mut acc = [[0.0f32; NR]; R];
         let mut k0 = 0;
         while k0 < k {
@@ -1017,85 +1018,97 @@ pub(crate) mod avx2 {
         ]
     }
 
-    /// Runs the tile of `rows` (each as long as the panel) against panel `b` into `out`, as
-    /// [`super::tile_packed`] would, when the panel is full, the epilogue has no activation
-    /// (which [`super::gemm_packed`] applies after the product) and every operand holds what
-    /// the tile reads. `false`, with nothing written, otherwise.
+    /// Runs the tile of `rows` (each `k` long) against the full panels of `p` (panel `q` is
+    /// `panels[q·k..(q + 1)·k]`) into `out`, as [`super::tile_packed`] would, when the epilogue
+    /// has no activation (which [`super::gemm_packed`] applies after the product) and every
+    /// operand holds what the tiles read; `d` is the destination of panel `p.start`. Returns the
+    /// first panel it did not run: `p.start`, with nothing written, when a check fails, and
+    /// never a panel that `n` cuts short.
     #[inline(always)]
-    pub(super) fn tile<const R: usize>(
+    pub(super) fn tiles<const R: usize>(
         rows: &[&[f32]; R],
-        b: &[[f32; NR]],
+        panels: &[[f32; NR]],
+        k: usize,
+        p: core::ops::Range<usize>,
         d: &Dst,
         out: &mut [f32],
-    ) -> bool {
-        if !super::tile_fits(rows, b.len(), d, out.len(), NR) {
-            return false;
+    ) -> usize {
+        let full = p.end.min(d.n / NR);
+        let Some(count) = full.checked_sub(p.start).filter(|&c| c > 0) else {
+            return p.start;
+        };
+        // One check for all of them: the columns of every panel in a row, and the panels.
+        let fits = super::tile_fits(rows, k, d, out.len(), count * NR)
+            && full.checked_mul(k).is_some_and(|e| e <= panels.len());
+        if !fits {
+            return p.start;
         }
         // SAFETY: the build enables AVX2 and FMA (cfg above); every pointer the kernel reads
         // or writes was checked above to lie inside its slice.
-        unsafe { tile_avx2(rows, b, d, out) };
-        true
+        unsafe { tiles_avx2(rows, panels.as_ptr().add(p.start * k), k, count, d, out) };
+        full
     }
 
     // Not inlined: inside the driver's loops LLVM ran out of general registers and rebuilt
     // the six row pointers from a spilled stride on every step of `k` (14 loads per 12
     // multiply-adds); on its own the loop keeps them in registers (a 100 × 64 × 256 product
     // took 29 % less time).
+    /// `count` panels from `b`, the first one's columns at `d.c0`.
     #[inline(never)]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn tile_avx2<const R: usize>(
+    unsafe fn tiles_avx2<const R: usize>(
         rows: &[&[f32]; R],
-        b: &[[f32; NR]],
+        b: *const [f32; NR],
+        k: usize,
+        count: usize,
         d: &Dst,
         out: &mut [f32],
     ) {
-        let mut t0 = [_mm256_setzero_ps(); R];
-        let mut t1 = [_mm256_setzero_ps(); R];
         let a = rows.map(|r| r.as_ptr());
-        for (kk, p) in b.iter().enumerate() {
-            // SAFETY: sixteen floats, eight at 0 and eight at 8.
-            let (v0, v1) = unsafe {
-                (
-                    _mm256_loadu_ps(p.as_ptr()),
-                    _mm256_loadu_ps(p.as_ptr().add(8)),
-                )
-            };
-            for ((x0, x1), ar) in t0.iter_mut().zip(t1.iter_mut()).zip(&a) {
-                // SAFETY: `kk <` the panel's length `≤` the row's length.
-                let x = _mm256_set1_ps(unsafe { *ar.add(kk) });
-                *x0 = _mm256_fmadd_ps(x, v0, *x0);
-                *x1 = _mm256_fmadd_ps(x, v1, *x1);
-            }
-        }
         let ep = d.ep;
         let o = out.as_mut_ptr();
-        for (r, (x0, x1)) in t0.into_iter().zip(t1).enumerate() {
-            let (mut x0, mut x1) = (x0, x1);
-            // SAFETY (all loads and stores below): offsets checked by `tile`.
-            unsafe {
-                if let Some(b) = ep.bias {
-                    let b = b.as_ptr().add(d.c0);
-                    x0 = _mm256_add_ps(x0, _mm256_loadu_ps(b));
-                    x1 = _mm256_add_ps(x1, _mm256_loadu_ps(b.add(8)));
+        for q in 0..count {
+            // SAFETY (every access below): offsets checked by `tiles`.
+            let panel = unsafe { b.add(q * k) };
+            let c0 = d.c0 + q * NR;
+            let mut t0 = [_mm256_setzero_ps(); R];
+            let mut t1 = [_mm256_setzero_ps(); R];
+            for kk in 0..k {
+                let p = unsafe { panel.add(kk) }.cast::<f32>();
+                let (v0, v1) = unsafe { (_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))) };
+                for ((x0, x1), ar) in t0.iter_mut().zip(t1.iter_mut()).zip(&a) {
+                    let x = _mm256_set1_ps(unsafe { *ar.add(kk) });
+                    *x0 = _mm256_fmadd_ps(x, v0, *x0);
+                    *x1 = _mm256_fmadd_ps(x, v1, *x1);
                 }
-                if let Some(res) = ep.residual {
-                    let x = res.as_ptr().add((d.row0 + r) * d.n + d.c0);
-                    x0 = _mm256_add_ps(x0, _mm256_loadu_ps(x));
-                    x1 = _mm256_add_ps(x1, _mm256_loadu_ps(x.add(8)));
+            }
+            for (r, (x0, x1)) in t0.into_iter().zip(t1).enumerate() {
+                let (mut x0, mut x1) = (x0, x1);
+                unsafe {
+                    if let Some(b) = ep.bias {
+                        let b = b.as_ptr().add(c0);
+                        x0 = _mm256_add_ps(x0, _mm256_loadu_ps(b));
+                        x1 = _mm256_add_ps(x1, _mm256_loadu_ps(b.add(8)));
+                    }
+                    if let Some(res) = ep.residual {
+                        let x = res.as_ptr().add((d.row0 + r) * d.n + c0);
+                        x0 = _mm256_add_ps(x0, _mm256_loadu_ps(x));
+                        x1 = _mm256_add_ps(x1, _mm256_loadu_ps(x.add(8)));
+                    }
+                    let dst = o.add(r * d.ldo + c0);
+                    if ep.accumulate {
+                        x0 = _mm256_add_ps(x0, _mm256_loadu_ps(dst));
+                        x1 = _mm256_add_ps(x1, _mm256_loadu_ps(dst.add(8)));
+                    }
+                    _mm256_storeu_ps(dst, x0);
+                    _mm256_storeu_ps(dst.add(8), x1);
                 }
-                let dst = o.add(r * d.ldo + d.c0);
-                if ep.accumulate {
-                    x0 = _mm256_add_ps(x0, _mm256_loadu_ps(dst));
-                    x1 = _mm256_add_ps(x1, _mm256_loadu_ps(dst.add(8)));
-                }
-                _mm256_storeu_ps(dst, x0);
-                _mm256_storeu_ps(dst.add(8), x1);
             }
         }
     }
 }
 
-/// Whether a one-function tile (`wide::tile2`, `avx2::tile`) of `R` rows and `w` columns can
+/// Whether a one-function tile (`wide::tile2`, `avx2::tiles`) of `R` rows and `w` columns can
 /// run at `d`: every row holds `k` values, the epilogue has no activation, the columns lie
 /// inside `n`, and the bias, the output and the residual hold what the tile reads and writes.
 #[cfg(any(
