@@ -270,6 +270,16 @@ pub fn attention(
             causal,
             softcap,
         };
+        #[cfg(all(
+            target_arch = "x86_64",
+            target_feature = "avx2",
+            target_feature = "fma",
+            not(target_feature = "avx512f")
+        ))]
+        if mixed_tails(&args) {
+            heads_mixed_tails(&args, [k, v], [kl, vl], out, ol);
+            return;
+        }
         each_head(&d, [k, v], [kl, vl], |head| {
             head_fused(&head, &args, kt, out, ol)
         });
@@ -311,24 +321,34 @@ fn each_head<'a>(
     }
     for b in 0..d.batch {
         for h in 0..d.q_heads {
-            let kvh = h / group;
-            let (Some(kh), Some(vh)) = (k.get(kl.at(b, kvh, 0)..), v.get(vl.at(b, kvh, 0)..))
-            else {
+            let Some(head) = head_at(d, [k, v], [kl, vl], b, h) else {
                 return;
-            };
-            let head = Head {
-                b,
-                h,
-                kh,
-                vh,
-                kl,
-                vl,
             };
             if !f(head) {
                 return;
             }
         }
     }
+}
+
+/// The key and value rows of (batch `b`, query head `h`); `None` when an operand is too short
+/// or `kv_heads` is 0.
+fn head_at<'a>(
+    d: &AttnDims,
+    [k, v]: [&'a [f32]; 2],
+    [kl, vl]: [Layout; 2],
+    b: usize,
+    h: usize,
+) -> Option<Head<'a>> {
+    let kvh = h / d.q_heads.checked_div(d.kv_heads).filter(|&g| g > 0)?;
+    Some(Head {
+        b,
+        h,
+        kh: k.get(kl.at(b, kvh, 0)..)?,
+        vh: v.get(vl.at(b, kvh, 0)..)?,
+        kl,
+        vl,
+    })
 }
 
 /// One query row at a time with scalar dot products (the previous kernel): for a scratch of
@@ -736,6 +756,127 @@ fn head_lanes<const L: usize>(
     true
 }
 
+/// Whether [`heads_mixed_tails`] runs the call (AVX2 builds): unmasked heads of 16-wide rows
+/// with at most [`wide::MIXED_MAX`] keys whose last block of queries has one to three (longer
+/// tails, from [`wide::LANES_MIN_TAIL`] on, take a lanes block of their own): the tails of
+/// several heads then share one lanes block (the flow head's self-attention: ten queries per
+/// head, two in the tail, four heads' tails in one block instead of four blocks of eight
+/// lanes, six of them recomputing queries of the full block).
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    target_feature = "fma",
+    not(target_feature = "avx512f")
+))]
+fn mixed_tails(a: &FusedArgs) -> bool {
+    let d = a.d;
+    let tail = d.q_len % wide::LANES;
+    matches!(a.mask, Mask::None)
+        && a.causal.is_none()
+        && a.softcap <= 0.0
+        && d.head_dim == NR
+        && d.v_head_dim == NR
+        && d.kv_len > 0
+        && d.kv_len <= wide::MIXED_MAX
+        && matches!(tail, 1..=3)
+        && tail < wide::LANES_MIN_TAIL
+        && d.q_heads > 1
+}
+
+/// Every (batch, head) of a call that [`mixed_tails`] accepts: each head's whole blocks of
+/// queries in lanes ([`head_lanes`]), then the tails of `LANES / tail` heads of one batch
+/// entry together ([`wide::tails_lanes`]: lane `g·tail + i` is query `q_len − tail + i` of
+/// the group's head `g`). Every query sees the operations of [`row_at_a_time`] in their order.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    target_feature = "fma",
+    not(target_feature = "avx512f")
+))]
+fn heads_mixed_tails(
+    a: &FusedArgs,
+    kv: [&[f32]; 2],
+    kvl: [Layout; 2],
+    out: &mut [f32],
+    ol: Layout,
+) {
+    match a.d.q_len % wide::LANES {
+        1 => mixed_tails_of::<1>(a, kv, kvl, out, ol),
+        2 => mixed_tails_of::<2>(a, kv, kvl, out, ol),
+        3 => mixed_tails_of::<3>(a, kv, kvl, out, ol),
+        _ => {}
+    }
+}
+
+/// [`heads_mixed_tails`] for tails of `T` queries.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    target_feature = "fma",
+    not(target_feature = "avx512f")
+))]
+fn mixed_tails_of<const T: usize>(
+    a: &FusedArgs,
+    kv: [&[f32]; 2],
+    kvl: [Layout; 2],
+    out: &mut [f32],
+    ol: Layout,
+) {
+    const L: usize = wide::LANES;
+    const ZERO: [f32; NR] = [0.0; NR];
+    let d = a.d;
+    let n = d.kv_len.min(wide::MIXED_MAX);
+    let per_block = L / T;
+    let full = d.q_len - T;
+    for b in 0..d.batch {
+        let mut h0 = 0;
+        while h0 < d.q_heads {
+            let heads = per_block.min(d.q_heads - h0);
+            // Rows of the unused lanes' heads stay zeros (their results are not stored).
+            let mut keys = [[&ZERO; wide::MIXED_MAX]; L];
+            let mut vals = keys;
+            let mut rows: [&[f32]; L] = [&[]; L];
+            for g in 0..heads {
+                let Some(hd) = head_at(d, kv, kvl, b, h0 + g) else {
+                    return;
+                };
+                if full > 0 && !head_lanes::<L>(&hd, a, full, out, ol, wide::block_lanes) {
+                    return;
+                }
+                for j in 0..n {
+                    let (Some(k), Some(v)) = (
+                        sub(hd.kh, j.wrapping_mul(hd.kl.row), NR).and_then(|x| x.first_chunk()),
+                        sub(hd.vh, j.wrapping_mul(hd.vl.row), NR).and_then(|x| x.first_chunk()),
+                    ) else {
+                        return;
+                    };
+                    keys[g][j] = k;
+                    vals[g][j] = v;
+                }
+                for i in 0..T {
+                    let Some(x) = sub(a.q, a.ql.at(b, h0 + g, full + i), NR) else {
+                        return;
+                    };
+                    rows[g * T + i] = x;
+                }
+            }
+            let mut o = [[0.0f32; NR]; L];
+            let zero = wide::tails_lanes::<T>(&rows, &keys, &vals, n, a.scale, &mut o);
+            for (l, orow) in o.iter().enumerate().take(heads * T) {
+                let Some(dst) = sub_mut(out, ol.at(b, h0 + l / T, full + l % T), NR) else {
+                    return;
+                };
+                if zero & (1 << l) != 0 {
+                    dst.fill(0.0);
+                } else {
+                    dst.copy_from_slice(orow);
+                }
+            }
+            h0 += heads;
+        }
+    }
+}
+
 /// Query rows `i0..i0 + R` of one head; `false` when an operand is too short.
 fn group<const R: usize>(
     hd: &Head,
@@ -1011,6 +1152,107 @@ mod wide {
         u32::from(unsafe { block(rows, keys, vals, scale, o) })
     }
 
+    /// Keys per head that [`tails_lanes`] takes (the flow head's self-attention has ten).
+    pub(super) const MIXED_MAX: usize = NR;
+
+    /// [`block`] with each lane a query of its own head: lane `l` is query row `rows[l]`
+    /// (empty: an unused lane) of head `l / T`, whose first `n ≤ MIXED_MAX` key and value
+    /// rows are `keys[l / T]` and `vals[l / T]`. `o` and the returned mask as [`block_lanes`].
+    #[inline(always)]
+    pub(super) fn tails_lanes<const T: usize>(
+        rows: &[&[f32]; LANES],
+        keys: &[[&[f32; NR]; MIXED_MAX]; LANES],
+        vals: &[[&[f32; NR]; MIXED_MAX]; LANES],
+        n: usize,
+        scale: f32,
+        o: &mut [[f32; NR]; LANES],
+    ) -> u32 {
+        // SAFETY: this module is compiled only when the build enables AVX2 and FMA.
+        u32::from(unsafe { block_mixed::<T>(rows, keys, vals, n.min(MIXED_MAX), scale, o) })
+    }
+
+    /// [`tails_lanes`]: the keys transposed like the queries (lane `l` of `kt[j][c]` is column
+    /// `c` of key `j` of lane `l`'s head), each score `Σ_c kᵀ[c]·qᵀ[c]` from `+0` in ascending
+    /// `c` as in [`block`], its softmax, and `P·V` query by query with its head's value rows.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn block_mixed<const T: usize>(
+        rows: &[&[f32]; LANES],
+        keys: &[[&[f32; NR]; MIXED_MAX]; LANES],
+        vals: &[[&[f32; NR]; MIXED_MAX]; LANES],
+        n: usize,
+        scale: f32,
+        o: &mut [[f32; NR]; LANES],
+    ) -> u8 {
+        let transposed = |r: [&[f32; NR]; LANES]| -> [__m256; NR] {
+            // SAFETY: eight floats of the sixteen of each row.
+            let half = |h: usize| {
+                core::array::from_fn(|i| unsafe { _mm256_loadu_ps(r[i].as_ptr().add(h)) })
+            };
+            let (lo, hi) = (transpose8(half(0)), transpose8(half(8)));
+            core::array::from_fn(|c| if c < 8 { lo[c] } else { hi[c - 8] })
+        };
+        const ZERO: [f32; NR] = [0.0; NR];
+        let qt = transposed(core::array::from_fn(|i| {
+            rows[i].first_chunk().unwrap_or(&ZERO)
+        }));
+        let (sc, zero) = (_mm256_set1_ps(scale), _mm256_setzero_ps());
+        let mut kt = [const { MaybeUninit::<[__m256; NR]>::uninit() }; MIXED_MAX];
+        for (j, ktj) in kt.iter_mut().enumerate().take(n) {
+            ktj.write(transposed(core::array::from_fn(|l| keys[l / T][j])));
+        }
+        // SAFETY: the loop above wrote elements `0..n`.
+        let kt: &[[__m256; NR]] = unsafe { core::slice::from_raw_parts(kt.as_ptr().cast(), n) };
+        let mut scores = [zero; MIXED_MAX];
+        let s = &mut scores[..n];
+        let (s4, s1) = s.as_chunks_mut::<4>();
+        let (k4, k1) = kt.as_chunks::<4>();
+        for (sj, k) in s4.iter_mut().zip(k4) {
+            let mut t = [zero; 4];
+            for (c, &q) in qt.iter().enumerate() {
+                for (tg, kg) in t.iter_mut().zip(k) {
+                    *tg = _mm256_fmadd_ps(kg[c], q, *tg);
+                }
+            }
+            for (sg, tg) in sj.iter_mut().zip(t) {
+                *sg = _mm256_add_ps(_mm256_mul_ps(tg, sc), zero);
+            }
+        }
+        for (sj, k) in s1.iter_mut().zip(k1) {
+            let mut t = zero;
+            for (c, &q) in qt.iter().enumerate() {
+                t = _mm256_fmadd_ps(k[c], q, t);
+            }
+            *sj = _mm256_add_ps(_mm256_mul_ps(t, sc), zero);
+        }
+        let zero_rows = softmax(s);
+        let p: &[[f32; LANES]] =
+            // SAFETY: `__m256` is eight `f32`, with at least their alignment.
+            unsafe { core::slice::from_raw_parts(s.as_ptr().cast(), s.len()) };
+        for (i, orow) in o.iter_mut().enumerate() {
+            let v = &vals[i / T];
+            let mut acc = [zero; 2];
+            for (pj, vj) in p.iter().zip(v) {
+                let b = _mm256_set1_ps(pj[i]);
+                // SAFETY: eight floats of the sixteen, twice.
+                let (v0, v1) = unsafe {
+                    (
+                        _mm256_loadu_ps(vj.as_ptr()),
+                        _mm256_loadu_ps(vj.as_ptr().add(8)),
+                    )
+                };
+                acc[0] = _mm256_fmadd_ps(b, v0, acc[0]);
+                acc[1] = _mm256_fmadd_ps(b, v1, acc[1]);
+            }
+            // SAFETY: sixteen floats.
+            unsafe {
+                _mm256_storeu_ps(orow.as_mut_ptr(), acc[0]);
+                _mm256_storeu_ps(orow.as_mut_ptr().add(8), acc[1]);
+            }
+        }
+        _mm256_movemask_ps(zero_rows) as u8
+    }
+
     /// [`crate::norm::tree16`]'s pairing on sixteen registers standing for the lanes of the
     /// row layout: `f(l[i], l[i + w])` for `w` = 8, 4, 2, 1, every lane (query) at once.
     #[inline(always)]
@@ -1047,11 +1289,7 @@ mod wide {
         };
         let (lo, hi) = (transpose8(half(0)), transpose8(half(8)));
         let qt: [__m256; NR] = core::array::from_fn(|c| if c < 8 { lo[c] } else { hi[c - 8] });
-        let (sc, zero, ninf) = (
-            _mm256_set1_ps(scale),
-            _mm256_setzero_ps(),
-            _mm256_set1_ps(f32::NEG_INFINITY),
-        );
+        let (sc, zero) = (_mm256_set1_ps(scale), _mm256_setzero_ps());
         // Scores, scaled as in the row layout (`s·scale + 0`); only the first `n` are written
         // and read. Four keys at a time, their sums advancing together: one key's 16 dependent
         // multiply-adds, issued alone, leave the FMA units idle most of their latency.
@@ -1080,48 +1318,7 @@ mod wide {
         // `T`.
         let s: &mut [__m256] =
             unsafe { core::slice::from_raw_parts_mut(scores.as_mut_ptr().cast(), n) };
-        // The maximum: lane `l` of the row layout takes keys `16p + l` in ascending `p` (the
-        // lanes past `n` in the partial panel take −inf), then the lanes fold pairwise.
-        let max_step = |m, x| _mm256_max_ps(m, x);
-        let panels = n.div_ceil(NR);
-        let full = n / NR;
-        let mut m = [ninf; NR];
-        for p in 0..panels {
-            for (l, ml) in m.iter_mut().enumerate() {
-                let j = p * NR + l;
-                *ml = max_step(*ml, if j < n { s[j] } else { ninf });
-            }
-        }
-        let mx = fold_pairs(m, max_step);
-        // A row whose maximum is −inf and which holds no NaN is zeros (see `all_excluded`).
-        let mut zero_rows = _mm256_cmp_ps::<_CMP_EQ_OQ>(mx, ninf);
-        if _mm256_movemask_ps(zero_rows) != 0 {
-            for sj in s.iter() {
-                zero_rows = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*sj, *sj), zero_rows);
-            }
-        }
-        // exp(s − max); the sum as the row layout's: lanes over the full panels from +0,
-        // folded pairwise, then the partial panel's keys one by one.
-        // Four keys' exponentials at a time, step by step (independent chains overlap).
-        let (quads, rest) = s.as_chunks_mut::<4>();
-        for q in quads {
-            *q = exp_score_256(q.map(|x| _mm256_sub_ps(x, mx)));
-        }
-        for sj in rest {
-            *sj = exp_score_256([_mm256_sub_ps(*sj, mx)])[0];
-        }
-        let mut lanes = [zero; NR];
-        for (j, sj) in s.iter().enumerate().take(full * NR) {
-            lanes[j % NR] = _mm256_add_ps(lanes[j % NR], *sj);
-        }
-        let mut sum = fold_pairs(lanes, |a, b| _mm256_add_ps(a, b));
-        for sj in s.iter().skip(full * NR) {
-            sum = _mm256_add_ps(sum, *sj);
-        }
-        let inv = _mm256_div_ps(_mm256_set1_ps(1.0), sum);
-        for sj in s.iter_mut() {
-            *sj = _mm256_andnot_ps(zero_rows, _mm256_mul_ps(*sj, inv));
-        }
+        let zero_rows = softmax(s);
         // `o[i] = Σ_j p[j][i] · v[j]` (ascending `j`) in the row layout, four queries at a
         // time: each value row is two vectors, and each query's probability is lane `i` of
         // `s[j]`, broadcast from where `s` lies (one broadcast per two multiply-adds, and no
@@ -1154,6 +1351,64 @@ mod wide {
             }
         }
         _mm256_movemask_ps(zero_rows) as u8
+    }
+
+    /// The softmax of [`block`]'s scores `s` (one register per key, the lanes its queries), in
+    /// place: each lane as [`super::softmax_panels`] computes its row. Returns the lanes whose
+    /// maximum is −inf and which hold no NaN (their rows are zeros).
+    // Always inlined (a `#[target_feature]` function cannot be), so that neither block pays
+    // for a call with its scores spilled around it.
+    #[inline(always)]
+    fn softmax(s: &mut [__m256]) -> __m256 {
+        // SAFETY: this module is compiled only when the build enables AVX2 and FMA.
+        unsafe {
+            let n = s.len();
+            let (zero, ninf) = (_mm256_setzero_ps(), _mm256_set1_ps(f32::NEG_INFINITY));
+            // The maximum: lane `l` of the row layout takes keys `16p + l` in ascending `p` (the
+            // lanes past `n` in the partial panel take −inf), then the lanes fold pairwise.
+            let max_step = |m, x| _mm256_max_ps(m, x);
+            let panels = n.div_ceil(NR);
+            let full = n / NR;
+            let mut m = [ninf; NR];
+            for p in 0..panels {
+                for (l, ml) in m.iter_mut().enumerate() {
+                    let j = p * NR + l;
+                    *ml = max_step(*ml, if j < n { s[j] } else { ninf });
+                }
+            }
+            let mx = fold_pairs(m, max_step);
+            // A row whose maximum is −inf and which holds no NaN is zeros (see `all_excluded`).
+            let mut zero_rows = _mm256_cmp_ps::<_CMP_EQ_OQ>(mx, ninf);
+            if _mm256_movemask_ps(zero_rows) != 0 {
+                for sj in s.iter() {
+                    zero_rows =
+                        _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_UNORD_Q>(*sj, *sj), zero_rows);
+                }
+            }
+            // exp(s − max); the sum as the row layout's: lanes over the full panels from +0,
+            // folded pairwise, then the partial panel's keys one by one.
+            // Four keys' exponentials at a time, step by step (independent chains overlap).
+            let (quads, rest) = s.as_chunks_mut::<4>();
+            for q in quads {
+                *q = exp_score_256(q.map(|x| _mm256_sub_ps(x, mx)));
+            }
+            for sj in rest {
+                *sj = exp_score_256([_mm256_sub_ps(*sj, mx)])[0];
+            }
+            let mut lanes = [zero; NR];
+            for (j, sj) in s.iter().enumerate().take(full * NR) {
+                lanes[j % NR] = _mm256_add_ps(lanes[j % NR], *sj);
+            }
+            let mut sum = fold_pairs(lanes, |a, b| _mm256_add_ps(a, b));
+            for sj in s.iter().skip(full * NR) {
+                sum = _mm256_add_ps(sum, *sj);
+            }
+            let inv = _mm256_div_ps(_mm256_set1_ps(1.0), sum);
+            for sj in s.iter_mut() {
+                *sj = _mm256_andnot_ps(zero_rows, _mm256_mul_ps(*sj, inv));
+            }
+            zero_rows
+        }
     }
 }
 
@@ -1913,6 +2168,47 @@ mod tests {
                     g.to_bits() == o.to_bits() || (g.is_nan() && o.is_nan()),
                     "q_len {q_len}, element {i}"
                 );
+            }
+        }
+    }
+
+    /// Heads whose last block has one to three queries (AVX2 builds run those tails of several
+    /// heads in one lanes block, each lane with its own keys): the bits of the row kernel, for
+    /// head counts that fill the block or leave lanes empty, grouped-query heads, and special
+    /// values in a tail query.
+    #[test]
+    fn short_tails_of_several_heads_match_the_row_kernel() {
+        let mut rng = Rng::new(45);
+        for (b, hq, hk) in [
+            (1, 4, 4),
+            (3, 4, 2),
+            (2, 5, 5),
+            (1, 8, 1),
+            (2, 3, 3),
+            (1, 2, 2),
+        ] {
+            for q_len in [1, 2, 3, 9, 10, 11, 18] {
+                for kv_len in [1, 6, 10, 16] {
+                    let d = dims(b, hq, hk, q_len, kv_len, 16, 16);
+                    let mut q = rng.vec(b * hq * q_len * 16);
+                    let k = rng.vec(b * hk * kv_len * 16);
+                    let v = rng.vec(b * hk * kv_len * 16);
+                    // The last query of head 1 (a tail query) all −inf scores, of head 0 NaN.
+                    let row = |h: usize| ((h * q_len) + q_len - 1) * 16;
+                    q[row(0) + 3] = f32::NAN;
+                    if hq > 1 {
+                        q[row(1)..row(1) + 16].fill(0.0);
+                        q[row(1)] = f32::NEG_INFINITY;
+                    }
+                    let got = run4(&q, &k, &v, d, Mask::None, 0.25, None, 0.0);
+                    let old = run_scratch(&q, &k, &v, d, Mask::None, 0.25, None, 0.0, 64, true);
+                    for (i, (g, o)) in got.iter().zip(&old).enumerate() {
+                        assert!(
+                            g.to_bits() == o.to_bits() || (g.is_nan() && o.is_nan()),
+                            "{d:?}, element {i}: {g:e} vs {o:e}"
+                        );
+                    }
+                }
             }
         }
     }
