@@ -616,7 +616,8 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         // much as a full one (`head_lanes` runs it over the last `LANES` queries when there
         // are that many, recomputing some: the same bits). Below `LANES_MIN_TAIL` queries it
         // goes to the row groups below, unless `TAIL_IN_LANES` and a full block precedes it
-        // (AVX2: the flow head's 10 = 8 + 2).
+        // (AVX2, for the heads that `heads_mixed_tails` does not take: 10 = 8 + 2 queries of a
+        // single head, or with more than 16 keys).
         let tail = d.q_len % wide::LANES;
         first = if tail >= wide::LANES_MIN_TAIL
             || (wide::TAIL_IN_LANES && tail > 0 && d.q_len >= wide::LANES)
@@ -1135,8 +1136,9 @@ mod wide {
     pub(super) const LANES_MIN_TAIL: usize = 4;
 
     /// Whether a shorter tail after a full block runs as an overlapping lanes block rather
-    /// than in the row groups: faster on a Zen 3 core for the flow head's self-attention (ten
-    /// queries and ten keys per head).
+    /// than in the row groups: faster on a Zen 3 core for ten queries and ten keys per head
+    /// (17.0 against 14.9 µs for the flow head's self-attention, before its tails moved to
+    /// [`super::heads_mixed_tails`]).
     pub(super) const TAIL_IN_LANES: bool = true;
 
     /// [`block`] for [`super::head_lanes`].
