@@ -1137,8 +1137,8 @@ mod wide {
 
     /// Whether a shorter tail after a full block runs as an overlapping lanes block rather
     /// than in the row groups: faster on a Zen 3 core for ten queries and ten keys per head
-    /// (17.0 against 14.9 µs for the flow head's self-attention, before its tails moved to
-    /// [`super::heads_mixed_tails`]).
+    /// (the flow head's self-attention took 14.9 µs so and 17.0 µs with its tails in the row
+    /// groups, before its tails moved to [`super::heads_mixed_tails`]).
     pub(super) const TAIL_IN_LANES: bool = true;
 
     /// [`block`] for [`super::head_lanes`].
