@@ -315,10 +315,6 @@ fn each_head<'a>(
     [kl, vl]: [Layout; 2],
     mut f: impl FnMut(Head<'a>) -> bool,
 ) {
-    let group = d.q_heads.checked_div(d.kv_heads).unwrap_or(0);
-    if group == 0 {
-        return;
-    }
     for b in 0..d.batch {
         for h in 0..d.q_heads {
             let Some(head) = head_at(d, [k, v], [kl, vl], b, h) else {
@@ -824,7 +820,6 @@ fn mixed_tails_of<const T: usize>(
     ol: Layout,
 ) {
     const L: usize = wide::LANES;
-    const ZERO: [f32; NR] = [0.0; NR];
     let d = a.d;
     let n = d.kv_len.min(wide::MIXED_MAX);
     let per_block = L / T;
@@ -834,7 +829,7 @@ fn mixed_tails_of<const T: usize>(
         while h0 < d.q_heads {
             let heads = per_block.min(d.q_heads - h0);
             // Rows of the unused lanes' heads stay zeros (their results are not stored).
-            let mut keys = [[&ZERO; wide::MIXED_MAX]; L];
+            let mut keys = [[&wide::ZERO_ROW; wide::MIXED_MAX]; L];
             let mut vals = keys;
             let mut rows: [&[f32]; L] = [&[]; L];
             for g in 0..heads {
@@ -1157,6 +1152,9 @@ mod wide {
     /// Keys per head that [`tails_lanes`] takes (the flow head's self-attention has ten).
     pub(super) const MIXED_MAX: usize = NR;
 
+    /// The row an empty lane reads in [`tails_lanes`].
+    pub(super) const ZERO_ROW: [f32; NR] = [0.0; NR];
+
     /// [`block`] with each lane a query of its own head: lane `l` is query row `rows[l]`
     /// (empty: an unused lane) of head `l / T`, whose first `n ≤ MIXED_MAX` key and value
     /// rows are `keys[l / T]` and `vals[l / T]`. `o` and the returned mask as [`block_lanes`].
@@ -1194,9 +1192,8 @@ mod wide {
             let (lo, hi) = (transpose8(half(0)), transpose8(half(8)));
             core::array::from_fn(|c| if c < 8 { lo[c] } else { hi[c - 8] })
         };
-        const ZERO: [f32; NR] = [0.0; NR];
         let qt = transposed(core::array::from_fn(|i| {
-            rows[i].first_chunk().unwrap_or(&ZERO)
+            rows[i].first_chunk().unwrap_or(&ZERO_ROW)
         }));
         let (sc, zero) = (_mm256_set1_ps(scale), _mm256_setzero_ps());
         let mut kt = [const { MaybeUninit::<[__m256; NR]>::uninit() }; MIXED_MAX];
