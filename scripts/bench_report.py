@@ -308,6 +308,25 @@ def main() -> int:
             f"one case: onnxruntime {spread['onnxruntime']:.2f}, criterion (ours, tract, "
             f"interpreter) {spread['criterion']:.2f}."
         )
+    if rounds > 1 and ort_meta:
+        per_round = []
+        for case, _, label in CASES:
+            got = []
+            for ort_file, root in zip(args.ort, args.criterion):
+                ours = criterion_case(root, case, args.since)
+                theirs = None
+                if ort_file.exists() and ort_file.stat().st_mtime >= args.since:
+                    theirs = json.loads(ort_file.read_text())["cases"].get(case, {})
+                if ours and theirs and theirs.get("median_ns"):
+                    got.append(f"{theirs['median_ns'] / ours[0]:.2f}")
+            if got:
+                per_round.append(f"{label.split(' (')[0]} {' / '.join(got)}")
+        notes.append(
+            "onnxruntime f32 / ours (f32) within each round, the two medians of that round "
+            "(the table's ratio pairs each side's fastest round): "
+            + "; ".join(per_round)
+            + "."
+        )
     if not work:
         notes.append("No work file from the bench (BENCH_WORK_JSON): int8 % peak and Orin n/a.")
     shared = []
