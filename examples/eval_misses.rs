@@ -1,0 +1,139 @@
+//! Where the open-loop misses fall: on the held-out NGSIM windows (as `blind eval` reads
+//! `--data` on the CSV), each method's k = 10 candidates against the true endpoint at 2 s, for
+//! the moving windows (speed now ≥ 2 m/s). A miss is a window whose nearest candidate endpoint
+//! is more than 2 m away; it is called longitudinal when that candidate's error along the ego
+//! x axis is larger than across it; "ahead" when the true endpoint lies more than 1 m ahead
+//! of every candidate's along x (the driver went further than the fastest candidate),
+//! "behind" when more than 1 m behind every one. Per speed band at "now": windows, miss rate,
+//! the shares of the misses that are longitudinal, ahead and behind, and the mean error
+//! along x of candidate 0 (the most probable mode; the flow head's zero-base candidate) over
+//! all the band's windows (negative: short of the true endpoint).
+//!
+//! `cargo run --release --example eval_misses -- [CSV] [flow|ar|ctrv ...]`
+//! (defaults: `../shared/data/ngsim/tracks.csv`, `flow ar`).
+
+use std::path::PathBuf;
+
+use blind::data::Dataset;
+use blind::data::ngsim::{NgsimOptions, Split, default_csv_path};
+use blind::eval::{MOVING_MIN_SPEED, Method};
+use blind::predictor::Precision;
+use blind::types::{Distribution, HISTORY_LEN, STEPS};
+
+const K: usize = 10;
+const MISS_M: f32 = 2.0;
+/// Lower edges of the speed bands (m/s).
+const BANDS: [f32; 4] = [MOVING_MIN_SPEED, 10.0, 20.0, 30.0];
+
+#[derive(Default, Clone, Copy)]
+struct Band {
+    windows: usize,
+    misses: usize,
+    longitudinal: usize,
+    /// Misses whose true endpoint lies more than 1 m ahead of every candidate's, and behind.
+    ahead: usize,
+    behind: usize,
+    /// Sum over the windows of candidate 0's endpoint error along x (m).
+    dx0: f64,
+}
+
+fn main() {
+    let mut csv = default_csv_path();
+    let mut methods = vec![];
+    for a in std::env::args().skip(1) {
+        match a.as_str() {
+            "flow" => methods.push(Method::Flow),
+            "ar" => methods.push(Method::Ar),
+            "ctrv" => methods.push(Method::Ctrv),
+            _ => csv = PathBuf::from(a),
+        }
+    }
+    if methods.is_empty() {
+        methods = vec![Method::Flow, Method::Ar];
+    }
+    let opts = NgsimOptions {
+        split: Split::Val,
+        ..NgsimOptions::default()
+    };
+    let set = Dataset::from_ngsim_csv(&csv, &opts).unwrap_or_else(|e| {
+        eprintln!("error: {}: {e}", csv.display());
+        std::process::exit(1);
+    });
+    let mut dist = Box::new(Distribution::default());
+    for method in methods {
+        let mut model = method.model(Precision::F32, 0);
+        let mut bands = [Band::default(); BANDS.len()];
+        for (i, truth) in set.future.iter().enumerate() {
+            let h = set.history(i);
+            let v = h.speed[HISTORY_LEN - 1];
+            let Some(b) = BANDS.iter().rposition(|&lo| v >= lo) else {
+                continue;
+            };
+            model.predict(&h, K, &mut dist);
+            let end = truth[STEPS - 1];
+            let cands = &dist.trajectories[..dist.len.min(K)];
+            let err = |c: &[[f32; 2]; STEPS]| {
+                let e = c[STEPS - 1];
+                [e[0] - end[0], e[1] - end[1]]
+            };
+            let Some(best) = cands
+                .iter()
+                .map(err)
+                .min_by(|a, b| a[0].hypot(a[1]).total_cmp(&b[0].hypot(b[1])))
+            else {
+                continue;
+            };
+            let band = &mut bands[b];
+            band.windows += 1;
+            band.dx0 += f64::from(err(&cands[0])[0]);
+            if best[0].hypot(best[1]) > MISS_M {
+                band.misses += 1;
+                band.longitudinal += usize::from(best[0].abs() > best[1].abs());
+                let xs = cands.iter().map(|c| c[STEPS - 1][0]);
+                let (lo, hi) = xs.fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), x| {
+                    (l.min(x), h.max(x))
+                });
+                band.ahead += usize::from(end[0] > hi + 1.0);
+                band.behind += usize::from(end[0] < lo - 1.0);
+            }
+        }
+        println!(
+            "{} k = {K}, NGSIM validation, moving windows",
+            method.name()
+        );
+        println!(
+            "  speed now (m/s) | windows | miss rate | longitudinal |   ahead |  behind | dx0 (m)"
+        );
+        let mut all = Band::default();
+        for (i, b) in bands.iter().enumerate() {
+            let hi = BANDS.get(i + 1).map_or("".into(), |h| format!("{h:.0}"));
+            print_band(&format!("{:.0}–{hi}", BANDS[i]), b);
+            all.windows += b.windows;
+            all.misses += b.misses;
+            all.longitudinal += b.longitudinal;
+            all.ahead += b.ahead;
+            all.behind += b.behind;
+            all.dx0 += b.dx0;
+        }
+        print_band("all", &all);
+    }
+}
+
+fn print_band(name: &str, b: &Band) {
+    let pct = |n: usize, d: usize| {
+        if d == 0 {
+            "n/a".to_string()
+        } else {
+            format!("{:.1} %", 100.0 * n as f64 / d as f64)
+        }
+    };
+    println!(
+        "  {name:>15} | {:>7} | {:>9} | {:>12} | {:>7} | {:>7} | {:>7.3}",
+        b.windows,
+        pct(b.misses, b.windows),
+        pct(b.longitudinal, b.misses),
+        pct(b.ahead, b.misses),
+        pct(b.behind, b.misses),
+        b.dx0 / b.windows.max(1) as f64
+    );
+}
