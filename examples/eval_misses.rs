@@ -7,7 +7,9 @@
 //! "behind" when more than 1 m behind every one. Per speed band at "now": windows, miss rate,
 //! the shares of the misses that are longitudinal, ahead and behind, and the mean error
 //! along x of candidate 0 (the most probable mode; the flow head's zero-base candidate) over
-//! all the band's windows (negative: short of the true endpoint).
+//! all the band's windows (negative: short of the true endpoint), and the mean error in path
+//! length at 2 s that the AR head's speed bins alone cause: the true path with each 0.2 s
+//! step's mean speed replaced by its bin's value (what a decode of the true bins would give).
 //!
 //! `cargo run --release --example eval_misses -- [CSV] [flow|ar|ctrv ...]`
 //! (defaults: `../shared/data/ngsim/tracks.csv`, `flow ar`).
@@ -17,8 +19,8 @@ use std::path::PathBuf;
 use blind::data::Dataset;
 use blind::data::ngsim::{NgsimOptions, Split, default_csv_path};
 use blind::eval::{MOVING_MIN_SPEED, Method};
-use blind::predictor::Precision;
-use blind::types::{Distribution, HISTORY_LEN, STEPS};
+use blind::predictor::{Precision, speed_of_bin};
+use blind::types::{Distribution, HISTORY_LEN, STEP_S, STEPS};
 
 const K: usize = 10;
 const MISS_M: f32 = 2.0;
@@ -35,6 +37,25 @@ struct Band {
     behind: usize,
     /// Sum over the windows of candidate 0's endpoint error along x (m).
     dx0: f64,
+    /// Sum over the windows of |path length at 2 s with every step's true speed replaced by
+    /// its AR speed-bin value − the true path length| (m).
+    quant: f64,
+}
+
+/// The path length at 2 s of `truth` against the same path with each 0.2 s step's mean speed
+/// replaced by the value of its AR speed bin ([`speed_of_bin`] of the bin `⌊v / width⌋`).
+fn speed_bin_error(truth: &[[f32; 2]; STEPS]) -> f64 {
+    let width = f64::from(speed_of_bin(2) - speed_of_bin(1));
+    let mut prev = [0.0f32; 2];
+    let mut err = 0.0;
+    for p in truth {
+        let len = f64::from((p[0] - prev[0]).hypot(p[1] - prev[1]));
+        let v = len / f64::from(STEP_S);
+        let q = f64::from(speed_of_bin((v / width).floor() as i64));
+        err += (q - v) * f64::from(STEP_S);
+        prev = *p;
+    }
+    err.abs()
 }
 
 fn main() {
@@ -86,6 +107,7 @@ fn main() {
             let band = &mut bands[b];
             band.windows += 1;
             band.dx0 += f64::from(err(&cands[0])[0]);
+            band.quant += speed_bin_error(truth);
             if best[0].hypot(best[1]) > MISS_M {
                 band.misses += 1;
                 band.longitudinal += usize::from(best[0].abs() > best[1].abs());
@@ -102,7 +124,8 @@ fn main() {
             method.name()
         );
         println!(
-            "  speed now (m/s) | windows | miss rate | longitudinal |   ahead |  behind | dx0 (m)"
+            "  speed now (m/s) | windows | miss rate | longitudinal |   ahead |  behind | dx0 (m) \
+             | bins (m)"
         );
         let mut all = Band::default();
         for (i, b) in bands.iter().enumerate() {
@@ -114,6 +137,7 @@ fn main() {
             all.ahead += b.ahead;
             all.behind += b.behind;
             all.dx0 += b.dx0;
+            all.quant += b.quant;
         }
         print_band("all", &all);
     }
@@ -128,12 +152,13 @@ fn print_band(name: &str, b: &Band) {
         }
     };
     println!(
-        "  {name:>15} | {:>7} | {:>9} | {:>12} | {:>7} | {:>7} | {:>7.3}",
+        "  {name:>15} | {:>7} | {:>9} | {:>12} | {:>7} | {:>7} | {:>7.3} | {:>8.3}",
         b.windows,
         pct(b.misses, b.windows),
         pct(b.longitudinal, b.misses),
         pct(b.ahead, b.misses),
         pct(b.behind, b.misses),
-        b.dx0 / b.windows.max(1) as f64
+        b.dx0 / b.windows.max(1) as f64,
+        b.quant / b.windows.max(1) as f64
     );
 }
