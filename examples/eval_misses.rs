@@ -84,6 +84,7 @@ fn main() {
     for method in methods {
         let mut model = method.model(Precision::F32, 0);
         let mut bands = [Band::default(); BANDS.len()];
+        let mut most = 0;
         for (i, truth) in set.future.iter().enumerate() {
             let h = set.history(i);
             let v = h.speed[HISTORY_LEN - 1];
@@ -93,6 +94,7 @@ fn main() {
             model.predict(&h, K, &mut dist);
             let end = truth[STEPS - 1];
             let cands = &dist.trajectories[..dist.len.min(K)];
+            most = most.max(cands.len());
             let err = |c: &[[f32; 2]; STEPS]| {
                 let e = c[STEPS - 1];
                 [e[0] - end[0], e[1] - end[1]]
