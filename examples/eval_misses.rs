@@ -122,7 +122,7 @@ fn main() {
             }
         }
         println!(
-            "{} k = {K}, NGSIM validation, moving windows",
+            "{} k = {K} ({most} candidates), NGSIM validation, moving windows",
             method.name()
         );
         println!(
