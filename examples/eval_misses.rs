@@ -121,8 +121,9 @@ fn main() {
                 band.behind += usize::from(end[0] < lo - 1.0);
             }
         }
+        let plural = if most == 1 { "" } else { "s" };
         println!(
-            "{} k = {K} ({most} candidates), NGSIM validation, moving windows",
+            "{} k = {K} ({most} candidate{plural}), NGSIM validation, moving windows",
             method.name()
         );
         println!(
