@@ -1,15 +1,18 @@
-//! Where the open-loop misses fall: on the held-out NGSIM windows (as `blind eval` reads
-//! `--data` on the CSV), each method's k = 10 candidates against the true endpoint at 2 s, for
-//! the moving windows (speed now ≥ 2 m/s). A miss is a window whose nearest candidate endpoint
-//! is more than 2 m away; it is called longitudinal when that candidate's error along the ego
-//! x axis is larger than across it; "ahead" when the true endpoint lies more than 1 m ahead
-//! of every candidate's along x (the driver went further than the fastest candidate),
-//! "behind" when more than 1 m behind every one. Per speed band at "now": windows, miss rate,
-//! the shares of the misses that are longitudinal, ahead and behind, and the mean error
-//! along x of candidate 0 (the most probable mode; the flow head's zero-base candidate) over
-//! all the band's windows (negative: short of the true endpoint), and the mean error in path
-//! length at 2 s that the AR head's speed bins alone cause: the true path with each 0.2 s
-//! step's mean speed replaced by its bin's value (what a decode of the true bins would give).
+//! Where the open-loop misses fall: each method's k = 10 candidates on the held-out NGSIM
+//! windows (the split `blind eval` reads from the CSV), moving windows only (speed now ≥ 2
+//! m/s), per speed band at "now". A miss is a window whose nearest candidate endpoint at 2 s
+//! is more than 2 m from the true one (the miss rate of `blind eval`). Columns:
+//!
+//! - windows and miss rate;
+//! - longitudinal: the share of the misses whose nearest candidate is off more along the ego
+//!   x axis than across it;
+//! - ahead / behind: the share of the misses whose true endpoint lies more than 1 m ahead of
+//!   (the driver went further than the fastest candidate) or behind every candidate's along x;
+//! - dx0: the mean error along x of candidate 0 (the AR head's most probable mode, the flow
+//!   head's zero-base candidate) over the band's windows, negative when short of the truth;
+//! - bins: the mean error in path length at 2 s that the AR head's speed bins alone cause, the
+//!   true path with each 0.2 s step's mean speed replaced by its bin's value (what decoding
+//!   the true bins would give).
 //!
 //! `cargo run --release --example eval_misses -- [CSV] [flow|ar|ctrv ...]`
 //! (defaults: `../shared/data/ngsim/tracks.csv`, `flow ar`).
