@@ -319,7 +319,9 @@ def main() -> int:
                     theirs = json.loads(ort_file.read_text())["cases"].get(case, {})
                 if ours and theirs and theirs.get("median_ns"):
                     got.append(f"{theirs['median_ns'] / ours[0]:.2f}")
-            if got:
+                else:
+                    got.append("n/a")
+            if any(g != "n/a" for g in got):
                 per_round.append(f"{label.split(' (')[0]} {' / '.join(got)}")
         notes.append(
             "onnxruntime f32 / ours (f32) within each round, the two medians of that round "
