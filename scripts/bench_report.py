@@ -308,8 +308,8 @@ def main() -> int:
             f"one case: onnxruntime {spread['onnxruntime']:.2f}, criterion (ours, tract, "
             f"interpreter) {spread['criterion']:.2f}."
         )
+    per_round = []
     if rounds > 1 and ort_meta:
-        per_round = []
         for case, _, label in CASES:
             got = []
             for ort_file, root in zip(args.ort, args.criterion):
@@ -323,6 +323,7 @@ def main() -> int:
                     got.append("n/a")
             if any(g != "n/a" for g in got):
                 per_round.append(f"{label.split(' (')[0]} {' / '.join(got)}")
+    if per_round:
         notes.append(
             "onnxruntime f32 / ours (f32) within each round, the two medians of that round "
             "(the table's ratio pairs each side's fastest round): "
