@@ -14,8 +14,9 @@
 //!   true path with each 0.2 s step's mean speed replaced by its bin's value (what decoding
 //!   the true bins would give).
 //!
-//! `cargo run --release --example eval_misses -- [CSV] [flow|ar|ctrv ...]`
-//! (defaults: `../shared/data/ngsim/tracks.csv`, `flow ar`).
+//! `cargo run --release --example eval_misses -- [CSV] [flow|ar|ctrv ...]
+//! [--flow-base-scale S]` (defaults: `../shared/data/ngsim/tracks.csv`, `flow ar`, 1: the
+//! flow head's Gaussian bases scaled by `S`, as `blind eval --flow-base-scale`).
 
 use std::path::PathBuf;
 
@@ -64,11 +65,22 @@ fn speed_bin_error(truth: &[[f32; 2]; STEPS]) -> f64 {
 fn main() {
     let mut csv = default_csv_path();
     let mut methods = vec![];
-    for a in std::env::args().skip(1) {
+    let mut scale = 1.0f32;
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
         match a.as_str() {
             "flow" => methods.push(Method::Flow),
             "ar" => methods.push(Method::Ar),
             "ctrv" => methods.push(Method::Ctrv),
+            "--flow-base-scale" => {
+                scale = match args.next().and_then(|v| v.parse().ok()) {
+                    Some(v) => v,
+                    None => {
+                        eprintln!("error: --flow-base-scale needs a number");
+                        std::process::exit(2);
+                    }
+                }
+            }
             _ => csv = PathBuf::from(a),
         }
     }
@@ -85,7 +97,14 @@ fn main() {
     });
     let mut dist = Box::new(Distribution::default());
     for method in methods {
-        let mut model = method.model(Precision::F32, 0);
+        let model = match method {
+            Method::Flow => Precision::F32.flow_scaled(0, scale),
+            m => Some(m.model(Precision::F32, 0)),
+        };
+        let Some(mut model) = model else {
+            eprintln!("error: --flow-base-scale {scale} is out of range");
+            std::process::exit(2);
+        };
         let mut bands = [Band::default(); BANDS.len()];
         let mut most = 0;
         for (i, truth) in set.future.iter().enumerate() {
