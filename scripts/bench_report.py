@@ -310,14 +310,19 @@ def main() -> int:
         )
     per_round = []
     if rounds > 1 and ort_meta:
+        # Each round's onnxruntime cases (None: no results from this run), in round order.
+        ort_by_round = [
+            json.loads(f.read_text())["cases"]
+            if f.exists() and f.stat().st_mtime >= args.since
+            else None
+            for f in args.ort
+        ]
         for case, _, label in CASES:
             got = []
-            for ort_file, root in zip(args.ort, args.criterion):
+            for theirs_all, root in zip(ort_by_round, args.criterion):
                 ours = criterion_case(root, case, args.since)
-                theirs = None
-                if ort_file.exists() and ort_file.stat().st_mtime >= args.since:
-                    theirs = json.loads(ort_file.read_text())["cases"].get(case, {})
-                if ours and theirs and theirs.get("median_ns"):
+                theirs = (theirs_all or {}).get(case, {})
+                if ours and theirs.get("median_ns"):
                     got.append(f"{theirs['median_ns'] / ours[0]:.2f}")
                 else:
                     got.append("n/a")

@@ -1053,7 +1053,7 @@ pub(crate) mod avx2 {
     // Not inlined: inside the driver's loops LLVM ran out of general registers and rebuilt
     // the six row pointers from a spilled stride on every step of `k` (14 loads per 12
     // multiply-adds); on its own the loop keeps them in registers (the BLInD-sized products
-    // of `benches/kernels.rs` take 8–13 % less time).
+    // of `benches/kernels.rs` take 7–13 % less time).
     #[inline(never)]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tiles_avx2<const R: usize>(
