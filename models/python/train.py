@@ -65,6 +65,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                                 epilog="Arrays expected in every .npz: " + ", ".join(dataset.FIELDS))
     p.add_argument("--train", nargs="+", required=True, help=".npz files or directories of them (all used for training)")
     p.add_argument("--val", nargs="+", required=True, help=".npz files or directories; one dataset per file")
+    p.add_argument("--repeat", nargs="+", default=[], metavar="FILE=N",
+                   help="draw the windows of the --train file FILE (a directory: each of its files) N times per epoch (an integer >= 1), e.g. to "
+                        "weigh the real tracks against the synthetic domains; the AR anchors are fit on each window once")
+    p.add_argument("--anchor-data", nargs="+", default=None, metavar="NPZ",
+                   help="fit the --select anchor anchors on these .npz files or directories instead of the --train "
+                        "files, e.g. a continuation on a new synthetic draw that keeps the anchors (and so the modes' "
+                        "meaning) of the run it starts from")
     p.add_argument("--steps", type=int, default=6000, help="optimizer steps (default 6000)")
     p.add_argument("--batch", type=int, default=128, help="windows per step (default 128)")
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
@@ -99,6 +106,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", default="models/training/blind_weights.pt", help="trained weights (for export.py --weights)")
     p.add_argument("--report-dir", default="models/training", help="metrics.json, log.jsonl and curves.png go here")
     args = p.parse_args(argv)
+    repeat: dict[str, int] = {}
+    for item in args.repeat:
+        path, sep, n = item.rpartition("=")
+        if not sep or not path or not n.isdigit() or int(n) < 1:
+            p.error(f"--repeat {item!r}: expected FILE=N with N a whole number >= 1")
+        repeat[os.path.normpath(path)] = int(n)
+    args.repeat_counts = repeat
+    if args.anchor_data is not None and args.select != "anchor":
+        p.error("--anchor-data needs --select anchor")
     if args.select == "anchor" and args.lateral_weight != 1.0:
         p.error("--lateral-weight weighs the decodes' errors; --select anchor does not decode")
     return args
@@ -373,11 +389,22 @@ def main(argv: list[str] | None = None) -> int:
     if len(set(names)) != len(names):  # make validation dataset names unique
         for i, w in enumerate(vals_full):
             w.name = os.path.splitext(os.path.basename(val_files[i]))[0]
-    train = dataset.concat(parts, "train")
-    print("train:", ", ".join(f"{p.name} {len(p)}" for p in parts), f"= {len(train)} windows")
+    counts = {os.path.normpath(f): n for key, n in args.repeat_counts.items() for f in dataset.expand_paths([key])}
+    unknown = sorted(set(counts) - {os.path.normpath(f) for f in train_files})
+    if unknown:
+        raise SystemExit(f"--repeat names files that are not --train files: {', '.join(unknown)}")
+    reps = [counts.get(os.path.normpath(f), 1) for f in train_files]
+    once = dataset.concat(parts, "train")
+    train = dataset.concat([p for p, r in zip(parts, reps) for _ in range(r)], "train") if max(reps) > 1 else once
+    print("train:", ", ".join(f"{p.name} {len(p)}" + (f" x{r}" if r > 1 else "") for p, r in zip(parts, reps)),
+          f"= {len(train)} windows per epoch")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
-    anchors = Anchors.fit(train, bm.MODES, args.seed) if args.select == "anchor" else None
+    anchors = None
+    if args.select == "anchor":
+        fit_on = once if args.anchor_data is None else dataset.concat(
+            [dataset.load(f) for f in dataset.expand_paths(args.anchor_data)], "anchor-data")
+        anchors = Anchors.fit(fit_on, bm.MODES, args.seed)
     if anchors is not None:
         print("anchors (deviation from constant speed, lateral offset at 2 s, m):",
               ", ".join(f"({a['dx_end_m']:+.1f}, {a['y_end_m']:+.1f})" for a in anchors.summary()))
