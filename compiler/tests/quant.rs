@@ -1074,10 +1074,12 @@ fn gptq_lowers_the_output_error_on_its_calibration_set() {
         weights,
         act: ActScheme::Symmetric,
         granularity: Granularity::Tensor,
-        // Every layer int8 but the heads and recurrent inputs: with the first block in f32 the
-        // later layers' GPTQ rounding, each optimal for its own layer, adds up to a larger
-        // output error on this fixture than nearest rounding does.
-        policy: KeepPolicy::roles(KeepRoles::HeadsAndRecurrent),
+        // The shipped default keep policy. Whether GPTQ's rounding, optimal for each layer on
+        // its own, also lowers the encoder's output error depends on the checkpoint and the
+        // layers kept: on the committed weights it does with the first two blocks in f32
+        // (11.2 against 13.0) and not with every layer but the heads int8 (68.8 against 59.3);
+        // stage 3 of the training showed the reverse.
+        policy: KeepPolicy::parse("heads+gru+first:2").unwrap(),
         ..QuantConfig::default()
     };
     let g = optimized(model);

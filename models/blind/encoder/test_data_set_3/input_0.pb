@@ -1,1 +1,2 @@
-BspeedJ0±~Am1€A€	Ai5‚A!X‚AªD‚Að«‚A[æ‚AÔ‚AšQƒA&3ƒAg`ƒA
+BspeedJ0
+	DAÃ·BAËWCA2ðDAåwFA!žFAlGAIAÑRJA¡ÏKA‚ôLA¹µMA
