@@ -297,6 +297,8 @@ def main() -> int:
             + "; ".join(f"{k}: {v}" for k, v in kinds.items())
             + "."
         )
+        for kind, why in sorted(ort_meta.get("int8_skipped", {}).items()):
+            notes.append(f"onnxruntime int8 {kind}: not timed, {why}.")
     else:
         notes.append("onnxruntime: not measured in this run (no venv or bench_ort.py failed).")
     rounds = len(args.criterion)

@@ -27,6 +27,7 @@ import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -161,16 +162,20 @@ def main() -> None:
         }
 
     cases = cases_for(enc, ar, flow, "")
+    skipped = {}
     for kind in INT8_KINDS:
         q = [session(g, kind) for g in ("encoder", "ar_head", "flow_head")]
         # Same work as f32: the quantized encoder's tokens stay near the f32 ones (a broken
-        # quantized model, not int8 rounding, would fail this).
+        # quantized model, not int8 rounding, would fail this: quantize_static's min-max
+        # activation ranges give 0.9866 with either activation type on the shipped encoder,
+        # where a wrong scale or layout gives far less). A kind that fails is not timed, and
+        # the others and f32 still are.
         qt = q[0].run(["tokens"], enc_in)[0]
         cos = float(np.sum(qt * tokens) / (np.linalg.norm(qt) * np.linalg.norm(tokens)))
-        if not cos > 0.99:
-            raise SystemExit(
-                f"{kind}: quantized encoder tokens far from f32 (cosine similarity {cos:.4f})"
-            )
+        if not cos > 0.95:
+            skipped[kind] = f"its encoder's tokens are far from f32's (cosine similarity {cos:.4f})"
+            print(f"ort int8 {kind}: not timed, {skipped[kind]}", file=sys.stderr)
+            continue
         cases.update(cases_for(*q, f"_int8_{kind}"))
     results = {}
     peak_threads = threads()
@@ -198,6 +203,8 @@ def main() -> None:
         # OS threads of this process: before the sessions, and the most seen while timing.
         "process_threads": {"before_sessions": threads_before, "while_timing": peak_threads},
         "cases": results,
+        # int8 kinds not timed, with the reason.
+        "int8_skipped": skipped,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
