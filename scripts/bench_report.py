@@ -122,11 +122,12 @@ def main() -> int:
     ort = {}
     ort_meta = None
     spread = {"onnxruntime": 1.0, "criterion": 1.0}
-    ort_rounds = [
-        json.loads(f.read_text())
+    # Each round's onnxruntime results in round order (None: no results from this run).
+    ort_by_round = [
+        json.loads(f.read_text()) if f.exists() and f.stat().st_mtime >= args.since else None
         for f in args.ort
-        if f.exists() and f.stat().st_mtime >= args.since
     ]
+    ort_rounds = [r for r in ort_by_round if r is not None]
     if ort_rounds:
         ort_meta = ort_rounds[0]
         for meta in ort_rounds:
@@ -312,18 +313,11 @@ def main() -> int:
         )
     per_round = []
     if rounds > 1 and ort_meta:
-        # Each round's onnxruntime cases (None: no results from this run), in round order.
-        ort_by_round = [
-            json.loads(f.read_text())["cases"]
-            if f.exists() and f.stat().st_mtime >= args.since
-            else None
-            for f in args.ort
-        ]
         for case, _, label in CASES:
             got = []
-            for theirs_all, root in zip(ort_by_round, args.criterion):
+            for round_ort, root in zip(ort_by_round, args.criterion):
                 ours = criterion_case(root, case, args.since)
-                theirs = (theirs_all or {}).get(case, {})
+                theirs = (round_ort or {"cases": {}})["cases"].get(case, {})
                 if ours and theirs.get("median_ns"):
                     got.append(f"{theirs['median_ns'] / ours[0]:.2f}")
                 else:
