@@ -1,7 +1,9 @@
 //! Runs one generated model in a loop, for profilers (`perf record`, `valgrind --tool=callgrind`):
 //! `cargo run --release --example profile_models -- flow_head 2000`. Models: `encoder`,
-//! `ar_head`, `flow_head`, and the int8 builds `encoder_int8`, `ar_head_int8`, `flow_head_int8`.
-//! Inputs are golden test set 0 of each graph, as in `benches/models.rs`.
+//! `ar_head`, `flow_head`, and the int8 builds `encoder_int8`, `ar_head_int8`, `flow_head_int8`;
+//! `flow_sample` and `flow_sample_int8` run the flow head's sampler (10 Euler steps) instead of
+//! one `run`. Inputs are golden test set 0 of each graph, as in `benches/models.rs` (the
+//! sampler starts from that set's `x_t`).
 
 use std::path::PathBuf;
 
@@ -50,6 +52,21 @@ macro_rules! run_loop {
             $m::run(&mut a, &$i, &mut o);
         }
         println!("{}", o.$out[0]);
+    }};
+}
+
+/// Runs the sampler of flow module `$m` `$n` times from golden set 0's tokens and `x_t`.
+macro_rules! sample_loop {
+    ($m:ident, $n:expr) => {{
+        let s = golden("flow_head");
+        let mut a = Box::new($m::Arena::new());
+        let mut i = Box::new($m::Inputs::zeroed());
+        flow_inputs!(s, i);
+        let mut out = i.x_t;
+        for _ in 0..$n {
+            $m::sample(&mut a, &i.tokens, &i.x_t, &mut out);
+        }
+        println!("{}", out[0]);
     }};
 }
 
@@ -129,9 +146,12 @@ fn main() {
             },
             velocity
         ),
+        "flow_sample" => sample_loop!(flow_head, n),
+        "flow_sample_int8" => sample_loop!(flow_head_int8, n),
         other => {
             eprintln!(
-                "error: unknown model '{other}' (encoder, ar_head, flow_head, or one of them with _int8)"
+                "error: unknown model '{other}' (encoder, ar_head, flow_head, flow_sample, or one \
+                 of them with _int8)"
             );
             std::process::exit(2);
         }

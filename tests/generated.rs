@@ -166,9 +166,10 @@ fn metadata_travels_as_typed_consts() {
     assert_eq!(blind::predictor::speed_of_bin(63), 39.6875);
 }
 
-/// `sample` (the token-only part hoisted out of the Euler loop) gives bit for bit what ten
-/// `run`s of the whole graph give at its grid's times and steps, and matches the reference
-/// interpreter's Euler loop over the ONNX graph.
+/// `sample` (the token-only part hoisted out of the Euler loop, the time-only part run once per
+/// step for all candidates) gives bit for bit what ten `run`s of the whole graph give at its
+/// grid's times and steps (each running the time part per candidate), and matches the
+/// reference interpreter's Euler loop over the ONNX graph.
 #[test]
 fn flow_sampler_equals_the_euler_loop_over_run() {
     use blind_compiler::interp::Interpreter;
@@ -230,6 +231,8 @@ fn flow_sampler_equals_the_euler_loop_over_run() {
         worst < 1e-4,
         "sample vs interpreter: max abs difference {worst:e}"
     );
-    // The hoisted part is not repeated.
+    // The hoisted part is not repeated, and the time-only part is compiled for one candidate
+    // (`sample` runs it once per step for all of them).
     const { assert!(flow_head::SAMPLE_FLOPS < 10 * flow_head::FLOPS) };
+    const { assert!(flow_head::time::T_SHAPE[0] == 1 && flow_head::time::FLOPS > 0) };
 }

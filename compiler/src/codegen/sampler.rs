@@ -9,6 +9,14 @@
 //! cross-attention keys and values) is the `prelude` module, run once per `sample`; the rest is
 //! the `step` module, run per Euler step. `run` keeps the graph's meaning (one velocity
 //! evaluation: prelude, then step) and its `Inputs` / `Outputs`.
+//!
+//! The step is split once more at `t` when its time-only part (the shipped head's sinusoidal
+//! features and time MLP) computes each candidate's rows from that candidate's time alone (see
+//! [`time_part`]): then that part is the `time` module, compiled for one candidate (`t` shaped
+//! `[1]`). Every candidate of a `sample` step shares the time, so `sample` runs it once per step
+//! and copies its rows to all candidates, where the graph computes it `K` times; `run` (times
+//! per candidate) runs it once per candidate. Rows of every kernel are computed independently
+//! of the row count, so both give the bits the unsplit step gives.
 
 use proc_macro2::TokenStream;
 use quote::quote;
@@ -16,7 +24,8 @@ use quote::quote;
 use super::lower::{ident, lit};
 use super::{Generated, Options, Report, names};
 use crate::error::{Error, Result};
-use crate::ir::{DType, Graph, ValueId};
+use crate::interp::Interpreter;
+use crate::ir::{DType, Graph, Tensor, TensorType, ValueId};
 use crate::passes::{self, hoist};
 
 /// The conditioning input, the state, the time and the velocity of the flow contract.
@@ -186,6 +195,12 @@ pub fn euler_steps(g: &Graph) -> Result<Option<usize>> {
     Ok(Some(steps))
 }
 
+/// `///` lines of `text` (one per line of it).
+fn doc(text: &str) -> TokenStream {
+    let lines = text.lines().map(|l| format!(" {}", l.trim()));
+    quote!(#(#[doc = #lines])*)
+}
+
 fn find(g: &Graph, list: &[ValueId], name: &str) -> Result<proc_macro2::Ident> {
     let v = list
         .iter()
@@ -198,40 +213,134 @@ fn find(g: &Graph, list: &[ValueId], name: &str) -> Result<proc_macro2::Ident> {
     Ok(names::field(g, v, list))
 }
 
+/// The part of a step that depends only on the time, split off by [`time_part`].
+struct TimePart {
+    /// The nodes that read only `t` (and constants), with `t` shaped `[1]`: one candidate's
+    /// time values, the outputs `time_0`, `time_1`, ….
+    one: Graph,
+    /// The rest of the step: its inputs are the step's other inputs, then the time values for
+    /// all candidates (leading dimension `candidates`).
+    step: Graph,
+    /// The leading dimension of `t`.
+    candidates: usize,
+}
+
+/// Splits the step at `t` when the time-only part computes each candidate's rows from that
+/// candidate's time alone, so that one evaluation at `t = [tᵢ]` copied to every candidate is
+/// what the whole step computes when all candidates share the time (as in `sample`): the part
+/// must infer with `t` shaped `[1]` to the same shapes with a leading 1, and the reference
+/// interpreter on distinct times must give each row bit for bit what it gives on that time
+/// alone. `None` when any of that fails (the step then computes the time part itself).
+fn time_part(step: &Graph) -> Result<Option<TimePart>> {
+    let Some(split) = hoist::split(step, &[TIME], "time")? else {
+        return Ok(None);
+    };
+    let batch = &split.prelude;
+    let Some(&t) = batch.inputs.first() else {
+        return Ok(None);
+    };
+    let candidates = match batch.ty(t).map(|ty| ty.shape.as_slice()) {
+        Some(&[k]) if k > 1 => k,
+        _ => return Ok(None),
+    };
+    let mut one = batch.clone();
+    one.values[t].ty = TensorType::new(DType::F32, vec![1]).ok();
+    if passes::infer_and_fold(&mut one).is_err() {
+        return Ok(None);
+    }
+    let rows =
+        batch
+            .outputs
+            .iter()
+            .zip(&one.outputs)
+            .all(|(&b, &o)| match (batch.ty(b), one.ty(o)) {
+                (Some(b), Some(o)) => {
+                    b.dtype == o.dtype
+                        && b.shape.first() == Some(&candidates)
+                        && o.shape.first() == Some(&1)
+                        && b.shape.get(1..) == o.shape.get(1..)
+                        && o.numel() > 0
+                }
+                _ => false,
+            });
+    if !rows || !rows_independent(batch, &one, candidates) {
+        return Ok(None);
+    }
+    Ok(Some(TimePart {
+        one,
+        step: split.step,
+        candidates,
+    }))
+}
+
+/// Whether row `i` of every output of `batch` (`t` shaped `[k]`) is, bit for bit, what `one`
+/// (`t` shaped `[1]`) gives for `t[i]` alone, on `k` distinct times in the reference
+/// interpreter. An evaluation error counts as no.
+fn rows_independent(batch: &Graph, one: &Graph, k: usize) -> bool {
+    let times: Vec<f32> = (0..k).map(|i| (i as f32 + 0.5) / k as f32).collect();
+    let eval = |g: &Graph, t: Vec<f32>| -> Option<Vec<Vec<u8>>> {
+        let n = t.len();
+        let input = Tensor::from_vec(vec![n], t).ok()?;
+        let outs = Interpreter::new(g).ok()?.run(&[input]).ok()?;
+        Some(outs.iter().map(|o| o.data().to_le_bytes()).collect())
+    };
+    let Some(all) = eval(batch, times.clone()) else {
+        return false;
+    };
+    times.iter().enumerate().all(|(i, &t)| {
+        eval(one, vec![t]).is_some_and(|rows| {
+            rows.len() == all.len()
+                && rows.iter().zip(&all).all(|(row, whole)| {
+                    let n = row.len();
+                    whole.len() == n * k && whole.get(i * n..(i + 1) * n) == Some(row.as_slice())
+                })
+        })
+    })
+}
+
 /// Generates the module with the sampler for a flow head (`grid` from [`euler_grid`]). Falls
 /// back to the plain module when nothing depends on the tokens alone.
 pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> {
     let steps = grid.steps();
-    let Some(split) = hoist::split(g, &[TOKENS])? else {
+    let Some(split) = hoist::split(g, &[TOKENS], "hoisted")? else {
         return super::generate(g, &Options::new(module));
     };
-    let pre = super::generate(&split.prelude, &Options::new(module))?;
+    let time = time_part(&split.step)?;
+    let (p, s) = (
+        &split.prelude,
+        time.as_ref().map_or(&split.step, |tp| &tp.step),
+    );
+    let pre = super::generate(p, &Options::new(module))?;
     let step_module = format!("{module}_step");
-    let step = super::generate(&split.step, &Options::new(&step_module))?;
+    let step = super::generate(s, &Options::new(&step_module))?;
+    let time_module = format!("{module}_time");
+    let time_gen = match &time {
+        Some(tp) => Some(super::generate(&tp.one, &Options::new(&time_module))?),
+        None => None,
+    };
 
-    let (p, s) = (&split.prelude, &split.step);
     let hoisted: Vec<TokenStream> = (0..split.hoisted)
         .map(|k| {
             let f = ident(&format!("hoisted_{k}"));
             quote!(arena.step_inputs.#f = arena.hoisted.#f;)
         })
         .collect();
-    let tokens = find(p, &p.inputs, TOKENS)?;
-    let x_t = find(s, &s.inputs, STATE)?;
-    let t = find(s, &s.inputs, TIME)?;
+    let tokens = find(g, &g.inputs, TOKENS)?;
+    let x_t = find(g, &g.inputs, STATE)?;
+    let t = find(g, &g.inputs, TIME)?;
+    let step_x = find(s, &s.inputs, STATE)?;
     let velocity = find(s, &s.outputs, VELOCITY)?;
-    let numel = |g: &Graph, v: ValueId| g.ty(v).map_or(0, |t| t.numel());
-    let x_id = s
-        .inputs
-        .iter()
-        .copied()
-        .find(|&i| s.values[i].name == STATE);
-    let t_id = s.inputs.iter().copied().find(|&i| s.values[i].name == TIME);
-    let tok_id = p.inputs.first().copied();
+    let numel = |g: &Graph, list: &[ValueId], name: &str| {
+        list.iter()
+            .copied()
+            .find(|&i| g.values[i].name == name)
+            .and_then(|v| g.ty(v))
+            .map_or(0, |t| t.numel())
+    };
     let (nx, nt, ntok) = (
-        lit(x_id.map_or(0, |v| numel(s, v))),
-        lit(t_id.map_or(0, |v| numel(s, v))),
-        lit(tok_id.map_or(0, |v| numel(p, v))),
+        lit(numel(g, &g.inputs, STATE)),
+        lit(numel(g, &g.inputs, TIME)),
+        lit(numel(g, &g.inputs, TOKENS)),
     );
     let steps_l = lit(steps);
     let steps_u64 = proc_macro2::Literal::u64_suffixed(steps as u64);
@@ -243,22 +352,114 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
             .find(|&i| g.values[i].name == name)
             .map(|v| ident(&format!("{}_SHAPE", names::upper(&g.values[v].name))))
     };
-    let shapes: Vec<TokenStream> = [
+    let mut shapes: Vec<TokenStream> = [
         shape_of(s, &s.inputs, STATE),
-        shape_of(s, &s.inputs, TIME),
         shape_of(s, &s.outputs, VELOCITY),
     ]
     .into_iter()
     .flatten()
     .map(|c| quote!(pub use step::#c;))
     .collect();
+    // With a time part the step has no input `t`: its shape is the graph's.
+    match (&time, shape_of(g, &g.inputs, TIME)) {
+        (None, Some(c)) => shapes.insert(1, quote!(pub use step::#c;)),
+        (Some(_), Some(c)) => {
+            let dims = g
+                .inputs
+                .iter()
+                .copied()
+                .find(|&i| g.values[i].name == TIME)
+                .and_then(|v| g.ty(v))
+                .map_or(Vec::new(), |t| t.shape.clone());
+            let rank = lit(dims.len());
+            let dims = dims.into_iter().map(lit);
+            shapes.insert(
+                1,
+                quote! {
+                    /// Shape of input `t`.
+                    pub const #c: [usize; #rank] = [#(#dims),*];
+                },
+            );
+        }
+        (_, None) => {}
+    }
     let tok_shape = shape_of(p, &p.inputs, TOKENS).map(|c| quote!(pub use prelude::#c;));
+
+    // What the Euler loop and `run` do with the time: write it into the step's input, or run
+    // the time part once per time and copy its rows to the candidates.
+    let (time_arena, time_arena_new, run_time, step_time, time_flops, time_i8, time_weights) =
+        match &time {
+            None => {
+                let st = find(s, &s.inputs, TIME)?;
+                (
+                    quote!(),
+                    quote!(),
+                    quote!(arena.step_inputs.#st = inputs.#t;),
+                    quote!(arena.step_inputs.#st = [t; #nt];),
+                    quote!(0),
+                    0,
+                    quote!(),
+                )
+            }
+            Some(tp) => {
+                let one = &tp.one;
+                let tt = find(one, &one.inputs, TIME)?;
+                let mut rows = Vec::new();
+                let mut fill = Vec::new();
+                for &o in &one.outputs {
+                    let name = &one.values[o].name;
+                    let of = find(one, &one.outputs, name)?;
+                    let sf = find(s, &s.inputs, name)?;
+                    let n = lit(one.ty(o).map_or(0, |t| t.numel()));
+                    rows.push(quote! {
+                        if let Some(row) = arena.step_inputs.#sf.chunks_exact_mut(#n).nth(k) {
+                            row.copy_from_slice(&arena.time_outputs.#of);
+                        }
+                    });
+                    fill.push(quote! {
+                        for row in arena.step_inputs.#sf.chunks_exact_mut(#n) {
+                            row.copy_from_slice(&arena.time_outputs.#of);
+                        }
+                    });
+                }
+                let k_u64 = proc_macro2::Literal::u64_suffixed(tp.candidates as u64);
+                (
+                    quote! {
+                        time_inputs: time::Inputs,
+                        time: time::Arena,
+                        time_outputs: time::Outputs,
+                    },
+                    quote! {
+                        time_inputs: time::Inputs::zeroed(),
+                        time: time::Arena::new(),
+                        time_outputs: time::Outputs::zeroed(),
+                    },
+                    quote! {
+                        for (k, &t) in inputs.#t.iter().enumerate() {
+                            arena.time_inputs.#tt = [t];
+                            time::run(&mut arena.time, &arena.time_inputs, &mut arena.time_outputs);
+                            #(#rows)*
+                        }
+                    },
+                    quote! {
+                        arena.time_inputs.#tt = [t];
+                        time::run(&mut arena.time, &arena.time_inputs, &mut arena.time_outputs);
+                        #(#fill)*
+                    },
+                    quote!(#k_u64 * time::FLOPS),
+                    passes::int8_ops(one),
+                    quote!(+ time::WEIGHT_BYTES),
+                )
+            }
+        };
 
     // The integer share of `FLOPS` and `SAMPLE_FLOPS` (as in the parts; 0 for f32 modules).
     let (pre_i8, step_i8) = (passes::int8_ops(p), passes::int8_ops(s));
+    let k = time.as_ref().map_or(0, |tp| tp.candidates as u64);
     let int8_ops = {
-        let run_i8 = proc_macro2::Literal::u64_unsuffixed(pre_i8 + step_i8);
-        let sample_i8 = proc_macro2::Literal::u64_unsuffixed(pre_i8 + steps as u64 * step_i8);
+        let run_i8 = proc_macro2::Literal::u64_unsuffixed(pre_i8 + step_i8 + k * time_i8);
+        let sample_i8 =
+            proc_macro2::Literal::u64_unsuffixed(pre_i8 + steps as u64 * (step_i8 + time_i8));
         quote! {
             /// The part of `FLOPS` done in int8 GEMMs (integer multiply-adds, counted 2 each).
             pub const INT8_OPS: u64 = #run_i8;
@@ -267,6 +468,37 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
             pub const SAMPLE_INT8_OPS: u64 = #sample_i8;
         }
     };
+    let (sample_flops, parts_doc) = if time.is_some() {
+        (
+            quote!(prelude::FLOPS + #steps_u64 * (time::FLOPS + step::FLOPS)),
+            "the prelude once, the time part and the\nstep per Euler step",
+        )
+    } else {
+        (
+            quote!(prelude::FLOPS + #steps_u64 * step::FLOPS),
+            "the prelude once, the step per Euler step",
+        )
+    };
+    let sample_flops_doc = doc(&format!(
+        "Floating-point operations per `sample`: {parts_doc}."
+    ));
+    let (flops_doc, sample_doc) = if time.is_some() {
+        (
+            "Floating-point operations per `run` (prelude, the time part per candidate, step).",
+            "Integrates every candidate from `bases` (`x` at `t = 0`) to `t = 1` in\n\
+             [`EULER_STEPS`] Euler steps, `x += EULER_DT[i] · velocity(x, EULER_TIMES[i])`, and\n\
+             writes the result to `out`. The token-only part runs once, the time-only part once\n\
+             per step for all candidates.",
+        )
+    } else {
+        (
+            "Floating-point operations per `run` (prelude and one step).",
+            "Integrates every candidate from `bases` (`x` at `t = 0`) to `t = 1` in\n\
+             [`EULER_STEPS`] Euler steps, `x += EULER_DT[i] · velocity(x, EULER_TIMES[i])`, and\n\
+             writes the result to `out`. The token-only part runs once.",
+        )
+    };
+    let (flops_doc, sample_doc) = (doc(flops_doc), doc(sample_doc));
     let wrapper = quote! {
         pub use step::{meta, Outputs};
         #(#shapes)*
@@ -281,18 +513,18 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
         /// The size of step `i` of [`sample`] (the steps add up to 1).
         pub const EULER_DT: [f32; #steps_l] = [#(#dts),*];
 
-        /// Bytes of the static arena `run` and `sample` work in (both parts' arenas and the
-        /// hoisted values).
+        /// Bytes of the static arena `run` and `sample` work in (every part's arena and the
+        /// values passed between them).
         pub const ARENA_BYTES: usize = core::mem::size_of::<Arena>();
 
-        /// Bytes of the packed weights (in read-only memory), both parts.
-        pub const WEIGHT_BYTES: usize = prelude::WEIGHT_BYTES + step::WEIGHT_BYTES;
+        /// Bytes of the packed weights (in read-only memory), every part.
+        pub const WEIGHT_BYTES: usize = prelude::WEIGHT_BYTES + step::WEIGHT_BYTES #time_weights;
 
-        /// Floating-point operations per `run` (prelude and one step).
-        pub const FLOPS: u64 = prelude::FLOPS + step::FLOPS;
+        #flops_doc
+        pub const FLOPS: u64 = prelude::FLOPS + #time_flops + step::FLOPS;
 
-        /// Floating-point operations per `sample`: the prelude once, the step per Euler step.
-        pub const SAMPLE_FLOPS: u64 = prelude::FLOPS + #steps_u64 * step::FLOPS;
+        #sample_flops_doc
+        pub const SAMPLE_FLOPS: u64 = #sample_flops;
 
         #int8_ops
 
@@ -322,6 +554,7 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
             tokens: prelude::Inputs,
             prelude: prelude::Arena,
             hoisted: prelude::Outputs,
+            #time_arena
             step_inputs: step::Inputs,
             step: step::Arena,
             step_outputs: step::Outputs,
@@ -334,6 +567,7 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
                     tokens: prelude::Inputs::zeroed(),
                     prelude: prelude::Arena::new(),
                     hoisted: prelude::Outputs::zeroed(),
+                    #time_arena_new
                     step_inputs: step::Inputs::zeroed(),
                     step: step::Arena::new(),
                     step_outputs: step::Outputs::zeroed(),
@@ -357,25 +591,23 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
         /// One velocity evaluation, as the graph defines it.
         pub fn run(arena: &mut Arena, inputs: &Inputs, outputs: &mut Outputs) {
             run_prelude(arena, &inputs.#tokens);
-            arena.step_inputs.#x_t = inputs.#x_t;
-            arena.step_inputs.#t = inputs.#t;
+            arena.step_inputs.#step_x = inputs.#x_t;
+            #run_time
             step::run(&mut arena.step, &arena.step_inputs, outputs);
         }
 
-        /// Integrates every candidate from `bases` (`x` at `t = 0`) to `t = 1` in
-        /// [`EULER_STEPS`] Euler steps, `x += EULER_DT[i] · velocity(x, EULER_TIMES[i])`, and
-        /// writes the result to `out`. The token-only part runs once.
+        #sample_doc
         pub fn sample(arena: &mut Arena, tokens: &[f32; #ntok], bases: &[f32; #nx], out: &mut [f32; #nx]) {
             run_prelude(arena, tokens);
-            arena.step_inputs.#x_t = *bases;
+            arena.step_inputs.#step_x = *bases;
             for (&t, &dt) in EULER_TIMES.iter().zip(EULER_DT.iter()) {
-                arena.step_inputs.#t = [t; #nt];
+                #step_time
                 step::run(&mut arena.step, &arena.step_inputs, &mut arena.step_outputs);
-                for (x, v) in arena.step_inputs.#x_t.iter_mut().zip(arena.step_outputs.#velocity.iter()) {
+                for (x, v) in arena.step_inputs.#step_x.iter_mut().zip(arena.step_outputs.#velocity.iter()) {
                     *x += dt * *v;
                 }
             }
-            *out = arena.step_inputs.#x_t;
+            *out = arena.step_inputs.#step_x;
         }
     };
     let file: syn::File = syn::parse2(wrapper).map_err(|e| Error::Model {
@@ -386,13 +618,27 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
     let file_name = std::path::Path::new(&g.source)
         .file_name()
         .map_or_else(|| g.source.clone(), |f| f.to_string_lossy().into_owned());
+    let parts = if time.is_some() {
+        "the token-only part (`prelude`) once, the time-only\n\
+         // part (`time`) once per step for every candidate and the rest (`step`) per step."
+    } else {
+        "the token-only part (`prelude`) once and the rest (`step`) per step."
+    };
+    let time_source = time_gen.as_ref().map_or(String::new(), |t| {
+        format!(
+            "/// The part of the graph that depends only on the time, for one candidate.\n\
+             pub mod time {{\n{}\n}}\n\n",
+            t.source
+        )
+    });
     let source = format!(
         "// @generated by blind-compiler {} from {file_name} (opset {}). Do not edit.\n\
          // Module `{module}`: a rectified-flow head. `run` evaluates the velocity once; `sample`\n\
-         // runs {steps} Euler steps, the token-only part (`prelude`) once and the rest (`step`) per step.\n\n\
+         // runs {steps} Euler steps, {parts}\n\n\
          {body}\n\
          /// The part of the graph that depends only on the tokens.\n\
          pub mod prelude {{\n{}\n}}\n\n\
+         {time_source}\
          /// The part of the graph run per Euler step.\n\
          pub mod step {{\n{}\n}}\n",
         env!("CARGO_PKG_VERSION"),
@@ -401,22 +647,32 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
         step.source,
     );
     let (a, b) = (&pre.report, &step.report);
+    let zero = Report::default();
+    let c = time_gen.as_ref().map_or(&zero, |t| &t.report);
     let report = Report {
-        arena_bytes: a.arena_bytes + b.arena_bytes,
-        arena_lower_bound_bytes: a.arena_lower_bound_bytes + b.arena_lower_bound_bytes,
-        arena_naive_bytes: a.arena_naive_bytes + b.arena_naive_bytes,
-        weight_bytes: a.weight_bytes + b.weight_bytes,
-        weight_payload_bytes: a.weight_payload_bytes + b.weight_payload_bytes,
-        parameter_bytes: a.parameter_bytes + b.parameter_bytes,
-        flops: a.flops + b.flops,
-        kernel_calls: a.kernel_calls + b.kernel_calls,
+        arena_bytes: a.arena_bytes + b.arena_bytes + c.arena_bytes,
+        arena_lower_bound_bytes: a.arena_lower_bound_bytes
+            + b.arena_lower_bound_bytes
+            + c.arena_lower_bound_bytes,
+        arena_naive_bytes: a.arena_naive_bytes + b.arena_naive_bytes + c.arena_naive_bytes,
+        weight_bytes: a.weight_bytes + b.weight_bytes + c.weight_bytes,
+        weight_payload_bytes: a.weight_payload_bytes
+            + b.weight_payload_bytes
+            + c.weight_payload_bytes,
+        parameter_bytes: a.parameter_bytes + b.parameter_bytes + c.parameter_bytes,
+        flops: a.flops + b.flops + k * c.flops,
+        kernel_calls: a.kernel_calls + b.kernel_calls + c.kernel_calls,
         lines: source.lines().count(),
         sampler: Some(grid.to_string()),
     };
+    let mut extra_files = vec![(Generated::weights_file(&step_module), step.weights)];
+    if let Some(t) = time_gen {
+        extra_files.push((Generated::weights_file(&time_module), t.weights));
+    }
     Ok(Generated {
         source,
         weights: pre.weights,
-        extra_files: vec![(Generated::weights_file(&step_module), step.weights)],
+        extra_files,
         report,
     })
 }
@@ -424,6 +680,65 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ops::Op;
+
+    /// `velocity = x_t + f(t)` over 4 candidates, `f` = `sin`, or with `mix` a cumulative sum
+    /// over the candidates (each row reads the earlier rows' times).
+    fn step_graph(mix: bool) -> Graph {
+        let mut g = Graph::default();
+        let f = |d: Vec<usize>| TensorType::new(DType::F32, d).ok();
+        let x = g.add_value(STATE.into(), f(vec![4]));
+        let t = g.add_value(TIME.into(), f(vec![4]));
+        g.inputs = vec![x, t];
+        let v = if mix {
+            let axis = g.add_value("axis".into(), TensorType::new(DType::I64, vec![]).ok());
+            g.values[axis].konst = Some(std::sync::Arc::new(Tensor::scalar(0i64)));
+            let op = crate::ops::cumsum::CumSum {
+                exclusive: false,
+                reverse: false,
+            };
+            g.push_node("mix", Op::CumSum(op), vec![Some(t), Some(axis)], 1)[0]
+        } else {
+            g.push_node("sin", Op::Sin(crate::ops::sin::Sin), vec![Some(t)], 1)[0]
+        };
+        let y = g.push_node(
+            "add",
+            Op::Add(crate::ops::add::Add),
+            vec![Some(x), Some(v)],
+            1,
+        )[0];
+        g.values[y].name = VELOCITY.into();
+        g.outputs = vec![y];
+        passes::simplify(&mut g).unwrap();
+        g
+    }
+
+    #[test]
+    fn a_row_wise_time_part_runs_for_one_candidate() {
+        let tp = time_part(&step_graph(false)).unwrap().unwrap();
+        assert_eq!(tp.candidates, 4);
+        let shape = |g: &Graph, v: ValueId| g.ty(v).unwrap().shape.clone();
+        assert_eq!(shape(&tp.one, tp.one.inputs[0]), [1]);
+        assert_eq!(shape(&tp.one, tp.one.outputs[0]), [1]);
+        assert_eq!(tp.one.values[tp.one.outputs[0]].name, "time_0");
+        let inputs: Vec<&str> = tp
+            .step
+            .inputs
+            .iter()
+            .map(|&i| tp.step.values[i].name.as_str())
+            .collect();
+        assert_eq!(inputs, [STATE, "time_0"]);
+        assert_eq!(shape(&tp.step, tp.step.inputs[1]), [4]);
+    }
+
+    #[test]
+    fn a_time_part_that_mixes_candidates_stays_in_the_step() {
+        // Shapes infer at t = [1] as at t = [4]; only the evaluation shows that row i reads
+        // the times of rows 0..i.
+        let g = step_graph(true);
+        assert!(hoist::split(&g, &[TIME], "time").unwrap().is_some());
+        assert!(time_part(&g).unwrap().is_none());
+    }
 
     #[test]
     fn schedules_parse() {

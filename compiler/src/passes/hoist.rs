@@ -4,7 +4,8 @@
 //! prelude once and the step per evaluation.
 //!
 //! The values where the two parts meet (the prelude's outputs, the step's extra inputs) are
-//! renamed `hoisted_0`, `hoisted_1`, … in the order the step first reads them.
+//! renamed `<prefix>_0`, `<prefix>_1`, … (the flow sampler's token part: `hoisted_0`, …) in the
+//! order the step first reads them.
 
 use crate::error::{Error, Result};
 use crate::ir::{Graph, ValueId};
@@ -20,10 +21,11 @@ pub struct Split {
     pub hoisted: usize,
 }
 
-/// Splits `g` (simplified, nodes in execution order) at the inputs named `fixed`. Returns
-/// `None` when nothing but the inputs themselves would be hoisted, or when a step node or a
-/// graph output reads a fixed input itself (the step would lose that input).
-pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
+/// Splits `g` (simplified, nodes in execution order) at the inputs named `fixed`, naming the
+/// values where the parts meet `<prefix>_<k>`. Returns `None` when nothing but the inputs
+/// themselves would be hoisted, or when a step node or a graph output reads a fixed input
+/// itself (the step would lose that input).
+pub fn split(g: &Graph, fixed: &[&str], prefix: &str) -> Result<Option<Split>> {
     let mut invariant = vec![false; g.values.len()];
     for name in fixed {
         let v = g
@@ -110,7 +112,7 @@ pub fn split(g: &Graph, fixed: &[&str]) -> Result<Option<Split>> {
         .collect();
     for (k, &v) in hoisted.iter().enumerate() {
         for part in [&mut prelude, &mut step] {
-            part.values[v].name = format!("hoisted_{k}");
+            part.values[v].name = format!("{prefix}_{k}");
         }
     }
     // Each part keeps only the constants it reads.
@@ -150,7 +152,7 @@ mod tests {
 
     #[test]
     fn splits_at_the_fixed_input() {
-        let s = split(&graph(false), &["a"]).unwrap().unwrap();
+        let s = split(&graph(false), &["a"], "hoisted").unwrap().unwrap();
         assert_eq!(s.hoisted, 1);
         let names = |g: &Graph, ids: &[ValueId]| -> Vec<String> {
             ids.iter().map(|&v| g.values[v].name.clone()).collect()
@@ -165,14 +167,17 @@ mod tests {
     #[test]
     fn no_split_when_the_step_reads_the_fixed_input_itself() {
         // Without the check the step would lose its input `a` and still read it.
-        assert!(split(&graph(true), &["a"]).unwrap().is_none());
+        assert!(split(&graph(true), &["a"], "hoisted").unwrap().is_none());
         // Nothing to hoist: `b`'s only reader also reads `sin(a)`.
-        assert!(split(&graph(false), &["b"]).unwrap().is_none());
+        assert!(split(&graph(false), &["b"], "hoisted").unwrap().is_none());
     }
 
     #[test]
     fn an_unknown_input_is_an_error() {
-        let e = split(&graph(false), &["c"]).err().unwrap().to_string();
+        let e = split(&graph(false), &["c"], "hoisted")
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("no input 'c'"), "{e}");
     }
 }
