@@ -66,6 +66,9 @@ pub struct Built {
     pub module: String,
     pub source_path: PathBuf,
     pub weights_path: PathBuf,
+    /// The other files the source includes (a flow head's `<module>_step.weights.bin` and
+    /// `<module>_time.weights.bin`), in the order written.
+    pub extra_paths: Vec<PathBuf>,
     pub report: Report,
 }
 
@@ -211,7 +214,8 @@ pub fn generate(g: &crate::ir::Graph, module: &str) -> Result<Generated> {
     }
 }
 
-/// Writes `<module>.rs` and `<module>.weights.bin` into `dir` (only when they change).
+/// Writes `<module>.rs`, `<module>.weights.bin` and the module's further files into `dir`
+/// (each only when it changes).
 pub fn write(dir: &Path, module: &str, generated: &Generated) -> Result<Built> {
     std::fs::create_dir_all(dir).map_err(|source| Error::Io {
         path: dir.to_path_buf(),
@@ -221,13 +225,17 @@ pub fn write(dir: &Path, module: &str, generated: &Generated) -> Result<Built> {
     let weights_path = dir.join(Generated::weights_file(module));
     write_if_changed(&source_path, generated.source.as_bytes())?;
     write_if_changed(&weights_path, &generated.weights)?;
+    let mut extra_paths = Vec::with_capacity(generated.extra_files.len());
     for (name, bytes) in &generated.extra_files {
-        write_if_changed(&dir.join(name), bytes)?;
+        let path = dir.join(name);
+        write_if_changed(&path, bytes)?;
+        extra_paths.push(path);
     }
     Ok(Built {
         module: module.to_string(),
         source_path,
         weights_path,
+        extra_paths,
         report: generated.report.clone(),
     })
 }

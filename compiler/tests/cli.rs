@@ -152,18 +152,39 @@ fn a_closed_stdout_ends_quietly() {
     );
 }
 
-/// `compile` of a flow head names its sampler's time grid (the model's `blind.euler_schedule`).
+/// `compile` of a flow head names its sampler's time grid (the model's `blind.euler_schedule`)
+/// and every file it wrote: the module includes the step's and the time part's weights too.
 #[test]
 fn compile_reports_the_flow_sampler_grid() {
     let out = std::env::temp_dir().join(format!("blindc-cli-sampler-{}", std::process::id()));
     let dir = out.to_string_lossy().into_owned();
     let (code, text) = blindc(&["compile", "models/blind/flow_head.onnx", "-o", &dir]);
+    let mut written: Vec<String> = std::fs::read_dir(&out)
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    written.sort();
     let _ = std::fs::remove_dir_all(&out);
     assert_eq!(code, 0, "{text}");
     assert!(
         text.contains("  sampler     10 Euler steps at t = 0, 0.19, 0.36, …, 0.99"),
         "{text}"
     );
+    assert_eq!(
+        written,
+        [
+            "flow_head.rs",
+            "flow_head.weights.bin",
+            "flow_head_step.weights.bin",
+            "flow_head_time.weights.bin"
+        ]
+    );
+    for f in &written {
+        assert!(text.contains(f.as_str()), "{f} missing from: {text}");
+    }
     let (code, text) = blindc(&["compile", "models/blind/encoder.onnx", "-o", &dir]);
     let _ = std::fs::remove_dir_all(&out);
     assert_eq!(code, 0, "{text}");

@@ -76,7 +76,8 @@ enum Cmd {
         #[command(flatten)]
         shapes: ShapeArgs,
     },
-    /// Generate the Rust module for a model: `<module>.rs` and `<module>.weights.bin`.
+    /// Generate the Rust module for a model: `<module>.rs` and `<module>.weights.bin` (a flow
+    /// head also `<module>_step.weights.bin` and `<module>_time.weights.bin`).
     Compile {
         /// ONNX model files.
         #[arg(required = true)]
@@ -738,11 +739,15 @@ fn compile(
         };
         let built = builder::write(out, &module, &generated)?;
         let r = &built.report;
+        let files: Vec<String> = std::iter::once(&built.weights_path)
+            .chain(&built.extra_paths)
+            .map(|p| p.display().to_string())
+            .collect();
         say!(
             "{} -> {} + {} in {:.2} s",
             model.display(),
             built.source_path.display(),
-            built.weights_path.display(),
+            files.join(" + "),
             start.elapsed().as_secs_f64()
         );
         say!(
