@@ -6,7 +6,7 @@
 //! | [`import`] | `ModelProto` → [`ir::Graph`]: names resolved, attributes parsed into typed ops, input shapes pinned |
 //! | [`ir`] | tensors, values, nodes: the one currency between stages |
 //! | [`ops`] | one file per op: attributes, shape rule, reference evaluation |
-//! | [`passes`] | shape inference with constant folding, dead-node and identity elimination |
+//! | [`passes`] | shape inference with constant folding, dead-node and identity elimination, fusion rewrites, hoisting (splitting a graph at some of its inputs) |
 //! | [`quant`] | int8 post-training quantisation: calibration, `Linear → QLinear` |
 //! | [`interp`] | the reference interpreter: the oracle for every later stage |
 //! | [`codegen`] | lowering to `blind-runtime` calls, memory plan, weight blob, module emission |
