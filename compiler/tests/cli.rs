@@ -173,6 +173,10 @@ fn compile_reports_the_flow_sampler_grid() {
         text.contains("  sampler     10 Euler steps at t = 0, 0.19, 0.36, …, 0.99"),
         "{text}"
     );
+    assert!(
+        text.contains("  sample      262.86 MFLOP: prelude 1.22 once, time 0.017 (one candidate) + step 26.15 per Euler step"),
+        "{text}"
+    );
     assert_eq!(
         written,
         [

@@ -770,6 +770,20 @@ fn compile(
         if let Some(s) = &r.sampler {
             say!("  sampler     {s}");
         }
+        if let Some(f) = &r.sample_flops {
+            let m = |x: u64| x as f64 / 1e6;
+            let time = if f.time > 0 {
+                format!("time {:.3} (one candidate) + ", m(f.time))
+            } else {
+                String::new()
+            };
+            say!(
+                "  sample      {:.2} MFLOP: prelude {:.2} once, {time}step {:.2} per Euler step",
+                m(f.total()),
+                m(f.prelude),
+                m(f.step)
+            );
+        }
     }
     Ok(true)
 }

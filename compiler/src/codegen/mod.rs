@@ -61,6 +61,31 @@ pub struct Report {
     pub lines: usize,
     /// For a flow head: its sampler's Euler steps, in words.
     pub sampler: Option<String>,
+    /// For a flow head: the work of one `sample`, part by part.
+    pub sample_flops: Option<SampleFlops>,
+}
+
+/// Floating-point operations of a flow head's `sample` (a multiply-add counts 2).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SampleFlops {
+    /// The token-only part, once per `sample`.
+    pub prelude: u64,
+    /// The time-only part for one candidate, once per Euler step (0 when the step computes it).
+    pub time: u64,
+    /// The rest, once per Euler step.
+    pub step: u64,
+    /// Euler steps.
+    pub steps: u64,
+}
+
+impl SampleFlops {
+    /// The whole `sample`: `prelude + steps · (time + step)`.
+    pub fn total(&self) -> u64 {
+        self.prelude.saturating_add(
+            self.steps
+                .saturating_mul(self.time.saturating_add(self.step)),
+        )
+    }
 }
 
 /// A generated module.
@@ -231,6 +256,7 @@ pub fn generate(g: &Graph, opts: &Options) -> Result<Generated> {
         kernel_calls,
         lines: source.lines().count(),
         sampler: None,
+        sample_flops: None,
     };
     Ok(Generated {
         source,

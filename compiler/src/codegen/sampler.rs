@@ -22,7 +22,7 @@ use proc_macro2::TokenStream;
 use quote::quote;
 
 use super::lower::{ident, lit};
-use super::{Generated, Options, Report, names};
+use super::{Generated, Options, Report, SampleFlops, names};
 use crate::error::{Error, Result};
 use crate::interp::Interpreter;
 use crate::ir::{DType, Graph, Tensor, TensorType, ValueId};
@@ -664,6 +664,12 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
         kernel_calls: a.kernel_calls + b.kernel_calls + c.kernel_calls,
         lines: source.lines().count(),
         sampler: Some(grid.to_string()),
+        sample_flops: Some(SampleFlops {
+            prelude: a.flops,
+            time: c.flops,
+            step: b.flops,
+            steps: steps as u64,
+        }),
     };
     let mut extra_files = vec![(Generated::weights_file(&step_module), step.weights)];
     if let Some(t) = time_gen {
