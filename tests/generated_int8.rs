@@ -186,6 +186,12 @@ fn int8_modules_are_the_quantized_graphs() {
     // The FLOP counts the benches report are the quantised graphs' own.
     assert_eq!(encoder_int8::FLOPS, passes::flops(&quantized("encoder")));
     assert_eq!(ar_head_int8::FLOPS, passes::flops(&quantized("ar_head")));
+    // The flow head's `run` is its three parts, the time part once per candidate.
+    assert_eq!(
+        flow_head_int8::FLOPS,
+        passes::flops(&quantized("flow_head"))
+    );
+    const { assert!(flow_head_int8::time::T_SHAPE[0] == 1) };
     const { assert!(encoder_int8::INT8_OPS > encoder_int8::FLOPS / 2) };
     const { assert!(flow_head_int8::SAMPLE_INT8_OPS < flow_head_int8::SAMPLE_FLOPS) };
     // Every module has the const; the f32 ones, and an int8 one with no int8 layer, say 0.
