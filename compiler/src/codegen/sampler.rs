@@ -11,9 +11,10 @@
 //! evaluation: prelude, then step) and its `Inputs` / `Outputs`.
 //!
 //! The step is split once more at `t` when its time-only part (the shipped head's sinusoidal
-//! features and time MLP) computes each candidate's rows from that candidate's time alone (see
-//! [`time_part`]): then that part is the `time` module, compiled for one candidate (`t` shaped
-//! `[1]`). Every candidate of a `sample` step shares the time, so `sample` runs it once per step
+//! features and time MLP) computes each candidate's rows from that candidate's time alone: the
+//! part infers with `t` shaped `[1]` to its shapes with a leading 1, and the reference
+//! interpreter on distinct times gives each row bit for bit what it gives on that time alone.
+//! Then that part is the `time` module, compiled for one candidate (`t` shaped `[1]`). Every candidate of a `sample` step shares the time, so `sample` runs it once per step
 //! and copies its rows to all candidates, where the graph computes it `K` times; `run` (times
 //! per candidate) runs it once per candidate. Rows of every kernel are computed independently
 //! of the row count, so both give the bits the unsplit step gives.
