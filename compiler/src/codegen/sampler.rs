@@ -162,20 +162,13 @@ pub fn euler_steps(g: &Graph) -> Result<Option<usize>> {
         .filter(|&s| (1..=1000).contains(&s))
         .ok_or_else(|| bad("not a step count in 1..=1000".into()))?;
     let input = |name: &str| {
-        g.inputs
-            .iter()
-            .copied()
-            .find(|&i| g.values[i].name == name)
+        named(g, &g.inputs, name)
             .and_then(|i| g.ty(i).cloned())
             .ok_or_else(|| bad(format!("the graph has no input '{name}'")))
     };
     let (x, t) = (input(STATE)?, input(TIME)?);
     input(TOKENS)?;
-    let v = g
-        .outputs
-        .iter()
-        .copied()
-        .find(|&o| g.values[o].name == VELOCITY)
+    let v = named(g, &g.outputs, VELOCITY)
         .and_then(|o| g.ty(o).cloned())
         .ok_or_else(|| bad(format!("the graph has no output '{VELOCITY}'")))?;
     if g.inputs.len() != 3 || g.outputs.len() != 1 {
@@ -202,15 +195,21 @@ fn doc(text: &str) -> TokenStream {
     quote!(#(#[doc = #lines])*)
 }
 
+/// The value of `list` (graph inputs or outputs) named `name`.
+fn named(g: &Graph, list: &[ValueId], name: &str) -> Option<ValueId> {
+    list.iter().copied().find(|&i| g.values[i].name == name)
+}
+
+/// The type of the value of `list` named `name`.
+fn ty_named<'g>(g: &'g Graph, list: &[ValueId], name: &str) -> Option<&'g TensorType> {
+    named(g, list, name).and_then(|v| g.ty(v))
+}
+
 fn find(g: &Graph, list: &[ValueId], name: &str) -> Result<proc_macro2::Ident> {
-    let v = list
-        .iter()
-        .copied()
-        .find(|&i| g.values[i].name == name)
-        .ok_or_else(|| Error::Model {
-            model: g.source.clone(),
-            msg: format!("flow sampler: no value '{name}' after hoisting (a compiler bug)"),
-        })?;
+    let v = named(g, list, name).ok_or_else(|| Error::Model {
+        model: g.source.clone(),
+        msg: format!("flow sampler: no value '{name}' after hoisting (a compiler bug)"),
+    })?;
     Ok(names::field(g, v, list))
 }
 
@@ -279,17 +278,20 @@ fn time_part(step: &Graph) -> Result<Option<TimePart>> {
 /// interpreter. An evaluation error counts as no.
 fn rows_independent(batch: &Graph, one: &Graph, k: usize) -> bool {
     let times: Vec<f32> = (0..k).map(|i| (i as f32 + 0.5) / k as f32).collect();
-    let eval = |g: &Graph, t: Vec<f32>| -> Option<Vec<Vec<u8>>> {
+    let eval = |interp: &Interpreter, t: Vec<f32>| -> Option<Vec<Vec<u8>>> {
         let n = t.len();
         let input = Tensor::from_vec(vec![n], t).ok()?;
-        let outs = Interpreter::new(g).ok()?.run(&[input]).ok()?;
+        let outs = interp.run(&[input]).ok()?;
         Some(outs.iter().map(|o| o.data().to_le_bytes()).collect())
     };
-    let Some(all) = eval(batch, times.clone()) else {
+    let (Ok(batch), Ok(one)) = (Interpreter::new(batch), Interpreter::new(one)) else {
+        return false;
+    };
+    let Some(all) = eval(&batch, times.clone()) else {
         return false;
     };
     times.iter().enumerate().all(|(i, &t)| {
-        eval(one, vec![t]).is_some_and(|rows| {
+        eval(&one, vec![t]).is_some_and(|rows| {
             rows.len() == all.len()
                 && rows.iter().zip(&all).all(|(row, whole)| {
                     let n = row.len();
@@ -331,13 +333,8 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
     let t = find(g, &g.inputs, TIME)?;
     let step_x = find(s, &s.inputs, STATE)?;
     let velocity = find(s, &s.outputs, VELOCITY)?;
-    let numel = |g: &Graph, list: &[ValueId], name: &str| {
-        list.iter()
-            .copied()
-            .find(|&i| g.values[i].name == name)
-            .and_then(|v| g.ty(v))
-            .map_or(0, |t| t.numel())
-    };
+    let numel =
+        |g: &Graph, list: &[ValueId], name: &str| ty_named(g, list, name).map_or(0, |t| t.numel());
     let (nx, nt, ntok) = (
         lit(numel(g, &g.inputs, STATE)),
         lit(numel(g, &g.inputs, TIME)),
@@ -348,10 +345,7 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
     let times = grid.times.iter().map(|&t| super::lower::f32_lit(t));
     let dts = grid.dts.iter().map(|&d| super::lower::f32_lit(d));
     let shape_of = |g: &Graph, list: &[ValueId], name: &str| {
-        list.iter()
-            .copied()
-            .find(|&i| g.values[i].name == name)
-            .map(|v| ident(&format!("{}_SHAPE", names::upper(&g.values[v].name))))
+        named(g, list, name).map(|v| ident(&format!("{}_SHAPE", names::upper(&g.values[v].name))))
     };
     let mut shapes: Vec<TokenStream> = [
         shape_of(s, &s.inputs, STATE),
@@ -365,13 +359,7 @@ pub fn generate(g: &Graph, module: &str, grid: &EulerGrid) -> Result<Generated> 
     match (&time, shape_of(g, &g.inputs, TIME)) {
         (None, Some(c)) => shapes.insert(1, quote!(pub use step::#c;)),
         (Some(_), Some(c)) => {
-            let dims = g
-                .inputs
-                .iter()
-                .copied()
-                .find(|&i| g.values[i].name == TIME)
-                .and_then(|v| g.ty(v))
-                .map_or(Vec::new(), |t| t.shape.clone());
+            let dims = ty_named(g, &g.inputs, TIME).map_or(Vec::new(), |t| t.shape.clone());
             let rank = lit(dims.len());
             let dims = dims.into_iter().map(lit);
             shapes.insert(
