@@ -19,6 +19,8 @@ import torch
 import blind_model as bm
 
 FIELDS = ("speed", "curvature", "indicator", "vehicle_type", "future", "future_speed", "future_curvature")
+# Windows' tensors, in field order
+ARRAYS = ("speed", "curvature", "indicator", "vehicle_type", "future", "speed_bin", "curvature_bin", "curvature_bin_mirror")
 
 
 @dataclass
@@ -31,6 +33,9 @@ class Windows:
     future: torch.Tensor  # f32 [N,10,2]
     speed_bin: torch.Tensor  # i64 [N,10]
     curvature_bin: torch.Tensor  # i64 [N,10]
+    # the bins of the negated future curvature: `mirror` needs them, and 255 - bin is not
+    # always that bin (a curvature on a bin edge, 0 among them, belongs to the bin above it)
+    curvature_bin_mirror: torch.Tensor  # i64 [N,10]
 
     def __len__(self) -> int:
         return int(self.speed.shape[0])
@@ -38,7 +43,27 @@ class Windows:
     def take(self, idx: torch.Tensor) -> "Windows":
         return Windows(
             self.name,
-            *(getattr(self, f)[idx] for f in ("speed", "curvature", "indicator", "vehicle_type", "future", "speed_bin", "curvature_bin")),
+            *(getattr(self, f)[idx] for f in ARRAYS),
+        )
+
+    def mirror(self, rows: torch.Tensor) -> "Windows":
+        """These windows with the rows where `rows` (bool [N]) is true mirrored left to right:
+        curvature negated, left and right indicators swapped, the future's lateral coordinate
+        negated, and the curvature bins those of the negated curvature."""
+        r = rows.unsqueeze(1)
+        swapped = torch.where(self.indicator == 1, 2, torch.where(self.indicator == 2, 1, self.indicator))
+        future = self.future.clone()
+        future[rows, :, 1] = -future[rows, :, 1]
+        return Windows(
+            self.name,
+            self.speed,
+            torch.where(r, -self.curvature, self.curvature),
+            torch.where(r, swapped, self.indicator),
+            self.vehicle_type,
+            future,
+            self.speed_bin,
+            torch.where(r, self.curvature_bin_mirror, self.curvature_bin),
+            torch.where(r, self.curvature_bin, self.curvature_bin_mirror),
         )
 
 
@@ -74,11 +99,12 @@ def load(path: str) -> Windows:
         future=torch.from_numpy(a["future"].astype(np.float32)),
         speed_bin=torch.from_numpy(bm.speed_to_bin(a["future_speed"])),
         curvature_bin=torch.from_numpy(bm.curvature_to_bin(a["future_curvature"])),
+        curvature_bin_mirror=torch.from_numpy(bm.curvature_to_bin(-a["future_curvature"])),
     )
 
 
 def concat(parts: list[Windows], name: str) -> Windows:
     return Windows(
         name,
-        *(torch.cat([getattr(p, f) for p in parts]) for f in ("speed", "curvature", "indicator", "vehicle_type", "future", "speed_bin", "curvature_bin")),
+        *(torch.cat([getattr(p, f) for p in parts]) for f in ARRAYS),
     )

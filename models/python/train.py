@@ -68,6 +68,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--repeat", nargs="+", default=[], metavar="FILE=N",
                    help="draw the windows of the --train file FILE (a directory: each of its files) N times per epoch (an integer >= 1), e.g. to "
                         "weigh the real tracks against the synthetic domains; the AR anchors are fit on each window once")
+    p.add_argument("--mirror", nargs="+", default=[], metavar="FILE",
+                   help="--train files (or directories of them) whose windows are mirrored left to right, each time "
+                        "one is drawn with probability 1/2: curvature and the future's lateral coordinate negated, "
+                        "left and right indicators swapped (for data without left/right asymmetries of its own, "
+                        "e.g. the NGSIM tracks; the synthetic roundabouts turn one way)")
     p.add_argument("--anchor-data", nargs="+", default=None, metavar="NPZ",
                    help="fit the --select anchor anchors on these .npz files or directories instead of the --train "
                         "files, e.g. a continuation on a new synthetic draw that keeps the anchors (and so the modes' "
@@ -394,9 +399,17 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         raise SystemExit(f"--repeat names files that are not --train files: {', '.join(unknown)}")
     reps = [counts.get(os.path.normpath(f), 1) for f in train_files]
+    mirror_files = {os.path.normpath(f) for f in dataset.expand_paths(args.mirror)}
+    unknown = sorted(mirror_files - {os.path.normpath(f) for f in train_files})
+    if unknown:
+        raise SystemExit(f"--mirror names files that are not --train files: {', '.join(unknown)}")
     once = dataset.concat(parts, "train")
     train = dataset.concat([p for p, r in zip(parts, reps) for _ in range(r)], "train") if max(reps) > 1 else once
-    print("train:", ", ".join(f"{p.name} {len(p)}" + (f" x{r}" if r > 1 else "") for p, r in zip(parts, reps)),
+    mirrorable = torch.cat([torch.full((len(p),), os.path.normpath(f) in mirror_files)
+                            for f, p, r in zip(train_files, parts, reps) for _ in range(r)])
+    print("train:", ", ".join(f"{p.name} {len(p)}" + (f" x{r}" if r > 1 else "")
+                              + (" (mirrored at random)" if os.path.normpath(f) in mirror_files else "")
+                              for f, p, r in zip(train_files, parts, reps)),
           f"= {len(train)} windows per epoch")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
@@ -445,7 +458,10 @@ def main(argv: list[str] | None = None) -> int:
     while step < args.steps:
         if pos + args.batch > len(train):
             perm, pos = torch.randperm(len(train), generator=data_gen), 0
-        b = train.take(perm[pos : pos + args.batch])
+        idx = perm[pos : pos + args.batch]
+        b = train.take(idx)
+        if mirror_files:
+            b = b.mirror(mirrorable[idx] & (torch.rand(len(idx), generator=data_gen) < 0.5))
         pos += args.batch
         loss, stats, best = losses(enc, ar, flow, b, args, noise_gen, anchors)
         opt.zero_grad(set_to_none=True)
