@@ -33,7 +33,7 @@
 //! features) is held in registers over the whole `k` loop, reading one packed row of `B` and `R`
 //! values of `A` per step; fixed-size arrays let LLVM vectorise it for whatever SIMD the build
 //! enables (SSE2, AVX2, AVX-512, NEON). Rows are split into
-//! balanced tiles of at most [`MR`] rows (37 rows at `MR = 10` run as 10 + 9 + 9 + 9). With
+//! balanced tiles of at most [`MR`] rows (37 rows at `MR = 8` run as 8 + 8 + 7 + 7 + 7). With
 //! AVX-512 a tile covers two panels (`R × 2·NR`, the last panel alone when their count is odd):
 //! each value of `A` is then broadcast once for two multiply-adds, which a core with two
 //! 512-bit FMA units needs to keep both busy. A full two-panel tile whose epilogue has no
@@ -71,12 +71,14 @@ const KC_SMALL: usize = 64;
 const MAX_MR: usize = 12;
 
 /// Rows per register tile on this target, chosen from the compile-time target features:
-/// 10 with AVX-512 (32 vector registers of 16 lanes: 20 accumulators for the two-panel tiles of
-/// [`gemm_packed`], 10 elsewhere), 6 with AVX/AVX2 and on
+/// 8 with AVX-512 (32 vector registers of 16 lanes: 16 accumulators for the two-panel tiles of
+/// [`gemm_packed`], 8 elsewhere; at 10 rows LLVM unrolls the two-panel loop by two, hoists its
+/// twenty broadcasts and spills accumulators to the stack on every step, which made the
+/// products 1.5–2.8× slower on an AMD Zen 5 core), 6 with AVX/AVX2 and on
 /// AArch64 NEON (16 ymm: 12 accumulators; 32 q registers: 24), 2 otherwise (SSE2: 8 of 16
 /// xmm registers hold the accumulators).
 pub const MR: usize = if cfg!(target_feature = "avx512f") {
-    10
+    8
 } else if cfg!(any(
     target_feature = "avx2",
     target_feature = "avx",
