@@ -1,2 +1,2 @@
-BspeedJ0
-	DAΓ·BAΛWCA2πDAεwFA!FAlGAIAΡRJA΅ΟKA‚τLAΉµMA
+BspeedJ0δωνA―‘ξAι*οAά{οAψRοA\wοAƒqοAΤFπAM
+ρAiρAωMςAvuςA
