@@ -1490,24 +1490,8 @@ mod wide {
         );
         // Scores, scaled as in the row layout (`s·scale + 0`). Only the first `n` are written
         // and read (zeroing all `FUSED_MAX`, 4 KiB per block, took 2 % of the flow head).
-        // Four keys per step: each key's sum is one chain of sixteen dependent multiply-adds,
-        // and four chains side by side in the program keep both FMA units busy (one at a time
-        // left the core waiting on each chain's latency).
         let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
-        let (quads, rest) = keys[..n].as_chunks::<4>();
-        let (s4, s1) = scores.split_at_mut(quads.len() * 4);
-        for (sj, k) in s4.as_chunks_mut::<4>().0.iter_mut().zip(quads) {
-            let mut t = [zero; 4];
-            for (c, &q) in qt.iter().enumerate() {
-                for (tu, ku) in t.iter_mut().zip(k) {
-                    *tu = _mm512_fmadd_ps(_mm512_set1_ps(ku[c]), q, *tu);
-                }
-            }
-            for (su, tu) in sj.iter_mut().zip(t) {
-                su.write(_mm512_add_ps(_mm512_mul_ps(tu, sc), zero));
-            }
-        }
-        for (sj, k) in s1.iter_mut().zip(rest) {
+        for (sj, k) in scores.iter_mut().zip(&keys[..n]) {
             let mut t = zero;
             for (c, &kc) in k.iter().enumerate() {
                 t = _mm512_fmadd_ps(_mm512_set1_ps(kc), qt[c], t);
