@@ -405,11 +405,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--mirror names files that are not --train files: {', '.join(unknown)}")
     once = dataset.concat(parts, "train")
     train = dataset.concat([p for p, r in zip(parts, reps) for _ in range(r)], "train") if max(reps) > 1 else once
-    mirrorable = torch.cat([torch.full((len(p),), os.path.normpath(f) in mirror_files)
-                            for f, p, r in zip(train_files, parts, reps) for _ in range(r)])
-    print("train:", ", ".join(f"{p.name} {len(p)}" + (f" x{r}" if r > 1 else "")
-                              + (" (mirrored at random)" if os.path.normpath(f) in mirror_files else "")
-                              for f, p, r in zip(train_files, parts, reps)),
+    mirrored = [os.path.normpath(f) in mirror_files for f in train_files]
+    mirrorable = torch.cat([torch.full((len(p),), m) for p, r, m in zip(parts, reps, mirrored) for _ in range(r)])
+    print("train:", ", ".join(f"{p.name} {len(p)}" + (f" x{r}" if r > 1 else "") + (" (mirrored at random)" if m else "")
+                              for p, r, m in zip(parts, reps, mirrored)),
           f"= {len(train)} windows per epoch")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
