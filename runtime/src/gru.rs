@@ -407,7 +407,24 @@ trait Part: Copy {
     fn lanes(self, n: usize) -> Self::Lanes;
     /// Elements `lo..hi` (empty when out of range).
     fn range(self, lo: usize, hi: usize) -> Self;
+    /// Elements `lo..lo + w` (`w ≤ 16`) in an array, zeros after them.
+    #[inline(always)]
+    fn chunk(self, lo: usize, w: usize) -> [f32; CHUNK] {
+        let mut c = [0.0f32; CHUNK];
+        for (d, v) in c
+            .iter_mut()
+            .zip(self.range(lo, lo.saturating_add(w)).lanes(w))
+        {
+            *d = v;
+        }
+        c
+    }
 }
+
+/// Columns per step of [`cell_with`]'s bias loops: the bias parts of a step are copied into
+/// arrays once for all rows of the group, and the loops over fixed-size arrays vectorise
+/// (zipping a row with the bias iterators compiled to a scalar loop).
+const CHUNK: usize = 16;
 
 /// An absent bias.
 #[derive(Clone, Copy)]
@@ -490,12 +507,23 @@ fn cell_with(
         wts.x_gates(xs, g, input, hidden, xg);
         wts.h_gates(hs, g, hidden, false, hg);
         // z and r (in place of their h·Rᵀ).
-        for (xrow, hrow) in xg.chunks_exact(h3).zip(hg.chunks_exact_mut(h3)) {
-            let bias = w_zr.lanes(h2).zip(r_zr.lanes(h2));
-            for ((a, &xv), (bw, br)) in hrow.iter_mut().zip(xrow).take(h2).zip(bias) {
-                let pre = (xv + *a) + (bw + br);
-                *a = clip_to(pre, clip);
+        for lo in (0..h2).step_by(CHUNK) {
+            let w = CHUNK.min(h2 - lo);
+            let (bw, br) = (w_zr.chunk(lo, w), r_zr.chunk(lo, w));
+            let mut b = [0.0f32; CHUNK];
+            for ((d, u), v) in b.iter_mut().zip(bw).zip(br) {
+                *d = u + v;
             }
+            for (xrow, hrow) in xg.chunks_exact(h3).zip(hg.chunks_exact_mut(h3)) {
+                let (Some(xc), Some(hc)) = (sub(xrow, lo, w), sub_mut(hrow, lo, w)) else {
+                    return;
+                };
+                for ((a, &xv), &bv) in hc.iter_mut().zip(xc).zip(&b) {
+                    *a = clip_to((xv + *a) + bv, clip);
+                }
+            }
+        }
+        for hrow in hg.chunks_exact_mut(h3) {
             // The activation in a pass of its own, so that it vectorises.
             for a in hrow.get_mut(..h2).unwrap_or_default() {
                 *a = sigmoid(*a);
@@ -526,25 +554,39 @@ fn cell_with(
             wts.h_gates(outs, g, hidden, true, hh);
         }
         // Candidate state and the new hidden state.
-        for (((o, hrow), xrow), grow) in outs
+        for lo in (0..hidden).step_by(CHUNK) {
+            let w = CHUNK.min(hidden - lo);
+            let (bw, br) = (w_h.chunk(lo, w), r_h.chunk(lo, w));
+            for ((o, xrow), grow) in outs
+                .chunks_exact_mut(hidden)
+                .zip(xg.chunks_exact(h3))
+                .zip(hg.chunks_exact(h3))
+            {
+                let (Some(o), Some(xh), Some(rg), Some(hh)) = (
+                    sub_mut(o, lo, w),
+                    sub(xrow, h2 + lo, w),
+                    sub(grow, hidden + lo, w),
+                    sub(grow, h2 + lo, w),
+                ) else {
+                    return;
+                };
+                let parts = xh.iter().zip(rg).zip(hh).zip(bw.iter().zip(&br));
+                for (o, (((&xv, &rj), &hd), (&bw, &br))) in o.iter_mut().zip(parts) {
+                    let pre = if linear_before_reset {
+                        (xv + rj * (hd + br)) + bw
+                    } else {
+                        ((xv + hd) + bw) + br
+                    };
+                    *o = clip_to(pre, clip);
+                }
+            }
+        }
+        for ((o, hrow), grow) in outs
             .chunks_exact_mut(hidden)
             .zip(hs.chunks_exact(hidden))
-            .zip(xg.chunks_exact(h3))
             .zip(hg.chunks_exact(h3))
         {
-            let (z, rest) = grow.split_at(hidden);
-            let (rg, hh) = rest.split_at(hidden);
-            let xh = xrow.get(h2..).unwrap_or_default();
-            let bias = w_h.lanes(hidden).zip(r_h.lanes(hidden));
-            for ((((o, &xv), &rj), &hd), (bw, br)) in o.iter_mut().zip(xh).zip(rg).zip(hh).zip(bias)
-            {
-                let pre = if linear_before_reset {
-                    (xv + rj * (hd + br)) + bw
-                } else {
-                    ((xv + hd) + bw) + br
-                };
-                *o = clip_to(pre, clip);
-            }
+            let z = grow.get(..hidden).unwrap_or_default();
             // tanh and the blend in passes of their own, so that they vectorise.
             for o in o.iter_mut() {
                 *o = crate::math::tanh(*o);

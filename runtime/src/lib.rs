@@ -23,7 +23,7 @@
 //! | [`gemm`] | packed GEMM with a fused epilogue: [`gemm::pack_b`], [`gemm::gemm_packed`] ([`gemm::Epilogue`], [`gemm::Act`]) |
 //! | [`qgemm`] | int8 GEMM with a dequantising epilogue: [`qgemm::pack_b`], [`qgemm::zero_point_correction`], [`qgemm::qgemm`] ([`qgemm::QEpilogue`]), [`qgemm::quantize`] |
 //! | [`linalg`] | [`linalg::gemm`], batched [`linalg::matmul`] and [`linalg::matmul_bt`] |
-//! | [`math`] | branch-free (vectorisable) float functions: [`math::expf`], bit-identical to `libm::expf`; [`math::exp_fast`] (≤ 2 ulp, no division) for sigmoid and tanh; [`math::exp_nonpos`] (≤ 2 ulp on x ≤ 0) for softmax, [`math::exp_score`] (the same, 0 below e^−40) for attention; erf, GELU; sixteen-lane forms ([`math::exp_nonpos16`], [`math::gelu16`], [`math::gelu_inplace`]) in 512-bit registers on AVX-512 builds and 256-bit ones on AVX2 + FMA builds |
+//! | [`math`] | branch-free (vectorisable) float functions: [`math::expf`], bit-identical to `libm::expf`; [`math::exp_fast`] (≤ 2 ulp, no division); [`math::exp_nonpos`] (≤ 2 ulp on x ≤ 0) for sigmoid, tanh and softmax, [`math::exp_score`] (the same, 0 below e^−40) for attention; erf, GELU; sixteen-lane forms ([`math::exp_nonpos16`], [`math::gelu16`], [`math::gelu_inplace`]) in 512-bit registers on AVX-512 builds and 256-bit ones on AVX2 + FMA builds |
 //! | [`norm`] | [`norm::layer_norm`], [`norm::layer_norm_stats`], [`norm::softmax`], [`norm::softmax_inplace`] |
 //! | [`quant`] | ONNX quantization: [`quant::quantize_linear`], [`quant::dequantize_linear`] (per tensor or per axis), [`quant::dynamic_quantize_linear`], [`quant::matmul_integer`] |
 //! | [`reduce`] | [`reduce::reduce_sum`], [`reduce::reduce_mean`], [`reduce::argmax`], [`reduce::argmin`], [`reduce::topk`], [`reduce::cumsum`] |

@@ -4,10 +4,10 @@
 //! evaluates the same formulas (FreeBSD `e_expf.c`, as ported by `libm` 0.2) with every branch
 //! turned into a select, so a loop over a slice vectorises, and every result is bit-identical to
 //! `libm::expf` (the tests sweep the whole `f32` range); the ONNX `Exp` op uses it.
-//! [`exp_fast`] (≤ 2 ulp, no division: about 1.8× the speed of [`expf`] on a slice) is the
-//! exponential inside [`sigmoid`] and [`tanh`], and [`exp_nonpos`] (≤ 2 ulp for arguments ≤ 0,
-//! subnormal results flushed to zero, about half of [`exp_fast`]'s instructions) the one of
-//! every softmax, where the last bit is not the contract and the time is: the `Softmax` op, and
+//! [`exp_fast`] is ≤ 2 ulp with no division (about 1.8× the speed of [`expf`] on a slice), and
+//! [`exp_nonpos`] (≤ 2 ulp for arguments ≤ 0, subnormal results flushed to zero, about half of
+//! [`exp_fast`]'s instructions) the one inside [`sigmoid`] and [`tanh`] and of every softmax,
+//! where the last bit is not the contract and the time is: the `Softmax` op, and
 //! attention as [`exp_score`], which also flushes `e^x` below `e^−40` (there a probability is
 //! too small to matter, and subnormal ones cost the attention half its time).
 
@@ -593,15 +593,16 @@ pub fn erf(x: f32) -> f32 {
     if x2 >= 16.0 { 1.0f32.copysign(xc) } else { y }
 }
 
-/// `tanh(x)`, branch-free (vectorises) with [`exp_fast`]: an odd Taylor polynomial for
-/// `|x| < 0.3125`, else `±(1 − 2/(e^{2|x|} + 1))` (`e^{2|x|}` overflows to inf for large
-/// `|x|`, giving exactly ±1). Max abs error vs `libm::tanhf` ≤ 2e-7 over all `f32` (tested,
-/// 1.2e-7 seen);
-/// NaN → NaN, ±inf → ±1, ±0 → ±0. Not bit-identical to `libm::tanhf`.
+/// `tanh(x)`, branch-free (vectorises) with [`exp_nonpos`]: an odd Taylor polynomial for
+/// `|x| < 0.3125`, else `±(1 − e)/(1 + e)` with `e = e^{−2|x|}` (`1 − e` is exact there, `e`
+/// being in [1/2, 1) or smaller; `e` flushes to 0 for large `|x|`, giving exactly ±1). Max
+/// abs error vs `libm::tanhf` ≤ 2e-7 over all `f32` (tested); NaN → NaN, ±inf → ±1, ±0 → ±0.
+/// Not bit-identical to `libm::tanhf`.
 #[inline(always)]
 pub fn tanh(x: f32) -> f32 {
     let ax = f32::from_bits(x.to_bits() & 0x7fff_ffff);
-    let big = 1.0 - 2.0 / (exp_fast(2.0 * ax) + 1.0);
+    let e = exp_nonpos(-2.0 * ax);
+    let big = (1.0 - e) / (1.0 + e);
     // ax − ax³/3 + 2ax⁵/15 − 17ax⁷/315 + 62ax⁹/2835 − 1382ax¹¹/155925 (next term < 1e-9).
     let x2 = ax * ax;
     let mut p = -1382.0f32 / 155_925.0;
@@ -615,12 +616,15 @@ pub fn tanh(x: f32) -> f32 {
     f32::from_bits(t.to_bits() | (x.to_bits() & 0x8000_0000))
 }
 
-/// `1 / (1 + e^{−x})` with [`exp_fast`] (`e^{−x}` overflows to +inf for `x < −88.7`, giving
-/// exactly 0); branch-free, so slices vectorise. NaN → NaN, ±inf → 1 / 0; abs error vs the
-/// correctly rounded value ≤ 1.2e-7 (tested).
+/// `1 / (1 + e^{−x})` with [`exp_nonpos`] on `−|x|`: `s = 1 / (1 + e^{−|x|})` is the value
+/// for `x ≥ 0`, `e^{−|x|} · s` for `x < 0` (0 below `x = −87.3`, where `e^x` flushes).
+/// Branch-free, so slices vectorise. NaN → NaN, ±inf → 1 / 0; abs error vs the correctly
+/// rounded value ≤ 1.2e-7 (tested).
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + exp_fast(-x))
+    let e = exp_nonpos(-f32::from_bits(x.to_bits() & 0x7fff_ffff));
+    let s = 1.0 / (1.0 + e);
+    if x >= 0.0 { s } else { e * s }
 }
 
 /// `x[i] = exp_score(x[i] − sub)` for every element (vectorised; `sub` is the maximum of an
