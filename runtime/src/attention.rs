@@ -1431,8 +1431,11 @@ mod wide {
     pub(super) const LANES: usize = NR;
 
     /// The fewest queries a last, partial block of [`head_lanes`] takes; shorter tails run in
-    /// the row groups, which cost in proportion to their rows.
-    pub(super) const LANES_MIN_TAIL: usize = 4;
+    /// the row groups, which cost in proportion to their rows. On a Zen 5 core the encoder's
+    /// tail of 5 queries (37 = 2·16 + 5) took about 2 % less of the encoder's time in a group
+    /// of 5 rows than in a lanes block; the flow head's tail of 4 cost the same either way,
+    /// and its ten-query heads were slower in row groups (8 + 2 rows) than in one block.
+    pub(super) const LANES_MIN_TAIL: usize = 8;
 
     /// Whether a shorter tail after a full block runs as an overlapping lanes block (see the
     /// AVX2 module): not measured on an AVX-512 core, so the row groups as before.
