@@ -37,6 +37,9 @@ BUDGET_NS = {"pipeline/ar": 0.87e6, "pipeline/flow": 2.9e6}
 # One Cortex-A78AE core at 2.2 GHz: 2 x 128-bit NEON FMA pipes = 16 f32 FLOP/cycle; the same
 # pipes with SDOT = 64 int8 ops/cycle (2 x 16 multiply-adds).
 ORIN_PEAK = 16 * 2.2e9
+# Largest max/min of one case over the rounds before the report calls the host noisy: quiet
+# runs on a shared two-core VM stayed within 1.23×.
+NOISY_SPREAD = 1.3
 ORIN_INT8_PEAK = 64 * 2.2e9
 # The target for the int8 pipelines: at least this much faster than our f32 ones.
 INT8_TARGET = 2.5
@@ -345,6 +348,19 @@ def main() -> int:
             "**Noisy run**: another process took this core during the "
             + " and the ".join(shared)
             + " timings (CPU/wall below 0.9); rerun on a quiet machine before quoting."
+        )
+    # On a virtual machine another guest can take the core's shared resources without this
+    # guest's CPU/wall showing it; rounds of the same case that disagree are the sign.
+    noisy = sorted(k for k, v in spread.items() if v > NOISY_SPREAD)
+    if rounds > 1 and noisy:
+        notes.append(
+            "**Noisy host**: the rounds of one case differ by more than "
+            f"{NOISY_SPREAD:.2f}× ("
+            + ", ".join(f"{k} {spread[k]:.2f}×" for k in noisy)
+            + "): other guests of the host slowed some rounds, which a VM's CPU/wall does not "
+            "show. The ratios pair each side's fastest round; % of peak and the Orin column "
+            "compare a case's fastest round with the probe's fastest sample and read low; "
+            "rerun before quoting them."
         )
     if missing:
         notes.append("Not measured in this run: " + ", ".join(missing) + ".")
