@@ -1493,8 +1493,25 @@ mod wide {
         );
         // Scores, scaled as in the row layout (`s·scale + 0`). Only the first `n` are written
         // and read (zeroing all `FUSED_MAX`, 4 KiB per block, took 2 % of the flow head).
+        // Four keys per step: each key's sum is one chain of sixteen dependent multiply-adds,
+        // and four chains side by side leave the scheduler less to reorder. With the sums of
+        // the exponentials below in a pass of their own, a block of 16 queries and 37 keys
+        // took about 8 % less time on a Zen 5 core.
         let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
-        for (sj, k) in scores.iter_mut().zip(&keys[..n]) {
+        let (quads, rest) = keys[..n].as_chunks::<4>();
+        let (s4, s1) = scores.split_at_mut(quads.len() * 4);
+        for (sj, k) in s4.as_chunks_mut::<4>().0.iter_mut().zip(quads) {
+            let mut t = [zero; 4];
+            for (c, &q) in qt.iter().enumerate() {
+                for (tu, ku) in t.iter_mut().zip(k) {
+                    *tu = _mm512_fmadd_ps(_mm512_set1_ps(ku[c]), q, *tu);
+                }
+            }
+            for (su, tu) in sj.iter_mut().zip(t) {
+                su.write(_mm512_add_ps(_mm512_mul_ps(tu, sc), zero));
+            }
+        }
+        for (sj, k) in s1.iter_mut().zip(rest) {
             let mut t = zero;
             for (c, &kc) in k.iter().enumerate() {
                 t = _mm512_fmadd_ps(_mm512_set1_ps(kc), qt[c], t);
@@ -1527,13 +1544,18 @@ mod wide {
         }
         // exp(s − max); the sum as the row layout's: lanes over the full panels from +0,
         // folded pairwise, then the partial panel's keys one by one.
-        let mut lanes = [zero; NR];
-        for (j, sj) in s.iter_mut().enumerate() {
+        for sj in s.iter_mut() {
             *sj = exp_score_512(_mm512_sub_ps(*sj, mx));
-            if j < full * NR {
-                lanes[j % NR] = _mm512_add_ps(lanes[j % NR], *sj);
-            }
         }
+        // Lane `l` over keys `l`, `16 + l`, … in a pass of its own: indexed by `j % 16` in the
+        // loop above, the sixteen sums lived on the stack.
+        let (full_keys, _) = s.as_chunks::<NR>();
+        let lanes: [__m512; NR] = core::array::from_fn(|l| {
+            full_keys
+                .iter()
+                .take(full)
+                .fold(zero, |a, p| _mm512_add_ps(a, p[l]))
+        });
         let mut sum = fold_pairs(lanes, |a, b| _mm512_add_ps(a, b));
         for sj in s.iter().skip(full * NR) {
             sum = _mm512_add_ps(sum, *sj);
