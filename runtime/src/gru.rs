@@ -14,7 +14,7 @@
 //!
 //! `clip`, when given, clamps each pre-activation to `[−clip, clip]` before σ / tanh.
 
-use crate::gemm::{BSrc, Strided, gemm_packed_strided, gemm_strided, packed_len};
+use crate::gemm::{BSrc, NR, Strided, gemm_packed_strided, gemm_strided, packed_len};
 use crate::strided::{sub, sub_mut};
 
 /// Sizes of a [`gru`] call.
@@ -319,6 +319,36 @@ impl Weights<'_> {
         }
     }
 
+    /// `out[g][..3H] = a[g][..H] · Rᵀ`, the three gates in one product, where that gives every
+    /// element the operations of [`Self::h_gates`]' two products (always in the ONNX layout;
+    /// packed, when `2H` is a multiple of the panel width, so that the two packed parts lie
+    /// as one packing of the `3H` columns). `false`, with nothing written, otherwise.
+    fn h_gates_all(&self, a: &[f32], g: usize, hidden: usize, out: &mut [f32]) -> bool {
+        let h3 = hidden.saturating_mul(3);
+        match *self {
+            Weights::Onnx { r, .. } => gemm_strided(
+                &Strided {
+                    a,
+                    lda: hidden,
+                    b: BSrc::Cols(r, hidden),
+                    bias: None,
+                    m: g,
+                    k: hidden,
+                    n: h3,
+                    ldo: h3,
+                },
+                out,
+            ),
+            Weights::Packed { r, .. } | Weights::Gates { r, .. } => {
+                if !hidden.saturating_mul(2).is_multiple_of(NR) {
+                    return false;
+                }
+                gemm_packed_strided(a, hidden, g, hidden, r, h3, out, h3);
+            }
+        }
+        true
+    }
+
     /// `out[g][cols]` (row stride 3H) `= a[g][..H] · R_gᵀ` for the `z, r` gates (`hh = false`,
     /// `2H` columns) or the hidden gate (`hh = true`, `H` columns).
     fn h_gates(&self, a: &[f32], g: usize, hidden: usize, hh: bool, out: &mut [f32]) {
@@ -505,7 +535,12 @@ fn cell_with(
             return;
         };
         wts.x_gates(xs, g, input, hidden, xg);
-        wts.h_gates(hs, g, hidden, false, hg);
+        // With the reset gate after the product, the hidden gate's `h·R_hᵀ` does not wait for
+        // `r`: one product for all three gates.
+        let merged = linear_before_reset && wts.h_gates_all(hs, g, hidden, hg);
+        if !merged {
+            wts.h_gates(hs, g, hidden, false, hg);
+        }
         // z and r (in place of their h·Rᵀ).
         for lo in (0..h2).step_by(CHUNK) {
             let w = CHUNK.min(h2 - lo);
@@ -530,7 +565,7 @@ fn cell_with(
             }
         }
         if linear_before_reset {
-            if let Some(hh) = hg.get_mut(h2..) {
+            if let (false, Some(hh)) = (merged, hg.get_mut(h2..)) {
                 wts.h_gates(hs, g, hidden, true, hh);
             }
         } else {
