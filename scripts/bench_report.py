@@ -37,12 +37,12 @@ BUDGET_NS = {"pipeline/ar": 0.87e6, "pipeline/flow": 2.9e6}
 # One Cortex-A78AE core at 2.2 GHz: 2 x 128-bit NEON FMA pipes = 16 f32 FLOP/cycle; the same
 # pipes with SDOT = 64 int8 ops/cycle (2 x 16 multiply-adds).
 ORIN_PEAK = 16 * 2.2e9
-# Largest max/min of one case over the rounds before the report calls the host noisy: quiet
-# runs on a shared two-core VM stayed within 1.23×.
-NOISY_SPREAD = 1.3
 ORIN_INT8_PEAK = 64 * 2.2e9
 # The target for the int8 pipelines: at least this much faster than our f32 ones.
 INT8_TARGET = 2.5
+# Largest max/min of one case over the rounds before the report calls the host noisy: quiet
+# runs on a shared two-core VM stayed within 1.23×.
+NOISY_SPREAD = 1.3
 
 
 def criterion_case(root: Path, case: str, since: float):

@@ -1494,9 +1494,9 @@ mod wide {
         // Scores, scaled as in the row layout (`s·scale + 0`). Only the first `n` are written
         // and read (zeroing all `FUSED_MAX`, 4 KiB per block, took 2 % of the flow head).
         // Four keys per step: each key's sum is one chain of sixteen dependent multiply-adds,
-        // and four chains side by side leave the scheduler less to reorder. With the sums of
-        // the exponentials below in a pass of their own, a block of 16 queries and 37 keys
-        // took about 8 % less time on a Zen 5 core.
+        // here four chains side by side instead of one after another. With the sums of the
+        // exponentials below in a pass of their own, a block of 16 queries and 37 keys took
+        // about 8 % less time on a Zen 5 core.
         let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
         let (quads, rest) = keys[..n].as_chunks::<4>();
         let (s4, s1) = scores.split_at_mut(quads.len() * 4);

@@ -594,10 +594,10 @@ pub fn erf(x: f32) -> f32 {
 }
 
 /// `tanh(x)`, branch-free (vectorises) with [`exp_nonpos`]: an odd Taylor polynomial for
-/// `|x| < 0.3125`, else `±(1 − e)/(1 + e)` with `e = e^{−2|x|}` (`1 − e` is exact there, `e`
-/// being in [1/2, 1) or smaller; `e` flushes to 0 for large `|x|`, giving exactly ±1). Max
-/// abs error vs `libm::tanhf` ≤ 2e-7 over all `f32` (tested); NaN → NaN, ±inf → ±1, ±0 → ±0.
-/// Not bit-identical to `libm::tanhf`.
+/// `|x| < 0.3125`, else `±(1 − e)/(1 + e)` with `e = e^{−2|x|}` (at most 0.54 there, so `1 − e`
+/// cancels nothing; `e` flushes to 0 for large `|x|`, giving exactly ±1). Max abs error vs
+/// `libm::tanhf` ≤ 2e-7 over all `f32` (tested); NaN → NaN, ±inf → ±1, ±0 → ±0. Not
+/// bit-identical to `libm::tanhf`.
 #[inline(always)]
 pub fn tanh(x: f32) -> f32 {
     let ax = f32::from_bits(x.to_bits() & 0x7fff_ffff);
