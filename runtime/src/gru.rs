@@ -291,6 +291,17 @@ enum Weights<'a> {
     },
 }
 
+/// Which gates' columns of `h·Rᵀ` a product of [`Weights::h_gates`] computes.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum GateCols {
+    /// The `z` and `r` gates, `2H` columns.
+    Zr,
+    /// The hidden gate, `H` columns.
+    Hidden,
+    /// All three, `3H` columns.
+    All,
+}
+
 impl Weights<'_> {
     /// `out[g][0..3H]` (row stride 3H) `= x[g][..input] · Wᵀ`.
     fn x_gates(&self, x: &[f32], g: usize, input: usize, hidden: usize, out: &mut [f32]) {
@@ -319,51 +330,35 @@ impl Weights<'_> {
         }
     }
 
-    /// `out[g][..3H] = a[g][..H] · Rᵀ`, the three gates in one product, where that gives every
-    /// element the operations of [`Self::h_gates`]' two products (always in the ONNX layout;
-    /// packed, when `2H` is a multiple of the panel width, so that the two packed parts lie
-    /// as one packing of the `3H` columns). `false`, with nothing written, otherwise.
-    fn h_gates_all(&self, a: &[f32], g: usize, hidden: usize, out: &mut [f32]) -> bool {
-        let h3 = hidden.saturating_mul(3);
-        match *self {
-            Weights::Onnx { r, .. } => gemm_strided(
-                &Strided {
-                    a,
-                    lda: hidden,
-                    b: BSrc::Cols(r, hidden),
-                    bias: None,
-                    m: g,
-                    k: hidden,
-                    n: h3,
-                    ldo: h3,
-                },
-                out,
-            ),
-            Weights::Packed { r, .. } | Weights::Gates { r, .. } => {
-                if !hidden.saturating_mul(2).is_multiple_of(NR) {
-                    return false;
-                }
-                gemm_packed_strided(a, hidden, g, hidden, r, h3, out, h3);
-            }
-        }
-        true
-    }
-
-    /// `out[g][cols]` (row stride 3H) `= a[g][..H] · R_gᵀ` for the `z, r` gates (`hh = false`,
-    /// `2H` columns) or the hidden gate (`hh = true`, `H` columns).
-    fn h_gates(&self, a: &[f32], g: usize, hidden: usize, hh: bool, out: &mut [f32]) {
+    /// `out[g][cols] = a[g][..H] · R_gᵀ` (row stride 3H) for the gates `g` of `gates`; `All`
+    /// gives each element the operations of the `Zr` and `Hidden` products. Packed, `All`
+    /// needs `2H` to be a multiple of the panel width, so that the two packed parts lie as
+    /// one packing of the `3H` columns; `false`, with nothing written, when it is not.
+    fn h_gates(
+        &self,
+        a: &[f32],
+        g: usize,
+        hidden: usize,
+        gates: GateCols,
+        out: &mut [f32],
+    ) -> bool {
         let h2 = hidden.saturating_mul(2);
         let h3 = hidden.saturating_mul(3);
-        let n = if hh { hidden } else { h2 };
+        let (first, n) = match gates {
+            GateCols::Zr => (0, h2),
+            GateCols::Hidden => (h2, hidden),
+            GateCols::All => (0, h3),
+        };
         match *self {
             Weights::Onnx { r, .. } => {
-                let zr_len = h2.saturating_mul(hidden);
-                let part = if hh { r.get(zr_len..) } else { r.get(..zr_len) };
+                let rows =
+                    first.saturating_mul(hidden)..first.saturating_add(n).saturating_mul(hidden);
+                let part = r.get(rows).unwrap_or_default();
                 gemm_strided(
                     &Strided {
                         a,
                         lda: hidden,
-                        b: BSrc::Cols(part.unwrap_or_default(), hidden),
+                        b: BSrc::Cols(part, hidden),
                         bias: None,
                         m: g,
                         k: hidden,
@@ -374,11 +369,19 @@ impl Weights<'_> {
                 );
             }
             Weights::Packed { r, .. } | Weights::Gates { r, .. } => {
+                if gates == GateCols::All && !h2.is_multiple_of(NR) {
+                    return false;
+                }
                 let zr_len = packed_len(hidden, h2);
-                let part = if hh { r.get(zr_len..) } else { r.get(..zr_len) };
+                let part = match gates {
+                    GateCols::Zr => r.get(..zr_len),
+                    GateCols::Hidden => r.get(zr_len..),
+                    GateCols::All => Some(r),
+                };
                 gemm_packed_strided(a, hidden, g, hidden, part.unwrap_or_default(), n, out, h3);
             }
         }
+        true
     }
 }
 
@@ -537,9 +540,9 @@ fn cell_with(
         wts.x_gates(xs, g, input, hidden, xg);
         // With the reset gate after the product, the hidden gate's `h·R_hᵀ` does not wait for
         // `r`: one product for all three gates.
-        let merged = linear_before_reset && wts.h_gates_all(hs, g, hidden, hg);
+        let merged = linear_before_reset && wts.h_gates(hs, g, hidden, GateCols::All, hg);
         if !merged {
-            wts.h_gates(hs, g, hidden, false, hg);
+            wts.h_gates(hs, g, hidden, GateCols::Zr, hg);
         }
         // z and r (in place of their h·Rᵀ).
         for lo in (0..h2).step_by(CHUNK) {
@@ -566,7 +569,7 @@ fn cell_with(
         }
         if linear_before_reset {
             if let (false, Some(hh)) = (merged, hg.get_mut(h2..)) {
-                wts.h_gates(hs, g, hidden, true, hh);
+                wts.h_gates(hs, g, hidden, GateCols::Hidden, hh);
             }
         } else {
             // r ⊙ h, parked in the output rows, is the hidden gate's left operand.
@@ -586,7 +589,7 @@ fn cell_with(
             let Some(hh) = hg.get_mut(h2..) else {
                 return;
             };
-            wts.h_gates(outs, g, hidden, true, hh);
+            wts.h_gates(outs, g, hidden, GateCols::Hidden, hh);
         }
         // Candidate state and the new hidden state.
         for lo in (0..hidden).step_by(CHUNK) {
