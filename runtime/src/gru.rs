@@ -231,32 +231,18 @@ pub fn gru_gates_packed(
     // `Wb` is inside `gates`: that half of the bias reads zero.
     let wts = Weights::Gates { r: r_packed };
     let dims = [batch, h3, hidden];
-    match rb {
-        Some(r) => cell_with(
-            gates,
-            h,
-            wts,
-            Zero,
-            r,
-            h_out,
-            scratch,
-            dims,
-            linear_before_reset,
-            None,
-        ),
-        None => cell_with(
-            gates,
-            h,
-            wts,
-            Zero,
-            Zero,
-            h_out,
-            scratch,
-            dims,
-            linear_before_reset,
-            None,
-        ),
-    }
+    cell_with(
+        gates,
+        h,
+        wts,
+        &[],
+        rb.unwrap_or_default(),
+        h_out,
+        scratch,
+        dims,
+        linear_before_reset,
+        None,
+    );
 }
 
 fn packed_ok(w: &[f32], r: &[f32], b: Option<&[f32]>, input: usize, hidden: usize) -> bool {
@@ -401,100 +387,47 @@ fn cell(
     clip: Option<f32>,
 ) {
     let h3 = dims[2].saturating_mul(3);
-    match b.and_then(|b| b.split_at_checked(h3)) {
-        Some((w, r)) => cell_with(
-            x,
-            h,
-            wts,
-            w,
-            r,
-            h_out,
-            scratch,
-            dims,
-            linear_before_reset,
-            clip,
-        ),
-        None => cell_with(
-            x,
-            h,
-            wts,
-            Zero,
-            Zero,
-            h_out,
-            scratch,
-            dims,
-            linear_before_reset,
-            clip,
-        ),
-    }
+    let (w, r) = b.and_then(|b| b.split_at_checked(h3)).unwrap_or_default();
+    cell_with(
+        x,
+        h,
+        wts,
+        w,
+        r,
+        h_out,
+        scratch,
+        dims,
+        linear_before_reset,
+        clip,
+    );
 }
 
-/// One half of a GRU bias (`Wb` or `Rb`, `3·hidden` in the gate order `z, r, h`) as
-/// [`cell_with`] reads it: a slice, or zeros. A type per kind, so that each loop that adds a
-/// bias is compiled for it and vectorises (reading an optional bias element by element does
-/// not).
-trait Part: Copy {
-    /// The elements in order, for zipping with the rows they are added to.
-    type Lanes: Iterator<Item = f32>;
-    /// `n` elements (a slice gives at most its own).
-    fn lanes(self, n: usize) -> Self::Lanes;
-    /// Elements `lo..hi` (empty when out of range).
-    fn range(self, lo: usize, hi: usize) -> Self;
-    /// Elements `lo..lo + w` (`w ≤ 16`) in an array, zeros after them.
-    #[inline(always)]
-    fn chunk(self, lo: usize, w: usize) -> [f32; CHUNK] {
-        let mut c = [0.0f32; CHUNK];
-        for (d, v) in c
-            .iter_mut()
-            .zip(self.range(lo, lo.saturating_add(w)).lanes(w))
-        {
-            *d = v;
-        }
-        c
-    }
-}
-
-/// Columns per step of [`cell_with`]'s bias loops: the bias parts of a step are copied into
-/// arrays once for all rows of the group, and the loops over fixed-size arrays vectorise
-/// (zipping a row with the bias iterators compiled to a scalar loop).
+/// Columns per step of [`cell_with`]'s bias loops: the bias of a step is copied into arrays
+/// once for all rows of the group, and the loops over fixed-size arrays vectorise (zipping a
+/// row with the bias compiled to a scalar loop).
 const CHUNK: usize = 16;
 
-/// An absent bias.
-#[derive(Clone, Copy)]
-struct Zero;
-
-impl Part for Zero {
-    type Lanes = core::iter::RepeatN<f32>;
-    #[inline(always)]
-    fn lanes(self, n: usize) -> Self::Lanes {
-        core::iter::repeat_n(0.0, n)
+/// Elements `lo..lo + w` (`w ≤ 16`) of a bias half in an array, zeros after them and for an
+/// absent (empty) half.
+#[inline(always)]
+fn bias_chunk(b: &[f32], lo: usize, w: usize) -> [f32; CHUNK] {
+    let mut c = [0.0f32; CHUNK];
+    let part = b.get(lo..lo.saturating_add(w)).unwrap_or_default();
+    for (d, &v) in c.iter_mut().zip(part) {
+        *d = v;
     }
-    #[inline(always)]
-    fn range(self, _: usize, _: usize) -> Self {
-        Zero
-    }
+    c
 }
 
-impl<'a> Part for &'a [f32] {
-    type Lanes = core::iter::Copied<core::iter::Take<core::slice::Iter<'a, f32>>>;
-    #[inline(always)]
-    fn lanes(self, n: usize) -> Self::Lanes {
-        self.iter().take(n).copied()
-    }
-    #[inline(always)]
-    fn range(self, lo: usize, hi: usize) -> Self {
-        self.get(lo..hi).unwrap_or_default()
-    }
-}
-
-/// [`cell`] with the bias in its two halves, `Wb` and `Rb` (absent parts read as zeros).
+/// [`cell`] with the bias in its two halves, `Wb` and `Rb` (`3·hidden` each in the gate order
+/// `z, r, h`; an empty half reads as zeros).
 #[allow(clippy::too_many_arguments)]
 fn cell_with(
     x: &[f32],
     h: &[f32],
     wts: Weights,
-    wb: impl Part,
-    rb: impl Part,
+    wb: &[f32],
+    rb: &[f32],
     h_out: &mut [f32],
     scratch: &mut [f32],
     [batch, input, hidden]: [usize; 3],
@@ -514,9 +447,6 @@ fn cell_with(
     if group == 0 {
         return;
     }
-    // The bias of the z and r gates, and of the candidate.
-    let (w_zr, r_zr) = (wb.range(0, h2), rb.range(0, h2));
-    let (w_h, r_h) = (wb.range(h2, h3), rb.range(h2, h3));
     let mut b0 = 0;
     while b0 < batch {
         let g = group.min(batch - b0);
@@ -547,7 +477,7 @@ fn cell_with(
         // z and r (in place of their h·Rᵀ).
         for lo in (0..h2).step_by(CHUNK) {
             let w = CHUNK.min(h2 - lo);
-            let (bw, br) = (w_zr.chunk(lo, w), r_zr.chunk(lo, w));
+            let (bw, br) = (bias_chunk(wb, lo, w), bias_chunk(rb, lo, w));
             let mut b = [0.0f32; CHUNK];
             for ((d, u), v) in b.iter_mut().zip(bw).zip(br) {
                 *d = u + v;
@@ -594,7 +524,7 @@ fn cell_with(
         // Candidate state and the new hidden state.
         for lo in (0..hidden).step_by(CHUNK) {
             let w = CHUNK.min(hidden - lo);
-            let (bw, br) = (w_h.chunk(lo, w), r_h.chunk(lo, w));
+            let (bw, br) = (bias_chunk(wb, h2 + lo, w), bias_chunk(rb, h2 + lo, w));
             for ((o, xrow), grow) in outs
                 .chunks_exact_mut(hidden)
                 .zip(xg.chunks_exact(h3))
