@@ -1431,10 +1431,11 @@ mod wide {
     pub(super) const LANES: usize = NR;
 
     /// The fewest queries a last, partial block of [`head_lanes`] takes; shorter tails run in
-    /// the row groups, which cost in proportion to their rows. On a Zen 5 core the encoder's
-    /// tail of 5 queries (37 = 2·16 + 5) took about 2 % less of the encoder's time in a group
-    /// of 5 rows than in a lanes block; the flow head's tail of 4 cost the same either way,
-    /// and its ten-query heads were slower in row groups (8 + 2 rows) than in one block.
+    /// the row groups, which cost in proportion to their rows. On a Zen 5 core (alternating
+    /// runs of `examples/profile_models encoder` and `flow_sample`) the encoder's tail of 5
+    /// queries (37 = 2·16 + 5) in a group of 5 rows instead of a lanes block took about 2 %
+    /// off the encoder; the flow head's tail of 4 cost the same either way, and its ten-query
+    /// heads were slower in row groups (8 + 2 rows) than in one block.
     pub(super) const LANES_MIN_TAIL: usize = 8;
 
     /// Whether a shorter tail after a full block runs as an overlapping lanes block (see the
@@ -1495,8 +1496,11 @@ mod wide {
         // and read (zeroing all `FUSED_MAX`, 4 KiB per block, took 2 % of the flow head).
         // Four keys per step: each key's sum is one chain of sixteen dependent multiply-adds,
         // here four chains side by side instead of one after another. With the sums of the
-        // exponentials below in a pass of their own, a block of 16 queries and 37 keys took
-        // about 8 % less time on a Zen 5 core.
+        // exponentials below in a pass of their own, on a Zen 5 core (`cargo run --release
+        // -p blind-runtime --example gemm_speed attn`, fastest of ten alternating runs) the
+        // flow head's cross-attention took 11.3 µs instead of 12.1 (100 queries) and 17.7
+        // instead of 19.6 (10 × 10 queries); the encoder's and the flow's self-attention
+        // were unchanged within the noise.
         let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
         let (quads, rest) = keys[..n].as_chunks::<4>();
         let (s4, s1) = scores.split_at_mut(quads.len() * 4);
