@@ -313,6 +313,14 @@ pub(crate) mod wide {
 
     /// The rows of [`super::layer_norm_stats`] when `cols` is a multiple of 16 (checked
     /// contract as there; a row past the end of `x` or `out` is not normalised).
+    ///
+    /// Sixteen rows at a time, one per lane ([`stats16`]; a last group of fewer than
+    /// [`WIDE_MIN`] rows takes [`stats`]), each group's statistics kept in two registers and
+    /// handed to [`normalise`] lane by lane, whose loops the scale and bias choices are hoisted
+    /// out of. Against statistics stored to and reloaded from arrays, per-row option checks
+    /// and a last group of five rows in the four-row path, on a Zen 5 core (fastest of 300
+    /// batches, three alternating runs): 37 × 64 rows (the encoder's) 700–860 → 570–630 ns,
+    /// 100 × 64 (the flow head's) 1730–2030 → 1530–1610 ns; sixteen rows were unchanged.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     pub(super) fn layer_norm_rows(
@@ -325,76 +333,77 @@ pub(crate) mod wide {
         cols: usize,
         epsilon: f32,
     ) {
-        // Sixteen rows at a time, one per lane ([`stats16`]), then the rest four at a time.
-        const WIDE: usize = 16;
-        const ROWS: usize = 4;
         let scale = scale.filter(|s| s.len() >= cols);
         let bias = bias.filter(|b| b.len() >= cols);
         let rows = rows.min(x.len() / cols).min(out.len() / cols);
-        let wide_rows = rows / WIDE * WIDE;
-        let (xw, xn) = x.split_at(wide_rows * cols);
-        let (ow, on) = out.split_at_mut(wide_rows * cols);
-        let mut at = 0;
-        let mut emit = |og: &mut [f32], xs: &[&[[f32; 16]]], mu: &[f32], is: &[f32]| {
-            for (r, (or, xr)) in og.chunks_exact_mut(cols).zip(xs).enumerate() {
-                // SAFETY: this module is compiled only when the build enables AVX-512F; `or`
-                // has `cols` elements, `scale` and `bias` at least as many (filtered above).
-                unsafe { normalise(xr, mu[r], is[r], scale, bias, or) };
-                if let Some(mo) = mean.as_deref_mut().and_then(|mo| mo.get_mut(at)) {
-                    *mo = mu[r];
-                }
-                if let Some(so) = inv_std.as_deref_mut().and_then(|so| so.get_mut(at)) {
-                    *so = is[r];
-                }
-                at += 1;
-            }
-        };
-        for (xg, og) in xw
-            .chunks_exact(WIDE * cols)
-            .zip(ow.chunks_exact_mut(WIDE * cols))
+        let (x, out) = (&x[..rows * cols], &mut out[..rows * cols]);
+        for (g, (xg, og)) in x
+            .chunks(WIDE * cols)
+            .zip(out.chunks_mut(WIDE * cols))
+            .enumerate()
         {
+            let nr = xg.len() / cols;
             let mut xs: [&[[f32; 16]]; WIDE] = [&[]; WIDE];
             for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
                 *xr = row.as_chunks::<16>().0;
             }
-            // SAFETY: as above.
-            let (mu, is) = unsafe { stats16(&xs, cols as f32, epsilon) };
-            emit(og, &xs, &mu, &is);
-        }
-        let group = ROWS * cols;
-        for (xg, og) in xn.chunks(group).zip(on.chunks_mut(group)) {
-            let mut xs: [&[[f32; 16]]; ROWS] = [&[]; ROWS];
-            for (xr, row) in xs.iter_mut().zip(xg.chunks_exact(cols)) {
-                *xr = row.as_chunks::<16>().0;
+            // SAFETY (here and below): this module is compiled only when the build enables
+            // AVX-512F.
+            let (mu, is) = if nr >= WIDE_MIN {
+                unsafe { stats16(&xs, cols as f32, epsilon) }
+            } else {
+                unsafe { stats(&xs, nr, cols as f32, epsilon) }
+            };
+            // `og` holds `nr` rows of `cols`; `scale` and `bias` at least `cols` (above).
+            unsafe {
+                match (scale, bias) {
+                    (Some(s), Some(b)) => normalise::<true, true>(&xs[..nr], mu, is, s, b, og),
+                    (Some(s), None) => normalise::<true, false>(&xs[..nr], mu, is, s, &[], og),
+                    (None, Some(b)) => normalise::<false, true>(&xs[..nr], mu, is, &[], b, og),
+                    (None, None) => normalise::<false, false>(&xs[..nr], mu, is, &[], &[], og),
+                }
             }
-            let nr = xg.len() / cols;
-            // SAFETY: as above.
-            let (mu, is) = unsafe { stats(&xs, nr, cols as f32, epsilon) };
-            emit(og, &xs[..nr], &mu, &is);
+            let at = g * WIDE;
+            for (stat, v) in [(mean.as_deref_mut(), mu), (inv_std.as_deref_mut(), is)] {
+                if let Some(dst) = stat.and_then(|s| s.get_mut(at..)) {
+                    let mut lanes = [0.0f32; WIDE];
+                    // SAFETY: sixteen floats.
+                    unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), v) };
+                    for (d, l) in dst.iter_mut().zip(&lanes[..nr]) {
+                        *d = *l;
+                    }
+                }
+            }
         }
     }
 
-    /// [`stats`] of sixteen rows, one per lane: each row's lane sums as there, [`tree16_rows`]
-    /// in place of sixteen [`tree16`]s (the same pairs), and the divisions and square roots
-    /// of all sixteen rows in one instruction each (IEEE-exact, as the scalar ones).
+    /// Rows per group of [`layer_norm_rows`]: one per lane.
+    const WIDE: usize = 16;
+
+    /// The fewest rows a group runs in lanes ([`stats16`]); fewer take [`stats`], whose cost is
+    /// in proportion to its rows where the lanes' transposes are a fixed cost.
+    const WIDE_MIN: usize = 5;
+
+    /// Mean and `1 / sqrt(var + epsilon)` of up to sixteen rows, lane `r` for row `r` (rows
+    /// past the group are empty): each row's lane sums as [`stats`] takes them,
+    /// [`tree16_rows`] in place of sixteen [`tree16`]s (the same pairs), and the divisions and
+    /// square roots of all sixteen rows in one instruction each (IEEE-exact, as the scalar
+    /// ones).
     #[inline]
     #[target_feature(enable = "avx512f")]
-    fn stats16(xs: &[&[[f32; 16]]; 16], n: f32, epsilon: f32) -> ([f32; 16], [f32; 16]) {
+    fn stats16(xs: &[&[[f32; 16]]; WIDE], n: f32, epsilon: f32) -> (__m512, __m512) {
         // SAFETY (loads): each reads one chunk of sixteen floats.
         let load = |c: &[f32; 16]| unsafe { _mm512_loadu_ps(c.as_ptr()) };
         let add = |a, b| _mm512_add_ps(a, b);
         let nv = _mm512_set1_ps(n);
-        let lanes: [__m512; 16] = core::array::from_fn(|r| {
+        let lanes: [__m512; WIDE] = core::array::from_fn(|r| {
             xs[r]
                 .iter()
                 .fold(_mm512_setzero_ps(), |l, c| add(l, load(c)))
         });
         let mv = _mm512_div_ps(tree16_rows(lanes, add), nv);
-        let mut mu = [0.0f32; 16];
-        // SAFETY: sixteen floats.
-        unsafe { _mm512_storeu_ps(mu.as_mut_ptr(), mv) };
-        let lanes: [__m512; 16] = core::array::from_fn(|r| {
-            let m = _mm512_set1_ps(mu[r]);
+        let lanes: [__m512; WIDE] = core::array::from_fn(|r| {
+            let m = lane(mv, r);
             xs[r].iter().fold(_mm512_setzero_ps(), |l, c| {
                 let d = _mm512_sub_ps(load(c), m);
                 add(l, _mm512_mul_ps(d, d))
@@ -402,31 +411,30 @@ pub(crate) mod wide {
         });
         let var = _mm512_div_ps(tree16_rows(lanes, add), nv);
         let sd = _mm512_sqrt_ps(_mm512_add_ps(var, _mm512_set1_ps(epsilon)));
-        let mut is = [0.0f32; 16];
-        // SAFETY: sixteen floats.
-        unsafe { _mm512_storeu_ps(is.as_mut_ptr(), _mm512_div_ps(_mm512_set1_ps(1.0), sd)) };
-        (mu, is)
+        (mv, _mm512_div_ps(_mm512_set1_ps(1.0), sd))
     }
 
-    /// Mean and `1 / sqrt(var + epsilon)` of the first `nr` rows, each step for every row
-    /// before the next (the rows' chains overlap).
+    /// Lane `r` of `v` in every lane.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    fn stats<const R: usize>(
-        xs: &[&[[f32; 16]]; R],
-        nr: usize,
-        n: f32,
-        epsilon: f32,
-    ) -> ([f32; R], [f32; R]) {
+    fn lane(v: __m512, r: usize) -> __m512 {
+        _mm512_permutexvar_ps(_mm512_set1_epi32(r as i32), v)
+    }
+
+    /// [`stats16`] of the first `nr` rows one at a time (each step for every row before the
+    /// next, so the rows' chains overlap), lane `r` for row `r`, the rest zeros.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn stats(xs: &[&[[f32; 16]]; WIDE], nr: usize, n: f32, epsilon: f32) -> (__m512, __m512) {
         // SAFETY (loads): each reads one chunk of sixteen floats.
         let load = |c: &[f32; 16]| unsafe { _mm512_loadu_ps(c.as_ptr()) };
         let add = |a, b| _mm512_add_ps(a, b);
-        let mut mu = [0.0f32; R];
+        let mut mu = [0.0f32; WIDE];
         for (m, xr) in mu.iter_mut().zip(xs).take(nr) {
             let lanes = xr.iter().fold(_mm512_setzero_ps(), |l, c| add(l, load(c)));
             *m = tree16(lanes, add) / n;
         }
-        let mut is = [0.0f32; R];
+        let mut is = [0.0f32; WIDE];
         for ((i, xr), &m) in is.iter_mut().zip(xs).zip(&mu).take(nr) {
             let mv = _mm512_set1_ps(m);
             let lanes = xr.iter().fold(_mm512_setzero_ps(), |l, c| {
@@ -436,33 +444,45 @@ pub(crate) mod wide {
             let var = tree16(lanes, add) / n;
             *i = 1.0 / crate::math::sqrtf(var + epsilon);
         }
-        (mu, is)
+        // SAFETY: sixteen floats each.
+        unsafe { (_mm512_loadu_ps(mu.as_ptr()), _mm512_loadu_ps(is.as_ptr())) }
     }
 
-    /// `out = (x − mean) · inv_std (· scale) (+ bias)`.
+    /// `out = (x − mean) · inv_std (· scale) (+ bias)` for the rows `xs` (row `r`'s statistics
+    /// in lane `r` of `mu` and `is`). `S` and `B`: whether `scale` and `bias` apply.
+    ///
+    /// # Safety
+    ///
+    /// `out` holds `xs.len()` rows of `16 · xs[r].len()` floats, `scale` (with `S`) and `bias`
+    /// (with `B`) at least a row's.
     #[inline]
     #[target_feature(enable = "avx512f")]
-    fn normalise(
-        xr: &[[f32; 16]],
-        m: f32,
-        i: f32,
-        scale: Option<&[f32]>,
-        bias: Option<&[f32]>,
+    unsafe fn normalise<const S: bool, const B: bool>(
+        xs: &[&[[f32; 16]]],
+        mu: __m512,
+        is: __m512,
+        scale: &[f32],
+        bias: &[f32],
         out: &mut [f32],
     ) {
-        let (mv, iv) = (_mm512_set1_ps(m), _mm512_set1_ps(i));
-        for (c, (o, xc)) in out.as_chunks_mut::<16>().0.iter_mut().zip(xr).enumerate() {
-            // SAFETY: `xc` and `o` are sixteen floats; `scale` and `bias` hold column chunk `c`
-            // (their length is at least the row's, checked by the caller).
-            unsafe {
-                let mut y = _mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(xc.as_ptr()), mv), iv);
-                if let Some(s) = scale {
-                    y = _mm512_mul_ps(y, _mm512_loadu_ps(s.as_ptr().add(16 * c)));
+        let o = out.as_mut_ptr();
+        let mut at = 0;
+        for (r, xr) in xs.iter().enumerate() {
+            let (mv, iv) = (lane(mu, r), lane(is, r));
+            for (c, xc) in xr.iter().enumerate() {
+                // SAFETY: `xc` is sixteen floats; `at + 16 ≤ out.len()`, and `scale` and
+                // `bias` hold column chunk `c` (the contract above).
+                unsafe {
+                    let mut y = _mm512_mul_ps(_mm512_sub_ps(_mm512_loadu_ps(xc.as_ptr()), mv), iv);
+                    if S {
+                        y = _mm512_mul_ps(y, _mm512_loadu_ps(scale.as_ptr().add(16 * c)));
+                    }
+                    if B {
+                        y = _mm512_add_ps(y, _mm512_loadu_ps(bias.as_ptr().add(16 * c)));
+                    }
+                    _mm512_storeu_ps(o.add(at), y);
                 }
-                if let Some(b) = bias {
-                    y = _mm512_add_ps(y, _mm512_loadu_ps(b.as_ptr().add(16 * c)));
-                }
-                _mm512_storeu_ps(o.as_mut_ptr(), y);
+                at += 16;
             }
         }
     }
@@ -841,6 +861,7 @@ mod tests {
             (4, 64),
             (16, 32),
             (37, 64),
+            (7, 64),
             (33, 256),
             (2, 48),
         ] {
