@@ -630,7 +630,23 @@ fn head_fused(hd: &Head, a: &FusedArgs, kt: &mut [[f32; NR]], out: &mut [f32], o
         }
     }
     let panels = d.kv_len.div_ceil(NR);
-    for (p, dst) in kt.chunks_exact_mut(d.head_dim).take(panels).enumerate() {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ))]
+    let done = d.head_dim == NR && wide::transpose_keys(hd.kh, hd.kl.row, d.kv_len, kt);
+    #[cfg(not(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    )))]
+    let done = false;
+    for (p, dst) in kt
+        .chunks_exact_mut(d.head_dim)
+        .take(if done { 0 } else { panels })
+        .enumerate()
+    {
         // Keys 16p .. 16p + 16 (rows past `kv_len` stay empty and transpose to zeros).
         let mut rows: [&[f32]; NR] = [&[]; NR];
         for (lane, row) in rows.iter_mut().enumerate() {
@@ -1136,6 +1152,52 @@ mod wide {
     /// groups, before its tails moved to [`super::heads_mixed_tails`]).
     pub(super) const TAIL_IN_LANES: bool = true;
 
+    /// The keys of a head with 16-wide rows transposed into `kt` as [`super::head_fused`]
+    /// lays them out (`kt[16p + c][lane]` = column `c` of key `16p + lane`, zeros past
+    /// `kv_len`), key `j` at `kh[j·row..]`: the rows' bounds checked once, each panel
+    /// loaded, transposed in registers and stored. `false`, with nothing written, when `kh` or
+    /// `kt` is too short.
+    pub(super) fn transpose_keys(
+        kh: &[f32],
+        row: usize,
+        kv_len: usize,
+        kt: &mut [[f32; NR]],
+    ) -> bool {
+        let panels = kv_len.div_ceil(NR);
+        let last = kv_len
+            .checked_sub(1)
+            .and_then(|j| j.checked_mul(row))
+            .and_then(|s| s.checked_add(NR));
+        if last.is_none_or(|e| e > kh.len()) || kt.len() < panels * NR {
+            return false;
+        }
+        for (p, dst) in kt
+            .as_chunks_mut::<NR>()
+            .0
+            .iter_mut()
+            .take(panels)
+            .enumerate()
+        {
+            // SAFETY: the build enables AVX-512F (cfg of this module); key `j < kv_len` starts
+            // at `j·row`, and `(kv_len − 1)·row + 16 ≤ kh.len()` (checked above); each store
+            // writes one of the sixteen rows of `dst`.
+            unsafe {
+                let r: [__m512; NR] = core::array::from_fn(|lane| {
+                    let j = p * NR + lane;
+                    if j < kv_len {
+                        _mm512_loadu_ps(kh.as_ptr().add(j * row))
+                    } else {
+                        _mm512_setzero_ps()
+                    }
+                });
+                for (o, v) in dst.iter_mut().zip(transpose16_avx512(r)) {
+                    _mm512_storeu_ps(o.as_mut_ptr(), v);
+                }
+            }
+        }
+        true
+    }
+
     /// [`block`] for [`super::head_lanes`].
     #[inline(always)]
     pub(super) fn block_lanes(
@@ -1441,6 +1503,52 @@ mod wide {
     /// Whether a shorter tail after a full block runs as an overlapping lanes block (see the
     /// AVX2 module): not measured on an AVX-512 core, so the row groups as before.
     pub(super) const TAIL_IN_LANES: bool = false;
+
+    /// The keys of a head with 16-wide rows transposed into `kt` as [`super::head_fused`]
+    /// lays them out (`kt[16p + c][lane]` = column `c` of key `16p + lane`, zeros past
+    /// `kv_len`), key `j` at `kh[j·row..]`: the rows' bounds checked once, each panel
+    /// loaded, transposed in registers and stored. `false`, with nothing written, when `kh` or
+    /// `kt` is too short.
+    pub(super) fn transpose_keys(
+        kh: &[f32],
+        row: usize,
+        kv_len: usize,
+        kt: &mut [[f32; NR]],
+    ) -> bool {
+        let panels = kv_len.div_ceil(NR);
+        let last = kv_len
+            .checked_sub(1)
+            .and_then(|j| j.checked_mul(row))
+            .and_then(|s| s.checked_add(NR));
+        if last.is_none_or(|e| e > kh.len()) || kt.len() < panels * NR {
+            return false;
+        }
+        for (p, dst) in kt
+            .as_chunks_mut::<NR>()
+            .0
+            .iter_mut()
+            .take(panels)
+            .enumerate()
+        {
+            // SAFETY: the build enables AVX-512F (cfg of this module); key `j < kv_len` starts
+            // at `j·row`, and `(kv_len − 1)·row + 16 ≤ kh.len()` (checked above); each store
+            // writes one of the sixteen rows of `dst`.
+            unsafe {
+                let r: [__m512; NR] = core::array::from_fn(|lane| {
+                    let j = p * NR + lane;
+                    if j < kv_len {
+                        _mm512_loadu_ps(kh.as_ptr().add(j * row))
+                    } else {
+                        _mm512_setzero_ps()
+                    }
+                });
+                for (o, v) in dst.iter_mut().zip(transpose16_avx512(r)) {
+                    _mm512_storeu_ps(o.as_mut_ptr(), v);
+                }
+            }
+        }
+        true
+    }
 
     /// [`block`] for [`super::head_lanes`].
     #[inline(always)]
