@@ -39,8 +39,10 @@
 //! 512-bit FMA units needs to keep both busy. A full two-panel tile whose epilogue has no
 //! activation (every tile of [`gemm_packed`] but a residual product with an activation) runs
 //! as one function on `core::arch` AVX-512 intrinsics: the accumulators stay in registers from
-//! the first step to the store, and the bounds are checked once per tile. Its operations are
-//! those of the generic tile, in their order. AVX2 + FMA builds without AVX-512 have the same
+//! the first step to the store, and the bounds are checked once for all the full panel pairs
+//! a row tile meets (a check per tile, with its residual rows, took about an eighth of a
+//! `37 × 64 · 64 × 64` product with a residual on a Zen 5 core). Its operations are those of
+//! the generic tile, in their order. AVX2 + FMA builds without AVX-512 have the same
 //! for one full panel (`R × NR` in two 256-bit halves, six rows: twelve accumulators; two
 //! panels at three rows were slower on an AMD Zen core).
 //! `k` is blocked by 256 (not in the one-function tiles, whose accumulators stay in
@@ -750,8 +752,17 @@ where
     };
     let panel = |p: usize| p.checked_mul(k).and_then(|s| sub(g.panels, s, k));
     let mut p = t.panels.start;
-    // The full panels in one call where the build has the AVX2 tile; the rest (a panel that
-    // `n` cuts short, an epilogue with an activation) below.
+    // The full panels in one call where the build has the AVX2 tile or the AVX-512 two-panel
+    // tile; the rest (a panel that `n` cuts short, an odd last panel, an epilogue with an
+    // activation) below.
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ))]
+    {
+        p = wide::tiles2(&rows, g.panels, k, p..panels, &dst(p), out);
+    }
     #[cfg(all(
         target_arch = "x86_64",
         target_feature = "avx2",
@@ -919,6 +930,65 @@ pub(crate) mod wide {
         // reads or writes was checked above to lie inside its slice.
         unsafe { tile2_avx512(rows, [b0, b1], d, out) };
         true
+    }
+
+    /// Runs the tile of `rows` (each `k` long) against the full panel pairs of `p` (panel `q`
+    /// is `panels[q·k..(q + 1)·k]`) into `out`, as [`tile2`] would pair by pair, with one
+    /// check of every operand for all of them; `d` is the destination of panel `p.start`.
+    /// Returns the first panel it did not run: `p.start`, with nothing written, when a check
+    /// fails; an odd last panel and one that `n` cuts short are left to the caller.
+    #[inline(always)]
+    pub(super) fn tiles2<const R: usize>(
+        rows: &[&[f32]; R],
+        panels: &[[f32; NR]],
+        k: usize,
+        p: core::ops::Range<usize>,
+        d: &Dst,
+        out: &mut [f32],
+    ) -> usize {
+        let full = p.end.min(d.n / NR);
+        let pairs = full.saturating_sub(p.start) / 2;
+        if pairs == 0 {
+            return p.start;
+        }
+        let end = p.start + 2 * pairs;
+        let fits = super::tile_fits(rows, k, d, out.len(), pairs * W)
+            && end.checked_mul(k).is_some_and(|e| e <= panels.len());
+        if !fits {
+            return p.start;
+        }
+        // SAFETY: the build enables AVX-512F and FMA (cfg above); every pointer the kernel
+        // reads or writes was checked above to lie inside its slice.
+        unsafe { tiles2_avx512(rows, panels.as_ptr().add(p.start * k), k, pairs, d, out) };
+        end
+    }
+
+    /// `pairs` panel pairs from `b`, the first one's columns at `d.c0`: [`tile2_avx512`]'s
+    /// operations on each pair.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn tiles2_avx512<const R: usize>(
+        rows: &[&[f32]; R],
+        b: *const [f32; NR],
+        k: usize,
+        pairs: usize,
+        d: &Dst,
+        out: &mut [f32],
+    ) {
+        for q in 0..pairs {
+            // SAFETY (every access): offsets checked by `tiles2`.
+            let (b0, b1) = unsafe {
+                (
+                    core::slice::from_raw_parts(b.add(2 * q * k), k),
+                    core::slice::from_raw_parts(b.add((2 * q + 1) * k), k),
+                )
+            };
+            let dq = Dst {
+                c0: d.c0 + q * W,
+                ..*d
+            };
+            unsafe { tile2_avx512(rows, [b0, b1], &dq, out) };
+        }
     }
 
     #[inline]
