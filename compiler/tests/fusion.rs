@@ -271,6 +271,16 @@ fn cse() {
 }
 
 #[test]
+fn gather_add() {
+    // Per AR head: the speed and the curvature lookup of the GRU input in each decode step
+    // after the first (whose lookups are of the constant start bins, folded): 2 × 9. The sums
+    // are the same additions: the outputs are bit-identical.
+    for (model, n) in MODELS.iter().zip([0, 18, 0, 0, 18, 0, 18, 0, 0]) {
+        assert_eq!(check_after_prefix(model, "gather_add", n), 0.0, "{model}");
+    }
+}
+
+#[test]
 fn ar_head_flops_drop_by_two_thirds() {
     // The AR head's GRU input products and the speed conditioning of the curvature logits
     // become table lookups, and the decode-invariant parts are computed once.
@@ -368,7 +378,7 @@ fn inspect_shows_the_fused_graph_and_check_runs_it() {
     let (code, text) = blindc(&["inspect", AR_HEAD]);
     assert_eq!(code, 0, "{text}");
     for want in [
-        "264 after folding, 156 after fusion",
+        "264 after folding, 138 after fusion",
         "FLOPs       20.12 M (after fusion 7.26 M)",
         "(after fusion ",
         "rewrites    layer_norm                  0 site(s)",
@@ -376,6 +386,7 @@ fn inspect_shows_the_fused_graph_and_check_runs_it() {
         "op                   exported   folded    fused",
         "GruGates                    0        0       10",
         "Split                      20       20        0",
+        "GatherAdd                   0        0       18",
     ] {
         assert!(text.contains(want), "missing '{want}' in:\n{text}");
     }

@@ -62,6 +62,83 @@ pub fn gather<T: Copy + Default>(
     }
 }
 
+/// `out[r][..] = x[r][..] + table[indices[r]][..]` for `[rows, d]` operands, `rows =
+/// indices.len()`: a [`gather`] of rows of a `[vocab, d]` table (axis 0) and the `Add` that
+/// reads it, in one pass. An index is resolved as in [`gather`]; a row it does not find adds
+/// `0.0` (what `Add` of the zeros [`gather`] writes gives). Each element is the one addition
+/// `x + t` of the pair.
+///
+/// Contract: `x.len() == out.len() == rows·d`, `table.len() == vocab·d`.
+pub fn gather_add(
+    x: &[f32],
+    table: &[f32],
+    indices: &[i64],
+    out: &mut [f32],
+    vocab: usize,
+    d: usize,
+) {
+    let rows = indices.len();
+    contract!(
+        x.len() == rows.saturating_mul(d)
+            && out.len() == x.len()
+            && table.len() == vocab.saturating_mul(d)
+    );
+    if d == 0 {
+        return;
+    }
+    for ((o, xr), &idx) in out.chunks_exact_mut(d).zip(x.chunks_exact(d)).zip(indices) {
+        match table_row(table, idx, vocab, d) {
+            Some(t) => {
+                for ((o, &a), &b) in o.iter_mut().zip(xr).zip(t) {
+                    *o = a + b;
+                }
+            }
+            None => {
+                for (o, &a) in o.iter_mut().zip(xr) {
+                    *o = a + 0.0;
+                }
+            }
+        }
+    }
+}
+
+/// [`gather_add`] with `x` in `out`: `out[r][..] += table[indices[r]][..]`.
+///
+/// Contract: `out.len() == indices.len()·d`, `table.len() == vocab·d`.
+pub fn gather_add_inplace(table: &[f32], indices: &[i64], out: &mut [f32], vocab: usize, d: usize) {
+    contract!(
+        out.len() == indices.len().saturating_mul(d) && table.len() == vocab.saturating_mul(d)
+    );
+    if d == 0 {
+        return;
+    }
+    for (o, &idx) in out.chunks_exact_mut(d).zip(indices) {
+        match table_row(table, idx, vocab, d) {
+            Some(t) => {
+                for (o, &b) in o.iter_mut().zip(t) {
+                    *o += b;
+                }
+            }
+            None => {
+                for o in o.iter_mut() {
+                    *o += 0.0;
+                }
+            }
+        }
+    }
+}
+
+/// Row `idx` of a `[vocab, d]` table, a negative index counting from the end; `None` outside.
+#[inline(always)]
+fn table_row(table: &[f32], idx: i64, vocab: usize, d: usize) -> Option<&[f32]> {
+    let len = i64::try_from(vocab).unwrap_or(i64::MAX);
+    let r = if idx < 0 { idx.wrapping_add(len) } else { idx };
+    usize::try_from(r)
+        .ok()
+        .filter(|&r| r < vocab)
+        .and_then(|r| sub(table, r * d, d))
+}
+
 /// ONNX `Concat`: part `i` is `[outer, part_widths[i]]` (its extent along the axis times the
 /// inner size), `out` is `[outer, Σ part_widths]` with the parts side by side in each row.
 ///
@@ -221,6 +298,37 @@ mod tests {
         assert_eq!(out, [9, 9, 3, 4]);
         violates(|| copy(&[7, 7, 7, 7, 7], &mut out));
         assert_eq!(out, [7; 4]);
+    }
+
+    /// Each row is `x + table[idx]` (an index outside the table adds `0.0`), bit for bit as
+    /// `gather` followed by the addition; in place the same.
+    #[test]
+    fn gather_add_equals_gather_then_add() {
+        let (vocab, d) = (5, 19);
+        let table: Vec<f32> = (0..vocab * d)
+            .map(|i| (i as f32 * 0.37).sin() * 3.0)
+            .collect();
+        let idx = [4i64, -1, 0, 7, -6, 2];
+        let rows = idx.len();
+        let mut x: Vec<f32> = (0..rows * d).map(|i| (i as f32 * 0.11).cos()).collect();
+        x[d] = -0.0;
+        let mut g = vec![0.0f32; rows * d];
+        ok(|| gather(&table, &idx, &mut g, 1, vocab, d));
+        let want: Vec<u32> = x.iter().zip(&g).map(|(a, b)| (a + b).to_bits()).collect();
+        let mut out = vec![f32::NAN; rows * d];
+        ok(|| gather_add(&x, &table, &idx, &mut out, vocab, d));
+        assert_eq!(out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want);
+        let mut io = x.clone();
+        ok(|| gather_add_inplace(&table, &idx, &mut io, vocab, d));
+        assert_eq!(io.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want);
+        // -0 + 0 is +0 for the row an index misses, as the addition of gather's zero.
+        let miss = 3 * d;
+        let mut z = x.clone();
+        z[miss] = -0.0;
+        ok(|| gather_add_inplace(&table, &idx, &mut z, vocab, d));
+        assert_eq!(z[miss].to_bits(), 0.0f32.to_bits());
+        violates(|| gather_add(&x[1..], &table, &idx, &mut out, vocab, d));
+        violates(|| gather_add_inplace(&table[1..], &idx, &mut io, vocab, d));
     }
 
     #[test]

@@ -40,7 +40,7 @@ impl Gather {
 }
 
 /// Each index normalised to `[0, n)`; out-of-range indices are an error naming the value.
-fn norm_indices(indices: &[i64], n: usize, axis: usize) -> OpResult<Vec<usize>> {
+pub(crate) fn norm_indices(indices: &[i64], n: usize, axis: usize) -> OpResult<Vec<usize>> {
     let ni = n as i64;
     indices
         .iter()

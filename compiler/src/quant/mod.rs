@@ -366,6 +366,7 @@ const PASS_THROUGH: &[&str] = &[
     "Identity",
     "Cast",
     "Add",
+    "GatherAdd",
     "Sub",
     "Mul",
     "Div",

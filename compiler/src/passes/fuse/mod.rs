@@ -16,11 +16,14 @@
 //! | [`gather_linear`] | `Linear` of a `Concat` of table lookups → lookups in tables folded with `W`, summed (+ a smaller `Linear` for the other parts) |
 //! | [`qkv`] | `Attention` of three `Linear`s of one input (through order-keeping layout ops) → one `Linear` on `[Wq \| Wk \| Wv]`, the attention reading its column blocks |
 //! | [`cse`] | nodes with the same op and inputs (constants compared by value) → one |
+//! | [`gather_add`] | `Add` of a value and a single-use lookup in a constant table → `GatherAdd` (one pass over the rows) |
 //!
 //! The first four turn exporter decompositions back into ONNX ops; they run before `linear`,
 //! which would otherwise take the GRU cell's `Gemm`s, and which can then absorb a `Gelu` as its
-//! activation. The last six are algebra on the fused graph: they remove FLOPs and copies
-//! rather than kernel launches, and `cse` runs last so that it sees every copy the others left.
+//! activation. The next six are algebra on the fused graph: they remove FLOPs and copies
+//! rather than kernel launches, and `cse` runs after them so that it sees every copy the others
+//! left. `gather_add` runs last: after `cse` has shared the decode-invariant sums, it folds the
+//! lookups that remain into the sums that read them.
 //! [`pattern`] holds the matching helpers they share.
 //!
 //! Each rewrite is tested equal to the unfused graph by the reference interpreter.
@@ -28,6 +31,7 @@
 pub mod attention;
 pub mod broadcast;
 pub mod cse;
+pub mod gather_add;
 pub mod gather_linear;
 pub mod gelu;
 pub mod gru_cell;
@@ -93,6 +97,10 @@ pub const REWRITES: &[Rewrite] = &[
     Rewrite {
         name: "cse",
         run: cse::run,
+    },
+    Rewrite {
+        name: "gather_add",
+        run: gather_add::run,
     },
 ];
 
