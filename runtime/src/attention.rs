@@ -1152,52 +1152,6 @@ mod wide {
     /// groups, before its tails moved to [`super::heads_mixed_tails`]).
     pub(super) const TAIL_IN_LANES: bool = true;
 
-    /// The keys of a head with 16-wide rows transposed into `kt` as [`super::head_fused`]
-    /// lays them out (`kt[16p + c][lane]` = column `c` of key `16p + lane`, zeros past
-    /// `kv_len`), key `j` at `kh[j·row..]`: the rows' bounds checked once, each panel
-    /// loaded, transposed in registers and stored. `false`, with nothing written, when `kh` or
-    /// `kt` is too short.
-    pub(super) fn transpose_keys(
-        kh: &[f32],
-        row: usize,
-        kv_len: usize,
-        kt: &mut [[f32; NR]],
-    ) -> bool {
-        let panels = kv_len.div_ceil(NR);
-        let last = kv_len
-            .checked_sub(1)
-            .and_then(|j| j.checked_mul(row))
-            .and_then(|s| s.checked_add(NR));
-        if last.is_none_or(|e| e > kh.len()) || kt.len() < panels * NR {
-            return false;
-        }
-        for (p, dst) in kt
-            .as_chunks_mut::<NR>()
-            .0
-            .iter_mut()
-            .take(panels)
-            .enumerate()
-        {
-            // SAFETY: the build enables AVX-512F (cfg of this module); key `j < kv_len` starts
-            // at `j·row`, and `(kv_len − 1)·row + 16 ≤ kh.len()` (checked above); each store
-            // writes one of the sixteen rows of `dst`.
-            unsafe {
-                let r: [__m512; NR] = core::array::from_fn(|lane| {
-                    let j = p * NR + lane;
-                    if j < kv_len {
-                        _mm512_loadu_ps(kh.as_ptr().add(j * row))
-                    } else {
-                        _mm512_setzero_ps()
-                    }
-                });
-                for (o, v) in dst.iter_mut().zip(transpose16_avx512(r)) {
-                    _mm512_storeu_ps(o.as_mut_ptr(), v);
-                }
-            }
-        }
-        true
-    }
-
     /// [`block`] for [`super::head_lanes`].
     #[inline(always)]
     pub(super) fn block_lanes(
