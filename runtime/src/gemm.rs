@@ -81,9 +81,10 @@ const MAX_MR: usize = 12;
 
 /// Rows per register tile on this target, chosen from the compile-time target features:
 /// 8 with AVX-512 (32 vector registers of 16 lanes: 16 accumulators for the two-panel tiles of
-/// [`gemm_packed`], 8 elsewhere; at 10 rows LLVM unrolls the two-panel loop by two, hoists its
-/// twenty broadcasts and spills accumulators to the stack on every step, which made the
-/// products 1.5–2.8× slower on an AMD Zen 5 core), 6 with AVX/AVX2 and on
+/// [`gemm_packed`], 8 elsewhere; at 10 rows LLVM unrolls the generic two-panel loop by two,
+/// hoists its twenty broadcasts and spills accumulators to the stack on every step, which made
+/// the products 1.5–2.8× slower on an AMD Zen 5 core; the intrinsics tile keeps them in
+/// registers, see [`ONE_TILE_MR`]), 6 with AVX/AVX2 and on
 /// AArch64 NEON (16 ymm: 12 accumulators; 32 q registers: 24), 2 otherwise (SSE2: 8 of 16
 /// xmm registers hold the accumulators).
 pub const MR: usize = if cfg!(target_feature = "avx512f") {
@@ -268,10 +269,11 @@ pub fn gemm_packed(
         } else {
             (ep, Act::None)
         };
-    if k <= KC_SMALL {
-        drive_packed::<MR, KC_SMALL>(a, m, k, b_packed, n, &tile_ep, out);
-    } else {
-        drive_packed::<MR, KC>(a, m, k, b_packed, n, &tile_ep, out);
+    match (one_tile(m), k <= KC_SMALL) {
+        (true, true) => drive_packed::<ONE_TILE_MR, KC_SMALL>(a, m, k, b_packed, n, &tile_ep, out),
+        (true, false) => drive_packed::<ONE_TILE_MR, KC>(a, m, k, b_packed, n, &tile_ep, out),
+        (false, true) => drive_packed::<MR, KC_SMALL>(a, m, k, b_packed, n, &tile_ep, out),
+        (false, false) => drive_packed::<MR, KC>(a, m, k, b_packed, n, &tile_ep, out),
     }
     if act_after != Act::None
         && let Some(o) = out.get_mut(..m.saturating_mul(n))
@@ -666,7 +668,25 @@ pub(crate) fn gemm_packed_strided(
         ldo,
         ep: &ep,
     };
-    run_packed::<MR>(&g, out, if k <= KC_SMALL { KC_SMALL } else { KC });
+    let kcb = if k <= KC_SMALL { KC_SMALL } else { KC };
+    if one_tile(m) {
+        run_packed::<ONE_TILE_MR>(&g, out, kcb);
+    } else {
+        run_packed::<MR>(&g, out, kcb);
+    }
+}
+
+/// The most rows the packed products of AVX-512 builds run as one register tile, above
+/// [`MR`]: the AR head's ten decode rows as one `10 × 32` tile (twenty accumulators, which
+/// the intrinsics tile keeps in registers) instead of two of five rows, which read each panel
+/// row twice and pay the per-tile cost twice. Interleaved in one process on a Zen 5 core,
+/// `10 × 64 · 64 × n` took 5–14 % less time (n = 192, 256); at 37 and 100 rows 10-row tiles
+/// gained nothing, so those keep [`MR`].
+const ONE_TILE_MR: usize = if TWO_PANELS { 10 } else { MR };
+
+/// Whether a product of `m` rows runs as one tile of [`ONE_TILE_MR`] rows.
+fn one_tile(m: usize) -> bool {
+    m > MR && m <= ONE_TILE_MR
 }
 
 /// A product on packed panels: `a[i][kk]` at `i·lda + kk`, `out[i][j]` at `i·ldo + j`
@@ -784,19 +804,26 @@ where
         p = avx2::tiles(&rows, g.panels, k, p..panels, &dst(p), out);
     }
     while p < panels {
-        if TWO_PANELS && p + 1 < panels {
+        #[cfg(all(
+            target_arch = "x86_64",
+            target_feature = "avx512f",
+            target_feature = "fma"
+        ))]
+        if p + 1 < panels {
             let (Some(panel0), Some(panel1)) = (panel(p), panel(p + 1)) else {
                 return;
             };
-            #[cfg(all(
-                target_arch = "x86_64",
-                target_feature = "avx512f",
-                target_feature = "fma"
-            ))]
             if wide::tile2(&rows, [panel0, panel1], &dst(p), out) {
                 p += 2;
                 continue;
             }
+        }
+        // The generic two-panel tile up to `MR` rows (above, its accumulators spill: see
+        // `MR`); taller tiles take their panels one at a time.
+        if TWO_PANELS && R <= MR && p + 1 < panels {
+            let (Some(panel0), Some(panel1)) = (panel(p), panel(p + 1)) else {
+                return;
+            };
             let mut acc = [[[0.0f32; NR]; R]; 2];
             let mut k0 = 0;
             while k0 < k {
@@ -1689,6 +1716,11 @@ mod tests {
             (1, 64, 256),
             (37, 64, 192),
             (10, 256, 64),
+            // One tile of `ONE_TILE_MR` rows on AVX-512 builds: full pairs, an odd last panel,
+            // a partial one.
+            (10, 64, 256),
+            (9, 64, 48),
+            (10, 40, 33),
             (13, 300, 17),
             (3, 0, 5),
             (4, 520, 33),
@@ -1895,7 +1927,7 @@ mod tests {
                 assert!(t.windows(2).all(|w| w[0].0 + w[0].1 == w[1].0));
             }
         }
-        const { assert!(MR >= 1 && MR <= MAX_MR) };
+        const { assert!(MR >= 1 && MR <= ONE_TILE_MR && ONE_TILE_MR <= MAX_MR) };
     }
 
     #[test]
