@@ -684,7 +684,9 @@ pub(crate) fn gemm_packed_strided(
 /// gained nothing, so those keep [`MR`].
 const ONE_TILE_MR: usize = if TWO_PANELS { 10 } else { MR };
 
-/// Whether a product of `m` rows runs as one tile of [`ONE_TILE_MR`] rows.
+/// Whether a product of `m` rows runs as one tile of [`ONE_TILE_MR`] rows (never where that
+/// is [`MR`]).
+#[allow(clippy::impossible_comparisons)]
 fn one_tile(m: usize) -> bool {
     m > MR && m <= ONE_TILE_MR
 }
