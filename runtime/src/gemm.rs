@@ -37,8 +37,8 @@
 //! AVX-512 a tile covers two panels (`R × 2·NR`, the last panel alone when their count is odd):
 //! each value of `A` is then broadcast once for two multiply-adds, which a core with two
 //! 512-bit FMA units needs to keep both busy. A full two-panel tile whose epilogue has no
-//! activation or GELU (every tile of [`gemm_packed`] but a residual product with another
-//! activation) runs as one function on `core::arch` AVX-512 intrinsics: the accumulators stay in registers from
+//! activation (every tile of [`gemm_packed`] but a residual product with an activation) runs
+//! as one function on `core::arch` AVX-512 intrinsics: the accumulators stay in registers from
 //! the first step to the store, and the bounds are checked once for all the full panel pairs
 //! a row tile meets (a check per tile, with its residual rows, took about an eighth of a
 //! `37 × 64 · 64 × 64` product with a residual on a Zen 5 core). Its operations are those of
@@ -62,13 +62,6 @@ pub const NR: usize = 16;
 /// `2·MR` accumulators), where a cycle can issue two 16-lane multiply-adds and one panel's
 /// tile spends a load of `A` per multiply-add.
 const TWO_PANELS: bool = cfg!(all(target_arch = "x86_64", target_feature = "avx512f"));
-
-/// Whether the AVX-512 register tiles apply [`Act::Gelu`] themselves (see [`gemm_packed`]).
-const TILE_GELU: bool = cfg!(all(
-    target_arch = "x86_64",
-    target_feature = "avx512f",
-    target_feature = "fma"
-));
 
 /// Depth of one `k` block (the strided path packs `B` panels of `NR·KC` floats on the stack).
 const KC: usize = 256;
@@ -253,22 +246,18 @@ pub fn gemm_packed(
 ) {
     contract!(packed_ok(a, m, k, b_packed, n, &ep, out));
     // An activation that nothing follows runs as one pass over the output: applied tile row by
-    // tile row, each call covered only 16 values and cost more than the product. GELU on
-    // AVX-512 builds is the exception: the register tiles apply it to their accumulators
-    // before the store (the flow head's 100 × 256 hidden rows then make one trip through the
-    // caches, not three), and the tiles they leave to the generic path apply it row by row.
-    let (tile_ep, act_after) =
-        if ep.residual.is_none() && !ep.accumulate && !(TILE_GELU && ep.act == Act::Gelu) {
-            (
-                Epilogue {
-                    act: Act::None,
-                    ..ep
-                },
-                ep.act,
-            )
-        } else {
-            (ep, Act::None)
-        };
+    // tile row, each call covered only 16 values and cost more than the product.
+    let (tile_ep, act_after) = if ep.residual.is_none() && !ep.accumulate {
+        (
+            Epilogue {
+                act: Act::None,
+                ..ep
+            },
+            ep.act,
+        )
+    } else {
+        (ep, Act::None)
+    };
     match (one_tile(m), k <= KC_SMALL) {
         (true, true) => drive_packed::<ONE_TILE_MR, KC_SMALL>(a, m, k, b_packed, n, &tile_ep, out),
         (true, false) => drive_packed::<ONE_TILE_MR, KC>(a, m, k, b_packed, n, &tile_ep, out),
@@ -874,8 +863,7 @@ where
     target_feature = "fma"
 ))]
 pub(crate) mod wide {
-    use super::{Act, Dst, NR};
-    use crate::math::wide::gelu_512;
+    use super::{Dst, NR};
     use core::arch::x86_64::*;
 
     /// Columns of a two-panel tile.
@@ -964,7 +952,7 @@ pub(crate) mod wide {
         d: &Dst,
         out: &mut [f32],
     ) -> bool {
-        if b1.len() != b0.len() || !super::tile_fits(rows, b0.len(), d, out.len(), W, Act::Gelu) {
+        if b1.len() != b0.len() || !super::tile_fits(rows, b0.len(), d, out.len(), W) {
             return false;
         }
         // SAFETY: the build enables AVX-512F and FMA (cfg above); every pointer the kernel
@@ -993,7 +981,7 @@ pub(crate) mod wide {
             return p.start;
         }
         let end = p.start + 2 * pairs;
-        let fits = super::tile_fits(rows, k, d, out.len(), pairs * W, Act::Gelu)
+        let fits = super::tile_fits(rows, k, d, out.len(), pairs * W)
             && end.checked_mul(k).is_some_and(|e| e <= panels.len());
         if !fits {
             return p.start;
@@ -1063,10 +1051,6 @@ pub(crate) mod wide {
                     let b = b.as_ptr().add(d.c0);
                     x0 = _mm512_add_ps(x0, _mm512_loadu_ps(b));
                     x1 = _mm512_add_ps(x1, _mm512_loadu_ps(b.add(NR)));
-                }
-                if ep.act == Act::Gelu {
-                    x0 = gelu_512(x0);
-                    x1 = gelu_512(x1);
                 }
                 if let Some(res) = ep.residual {
                     let x = res.as_ptr().add((d.row0 + r) * d.n + d.c0);
@@ -1155,7 +1139,7 @@ pub(crate) mod avx2 {
             return p.start;
         };
         // One check for all of them: the columns of every panel in a row, and the panels.
-        let fits = super::tile_fits(rows, k, d, out.len(), count * NR, super::Act::None)
+        let fits = super::tile_fits(rows, k, d, out.len(), count * NR)
             && full.checked_mul(k).is_some_and(|e| e <= panels.len());
         if !fits {
             return p.start;
@@ -1246,14 +1230,13 @@ fn tile_fits<const R: usize>(
     d: &Dst,
     out_len: usize,
     w: usize,
-    act: Act,
 ) -> bool {
     let ep = d.ep;
     let fits =
         |len: usize, s: Option<usize>| s.and_then(|s| s.checked_add(w)).is_some_and(|e| e <= len);
     let res_at = |r: usize| d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0));
     rows.iter().all(|r| r.len() >= k)
-        && (ep.act == Act::None || ep.act == act)
+        && ep.act == Act::None
         && d.c0.checked_add(w).is_some_and(|e| e <= d.n)
         && ep.bias.is_none_or(|b| fits(b.len(), Some(d.c0)))
         && (0..R).all(|r| fits(out_len, at(r, d.ldo, d.c0)))

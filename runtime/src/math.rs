@@ -392,20 +392,9 @@ pub(crate) mod wide {
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     fn gelu16_avx512(x: [f32; 16]) -> [f32; 16] {
-        // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
-        let g = gelu_512(unsafe { _mm512_loadu_ps(x.as_ptr()) });
-        let mut o = [0.0f32; 16];
-        // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
-        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), g) };
-        o
-    }
-
-    /// [`super::gelu`] of the lanes of a register (what [`gelu16`] runs; the GEMM tiles apply
-    /// it to their accumulators).
-    #[inline]
-    #[target_feature(enable = "avx512f,fma")]
-    pub(crate) fn gelu_512(v: __m512) -> __m512 {
         let s = _mm512_set1_ps;
+        // SAFETY: `x` holds exactly the 16 floats the unaligned load reads.
+        let v = unsafe { _mm512_loadu_ps(x.as_ptr()) };
         let xs = _mm512_mul_ps(v, s(core::f32::consts::FRAC_1_SQRT_2));
         // `clamp` as in `exp_nonpos16_avx512` (NaN and −0 pass through).
         let xc = _mm512_min_ps(s(4.0), _mm512_max_ps(s(-4.0), xs));
@@ -419,7 +408,11 @@ pub(crate) mod wide {
         let one = _mm512_castsi512_ps(_mm512_or_si512(sign, _mm512_castps_si512(s(1.0))));
         let sat = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x2, s(16.0));
         let e = _mm512_mask_blend_ps(sat, y, one);
-        _mm512_mul_ps(_mm512_mul_ps(s(0.5), v), _mm512_add_ps(s(1.0), e))
+        let g = _mm512_mul_ps(_mm512_mul_ps(s(0.5), v), _mm512_add_ps(s(1.0), e));
+        let mut o = [0.0f32; 16];
+        // SAFETY: `o` holds exactly the 16 floats the unaligned store writes.
+        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), g) };
+        o
     }
 }
 
