@@ -40,8 +40,7 @@
 //! activation (every tile of [`gemm_packed`] but a residual product with an activation) runs
 //! as one function on `core::arch` AVX-512 intrinsics: the accumulators stay in registers from
 //! the first step to the store, and the bounds are checked once for all the full panel pairs
-//! a row tile meets (a check per tile, with its residual rows, took about an eighth of a
-//! `37 × 64 · 64 × 64` product with a residual on a Zen 5 core). Its operations are those of
+//! a row tile meets (as the AVX2 tiles below), not once per tile. Its operations are those of
 //! the generic tile, in their order. AVX2 + FMA builds without AVX-512 have the same
 //! for one full panel (`R × NR` in two 256-bit halves, six rows: twelve accumulators; two
 //! panels at three rows were slower on an AMD Zen core).
