@@ -3,8 +3,9 @@
 # compiler generates from its `models/blind/*.onnx` are built into one binary
 # (`scripts/ab_runtime/main.rs`), which times the encoder, the AR head and the flow sampler
 # round by round, the side that goes first alternating. It runs twice, the revisions swapping
-# sides (code placement alone moves a side by 1–2 %), and prints NEW against OLD as the
-# geometric mean of the two runs' median per-round ratios.
+# sides (the two placements can read 1–2 % apart), and prints NEW against OLD as the
+# geometric mean of the two runs' median per-round ratios. OLD = NEW compares a revision with a
+# copy of itself: what the method reads where nothing changed.
 #
 #   RUSTFLAGS="-C target-cpu=native" bash scripts/ab-runtime.sh OLD NEW [ROUNDS]   # default 60
 #
@@ -14,7 +15,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -lt 2 ]; then
-  sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'
   exit 2
 fi
 root=$(pwd)
@@ -26,10 +27,6 @@ for r in "$1" "$2"; do
 done
 old=$(git rev-parse --short "$1^{commit}")
 new=$(git rev-parse --short "$2^{commit}")
-if [ "$old" = "$new" ]; then
-  echo "error: OLD and NEW are the same revision ($old); nothing to compare" >&2
-  exit 2
-fi
 rounds=${3:-60}
 work="$root/${CARGO_TARGET_DIR:-target}/ab-runtime"
 mkdir -p "$work"
@@ -69,8 +66,7 @@ run() {
     local rev=$a
     [ $side = b ] && rev=$b
     cp -r "$work/rev-$rev/gen" "$bin/gen_$side"
-    sed -i "s/^use blind_runtime as rt;/use blind_runtime_$rev as rt;/" "$bin/gen_$side"/*.rs
-    sed -i "s/blind_runtime_$rev as rt/blind_runtime_${side}_side as rt/" "$bin/gen_$side"/*.rs
+    sed -i "s/^use blind_runtime as rt;/use blind_runtime_${side}_side as rt;/" "$bin/gen_$side"/*.rs
   done
   cat > "$bin/Cargo.toml" <<EOT
 [package]
@@ -88,6 +84,13 @@ EOT
 
 prepare "$old"
 prepare "$new"
+if [ "$old" = "$new" ]; then
+  # Cargo links a package only once: NEW's side gets a copy under another name.
+  new="$old-copy"
+  rm -rf "$work/rev-$new"
+  cp -r "$work/rev-$old" "$work/rev-$new"
+  sed -i "s/^name = \"blind-runtime-$old\"/name = \"blind-runtime-$new\"/" "$work/rev-$new/Cargo.toml"
+fi
 echo "== a = $old, b = $new" >&2
 r1=$(run "$old" "$new")
 echo "$r1" >&2

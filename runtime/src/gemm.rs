@@ -667,9 +667,9 @@ pub(crate) fn gemm_packed_strided(
 /// The most rows the packed products of AVX-512 builds run as one register tile, above
 /// [`MR`]: the AR head's ten decode rows as one `10 × 32` tile (twenty accumulators, which
 /// the intrinsics tile keeps in registers) instead of two of five rows, which read each panel
-/// row twice and pay the per-tile cost twice. Interleaved in one process on a Zen 5 core,
-/// `10 × 64 · 64 × n` took 5–14 % less time (n = 192, 256); at 37 and 100 rows 10-row tiles
-/// gained nothing, so those keep [`MR`].
+/// row twice and pay the per-tile cost twice: the AR head −3.9 % on a Zen 5 core
+/// (`scripts/ab-runtime.sh 1df60a9 c046129 200`). The encoder's 37 and the flow head's 100
+/// rows keep [`MR`]: 10-row tiles did not speed up those products.
 const ONE_TILE_MR: usize = if TWO_PANELS { 10 } else { MR };
 
 /// Whether a product of `m` rows runs as one tile of [`ONE_TILE_MR`] rows (never where that
@@ -794,20 +794,6 @@ where
         p = avx2::tiles(&rows, g.panels, k, p..panels, &dst(p), out);
     }
     while p < panels {
-        #[cfg(all(
-            target_arch = "x86_64",
-            target_feature = "avx512f",
-            target_feature = "fma"
-        ))]
-        if p + 1 < panels {
-            let (Some(panel0), Some(panel1)) = (panel(p), panel(p + 1)) else {
-                return;
-            };
-            if wide::tile2(&rows, [panel0, panel1], &dst(p), out) {
-                p += 2;
-                continue;
-            }
-        }
         // The generic two-panel tile up to `MR` rows (above, its accumulators spill: see
         // `MR`); taller tiles take their panels one at a time.
         if TWO_PANELS && R <= MR && p + 1 < panels {
@@ -940,28 +926,8 @@ pub(crate) mod wide {
         })
     }
 
-    /// Runs the tile of `rows` (each as long as the panels) against panels `b` into `out`, as
-    /// [`super::tile_packed`] would, when both panels are full, the epilogue has no activation
-    /// (which [`super::gemm_packed`] applies after the product) and every operand holds what
-    /// the tile reads. `false`, with nothing written, otherwise.
-    #[inline(always)]
-    pub(super) fn tile2<const R: usize>(
-        rows: &[&[f32]; R],
-        [b0, b1]: [&[[f32; NR]]; 2],
-        d: &Dst,
-        out: &mut [f32],
-    ) -> bool {
-        if b1.len() != b0.len() || !super::tile_fits(rows, b0.len(), d, out.len(), W) {
-            return false;
-        }
-        // SAFETY: the build enables AVX-512F and FMA (cfg above); every pointer the kernel
-        // reads or writes was checked above to lie inside its slice.
-        unsafe { tile2_avx512(rows, [b0, b1], d, out) };
-        true
-    }
-
     /// Runs the tile of `rows` (each `k` long) against the full panel pairs of `p` (panel `q`
-    /// is `panels[q·k..(q + 1)·k]`) into `out`, as [`tile2`] would pair by pair, with one
+    /// is `panels[q·k..(q + 1)·k]`) into `out`, as [`super::tile_packed`] would, with one
     /// check of every operand for all of them; `d` is the destination of panel `p.start`.
     /// Returns the first panel it did not run: `p.start`, with nothing written, when a check
     /// fails; an odd last panel and one that `n` cuts short are left to the caller.
@@ -980,9 +946,7 @@ pub(crate) mod wide {
             return p.start;
         }
         let end = p.start + 2 * pairs;
-        let fits = super::tile_fits(rows, k, d, out.len(), pairs * W)
-            && end.checked_mul(k).is_some_and(|e| e <= panels.len());
-        if !fits {
+        if !super::strip_fits(rows, panels, k, p.start..end, d, out.len()) {
             return p.start;
         }
         // SAFETY: the build enables AVX-512F and FMA (cfg above); every pointer the kernel
@@ -1019,6 +983,8 @@ pub(crate) mod wide {
         }
     }
 
+    /// One two-panel tile: `rows` against panels `b0`, `b1` through the epilogue of `d` into
+    /// `out`. The caller has checked every offset it reads or writes.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn tile2_avx512<const R: usize>(
@@ -1044,7 +1010,7 @@ pub(crate) mod wide {
         let o = out.as_mut_ptr();
         for (r, (x0, x1)) in t0.into_iter().zip(t1).enumerate() {
             let (mut x0, mut x1) = (x0, x1);
-            // SAFETY (all loads and stores below): offsets checked by `tile2`.
+            // SAFETY (all loads and stores below): offsets checked by `tiles2` (via `strip_fits`).
             unsafe {
                 if let Some(b) = ep.bias {
                     let b = b.as_ptr().add(d.c0);
@@ -1137,10 +1103,7 @@ pub(crate) mod avx2 {
         let Some(count) = full.checked_sub(p.start).filter(|&c| c > 0) else {
             return p.start;
         };
-        // One check for all of them: the columns of every panel in a row, and the panels.
-        let fits = super::tile_fits(rows, k, d, out.len(), count * NR)
-            && full.checked_mul(k).is_some_and(|e| e <= panels.len());
-        if !fits {
+        if !super::strip_fits(rows, panels, k, p.start..full, d, out.len()) {
             return p.start;
         }
         // SAFETY: the build enables AVX2 and FMA (cfg above); every pointer the kernel reads
@@ -1208,7 +1171,34 @@ pub(crate) mod avx2 {
     }
 }
 
-/// Whether a one-function tile (`wide::tile2`, `avx2::tiles`) of `R` rows and `w` columns can
+/// Whether the one-function tiles (`wide::tiles2`, `avx2::tiles`) can run panels `p` of the
+/// row tile `rows` at `d` (the destination of panel `p.start`): one check for all of them, the
+/// columns of every panel in each row ([`tile_fits`]) and the panels themselves.
+#[cfg(any(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ),
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx2",
+        target_feature = "fma"
+    )
+))]
+fn strip_fits<const R: usize>(
+    rows: &[&[f32]; R],
+    panels: &[[f32; NR]],
+    k: usize,
+    p: core::ops::Range<usize>,
+    d: &Dst,
+    out_len: usize,
+) -> bool {
+    let w = p.end.saturating_sub(p.start).saturating_mul(NR);
+    tile_fits(rows, k, d, out_len, w) && p.end.checked_mul(k).is_some_and(|e| e <= panels.len())
+}
+
+/// Whether a one-function tile (`wide::tiles2`, `avx2::tiles`) of `R` rows and `w` columns can
 /// run at `d`: every row holds `k` values, the epilogue has no activation, the columns lie
 /// inside `n`, and the bias, the output and the residual hold what the tile reads and writes.
 #[cfg(any(

@@ -43,18 +43,12 @@ pub fn gather<T: Copy + Default>(
     if oslab == 0 {
         return;
     }
-    let len = i64::try_from(axis_len).unwrap_or(i64::MAX);
     for (o, os) in out.chunks_exact_mut(oslab).take(outer).enumerate() {
         let src = o
             .checked_mul(dslab)
             .and_then(|start| sub(data, start, dslab));
         for (row, &idx) in os.chunks_exact_mut(inner).zip(indices) {
-            let r = if idx < 0 { idx.wrapping_add(len) } else { idx };
-            let from = usize::try_from(r)
-                .ok()
-                .filter(|&r| r < axis_len)
-                .and_then(|r| src.and_then(|s| sub(s, r * inner, inner)));
-            match from {
+            match src.and_then(|s| table_row(s, idx, axis_len, inner)) {
                 Some(s) => row.copy_from_slice(s),
                 None => row.fill(T::default()),
             }
@@ -128,9 +122,10 @@ pub fn gather_add_inplace(table: &[f32], indices: &[i64], out: &mut [f32], vocab
     }
 }
 
-/// Row `idx` of a `[vocab, d]` table, a negative index counting from the end; `None` outside.
+/// Row `idx` of a `[vocab, d]` table, a negative index counting from the end; `None` outside
+/// (or when `table` is shorter than its shape).
 #[inline(always)]
-fn table_row(table: &[f32], idx: i64, vocab: usize, d: usize) -> Option<&[f32]> {
+fn table_row<T>(table: &[T], idx: i64, vocab: usize, d: usize) -> Option<&[T]> {
     let len = i64::try_from(vocab).unwrap_or(i64::MAX);
     let r = if idx < 0 { idx.wrapping_add(len) } else { idx };
     usize::try_from(r)

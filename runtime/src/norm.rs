@@ -318,9 +318,8 @@ pub(crate) mod wide {
     /// [`WIDE_MIN`] rows takes [`stats`]), each group's statistics kept in two registers and
     /// handed to [`normalise`] lane by lane, whose loops the scale and bias choices are hoisted
     /// out of. Against statistics stored to and reloaded from arrays, per-row option checks
-    /// and a last group of five rows in the four-row path, on a Zen 5 core (fastest of 300
-    /// batches, three alternating runs): 37 × 64 rows (the encoder's) 700–860 → 570–630 ns,
-    /// 100 × 64 (the flow head's) 1730–2030 → 1530–1610 ns; sixteen rows were unchanged.
+    /// and a last group of five rows in the four-row path, on a Zen 5 core: encoder −1.3 %,
+    /// flow sampler −1.0 % (`scripts/ab-runtime.sh eef5b9a 488dcf5 200`).
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     pub(super) fn layer_norm_rows(

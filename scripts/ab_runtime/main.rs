@@ -29,37 +29,39 @@ fn tokens() -> [f32; 2368] {
     core::array::from_fn(|i| ((i * 7919 % 1000) as f32) / 500.0 - 1.0)
 }
 
-macro_rules! encoder {
-    ($m:ident, $n:expr) => {{
+/// Seconds per call of `$m::run` over `$n` calls, on the inputs `$setup` writes into `$i`.
+macro_rules! run_time {
+    ($m:ident, $n:expr, |$i:ident| $setup:block) => {{
         let mut a = Box::new($m::Arena::new());
-        let mut i = Box::new($m::Inputs::zeroed());
+        let mut $i = Box::new($m::Inputs::zeroed());
         let mut o = Box::new($m::Outputs::zeroed());
-        for k in 0..12 {
-            i.speed[k] = 12.0 + k as f32 * 0.1;
-            i.curvature[k] = 0.001 * k as f32;
-        }
+        $setup
         let t0 = Instant::now();
         for _ in 0..$n {
-            $m::run(&mut a, black_box(&i), &mut o);
+            $m::run(&mut a, black_box(&$i), &mut o);
             black_box(&o);
         }
         t0.elapsed().as_secs_f64() / $n as f64
     }};
 }
 
+macro_rules! encoder {
+    ($m:ident, $n:expr) => {
+        run_time!($m, $n, |i| {
+            for k in 0..12 {
+                i.speed[k] = 12.0 + k as f32 * 0.1;
+                i.curvature[k] = 0.001 * k as f32;
+            }
+        })
+    };
+}
+
 macro_rules! ar_head {
-    ($m:ident, $n:expr) => {{
-        let mut a = Box::new($m::Arena::new());
-        let mut i = Box::new($m::Inputs::zeroed());
-        let mut o = Box::new($m::Outputs::zeroed());
-        i.tokens = tokens();
-        let t0 = Instant::now();
-        for _ in 0..$n {
-            $m::run(&mut a, black_box(&i), &mut o);
-            black_box(&o);
-        }
-        t0.elapsed().as_secs_f64() / $n as f64
-    }};
+    ($m:ident, $n:expr) => {
+        run_time!($m, $n, |i| {
+            i.tokens = tokens();
+        })
+    };
 }
 
 macro_rules! flow_sample {
