@@ -1172,8 +1172,10 @@ pub(crate) mod avx2 {
 }
 
 /// Whether the one-function tiles (`wide::tiles2`, `avx2::tiles`) can run panels `p` of the
-/// row tile `rows` at `d` (the destination of panel `p.start`): one check for all of them, the
-/// columns of every panel in each row ([`tile_fits`]) and the panels themselves.
+/// row tile `rows` at `d` (the destination of panel `p.start`), one check for all of them:
+/// every row holds `k` values, the epilogue has no activation, the panels exist, their columns
+/// lie inside `n`, and the bias, the output and the residual hold what the tiles read and
+/// write.
 #[cfg(any(
     all(
         target_arch = "x86_64",
@@ -1195,37 +1197,13 @@ fn strip_fits<const R: usize>(
     out_len: usize,
 ) -> bool {
     let w = p.end.saturating_sub(p.start).saturating_mul(NR);
-    tile_fits(rows, k, d, out_len, w) && p.end.checked_mul(k).is_some_and(|e| e <= panels.len())
-}
-
-/// Whether a one-function tile (`wide::tiles2`, `avx2::tiles`) of `R` rows and `w` columns can
-/// run at `d`: every row holds `k` values, the epilogue has no activation, the columns lie
-/// inside `n`, and the bias, the output and the residual hold what the tile reads and writes.
-#[cfg(any(
-    all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    ),
-    all(
-        target_arch = "x86_64",
-        target_feature = "avx2",
-        target_feature = "fma"
-    )
-))]
-fn tile_fits<const R: usize>(
-    rows: &[&[f32]; R],
-    k: usize,
-    d: &Dst,
-    out_len: usize,
-    w: usize,
-) -> bool {
     let ep = d.ep;
     let fits =
         |len: usize, s: Option<usize>| s.and_then(|s| s.checked_add(w)).is_some_and(|e| e <= len);
     let res_at = |r: usize| d.row0.checked_add(r).and_then(|i| at(i, d.n, d.c0));
     rows.iter().all(|r| r.len() >= k)
         && ep.act == Act::None
+        && p.end.checked_mul(k).is_some_and(|e| e <= panels.len())
         && d.c0.checked_add(w).is_some_and(|e| e <= d.n)
         && ep.bias.is_none_or(|b| fits(b.len(), Some(d.c0)))
         && (0..R).all(|r| fits(out_len, at(r, d.ldo, d.c0)))
