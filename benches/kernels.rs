@@ -22,8 +22,10 @@ use blind_runtime::gemm::{self, Epilogue};
 use blind_runtime::qgemm::{self, QEpilogue};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 
-/// `(M, K, N)` of the flow step's FFN (both layers) and of the encoder's QKV projection.
-const SHAPES: [(usize, usize, usize); 3] = [(100, 64, 256), (100, 256, 64), (37, 64, 192)];
+/// `(M, K, N)` of the flow step's FFN (both layers), of the encoder's QKV projection and of
+/// the AR head's curvature logits (ten modes a decode step).
+const SHAPES: [(usize, usize, usize); 4] =
+    [(100, 64, 256), (100, 256, 64), (37, 64, 192), (10, 64, 256)];
 
 /// A deterministic value in [-1, 1) (SplitMix64).
 fn values(n: usize, seed: u64) -> Vec<f32> {

@@ -985,7 +985,14 @@ pub(crate) mod wide {
 
     /// One two-panel tile: `rows` against panels `b0`, `b1` through the epilogue of `d` into
     /// `out`. The caller has checked every offset it reads or writes.
-    #[inline]
+    ///
+    /// Never inlined: inlined into the pair loop of [`tiles2_avx512`] (and so into
+    /// `run_packed`), LLVM unrolls the `k` loop by two and hoists both steps' broadcasts, which
+    /// at 10 rows needs 20 accumulators, 4 panel rows and 20 broadcasts, more than the 32
+    /// registers: it spilled the accumulators on every step, and `10 × 64 · 64 × 256` took
+    /// 2.4× as long as on its own (the `linear/f32/10x64x256` bench). A call per panel pair
+    /// costs nothing measurable beside its 64 to 256 steps.
+    #[inline(never)]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn tile2_avx512<const R: usize>(
         rows: &[&[f32]; R],
