@@ -666,7 +666,8 @@ pub(crate) fn gemm_packed_strided(
 
 /// The most rows the packed products of AVX-512 builds run as one register tile, above
 /// [`MR`]: the AR head's ten decode rows as one `10 × 32` tile (twenty accumulators, which
-/// the intrinsics tile keeps in registers) instead of two of five rows, which read each panel
+/// the intrinsics tile keeps in registers as long as it is not inlined, see
+/// `wide::tile2_avx512`) instead of two of five rows, which read each panel
 /// row twice and pay the per-tile cost twice: the AR head −3.9 % on a Zen 5 core
 /// (`scripts/ab-runtime.sh 1df60a9 c046129 200`). The encoder's 37 and the flow head's 100
 /// rows keep [`MR`]: 10-row tiles did not speed up those products.
