@@ -991,8 +991,9 @@ pub(crate) mod wide {
     /// `run_packed`), LLVM unrolls the `k` loop by two and hoists both steps' broadcasts, which
     /// at 10 rows needs 20 accumulators, 4 panel rows and 20 broadcasts, more than the 32
     /// registers: it spilled the accumulators on every step, and `10 × 64 · 64 × 256` took
-    /// 2.4× as long as on its own (the `linear/f32/10x64x256` bench). A call per panel pair
-    /// costs nothing measurable beside its 64 to 256 steps.
+    /// 2.4× as long as with the tile out of line (`gemm_packed` timed alone on a Zen 5 core;
+    /// the kernel bench `linear/f32/10x64x256` times that product). Out of line, the 37- and
+    /// 100-row products of the encoder and the flow head ran as fast as before.
     #[inline(never)]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn tile2_avx512<const R: usize>(
