@@ -461,13 +461,22 @@ fn cell_with(
             return;
         };
         let gh3 = g.saturating_mul(h3);
-        let Some((xg, rest)) = scratch.split_at_mut_checked(gh3) else {
+        let Some((xbuf, rest)) = scratch.split_at_mut_checked(gh3) else {
             return;
         };
         let Some(hg) = rest.get_mut(..gh3) else {
             return;
         };
-        wts.x_gates(xs, g, input, hidden, xg);
+        // Given gates are read in place; the products write theirs to the scratch.
+        let xg: &[f32] = if let Weights::Gates { .. } = wts {
+            match xs.get(..gh3) {
+                Some(x) => x,
+                None => return,
+            }
+        } else {
+            wts.x_gates(xs, g, input, hidden, xbuf);
+            xbuf
+        };
         // With the reset gate after the product, the hidden gate's `h·R_hᵀ` does not wait for
         // `r`: one product for all three gates.
         let merged = linear_before_reset && wts.h_gates(hs, g, hidden, GateCols::All, hg);
@@ -486,15 +495,19 @@ fn cell_with(
                 let (Some(xc), Some(hc)) = (sub(xrow, lo, w), sub_mut(hrow, lo, w)) else {
                     return;
                 };
-                for ((a, &xv), &bv) in hc.iter_mut().zip(xc).zip(&b) {
-                    *a = clip_to((xv + *a) + bv, clip);
+                // A full chunk as arrays, so that the sigmoid vectorises in the same pass.
+                if let (Ok(xc), Ok(hc)) = (
+                    <&[f32; CHUNK]>::try_from(xc),
+                    <&mut [f32; CHUNK]>::try_from(&mut *hc),
+                ) {
+                    for ((a, &xv), &bv) in hc.iter_mut().zip(xc).zip(&b) {
+                        *a = sigmoid(clip_to((xv + *a) + bv, clip));
+                    }
+                } else {
+                    for ((a, &xv), &bv) in hc.iter_mut().zip(xc).zip(&b) {
+                        *a = sigmoid(clip_to((xv + *a) + bv, clip));
+                    }
                 }
-            }
-        }
-        for hrow in hg.chunks_exact_mut(h3) {
-            // The activation in a pass of its own, so that it vectorises.
-            for a in hrow.get_mut(..h2).unwrap_or_default() {
-                *a = sigmoid(*a);
             }
         }
         if linear_before_reset {
