@@ -495,18 +495,8 @@ fn cell_with(
                 let (Some(xc), Some(hc)) = (sub(xrow, lo, w), sub_mut(hrow, lo, w)) else {
                     return;
                 };
-                // A full chunk as arrays, so that the sigmoid vectorises in the same pass.
-                if let (Ok(xc), Ok(hc)) = (
-                    <&[f32; CHUNK]>::try_from(xc),
-                    <&mut [f32; CHUNK]>::try_from(&mut *hc),
-                ) {
-                    for ((a, &xv), &bv) in hc.iter_mut().zip(xc).zip(&b) {
-                        *a = sigmoid(clip_to((xv + *a) + bv, clip));
-                    }
-                } else {
-                    for ((a, &xv), &bv) in hc.iter_mut().zip(xc).zip(&b) {
-                        *a = sigmoid(clip_to((xv + *a) + bv, clip));
-                    }
+                for ((a, &xv), &bv) in hc.iter_mut().zip(xc).zip(&b) {
+                    *a = sigmoid(clip_to((xv + *a) + bv, clip));
                 }
             }
         }
