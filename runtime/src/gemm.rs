@@ -76,7 +76,7 @@ const MAX_MR: usize = 12;
 /// [`gemm_packed`], 8 elsewhere; at 10 rows LLVM unrolls the generic two-panel loop by two,
 /// hoists its twenty broadcasts and spills accumulators to the stack on every step, which made
 /// the products 1.5–2.8× slower on an AMD Zen 5 core; the intrinsics tile keeps them in
-/// registers, see [`ONE_TILE_MR`]), 6 with AVX/AVX2 and on
+/// registers, see `ONE_TILE_MR`), 6 with AVX/AVX2 and on
 /// AArch64 NEON (16 ymm: 12 accumulators; 32 q registers: 24), 2 otherwise (SSE2: 8 of 16
 /// xmm registers hold the accumulators).
 pub const MR: usize = if cfg!(target_feature = "avx512f") {
