@@ -257,12 +257,7 @@ pub fn gemm_packed(
     } else {
         (ep, Act::None)
     };
-    match (one_tile(m), k <= KC_SMALL) {
-        (true, true) => drive_packed::<ONE_TILE_MR, KC_SMALL>(a, m, k, b_packed, n, &tile_ep, out),
-        (true, false) => drive_packed::<ONE_TILE_MR, KC>(a, m, k, b_packed, n, &tile_ep, out),
-        (false, true) => drive_packed::<MR, KC_SMALL>(a, m, k, b_packed, n, &tile_ep, out),
-        (false, false) => drive_packed::<MR, KC>(a, m, k, b_packed, n, &tile_ep, out),
-    }
+    run_packed_auto(&PackedGemm::dense(a, m, k, b_packed, n, &tile_ep), out);
     if act_after != Act::None
         && let Some(o) = out.get_mut(..m.saturating_mul(n))
     {
@@ -608,8 +603,9 @@ pub(crate) fn transpose_rows<const R: usize>(rows: &[&[f32]; R], kc: usize, dst:
 // ---------------------------------------------------------------------------------------------
 // Packed B.
 
-/// [`gemm_packed`] with tiles of at most `MRX` rows and `k` blocks of `KCX` (the tests run
-/// every height).
+/// [`gemm_packed`] with tiles of at most `MRX` rows and `k` blocks of `KCX`, for the tests
+/// of every height.
+#[cfg(test)]
 pub(crate) fn drive_packed<const MRX: usize, const KCX: usize>(
     a: &[f32],
     m: usize,
@@ -619,17 +615,7 @@ pub(crate) fn drive_packed<const MRX: usize, const KCX: usize>(
     ep: &Epilogue,
     out: &mut [f32],
 ) {
-    let g = PackedGemm {
-        a,
-        lda: k,
-        m,
-        k,
-        panels: bp.as_chunks::<NR>().0,
-        n,
-        ldo: n,
-        ep,
-    };
-    run_packed::<MRX>(&g, out, KCX);
+    run_packed::<MRX>(&PackedGemm::dense(a, m, k, bp, n, ep), out, KCX);
 }
 
 /// `out = a · b_packed` (no epilogue) with row strides `lda` and `ldo`: the packed engine for
@@ -656,11 +642,20 @@ pub(crate) fn gemm_packed_strided(
         ldo,
         ep: &ep,
     };
-    let kcb = if k <= KC_SMALL { KC_SMALL } else { KC };
-    if one_tile(m) {
-        run_packed::<ONE_TILE_MR>(&g, out, kcb);
+    run_packed_auto(&g, out);
+}
+
+/// [`run_packed`] with the tile height and `k` block that the product's size takes: one tile
+/// of [`ONE_TILE_MR`] rows where [`one_tile`] says so, else tiles of [`MR`]; blocks of
+/// [`KC_SMALL`] for a short `k`, else [`KC`]. Inlined into both callers: as a call of its
+/// own the AR head took 2 % longer (`scripts/ab-runtime.sh`, 60 rounds).
+#[inline(always)]
+fn run_packed_auto(g: &PackedGemm, out: &mut [f32]) {
+    let kcb = if g.k <= KC_SMALL { KC_SMALL } else { KC };
+    if one_tile(g.m) {
+        run_packed::<ONE_TILE_MR>(g, out, kcb);
     } else {
-        run_packed::<MR>(&g, out, kcb);
+        run_packed::<MR>(g, out, kcb);
     }
 }
 
@@ -691,6 +686,29 @@ struct PackedGemm<'a, 'e> {
     n: usize,
     ldo: usize,
     ep: &'a Epilogue<'e>,
+}
+
+impl<'a, 'e> PackedGemm<'a, 'e> {
+    /// Contiguous `a` `[m][k]` and `out` `[m][n]`.
+    fn dense(
+        a: &'a [f32],
+        m: usize,
+        k: usize,
+        bp: &'a [f32],
+        n: usize,
+        ep: &'a Epilogue<'e>,
+    ) -> Self {
+        Self {
+            a,
+            lda: k,
+            m,
+            k,
+            panels: bp.as_chunks::<NR>().0,
+            n,
+            ldo: n,
+            ep,
+        }
+    }
 }
 
 /// Bytes of packed `B` that the row tiles of [`run_packed`] pass over before moving on to the

@@ -289,8 +289,17 @@ enum GateCols {
 }
 
 impl Weights<'_> {
-    /// `out[g][0..3H]` (row stride 3H) `= x[g][..input] · Wᵀ`.
-    fn x_gates(&self, x: &[f32], g: usize, input: usize, hidden: usize, out: &mut [f32]) {
+    /// The input gates `[g][0..3H]` (row stride 3H), `x[g][..input] · Wᵀ`: written to `out` by
+    /// the product, or `x` itself when the gates are given (read in place, not copied). `None`
+    /// when given gates are shorter than `g` rows.
+    fn x_gates<'s>(
+        &self,
+        x: &'s [f32],
+        g: usize,
+        input: usize,
+        hidden: usize,
+        out: &'s mut [f32],
+    ) -> Option<&'s [f32]> {
         let h3 = hidden.saturating_mul(3);
         match *self {
             Weights::Onnx { w, .. } => gemm_strided(
@@ -307,13 +316,9 @@ impl Weights<'_> {
                 out,
             ),
             Weights::Packed { w, .. } => gemm_packed_strided(x, input, g, input, w, h3, out, h3),
-            Weights::Gates { .. } => {
-                let n = g.saturating_mul(h3);
-                for (o, &v) in out.iter_mut().zip(x).take(n) {
-                    *o = v;
-                }
-            }
+            Weights::Gates { .. } => return x.get(..g.saturating_mul(h3)),
         }
+        Some(out)
     }
 
     /// `out[g][cols] = a[g][..H] · R_gᵀ` (row stride 3H) for the gates `g` of `gates`; `All`
@@ -467,15 +472,8 @@ fn cell_with(
         let Some(hg) = rest.get_mut(..gh3) else {
             return;
         };
-        // Given gates are read in place; the products write theirs to the scratch.
-        let xg: &[f32] = if let Weights::Gates { .. } = wts {
-            match xs.get(..gh3) {
-                Some(x) => x,
-                None => return,
-            }
-        } else {
-            wts.x_gates(xs, g, input, hidden, xbuf);
-            xbuf
+        let Some(xg) = wts.x_gates(xs, g, input, hidden, xbuf) else {
+            return;
         };
         // With the reset gate after the product, the hidden gate's `h·R_hᵀ` does not wait for
         // `r`: one product for all three gates.
