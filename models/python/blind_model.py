@@ -34,7 +34,7 @@ HISTORY_DT_S = 0.1  # 10 Hz history
 STEPS = 10  # future waypoints / decode steps
 STEP_S = 0.2  # seconds between future waypoints (0.2 ... 2.0 s)
 HORIZON_S = STEPS * STEP_S
-MODES = 16  # M intent modes
+MODES = 16  # M intent modes (the default; a checkpoint carries its own, see build_models)
 K = 10  # decoded modes (AR) / flow candidates
 EULER_STEPS = 10
 # The sampler's time grid (ONNX metadata blind.euler_schedule, read by the compiler):
@@ -191,12 +191,13 @@ class ARHead(nn.Module):
     GRUCell's (load_gru_cell_weights copies them).
     """
 
-    def __init__(self, use_nn_gru: bool = False) -> None:
+    def __init__(self, use_nn_gru: bool = False, modes: int = MODES) -> None:
         super().__init__()
         self.use_nn_gru = use_nn_gru
+        self.modes = modes
         self.ctx_proj = nn.Linear(D_MODEL, D_MODEL)
-        self.mode_head = nn.Linear(D_MODEL, MODES)
-        self.mode_emb = nn.Embedding(MODES, D_MODEL)
+        self.mode_head = nn.Linear(D_MODEL, modes)
+        self.mode_emb = nn.Embedding(modes, D_MODEL)
         self.h0_proj = nn.Linear(2 * D_MODEL, D_MODEL)
         self.speed_emb = nn.Embedding(N_SPEED_BINS + 1, D_MODEL)  # row 64 = start
         self.curv_emb = nn.Embedding(N_CURV_BINS + 1, D_MODEL)  # row 256 = start
@@ -225,7 +226,7 @@ class ARHead(nn.Module):
 
     def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         ctx = F.gelu(self.ctx_proj(tokens.mean(dim=1)))  # [1,64]
-        probs = torch.softmax(self.mode_head(ctx), dim=-1)  # [1,16]
+        probs = torch.softmax(self.mode_head(ctx), dim=-1)  # [1,M]
         mode_prob, mode_idx = torch.topk(probs, K, dim=-1)  # [1,K], descending
         mode = self.mode_emb(mode_idx.reshape(K))  # [K,64]
         ctx_k = ctx.expand(K, D_MODEL)
@@ -355,12 +356,28 @@ class FlowHead(nn.Module):
 AR_INIT_GAIN = 8.0
 
 
-def build_models(seed: int = 0, weights: str | None = None) -> dict[str, nn.Module]:
+def _modes_of(ckpt: dict) -> int:
+    return int(ckpt["ar_head"]["mode_head.weight"].shape[0])
+
+
+def checkpoint_modes(weights: str) -> int:
+    """The AR head's mode count M of a checkpoint written by train.py."""
+    return _modes_of(torch.load(weights, map_location="cpu", weights_only=True))
+
+
+def build_models(seed: int = 0, weights: str | None = None, modes: int | None = None) -> dict[str, nn.Module]:
     """The models in eval mode: random-init for a seed (deterministic), or the
-    trained weights of a checkpoint written by train.py (``weights``)."""
+    trained weights of a checkpoint written by train.py (``weights``).
+
+    ``modes``: the AR head's mode count M; by default the checkpoint's (MODES
+    without one). A count other than the checkpoint's starts the mode classifier
+    and the mode embeddings afresh (train.py --modes), every other weight loaded."""
+    ckpt = None if weights is None else torch.load(weights, map_location="cpu", weights_only=True)
+    if modes is None:
+        modes = MODES if ckpt is None else _modes_of(ckpt)
     torch.manual_seed(seed)
     enc = Encoder().eval()
-    ar = ARHead().eval()
+    ar = ARHead(modes=modes).eval()
     flow = FlowHead().eval()
     if weights is None:
         # Untrained logits are nearly flat, so top-k ranks and argmaxes would sit
@@ -371,11 +388,15 @@ def build_models(seed: int = 0, weights: str | None = None) -> dict[str, nn.Modu
                 lin.weight.mul_(AR_INIT_GAIN)
                 lin.bias.mul_(AR_INIT_GAIN)
     else:
-        ckpt = torch.load(weights, map_location="cpu", weights_only=True)
         enc.load_state_dict(ckpt["encoder"])
-        ar.load_state_dict(ckpt["ar_head"])
+        own = ar.state_dict()
+        fresh = {k for k, v in ckpt["ar_head"].items() if k in own and own[k].shape != v.shape}
+        if fresh:
+            print(f"{weights}: {_modes_of(ckpt)} modes, the model {modes}: "
+                  f"{', '.join(sorted(fresh))} start afresh")
+        ar.load_state_dict({k: own[k] if k in fresh else v for k, v in ckpt["ar_head"].items()})
         flow.load_state_dict(ckpt["flow_head"])
-    ar_gru = ARHead(use_nn_gru=True).eval()
+    ar_gru = ARHead(use_nn_gru=True, modes=modes).eval()
     ar_gru.load_gru_cell_weights(ar)
     return {"encoder": enc, "ar_head": ar, "flow_head": flow, "ar_head_nngru": ar_gru}
 

@@ -82,7 +82,7 @@ def training_note() -> str:
         return " ".join(f.read().split())
 
 
-def metadata(key: str, exporter: str, opset: int, trained: bool = False) -> dict[str, str]:
+def metadata(key: str, exporter: str, opset: int, trained: bool = False, modes: int = bm.MODES) -> dict[str, str]:
     graph = "ar_head" if key.startswith("ar_head") else key
     md = {
         "blind.graph": graph,
@@ -106,7 +106,7 @@ def metadata(key: str, exporter: str, opset: int, trained: bool = False) -> dict
     if graph == "ar_head":
         md.update(
             {
-                "blind.modes": str(bm.MODES),
+                "blind.modes": str(modes),
                 "blind.k": str(bm.K),
                 "blind.steps": str(bm.STEPS),
                 "blind.step_s": repr(bm.STEP_S),
@@ -260,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     written: list[tuple[str, str]] = []
     for rel, key, exporter, opset in EXPORTS:
         m = export_one(models[key], key, exporter, opset)
-        m = postprocess(m, metadata(key, exporter, opset, trained=weights is not None))
+        m = postprocess(m, metadata(key, exporter, opset, trained=weights is not None, modes=models["ar_head"].modes))
         path = os.path.join(MODELS_DIR, rel)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         data = m.SerializeToString(deterministic=True)

@@ -3,7 +3,7 @@
 One shared Encoder, trained jointly with the AR head and the flow head:
 loss = AR loss + flow_weight * flow loss.
 
-AR head: each of the 16 modes reconstructs the window's future without
+AR head: each of the M modes (--modes, 16 by default) reconstructs the window's future without
 gradients, and the mode with the lowest reconstruction error (mean waypoint
 distance, ADE, of the integrated trajectory against the ground truth) is the
 window's best mode. With --select free (the default) a mode's reconstruction
@@ -105,6 +105,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="start from these trained weights (a file written by --out) with a fresh optimizer and "
                         "schedule: a continuation run, e.g. on new data or at a lower --lr (a checkpoint found by --resume "
                         "takes precedence, so an interrupted continuation resumes with the same command)")
+    p.add_argument("--modes", type=int, default=None, metavar="M",
+                   help="the AR head's intent modes (default: the --init checkpoint's, else %d); another count than "
+                        "the --init checkpoint's starts the mode classifier and mode embeddings afresh" % bm.MODES)
     p.add_argument("--stop-after", type=int, default=0, metavar="N",
                    help="end after the validation checkpoint of step N (a multiple of --eval-every), "
                         "to --resume with other settings")
@@ -202,7 +205,7 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator,
     # mode, then the best mode is decoded teacher forced with gradients.
     ctx, mode_logits = bm.ar_context(ar, tokens)
     with torch.no_grad():
-        all_modes = torch.arange(bm.MODES).expand(n, bm.MODES)  # free and teacher
+        all_modes = torch.arange(ar.modes).expand(n, ar.modes)  # free and teacher
         if args.select == "anchor":
             wp = anchors.trajectories(b.speed[:, -1])  # [B,M,T,2]
             diff = wp - b.future.unsqueeze(1)
@@ -412,16 +415,19 @@ def main(argv: list[str] | None = None) -> int:
           f"= {len(train)} windows per epoch")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
+    modes = args.modes or (bm.checkpoint_modes(args.init) if args.init else bm.MODES)
+    if modes < bm.K:
+        raise SystemExit(f"--modes {modes}: the AR head decodes its top {bm.K} modes, so it needs at least {bm.K}")
     anchors = None
     if args.select == "anchor":
         fit_on = once if args.anchor_data is None else dataset.concat(
             [dataset.load(f) for f in dataset.expand_paths(args.anchor_data)], "anchor-data")
-        anchors = Anchors.fit(fit_on, bm.MODES, args.seed)
+        anchors = Anchors.fit(fit_on, modes, args.seed)
     if anchors is not None:
         print("anchors (deviation from constant speed, lateral offset at 2 s, m):",
               ", ".join(f"({a['dx_end_m']:+.1f}, {a['y_end_m']:+.1f})" for a in anchors.summary()))
 
-    models = bm.build_models(args.seed, args.init)
+    models = bm.build_models(args.seed, args.init, modes)
     enc, ar, flow = models["encoder"].train(), models["ar_head"].train(), models["flow_head"].train()
     params = [p for m in (enc, ar, flow) for p in m.parameters()]
     decay = [p for p in params if p.ndim >= 2]
@@ -452,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
         os.replace(tmp, last)
 
     acc: dict[str, float] = {}
-    mode_hist = torch.zeros(bm.MODES, dtype=torch.long)
+    mode_hist = torch.zeros(modes, dtype=torch.long)
     n_acc, t_last = 0, time.time()
     while step < args.steps:
         if pos + args.batch > len(train):
@@ -472,7 +478,7 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in stats.items():
             acc[k] = acc.get(k, 0.0) + v
         acc["gnorm"] = acc.get("gnorm", 0.0) + float(gnorm)
-        mode_hist += torch.bincount(best, minlength=bm.MODES)
+        mode_hist += torch.bincount(best, minlength=modes)
         n_acc += 1
         if step % 50 == 0 or step == args.steps:
             rec = {"kind": "train", "step": step, "lr": sched.get_last_lr()[0], **{k: v / n_acc for k, v in acc.items()}}
