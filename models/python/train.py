@@ -88,9 +88,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "decode (teacher), or of its anchor (anchor: one fixed trajectory per mode, k-means "
                         "centres of the training futures, see class Anchors)")
     p.add_argument("--lateral-weight", type=float, default=1.0,
-                   help="weight of the lateral (ego y) error in the AR mode selection's ADE (default 1: the plain "
-                        "ADE); above 1, a mode that gets the lateral path right wins over one that gets only the "
-                        "speed right; only with --select free or teacher)")
+                   help="weight of the lateral (ego y) error in the AR mode selection (default 1): with --select "
+                        "free or teacher in each mode's ADE, where above 1 a mode that gets the lateral path right "
+                        "wins over one that gets only the speed right; with --select anchor in the space the anchors "
+                        "are fitted and assigned in, where above 1 more of the anchors are lateral manoeuvres")
     p.add_argument("--flow-pairs", type=int, default=4, help="(t, noise) pairs per window for the flow loss (default 4)")
     p.add_argument("--flow-weight", type=float, default=1.0)
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
@@ -121,10 +122,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error(f"--repeat {item!r}: expected FILE=N with N a whole number >= 1")
         repeat[os.path.normpath(path)] = int(n)
     args.repeat_counts = repeat
+    if not (math.isfinite(args.lateral_weight) and args.lateral_weight > 0):
+        p.error(f"--lateral-weight {args.lateral_weight}: expected a positive number")
     if args.anchor_data is not None and args.select != "anchor":
         p.error("--anchor-data needs --select anchor")
-    if args.select == "anchor" and args.lateral_weight != 1.0:
-        p.error("--lateral-weight weighs the decodes' errors; --select anchor does not decode")
     return args
 
 
@@ -161,9 +162,10 @@ class Anchors:
         return future[..., 0] - v0[:, None].to(future.dtype) * t, future[..., 1]
 
     @staticmethod
-    def fit(w: dataset.Windows, modes: int, seed: int, iters: int = 40) -> "Anchors":
+    def fit(w: dataset.Windows, modes: int, seed: int, lateral_weight: float = 1.0, iters: int = 40) -> "Anchors":
         dx, y = Anchors.deviation(w.speed[:, -1].double(), w.future.double())
-        scale = torch.stack((dx.std(), y.std()))
+        # The lateral weight shrinks the lateral unit: a lateral metre counts that many times more.
+        scale = torch.stack((dx.std(), y.std() / lateral_weight))
         f = torch.cat((dx / scale[0], y / scale[1]), dim=1)  # [N,2T]
         g = torch.Generator().manual_seed(seed)
         c = f[torch.randint(len(f), (1,), generator=g)]
@@ -422,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.select == "anchor":
         fit_on = once if args.anchor_data is None else dataset.concat(
             [dataset.load(f) for f in dataset.expand_paths(args.anchor_data)], "anchor-data")
-        anchors = Anchors.fit(fit_on, modes, args.seed)
+        anchors = Anchors.fit(fit_on, modes, args.seed, args.lateral_weight)
     if anchors is not None:
         print("anchors (deviation from constant speed, lateral offset at 2 s, m):",
               ", ".join(f"({a['dx_end_m']:+.1f}, {a['y_end_m']:+.1f})" for a in anchors.summary()))
