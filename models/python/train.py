@@ -417,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
           f"= {len(train)} windows per epoch")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
-    modes = args.modes or (bm.checkpoint_modes(args.init) if args.init else bm.MODES)
+    modes = args.modes if args.modes is not None else bm.checkpoint_modes(args.init) if args.init else bm.MODES
     if modes < bm.K:
         raise SystemExit(f"--modes {modes}: the AR head decodes its top {bm.K} modes, so it needs at least {bm.K}")
     anchors = None
