@@ -1,13 +1,20 @@
-"""How far sideways the flow candidates reach on the AEB set's lane changes and curves.
+"""How far sideways the candidates reach on the AEB set's lane changes and curves.
 
-The false triggers the flow head leaves on the FP set (docs/aeb.md) are mostly lane changes
-and curve entries where every candidate stays too close to the straight path. This prints,
-per kind, the mean lateral offset of the driver's true position at 2 s, the mean offset of the
+The false triggers the heads leave on the FP set (docs/aeb.md) are mostly lane changes and
+curve entries where every candidate stays too close to the straight path. This prints, per
+kind, the mean lateral offset of the driver's true position at 2 s, the mean offset of the
 candidate furthest that way, and the share of samples on which no candidate gets 70 % of the
-way. It runs the ONNX graphs with onnxruntime and draws the Gaussian bases with NumPy
-(candidate 0 from a zero base, as the predictor does), so its draws are not the predictor's.
+way. It runs the ONNX graphs with onnxruntime.
+
+--head flow (default) draws the Gaussian bases with NumPy (candidate 0 from a zero base, as
+the predictor does), so its draws are not the predictor's. --head ar takes the AR head's
+top-k decodes (bin values integrated as the predictor does); with --weights (a train.py
+checkpoint, torch needed) it also decodes every one of the M modes greedily and prints each
+mode's mean lateral offset at 2 s next to its anchor's (the checkpoint's metrics.json beside
+it, `anchors`), and how often a mode outside the top k would have got 70 % of the way.
 
     models/python/.venv/bin/python models/python/aeb_reach.py [--sets data/aeb] [--models models/blind]
+        [--head flow|ar] [--weights models/training/blind_weights.pt]
 """
 
 from __future__ import annotations
@@ -30,13 +37,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sets", default="data/aeb", help="folder with fp.npz (default data/aeb)")
     p.add_argument("--models", default="models/blind", help="folder with encoder.onnx and flow_head.onnx")
     p.add_argument("--seed", type=int, default=0, help="seed of the NumPy Gaussian bases")
+    p.add_argument("--head", choices=("flow", "ar"), default="flow", help="which head's candidates (default flow)")
+    p.add_argument("--weights", default=None,
+                   help="--head ar: also decode every mode of this train.py checkpoint (needs torch)")
     args = p.parse_args(argv)
+    if args.weights is not None and args.head != "ar":
+        p.error("--weights goes with --head ar")
 
     fp_path = os.path.join(args.sets, "fp.npz")
     if not os.path.exists(fp_path):
         sys.exit(f"aeb_reach.py: {fp_path} not found (write it with `blind aeb generate`)")
     z = np.load(fp_path)
     enc = ort.InferenceSession(os.path.join(args.models, "encoder.onnx"))
+    if args.head == "ar":
+        return ar_reach(z, enc, ort.InferenceSession(os.path.join(args.models, "ar_head.onnx")), args.weights)
     flow = ort.InferenceSession(os.path.join(args.models, "flow_head.onnx"))
     rng = np.random.default_rng(args.seed)
     # The sampler's contract from the flow head's metadata (models/README.md).
@@ -50,12 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         true_y, reach = [], []
         for i in idx:
-            tokens = enc.run(None, {
-                "speed": z["speed"][i : i + 1],
-                "curvature": z["curvature"][i : i + 1],
-                "indicator": z["indicator"][i : i + 1].astype(np.int64),
-                "vehicle_type": z["vehicle_type"][i : i + 1].astype(np.int64),
-            })[0]
+            tokens = encode(enc, z, i)
             x = rng.standard_normal((k, steps, 2)).astype(np.float32)
             x[0] = 0.0
             x = euler.sample_ort(flow, tokens, x, grid)
@@ -69,6 +78,74 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {len(idx)} samples; true lateral offset at 2 s {true_y.mean():.2f} m, "
               f"furthest candidate that way {reach.mean():.2f} m; no candidate at 70 % of it on {short:.0f} %")
     return 0
+
+
+def encode(enc: ort.InferenceSession, z, i: int) -> np.ndarray:
+    return enc.run(None, {
+        "speed": z["speed"][i : i + 1],
+        "curvature": z["curvature"][i : i + 1],
+        "indicator": z["indicator"][i : i + 1].astype(np.int64),
+        "vehicle_type": z["vehicle_type"][i : i + 1].astype(np.int64),
+    })[0]
+
+
+def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, weights: str | None) -> int:
+    import torch
+
+    import blind_model as bm
+
+    sv = torch.tensor(bm.speed_bin_values(), dtype=torch.float32)
+    cc = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float32)
+    models = None if weights is None else bm.build_models(0, weights)
+    for code, name in KINDS.items():
+        idx = np.where(z["kind"] == code)[0]
+        if len(idx) == 0:
+            continue
+        true_y, reach, tokens = [], [], []
+        for i in idx:
+            tok = encode(enc, z, i)
+            _, sb, cb = ar.run(None, {"tokens": tok})
+            y_end = bm.integrate_arcs(sv[torch.from_numpy(sb[0])], cc[torch.from_numpy(cb[0])])[:, -1, 1].numpy()
+            ty = float(z["future"][i, -1, 1])
+            side = 1.0 if ty >= 0 else -1.0
+            true_y.append(abs(ty))
+            reach.append(float((side * y_end).max()))
+            tokens.append(tok[0])
+        true_y, reach = np.array(true_y), np.array(reach)
+        short = np.mean(reach < 0.7 * true_y) * 100
+        print(f"{name}: {len(idx)} samples; true lateral offset at 2 s {true_y.mean():.2f} m, "
+              f"furthest top-{sb.shape[1]} AR candidate that way {reach.mean():.2f} m; "
+              f"no candidate at 70 % of it on {short:.0f} %")
+        if models is not None:
+            all_modes(models, np.stack(tokens), z["future"][idx, -1, 1], sv, cc, weights, sb.shape[1])
+    return 0
+
+
+def all_modes(models, tokens: np.ndarray, true_y: np.ndarray, sv, cc, weights: str, k: int) -> None:
+    """Every mode's greedy decode on these samples against its anchor, and whether a mode
+    outside the top k gets 70 % of the way where none inside does."""
+    import torch
+
+    import blind_model as bm
+
+    ar = models["ar_head"]
+    with torch.no_grad():
+        ctx, logits = bm.ar_context(ar, torch.from_numpy(tokens))
+        modes = torch.arange(ar.modes).expand(len(tokens), ar.modes)
+        sb, cb = bm.ar_greedy_modes(ar, ctx, modes)
+        y_end = bm.integrate_arcs(sv[sb], cc[cb])[..., -1, 1].numpy()  # [B,M]
+    rank = np.argsort(np.argsort(-logits.numpy(), axis=1), axis=1)
+    side = np.where(true_y >= 0, 1.0, -1.0)[:, None]
+    ok = side * y_end >= 0.7 * np.abs(true_y)[:, None]
+    inside = (ok & (rank < k)).any(1)
+    outside = (ok & (rank >= k)).any(1) & ~inside
+    print(f"  all {ar.modes} modes: one at 70 % of the way on {ok.any(1).mean() * 100:.0f} % of the samples, "
+          f"in the top {k} on {inside.mean() * 100:.0f} %, only outside it on {outside.mean() * 100:.0f} %")
+    metrics = os.path.join(os.path.dirname(weights), "metrics.json")
+    anchors = json.load(open(metrics)).get("anchors") if os.path.exists(metrics) else None
+    for m in range(ar.modes):
+        a = f"anchor {anchors[m]['y_end_m']:+.2f} m, " if anchors and len(anchors) == ar.modes else ""
+        print(f"    mode {m:2d}: {a}decoded {y_end[:, m].mean():+.2f} m (mean lateral offset at 2 s)")
 
 
 if __name__ == "__main__":
