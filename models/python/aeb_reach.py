@@ -11,10 +11,14 @@ the predictor does), so its draws are not the predictor's. --head ar takes the A
 top-k decodes (bin values integrated as the predictor does); with --weights (a train.py
 checkpoint, torch needed) it also decodes every one of the M modes greedily and prints each
 mode's mean lateral offset at 2 s next to its anchor's (the checkpoint's metrics.json beside
-it, `anchors`), and how often a mode outside the top k would have got 70 % of the way.
+it, `anchors`), and how often a mode outside the top k would have got 70 % of the way. With
+--windows (dataset .npz files, e.g. held-out training windows) and --anchor-data (the files
+the anchors were fitted on, as for train.py) it prints, per lateral anchor, the windows whose
+future is nearest that anchor: the driver's mean lateral offset at 2 s and that mode's decode.
 
     models/python/.venv/bin/python models/python/aeb_reach.py [--sets data/aeb] [--models models/blind]
-        [--head flow|ar] [--weights models/training/blind_weights.pt]
+        [--head flow|ar] [--weights models/training/blind_weights.pt
+        [--windows NPZ... --anchor-data NPZ...]]
 """
 
 from __future__ import annotations
@@ -40,9 +44,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--head", choices=("flow", "ar"), default="flow", help="which head's candidates (default flow)")
     p.add_argument("--weights", default=None,
                    help="--head ar: also decode every mode of this train.py checkpoint (needs torch)")
+    p.add_argument("--windows", nargs="+", default=None, metavar="NPZ",
+                   help="--weights: each lateral mode's decode on these windows' futures nearest its anchor")
+    p.add_argument("--anchor-data", nargs="+", default=None, metavar="NPZ",
+                   help="--windows: the files the checkpoint's anchors were fitted on (train.py --anchor-data)")
     args = p.parse_args(argv)
     if args.weights is not None and args.head != "ar":
         p.error("--weights goes with --head ar")
+    if (args.windows is None) != (args.anchor_data is None) or (args.windows is not None and args.weights is None):
+        p.error("--windows and --anchor-data go together, with --weights")
 
     fp_path = os.path.join(args.sets, "fp.npz")
     if not os.path.exists(fp_path):
@@ -50,7 +60,10 @@ def main(argv: list[str] | None = None) -> int:
     z = np.load(fp_path)
     enc = ort.InferenceSession(os.path.join(args.models, "encoder.onnx"))
     if args.head == "ar":
-        return ar_reach(z, enc, ort.InferenceSession(os.path.join(args.models, "ar_head.onnx")), args.weights)
+        ar_reach(z, enc, ort.InferenceSession(os.path.join(args.models, "ar_head.onnx")), args.weights)
+        if args.windows is not None:
+            decode_on_windows(args.weights, args.windows, args.anchor_data)
+        return 0
     flow = ort.InferenceSession(os.path.join(args.models, "flow_head.onnx"))
     rng = np.random.default_rng(args.seed)
     # The sampler's contract from the flow head's metadata (models/README.md).
@@ -89,7 +102,7 @@ def encode(enc: ort.InferenceSession, z, i: int) -> np.ndarray:
     })[0]
 
 
-def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, weights: str | None) -> int:
+def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, weights: str | None) -> None:
     import torch
 
     import blind_model as bm
@@ -118,7 +131,6 @@ def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, weights: st
               f"no candidate at 70 % of it on {short:.0f} %")
         if models is not None:
             all_modes(models, np.stack(tokens), z["future"][idx, -1, 1], sv, cc, weights, sb.shape[1])
-    return 0
 
 
 def all_modes(models, tokens: np.ndarray, true_y: np.ndarray, sv, cc, weights: str, k: int) -> None:
@@ -146,6 +158,41 @@ def all_modes(models, tokens: np.ndarray, true_y: np.ndarray, sv, cc, weights: s
     for m in range(ar.modes):
         a = f"anchor {anchors[m]['y_end_m']:+.2f} m, " if anchors and len(anchors) == ar.modes else ""
         print(f"    mode {m:2d}: {a}decoded {y_end[:, m].mean():+.2f} m (mean lateral offset at 2 s)")
+
+
+def decode_on_windows(weights: str, windows: list[str], anchor_data: list[str], most: int = 3000) -> None:
+    """Per lateral anchor (more than 0.5 m to the side at 2 s): on the windows (at most `most`
+    per file, a fixed random subset) whose future is nearest it, the driver's mean lateral
+    offset at 2 s and the greedy decode of that mode."""
+    import torch
+
+    import blind_model as bm
+    import dataset
+    from train import Anchors
+
+    models = bm.build_models(0, weights)
+    enc, ar = models["encoder"], models["ar_head"]
+    sv = torch.tensor(bm.speed_bin_values(), dtype=torch.float32)
+    cc = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float32)
+    fit_on = dataset.concat([dataset.load(f) for f in dataset.expand_paths(anchor_data)], "anchor-data")
+    anchors = Anchors.fit(fit_on, ar.modes, 0)
+    ends = anchors.summary()
+    for f in dataset.expand_paths(windows):
+        w = dataset.load(f)
+        n = min(len(w), most)
+        w = w.take(torch.randperm(len(w), generator=torch.Generator().manual_seed(0))[:n])
+        with torch.no_grad():
+            ctx, _ = bm.ar_context(ar, enc(w.speed, w.curvature, w.indicator, w.vehicle_type))
+            nearest = anchors.nearest(w.speed[:, -1], w.future)
+            sb, cb = bm.ar_greedy_modes(ar, ctx, nearest[:, None])
+            y_dec = bm.integrate_arcs(sv[sb], cc[cb])[:, 0, -1, 1]
+        print(f"{f}: {n} windows; per lateral anchor: windows nearest it, the driver's and the mode's "
+              "mean lateral offset at 2 s")
+        for j, e in enumerate(ends):
+            sel = nearest == j
+            if abs(e["y_end_m"]) > 0.5 and int(sel.sum()) > 0:
+                print(f"  mode {j:2d}: anchor {e['y_end_m']:+.2f} m, {int(sel.sum()):4d} windows, "
+                      f"driver {float(w.future[sel, -1, 1].mean()):+.2f} m, decode {float(y_dec[sel].mean()):+.2f} m")
 
 
 if __name__ == "__main__":
