@@ -478,6 +478,51 @@ def ar_teacher_forced(
     return speed_logits, curv_logits
 
 
+def ar_own_inputs(
+    ar: ARHead, ctx: torch.Tensor, modes: torch.Tensor, speed_bin: torch.Tensor, curvature_bin: torch.Tensor,
+    p: float, gen: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """ar_teacher_forced for one mode per window (modes [B,1]) with scheduled sampling: the
+    previous bins of each step after the first are, with probability p per window and step,
+    the head's own greedy bins of the step before (as ARHead.forward picks them, no gradient
+    through the choice) instead of the ground truth's. Same outputs as ar_teacher_forced;
+    the curvature logits stay conditioned on the ground-truth speed bin."""
+    assert not ar.use_nn_gru and modes.shape[1] == 1
+    b, t_steps = speed_bin.shape
+    d = D_MODEL
+    mode = ar.mode_emb(modes[:, 0])  # [B,64]
+    h = torch.tanh(ar.h0_proj(torch.cat((ctx, mode), dim=-1)))
+    w_ih, w_hh = ar.gru.weight_ih, ar.gru.weight_hh
+    w_s, w_c, w_m, w_x = w_ih[:, :d], w_ih[:, d : 2 * d], w_ih[:, 2 * d : 3 * d], w_ih[:, 3 * d :]
+    gi_mode = F.linear(mode, w_m) + F.linear(ctx, w_x)
+    w_ch, w_cs = ar.curv_head.weight[:, :d], ar.curv_head.weight[:, d:]
+    prev_s = torch.full((b,), N_SPEED_BINS, dtype=torch.long)
+    prev_c = torch.full((b,), N_CURV_BINS, dtype=torch.long)
+    own = torch.rand(b, t_steps, generator=gen) < p
+    speeds, curvs = [], []
+    for j in range(t_steps):
+        gi = F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih) + gi_mode
+        gh = F.linear(h, w_hh, ar.gru.bias_hh)
+        i_r, i_z, i_n = gi.chunk(3, dim=-1)
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        h = (1.0 - z) * n + z * h
+        sl = ar.speed_head(h)
+        cl = F.linear(h, w_ch) + F.linear(ar.speed_cond_emb(speed_bin[:, j]), w_cs, ar.curv_head.bias)
+        speeds.append(sl)
+        curvs.append(cl)
+        if j + 1 < t_steps:
+            with torch.no_grad():
+                s_hat = sl.argmax(-1)
+                c_hat = (F.linear(h, w_ch) + F.linear(ar.speed_cond_emb(s_hat), w_cs, ar.curv_head.bias)).argmax(-1)
+            use = own[:, j + 1]
+            prev_s = torch.where(use, s_hat, speed_bin[:, j])
+            prev_c = torch.where(use, c_hat, curvature_bin[:, j])
+    return torch.stack(speeds, dim=1).unsqueeze(1), torch.stack(curvs, dim=1).unsqueeze(1)
+
+
 @torch.no_grad()
 def ar_greedy_batched(ar: ARHead, tokens: torch.Tensor, k: int = K) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """ARHead.forward for a batch: tokens [B,37,64] -> mode_prob [B,k],

@@ -92,6 +92,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "free or teacher in each mode's ADE, where above 1 a mode that gets the lateral path right "
                         "wins over one that gets only the speed right; with --select anchor in the space the anchors "
                         "are fitted and assigned in, where above 1 more of the anchors are lateral manoeuvres")
+    p.add_argument("--own-inputs", type=float, default=0.0, metavar="P",
+                   help="scheduled sampling: the share of the AR decode's steps (after the first) fed the head's own "
+                        "greedy bins of the step before instead of the ground truth's (default 0: teacher forcing)")
     p.add_argument("--flow-pairs", type=int, default=4, help="(t, noise) pairs per window for the flow loss (default 4)")
     p.add_argument("--flow-weight", type=float, default=1.0)
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
@@ -122,6 +125,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error(f"--repeat {item!r}: expected FILE=N with N a whole number >= 1")
         repeat[os.path.normpath(path)] = int(n)
     args.repeat_counts = repeat
+    if not 0.0 <= args.own_inputs <= 1.0:
+        p.error(f"--own-inputs {args.own_inputs}: expected a share in [0, 1]")
     if not (math.isfinite(args.lateral_weight) and args.lateral_weight > 0):
         p.error(f"--lateral-weight {args.lateral_weight}: expected a positive number")
     if args.anchor_data is not None and args.select != "anchor":
@@ -232,7 +237,10 @@ def losses(enc, ar, flow, b: dataset.Windows, args, gen: torch.Generator,
             else:
                 best = err.argmin(dim=1)  # [B]
     rows = torch.arange(n)
-    s_sel, c_sel = bm.ar_teacher_forced(ar, ctx, best.unsqueeze(1), b.speed_bin, b.curvature_bin)
+    if args.own_inputs > 0:
+        s_sel, c_sel = bm.ar_own_inputs(ar, ctx, best.unsqueeze(1), b.speed_bin, b.curvature_bin, args.own_inputs, gen)
+    else:
+        s_sel, c_sel = bm.ar_teacher_forced(ar, ctx, best.unsqueeze(1), b.speed_bin, b.curvature_bin)
     speed_ce = F.cross_entropy(s_sel.reshape(-1, bm.N_SPEED_BINS), b.speed_bin.reshape(-1))
     curv_ce = F.cross_entropy(c_sel.reshape(-1, bm.N_CURV_BINS), b.curvature_bin.reshape(-1))
     mode_ce = F.cross_entropy(mode_logits, best)
