@@ -125,6 +125,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             p.error(f"--repeat {item!r}: expected FILE=N with N a whole number >= 1")
         repeat[os.path.normpath(path)] = int(n)
     args.repeat_counts = repeat
+    if args.modes is not None and args.modes < bm.K:
+        p.error(f"--modes {args.modes}: the AR head decodes its top {bm.K} modes, so it needs at least {bm.K}")
     if not 0.0 <= args.own_inputs <= 1.0:
         p.error(f"--own-inputs {args.own_inputs}: expected a share in [0, 1]")
     if not (math.isfinite(args.lateral_weight) and args.lateral_weight > 0):
@@ -426,8 +428,6 @@ def main(argv: list[str] | None = None) -> int:
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
     modes = args.modes if args.modes is not None else bm.checkpoint_modes(args.init) if args.init else bm.MODES
-    if modes < bm.K:
-        raise SystemExit(f"--modes {modes}: the AR head decodes its top {bm.K} modes, so it needs at least {bm.K}")
     anchors = None
     if args.select == "anchor":
         fit_on = once if args.anchor_data is None else dataset.concat(
