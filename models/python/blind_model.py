@@ -430,6 +430,18 @@ def ar_context(ar: ARHead, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return ctx, ar.mode_head(ctx)
 
 
+def _gru_cell(ar: ARHead, gi: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """One GRUCell step of `ar.gru` from its input-gate terms `gi` (input projection plus
+    bias) and the state `h`."""
+    gh = F.linear(h, ar.gru.weight_hh, ar.gru.bias_hh)
+    i_r, i_z, i_n = gi.chunk(3, dim=-1)
+    h_r, h_z, h_n = gh.chunk(3, dim=-1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
+    return (1.0 - z) * n + z * h
+
+
 def ar_teacher_forced(
     ar: ARHead, ctx: torch.Tensor, modes: torch.Tensor, speed_bin: torch.Tensor, curvature_bin: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -455,20 +467,14 @@ def ar_teacher_forced(
     start_c = torch.full((b, 1), N_CURV_BINS, dtype=torch.long)
     prev_s = torch.cat((start_s, speed_bin[:, :-1]), dim=1)  # [B,T]
     prev_c = torch.cat((start_c, curvature_bin[:, :-1]), dim=1)
-    w_ih, w_hh = ar.gru.weight_ih, ar.gru.weight_hh  # [192,256], [192,64]
+    w_ih = ar.gru.weight_ih  # [192,256]
     w_s, w_c, w_m, w_x = w_ih[:, :d], w_ih[:, d : 2 * d], w_ih[:, 2 * d : 3 * d], w_ih[:, 3 * d :]
     gi_step = F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih)  # [B,T,192]
     gi_mode = F.linear(mode, w_m) + F.linear(ctx, w_x).unsqueeze(1)  # [B,M',192]
     hs = []
     for j in range(t_steps):
         gi = gi_step[:, j].unsqueeze(1) + gi_mode
-        gh = F.linear(h, w_hh, ar.gru.bias_hh)
-        i_r, i_z, i_n = gi.chunk(3, dim=-1)
-        h_r, h_z, h_n = gh.chunk(3, dim=-1)
-        r = torch.sigmoid(i_r + h_r)
-        z = torch.sigmoid(i_z + h_z)
-        n = torch.tanh(i_n + r * h_n)
-        h = (1.0 - z) * n + z * h
+        h = _gru_cell(ar, gi, h)
         hs.append(h)
     hs_t = torch.stack(hs, dim=2)  # [B,M',T,64]
     speed_logits = ar.speed_head(hs_t)
@@ -492,7 +498,7 @@ def ar_own_inputs(
     d = D_MODEL
     mode = ar.mode_emb(modes[:, 0])  # [B,64]
     h = torch.tanh(ar.h0_proj(torch.cat((ctx, mode), dim=-1)))
-    w_ih, w_hh = ar.gru.weight_ih, ar.gru.weight_hh
+    w_ih = ar.gru.weight_ih
     w_s, w_c, w_m, w_x = w_ih[:, :d], w_ih[:, d : 2 * d], w_ih[:, 2 * d : 3 * d], w_ih[:, 3 * d :]
     gi_mode = F.linear(mode, w_m) + F.linear(ctx, w_x)
     w_ch, w_cs = ar.curv_head.weight[:, :d], ar.curv_head.weight[:, d:]
@@ -502,13 +508,7 @@ def ar_own_inputs(
     speeds, curvs = [], []
     for j in range(t_steps):
         gi = F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih) + gi_mode
-        gh = F.linear(h, w_hh, ar.gru.bias_hh)
-        i_r, i_z, i_n = gi.chunk(3, dim=-1)
-        h_r, h_z, h_n = gh.chunk(3, dim=-1)
-        r = torch.sigmoid(i_r + h_r)
-        z = torch.sigmoid(i_z + h_z)
-        n = torch.tanh(i_n + r * h_n)
-        h = (1.0 - z) * n + z * h
+        h = _gru_cell(ar, gi, h)
         sl = ar.speed_head(h)
         cl = F.linear(h, w_ch) + F.linear(ar.speed_cond_emb(speed_bin[:, j]), w_cs, ar.curv_head.bias)
         speeds.append(sl)
