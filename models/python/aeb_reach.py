@@ -60,9 +60,14 @@ def main(argv: list[str] | None = None) -> int:
     z = np.load(fp_path)
     enc = ort.InferenceSession(os.path.join(args.models, "encoder.onnx"))
     if args.head == "ar":
-        ar_reach(z, enc, ort.InferenceSession(os.path.join(args.models, "ar_head.onnx")), args.weights)
+        models = None
+        if args.weights is not None:
+            import blind_model as bm
+
+            models = bm.build_models(0, args.weights)
+        ar_reach(z, enc, ort.InferenceSession(os.path.join(args.models, "ar_head.onnx")), models, args.weights)
         if args.windows is not None:
-            decode_on_windows(args.weights, args.windows, args.anchor_data)
+            decode_on_windows(models, args.windows, args.anchor_data)
         return 0
     flow = ort.InferenceSession(os.path.join(args.models, "flow_head.onnx"))
     rng = np.random.default_rng(args.seed)
@@ -102,14 +107,18 @@ def encode(enc: ort.InferenceSession, z, i: int) -> np.ndarray:
     })[0]
 
 
-def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, weights: str | None) -> None:
+def lateral_end(speed_bin, curvature_bin):
+    """The lateral offset at 2 s of AR bin decodes [..., T] (bin values integrated as the
+    predictor does), a tensor [...]."""
+    import blind_model as bm
+    from train import CURV_CENTERS, SPEED_VALUES
+
+    return bm.integrate_arcs(SPEED_VALUES[speed_bin], CURV_CENTERS[curvature_bin])[..., -1, 1]
+
+
+def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, models, weights: str | None) -> None:
     import torch
 
-    import blind_model as bm
-
-    sv = torch.tensor(bm.speed_bin_values(), dtype=torch.float32)
-    cc = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float32)
-    models = None if weights is None else bm.build_models(0, weights)
     for code, name in KINDS.items():
         idx = np.where(z["kind"] == code)[0]
         if len(idx) == 0:
@@ -118,7 +127,7 @@ def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, weights: st
         for i in idx:
             tok = encode(enc, z, i)
             _, sb, cb = ar.run(None, {"tokens": tok})
-            y_end = bm.integrate_arcs(sv[torch.from_numpy(sb[0])], cc[torch.from_numpy(cb[0])])[:, -1, 1].numpy()
+            y_end = lateral_end(torch.from_numpy(sb[0]), torch.from_numpy(cb[0])).numpy()
             ty = float(z["future"][i, -1, 1])
             side = 1.0 if ty >= 0 else -1.0
             true_y.append(abs(ty))
@@ -130,10 +139,10 @@ def ar_reach(z, enc: ort.InferenceSession, ar: ort.InferenceSession, weights: st
               f"furthest top-{sb.shape[1]} AR candidate that way {reach.mean():.2f} m; "
               f"no candidate at 70 % of it on {short:.0f} %")
         if models is not None:
-            all_modes(models, np.stack(tokens), z["future"][idx, -1, 1], sv, cc, weights, sb.shape[1])
+            all_modes(models, np.stack(tokens), z["future"][idx, -1, 1], weights, sb.shape[1])
 
 
-def all_modes(models, tokens: np.ndarray, true_y: np.ndarray, sv, cc, weights: str, k: int) -> None:
+def all_modes(models, tokens: np.ndarray, true_y: np.ndarray, weights: str, k: int) -> None:
     """Every mode's greedy decode on these samples against its anchor, and whether a mode
     outside the top k gets 70 % of the way where none inside does."""
     import torch
@@ -145,7 +154,7 @@ def all_modes(models, tokens: np.ndarray, true_y: np.ndarray, sv, cc, weights: s
         ctx, logits = bm.ar_context(ar, torch.from_numpy(tokens))
         modes = torch.arange(ar.modes).expand(len(tokens), ar.modes)
         sb, cb = bm.ar_greedy_modes(ar, ctx, modes)
-        y_end = bm.integrate_arcs(sv[sb], cc[cb])[..., -1, 1].numpy()  # [B,M]
+        y_end = lateral_end(sb, cb).numpy()  # [B,M]
     rank = np.argsort(np.argsort(-logits.numpy(), axis=1), axis=1)
     side = np.where(true_y >= 0, 1.0, -1.0)[:, None]
     ok = side * y_end >= 0.7 * np.abs(true_y)[:, None]
@@ -160,7 +169,7 @@ def all_modes(models, tokens: np.ndarray, true_y: np.ndarray, sv, cc, weights: s
         print(f"    mode {m:2d}: {a}decoded {y_end[:, m].mean():+.2f} m (mean lateral offset at 2 s)")
 
 
-def decode_on_windows(weights: str, windows: list[str], anchor_data: list[str], most: int = 3000) -> None:
+def decode_on_windows(models, windows: list[str], anchor_data: list[str], most: int = 3000) -> None:
     """Per lateral anchor (more than 0.5 m to the side at 2 s): on the windows (at most `most`
     per file, a fixed random subset) whose future is nearest it, the driver's mean lateral
     offset at 2 s and the greedy decode of that mode."""
@@ -170,10 +179,7 @@ def decode_on_windows(weights: str, windows: list[str], anchor_data: list[str], 
     import dataset
     from train import Anchors
 
-    models = bm.build_models(0, weights)
     enc, ar = models["encoder"], models["ar_head"]
-    sv = torch.tensor(bm.speed_bin_values(), dtype=torch.float32)
-    cc = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float32)
     fit_on = dataset.concat([dataset.load(f) for f in dataset.expand_paths(anchor_data)], "anchor-data")
     anchors = Anchors.fit(fit_on, ar.modes, 0)
     ends = anchors.summary()
@@ -185,7 +191,7 @@ def decode_on_windows(weights: str, windows: list[str], anchor_data: list[str], 
             ctx, _ = bm.ar_context(ar, enc(w.speed, w.curvature, w.indicator, w.vehicle_type))
             nearest = anchors.nearest(w.speed[:, -1], w.future)
             sb, cb = bm.ar_greedy_modes(ar, ctx, nearest[:, None])
-            y_dec = bm.integrate_arcs(sv[sb], cc[cb])[:, 0, -1, 1]
+            y_dec = lateral_end(sb, cb)[:, 0]
         print(f"{f}: {n} windows; per lateral anchor: windows nearest it, the driver's and the mode's "
               "mean lateral offset at 2 s")
         for j, e in enumerate(ends):

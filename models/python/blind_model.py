@@ -360,11 +360,6 @@ def _modes_of(ckpt: dict) -> int:
     return int(ckpt["ar_head"]["mode_head.weight"].shape[0])
 
 
-def checkpoint_modes(weights: str) -> int:
-    """The AR head's mode count M of a checkpoint written by train.py."""
-    return _modes_of(torch.load(weights, map_location="cpu", weights_only=True))
-
-
 def build_models(seed: int = 0, weights: str | None = None, modes: int | None = None) -> dict[str, nn.Module]:
     """The models in eval mode: random-init for a seed (deterministic), or the
     trained weights of a checkpoint written by train.py (``weights``).
@@ -510,13 +505,14 @@ def ar_own_inputs(
         gi = F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih) + gi_mode
         h = _gru_cell(ar, gi, h)
         sl = ar.speed_head(h)
-        cl = F.linear(h, w_ch) + F.linear(ar.speed_cond_emb(speed_bin[:, j]), w_cs, ar.curv_head.bias)
+        ch = F.linear(h, w_ch)  # the curvature logits' term from h, shared by both conditionings
+        cl = ch + F.linear(ar.speed_cond_emb(speed_bin[:, j]), w_cs, ar.curv_head.bias)
         speeds.append(sl)
         curvs.append(cl)
         if j + 1 < t_steps:
             with torch.no_grad():
                 s_hat = sl.argmax(-1)
-                c_hat = (F.linear(h, w_ch) + F.linear(ar.speed_cond_emb(s_hat), w_cs, ar.curv_head.bias)).argmax(-1)
+                c_hat = (ch + F.linear(ar.speed_cond_emb(s_hat), w_cs, ar.curv_head.bias)).argmax(-1)
             use = own[:, j + 1]
             prev_s = torch.where(use, s_hat, speed_bin[:, j])
             prev_c = torch.where(use, c_hat, curvature_bin[:, j])

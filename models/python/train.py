@@ -427,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
           f"= {len(train)} windows per epoch")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
-    modes = args.modes if args.modes is not None else bm.checkpoint_modes(args.init) if args.init else bm.MODES
+    models = bm.build_models(args.seed, args.init, args.modes)
+    modes = models["ar_head"].modes  # --modes, else the --init checkpoint's, else bm.MODES
     anchors = None
     if args.select == "anchor":
         fit_on = once if args.anchor_data is None else dataset.concat(
@@ -437,7 +438,6 @@ def main(argv: list[str] | None = None) -> int:
         print("anchors (deviation from constant speed, lateral offset at 2 s, m):",
               ", ".join(f"({a['dx_end_m']:+.1f}, {a['y_end_m']:+.1f})" for a in anchors.summary()))
 
-    models = bm.build_models(args.seed, args.init, modes)
     enc, ar, flow = models["encoder"].train(), models["ar_head"].train(), models["flow_head"].train()
     params = [p for m in (enc, ar, flow) for p in m.parameters()]
     decay = [p for p in params if p.ndim >= 2]
