@@ -1,2 +1,1 @@
-BspeedJ0@ ÕAÙ§ÔAa,ÔAÕÓA…ÞÑA
-?ÑAp¼ÏAáÏAœëÍA^¡ÌAXÈÊA¯qÊA
+BspeedJ0’Ú'A)w(A`(A”B(AÃµ&AÿŠ%AW&A2Œ%Aü˜#A¥#A#A>ê"A

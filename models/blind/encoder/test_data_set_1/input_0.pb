@@ -1,1 +1,2 @@
-BspeedJ0¢~‰AT‰A0P‰A$‰A&$‰Aé‰AÒ²ˆA ›ˆA:ˆA”;ˆAëˆAÆJ‡A
+BspeedJ0@ ÕAÙ§ÔAa,ÔAÕÓA…ŞÑA
+?ÑAp¼ÏAáÏAœëÍA^¡ÌAXÈÊA¯qÊA

@@ -1,2 +1,1 @@
-BspeedJ0δωνA―‘ξAι*οAά{οAψRοA\wοAƒqοAΤFπAM
-ρAiρAωMςAvuςA
+BspeedJ0‚μ–@#“™@Όλ@ZZ @­& @ΔoΆ@M @¬‰Ά@pf¥@£ύª@{:«@\{«@
