@@ -615,12 +615,16 @@ fn head_policy_keeps_the_decision_layers() {
     let flow = heads("models/blind/flow_head.onnx");
     assert_eq!(flow.len(), 1, "{flow:?}");
     assert_eq!(flow[0].1, vec![64, 2]);
-    // The AR head: the mode logits (64 → 16), and per decode step the speed (64 → 64) and
-    // curvature (64 → 256) logits.
+    // The AR head: the mode logits (64 → M, M from `blind.modes`), and per decode step the
+    // speed (64 → 64) and curvature (64 → 256) logits.
     let ar = heads("models/blind/ar_head.onnx");
+    let modes: usize = optimized("models/blind/ar_head.onnx")
+        .meta("blind.modes")
+        .and_then(|m| m.parse().ok())
+        .expect("ar_head: blind.modes");
     let n = |shape: &[usize]| ar.iter().filter(|(_, s)| s == shape).count();
     assert_eq!(
-        (n(&[64, 16]), n(&[64, 64]), n(&[64, 256])),
+        (n(&[64, modes]), n(&[64, 64]), n(&[64, 256])),
         (1, 10, 10),
         "{ar:?}"
     );
