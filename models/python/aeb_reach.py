@@ -7,9 +7,10 @@ candidate furthest that way, and the share of samples on which no candidate gets
 way. It runs the ONNX graphs with onnxruntime.
 
 --head flow (default) draws the Gaussian bases with NumPy (candidate 0 from a zero base, as
-the predictor does), so its draws are not the predictor's. --head ar takes the AR head's
-top-k decodes (bin values integrated as the predictor does); with --weights (a train.py
-checkpoint, torch needed) it also decodes every one of the M modes greedily and prints each
+the predictor does), so its draws are not the predictor's; it needs only onnxruntime and
+NumPy. --head ar takes the AR head's top-k decodes (bin values integrated as the predictor
+does, by blind_model's integrator, so it needs torch as well); with --weights (a train.py
+checkpoint) it also decodes every one of the M modes greedily and prints each
 mode's mean lateral offset at 2 s next to its anchor's (the checkpoint's metrics.json beside
 it, `anchors`), and how often a mode outside the top k would have got 70 % of the way. With
 --windows (dataset .npz files, e.g. held-out training windows) and --anchor-data (the files
@@ -39,11 +40,11 @@ KINDS = {11: "lane-change", 13: "curve-roadside"}
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sets", default="data/aeb", help="folder with fp.npz (default data/aeb)")
-    p.add_argument("--models", default="models/blind", help="folder with encoder.onnx and flow_head.onnx")
+    p.add_argument("--models", default="models/blind", help="folder with encoder.onnx and flow_head.onnx (--head ar: ar_head.onnx)")
     p.add_argument("--seed", type=int, default=0, help="seed of the NumPy Gaussian bases")
-    p.add_argument("--head", choices=("flow", "ar"), default="flow", help="which head's candidates (default flow)")
+    p.add_argument("--head", choices=("flow", "ar"), default="flow", help="which head's candidates (default flow; ar needs torch)")
     p.add_argument("--weights", default=None,
-                   help="--head ar: also decode every mode of this train.py checkpoint (needs torch)")
+                   help="--head ar: also decode every mode of this train.py checkpoint")
     p.add_argument("--windows", nargs="+", default=None, metavar="NPZ",
                    help="--weights: each lateral mode's decode on these windows' futures nearest its anchor")
     p.add_argument("--anchor-data", nargs="+", default=None, metavar="NPZ",

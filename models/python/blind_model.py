@@ -437,6 +437,17 @@ def _gru_cell(ar: ARHead, gi: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     return (1.0 - z) * n + z * h
 
 
+def _input_weights(ar: ARHead) -> tuple[torch.Tensor, ...]:
+    """`ar.gru`'s input weight [192,256] split by input part: speed embedding, curvature
+    embedding, mode embedding, ctx ([192,64] each)."""
+    return ar.gru.weight_ih.split(D_MODEL, dim=1)
+
+
+def _bin_gates(ar: ARHead, w_s: torch.Tensor, w_c: torch.Tensor, prev_s: torch.Tensor, prev_c: torch.Tensor) -> torch.Tensor:
+    """The input-gate terms of the previous speed and curvature bins, with the input bias."""
+    return F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih)
+
+
 def ar_teacher_forced(
     ar: ARHead, ctx: torch.Tensor, modes: torch.Tensor, speed_bin: torch.Tensor, curvature_bin: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -462,9 +473,8 @@ def ar_teacher_forced(
     start_c = torch.full((b, 1), N_CURV_BINS, dtype=torch.long)
     prev_s = torch.cat((start_s, speed_bin[:, :-1]), dim=1)  # [B,T]
     prev_c = torch.cat((start_c, curvature_bin[:, :-1]), dim=1)
-    w_ih = ar.gru.weight_ih  # [192,256]
-    w_s, w_c, w_m, w_x = w_ih[:, :d], w_ih[:, d : 2 * d], w_ih[:, 2 * d : 3 * d], w_ih[:, 3 * d :]
-    gi_step = F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih)  # [B,T,192]
+    w_s, w_c, w_m, w_x = _input_weights(ar)
+    gi_step = _bin_gates(ar, w_s, w_c, prev_s, prev_c)  # [B,T,192]
     gi_mode = F.linear(mode, w_m) + F.linear(ctx, w_x).unsqueeze(1)  # [B,M',192]
     hs = []
     for j in range(t_steps):
@@ -493,8 +503,7 @@ def ar_own_inputs(
     d = D_MODEL
     mode = ar.mode_emb(modes[:, 0])  # [B,64]
     h = torch.tanh(ar.h0_proj(torch.cat((ctx, mode), dim=-1)))
-    w_ih = ar.gru.weight_ih
-    w_s, w_c, w_m, w_x = w_ih[:, :d], w_ih[:, d : 2 * d], w_ih[:, 2 * d : 3 * d], w_ih[:, 3 * d :]
+    w_s, w_c, w_m, w_x = _input_weights(ar)
     gi_mode = F.linear(mode, w_m) + F.linear(ctx, w_x)
     w_ch, w_cs = ar.curv_head.weight[:, :d], ar.curv_head.weight[:, d:]
     prev_s = torch.full((b,), N_SPEED_BINS, dtype=torch.long)
@@ -502,7 +511,7 @@ def ar_own_inputs(
     own = torch.rand(b, t_steps, generator=gen) < p
     speeds, curvs = [], []
     for j in range(t_steps):
-        gi = F.linear(ar.speed_emb(prev_s), w_s) + F.linear(ar.curv_emb(prev_c), w_c, ar.gru.bias_ih) + gi_mode
+        gi = _bin_gates(ar, w_s, w_c, prev_s, prev_c) + gi_mode
         h = _gru_cell(ar, gi, h)
         sl = ar.speed_head(h)
         ch = F.linear(h, w_ch)  # the curvature logits' term from h, shared by both conditionings
