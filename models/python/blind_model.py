@@ -36,6 +36,7 @@ STEP_S = 0.2  # seconds between future waypoints (0.2 ... 2.0 s)
 HORIZON_S = STEPS * STEP_S
 MODES = 16  # M intent modes (the default; a checkpoint carries its own, see build_models)
 K = 10  # decoded modes (AR) / flow candidates
+ANCHOR_FEATURES = 3  # ARHead(anchor_input=True): extra GRU inputs per decode step, see _Lateral
 EULER_STEPS = 10
 # The sampler's time grid (ONNX metadata blind.euler_schedule, read by the compiler):
 # t_i = 1 - (1 - i/N)^2, long steps near the base and short ones near the data. With the
@@ -114,6 +115,10 @@ def curvature_to_bin(k: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # Encoder
 # ---------------------------------------------------------------------------
+_SPEED_VALUES = torch.tensor(speed_bin_values(), dtype=torch.float32).unsqueeze(1)  # [64,1]
+_CURV_CENTERS = torch.tensor(curvature_bin_centers(), dtype=torch.float32).unsqueeze(1)  # [256,1]
+
+
 class FFN(nn.Module):
     def __init__(self) -> None:
         super().__init__()
@@ -183,6 +188,36 @@ class Encoder(nn.Module):
 # ---------------------------------------------------------------------------
 # Autoregressive head
 # ---------------------------------------------------------------------------
+class _Lateral:
+    """The decode-step inputs of ARHead(anchor_input=True), none for a head without them:
+    the mode's anchor lateral offset at this step's waypoint and at 2 s, and the lateral
+    offset that the bins fed to the decoder so far drive to (an arc per step as in
+    integrate_arcs, 0 before the first), all over TRAJ_SCALE[1]. With them the decoder sees
+    how far its own path is from where its mode's anchor goes, at every step."""
+
+    def __init__(self, ar: "ARHead", mode_idx: torch.Tensor) -> None:
+        self.on = ar.anchor_input
+        if self.on:
+            # F.embedding for the lookups: it exports as Gather (indexing would be GatherND).
+            self.anc = F.embedding(mode_idx, ar.anchor_y)  # [..., T]
+            self.y = torch.zeros(mode_idx.shape)
+            self.theta = torch.zeros(mode_idx.shape)
+
+    def features(self, j: int) -> tuple[torch.Tensor, ...]:
+        if not self.on:
+            return ()
+        return (torch.stack((self.anc[..., j], self.anc[..., STEPS - 1], self.y / TRAJ_SCALE[1]), dim=-1),)
+
+    def advance(self, s_bin: torch.Tensor, c_bin: torch.Tensor) -> None:
+        """Drives the step of speed bin s_bin and curvature bin c_bin (shaped as mode_idx)."""
+        if not self.on:
+            return
+        s = F.embedding(s_bin, _SPEED_VALUES).squeeze(-1) * STEP_S
+        dth = F.embedding(c_bin, _CURV_CENTERS).squeeze(-1) * s
+        self.y = self.y + s * torch.sin(self.theta + 0.5 * dth)
+        self.theta = self.theta + dth
+
+
 class ARHead(nn.Module):
     """Top-K intent modes, then a greedy GRU decode of T speed/curvature bins per mode.
 
@@ -191,20 +226,26 @@ class ARHead(nn.Module):
     GRUCell's (load_gru_cell_weights copies them).
     """
 
-    def __init__(self, use_nn_gru: bool = False, modes: int = MODES) -> None:
+    def __init__(self, use_nn_gru: bool = False, modes: int = MODES, anchor_input: bool = False) -> None:
         super().__init__()
         self.use_nn_gru = use_nn_gru
         self.modes = modes
+        self.anchor_input = anchor_input
         self.ctx_proj = nn.Linear(D_MODEL, D_MODEL)
         self.mode_head = nn.Linear(D_MODEL, modes)
         self.mode_emb = nn.Embedding(modes, D_MODEL)
         self.h0_proj = nn.Linear(2 * D_MODEL, D_MODEL)
         self.speed_emb = nn.Embedding(N_SPEED_BINS + 1, D_MODEL)  # row 64 = start
         self.curv_emb = nn.Embedding(N_CURV_BINS + 1, D_MODEL)  # row 256 = start
+        n_in = 4 * D_MODEL + (ANCHOR_FEATURES if anchor_input else 0)
         if use_nn_gru:
-            self.gru = nn.GRU(4 * D_MODEL, D_MODEL)
+            self.gru = nn.GRU(n_in, D_MODEL)
         else:
-            self.gru = nn.GRUCell(4 * D_MODEL, D_MODEL)
+            self.gru = nn.GRUCell(n_in, D_MODEL)
+        if anchor_input:
+            # Each mode's anchor: its lateral offset (m) at the T waypoints over TRAJ_SCALE[1]
+            # (train.py --anchor-input fills it in; a buffer, so it travels in the checkpoint).
+            self.register_buffer("anchor_y", torch.zeros(modes, STEPS))
         self.speed_head = nn.Linear(D_MODEL, N_SPEED_BINS)
         self.speed_cond_emb = nn.Embedding(N_SPEED_BINS, D_MODEL)
         self.curv_head = nn.Linear(2 * D_MODEL, N_CURV_BINS)
@@ -233,15 +274,17 @@ class ARHead(nn.Module):
         h = torch.tanh(self.h0_proj(torch.cat((ctx_k, mode), dim=-1)))
         prev_s = torch.full((K,), N_SPEED_BINS, dtype=torch.long)
         prev_c = torch.full((K,), N_CURV_BINS, dtype=torch.long)
+        lat = _Lateral(self, mode_idx.reshape(K))
         speeds, curvs = [], []
-        for _ in range(STEPS):
-            x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k), dim=-1)
+        for j in range(STEPS):
+            x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k, *lat.features(j)), dim=-1)
             h = self.step(x, h)
             s = torch.argmax(self.speed_head(h), dim=-1)
             c = torch.argmax(self.curv_head(torch.cat((h, self.speed_cond_emb(s)), dim=-1)), dim=-1)
             speeds.append(s)
             curvs.append(c)
             prev_s, prev_c = s, c
+            lat.advance(s, c)
         speed_bin = torch.stack(speeds, dim=1).unsqueeze(0)  # [1,K,T]
         curvature_bin = torch.stack(curvs, dim=1).unsqueeze(0)
         return mode_prob, speed_bin, curvature_bin
@@ -261,9 +304,10 @@ class ARHead(nn.Module):
         h = torch.tanh(self.h0_proj(torch.cat((ctx_k, mode), dim=-1)))
         prev_s = torch.full((K,), N_SPEED_BINS, dtype=torch.long)
         prev_c = torch.full((K,), N_CURV_BINS, dtype=torch.long)
+        lat = _Lateral(self, mode_idx.reshape(K))
         gap = math.inf
-        for _ in range(STEPS):
-            x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k), dim=-1)
+        for j in range(STEPS):
+            x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k, *lat.features(j)), dim=-1)
             h = self.step(x, h)
             sl = self.speed_head(h)
             top2 = torch.topk(sl, 2, dim=-1).values
@@ -273,6 +317,7 @@ class ARHead(nn.Module):
             top2 = torch.topk(cl, 2, dim=-1).values
             gap = min(gap, float((top2[:, 0] - top2[:, 1]).min()))
             prev_s, prev_c = s, torch.argmax(cl, dim=-1)
+            lat.advance(prev_s, prev_c)
         return {"topk_prob_gap": topk_gap, "argmax_logit_gap": gap}
 
 
@@ -360,19 +405,27 @@ def _modes_of(ckpt: dict) -> int:
     return int(ckpt["ar_head"]["mode_head.weight"].shape[0])
 
 
-def build_models(seed: int = 0, weights: str | None = None, modes: int | None = None) -> dict[str, nn.Module]:
+def build_models(
+    seed: int = 0, weights: str | None = None, modes: int | None = None, anchor_input: bool | None = None
+) -> dict[str, nn.Module]:
     """The models in eval mode: random-init for a seed (deterministic), or the
     trained weights of a checkpoint written by train.py (``weights``).
 
     ``modes``: the AR head's mode count M; by default the checkpoint's (MODES
     without one). A count other than the checkpoint's starts the mode classifier
-    and the mode embeddings afresh (train.py --modes), every other weight loaded."""
+    and the mode embeddings afresh (train.py --modes), every other weight loaded.
+    ``anchor_input``: ARHead(anchor_input=...); by default whether the checkpoint's head has
+    it. Turned on for a checkpoint without it, the GRU's input weights for the anchor inputs
+    start at zero (the head decodes as the checkpoint's until trained) and anchor_y at zero
+    (train.py fills it in)."""
     ckpt = None if weights is None else torch.load(weights, map_location="cpu", weights_only=True)
     if modes is None:
         modes = MODES if ckpt is None else _modes_of(ckpt)
+    if anchor_input is None:
+        anchor_input = ckpt is not None and "anchor_y" in ckpt["ar_head"]
     torch.manual_seed(seed)
     enc = Encoder().eval()
-    ar = ARHead(modes=modes).eval()
+    ar = ARHead(modes=modes, anchor_input=anchor_input).eval()
     flow = FlowHead().eval()
     if weights is None:
         # Untrained logits are nearly flat, so top-k ranks and argmaxes would sit
@@ -385,13 +438,18 @@ def build_models(seed: int = 0, weights: str | None = None, modes: int | None = 
     else:
         enc.load_state_dict(ckpt["encoder"])
         own = ar.state_dict()
-        fresh = {k for k, v in ckpt["ar_head"].items() if k in own and own[k].shape != v.shape}
+        loaded = dict(ckpt["ar_head"])
+        w = loaded["gru.weight_ih"]
+        if anchor_input and "anchor_y" not in loaded:
+            loaded["gru.weight_ih"] = torch.cat((w, torch.zeros(w.shape[0], ANCHOR_FEATURES)), dim=1)
+            loaded["anchor_y"] = own["anchor_y"]
+        fresh = {k for k, v in loaded.items() if k in own and own[k].shape != v.shape}
         if fresh:
             print(f"{weights}: {_modes_of(ckpt)} modes, the model {modes}: "
                   f"{', '.join(sorted(fresh))} start afresh")
-        ar.load_state_dict({k: own[k] if k in fresh else v for k, v in ckpt["ar_head"].items()})
+        ar.load_state_dict({k: own[k] if k in fresh else v for k, v in loaded.items()})
         flow.load_state_dict(ckpt["flow_head"])
-    ar_gru = ARHead(use_nn_gru=True, modes=modes).eval()
+    ar_gru = ARHead(use_nn_gru=True, modes=modes, anchor_input=anchor_input).eval()
     ar_gru.load_gru_cell_weights(ar)
     return {"encoder": enc, "ar_head": ar, "flow_head": flow, "ar_head_nngru": ar_gru}
 
@@ -440,7 +498,12 @@ def _gru_cell(ar: ARHead, gi: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
 def _input_weights(ar: ARHead) -> tuple[torch.Tensor, ...]:
     """`ar.gru`'s input weight [192,256] split by input part: speed embedding, curvature
     embedding, mode embedding, ctx ([192,64] each)."""
-    return ar.gru.weight_ih.split(D_MODEL, dim=1)
+    return ar.gru.weight_ih[:, : 4 * D_MODEL].split(D_MODEL, dim=1)
+
+
+def _anchor_weight(ar: ARHead) -> torch.Tensor:
+    """`ar.gru`'s input weight for the _Lateral inputs [192,ANCHOR_FEATURES] (anchor_input heads)."""
+    return ar.gru.weight_ih[:, 4 * D_MODEL :]
 
 
 def _bin_gates(ar: ARHead, w_s: torch.Tensor, w_c: torch.Tensor, prev_s: torch.Tensor, prev_c: torch.Tensor) -> torch.Tensor:
@@ -476,11 +539,16 @@ def ar_teacher_forced(
     w_s, w_c, w_m, w_x = _input_weights(ar)
     gi_step = _bin_gates(ar, w_s, w_c, prev_s, prev_c)  # [B,T,192]
     gi_mode = F.linear(mode, w_m) + F.linear(ctx, w_x).unsqueeze(1)  # [B,M',192]
+    # The lateral inputs: the ground truth's prefix drives the same path for every mode.
+    lat = _Lateral(ar, modes)
     hs = []
     for j in range(t_steps):
         gi = gi_step[:, j].unsqueeze(1) + gi_mode
+        for f in lat.features(j):
+            gi = gi + F.linear(f, _anchor_weight(ar))
         h = _gru_cell(ar, gi, h)
         hs.append(h)
+        lat.advance(speed_bin[:, j : j + 1].expand(b, m), curvature_bin[:, j : j + 1].expand(b, m))
     hs_t = torch.stack(hs, dim=2)  # [B,M',T,64]
     speed_logits = ar.speed_head(hs_t)
     w_ch, w_cs = ar.curv_head.weight[:, :d], ar.curv_head.weight[:, d:]
@@ -509,9 +577,12 @@ def ar_own_inputs(
     prev_s = torch.full((b,), N_SPEED_BINS, dtype=torch.long)
     prev_c = torch.full((b,), N_CURV_BINS, dtype=torch.long)
     own = torch.rand(b, t_steps, generator=gen) < p
+    lat = _Lateral(ar, modes[:, 0])
     speeds, curvs = [], []
     for j in range(t_steps):
         gi = _bin_gates(ar, w_s, w_c, prev_s, prev_c) + gi_mode
+        for f in lat.features(j):
+            gi = gi + F.linear(f, _anchor_weight(ar))
         h = _gru_cell(ar, gi, h)
         sl = ar.speed_head(h)
         ch = F.linear(h, w_ch)  # the curvature logits' term from h, shared by both conditionings
@@ -525,6 +596,7 @@ def ar_own_inputs(
             use = own[:, j + 1]
             prev_s = torch.where(use, s_hat, speed_bin[:, j])
             prev_c = torch.where(use, c_hat, curvature_bin[:, j])
+            lat.advance(prev_s, prev_c)
     return torch.stack(speeds, dim=1).unsqueeze(1), torch.stack(curvs, dim=1).unsqueeze(1)
 
 
@@ -549,15 +621,17 @@ def ar_greedy_modes(ar: ARHead, ctx: torch.Tensor, mode_idx: torch.Tensor) -> tu
     h = torch.tanh(ar.h0_proj(torch.cat((ctx_k, mode), dim=-1)))
     prev_s = torch.full((b * k,), N_SPEED_BINS, dtype=torch.long)
     prev_c = torch.full((b * k,), N_CURV_BINS, dtype=torch.long)
+    lat = _Lateral(ar, mode_idx.reshape(b * k))
     speeds, curvs = [], []
-    for _ in range(STEPS):
-        x = torch.cat((ar.speed_emb(prev_s), ar.curv_emb(prev_c), mode, ctx_k), dim=-1)
+    for j in range(STEPS):
+        x = torch.cat((ar.speed_emb(prev_s), ar.curv_emb(prev_c), mode, ctx_k, *lat.features(j)), dim=-1)
         h = ar.step(x, h)
         s = torch.argmax(ar.speed_head(h), dim=-1)
         c = torch.argmax(ar.curv_head(torch.cat((h, ar.speed_cond_emb(s)), dim=-1)), dim=-1)
         speeds.append(s)
         curvs.append(c)
         prev_s, prev_c = s, c
+        lat.advance(s, c)
     return torch.stack(speeds, 1).reshape(b, k, STEPS), torch.stack(curvs, 1).reshape(b, k, STEPS)
 
 

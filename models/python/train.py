@@ -95,6 +95,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--own-inputs", type=float, default=0.0, metavar="P",
                    help="scheduled sampling: the share of the AR decode's steps (after the first) fed the head's own "
                         "greedy bins of the step before instead of the ground truth's (default 0: teacher forcing)")
+    p.add_argument("--anchor-input", action="store_true",
+                   help="feed the AR decoder, at every step, its mode's anchor lateral offset (at that step and at 2 s) "
+                        "and the lateral offset its fed bins drive to so far (blind_model._Lateral; needs --select "
+                        "anchor; from an --init checkpoint without these inputs, their GRU weights start at zero)")
     p.add_argument("--flow-pairs", type=int, default=4, help="(t, noise) pairs per window for the flow loss (default 4)")
     p.add_argument("--flow-weight", type=float, default=1.0)
     p.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
@@ -133,6 +137,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--lateral-weight {args.lateral_weight}: expected a positive number")
     if args.anchor_data is not None and args.select != "anchor":
         p.error("--anchor-data needs --select anchor")
+    if args.anchor_input and args.select != "anchor":
+        p.error("--anchor-input needs --select anchor")
     return args
 
 
@@ -198,6 +204,10 @@ class Anchors:
         y = self.centres[:, t:] * self.scale[1]
         x = v0[:, None, None] * self.t + dx.unsqueeze(0)
         return torch.stack((x, y.unsqueeze(0).expand_as(x)), dim=-1)
+
+    def lateral(self) -> torch.Tensor:
+        """The anchors' lateral offsets (m) at the T waypoints, [M,T]."""
+        return self.centres[:, bm.STEPS :] * self.scale[1]
 
     def summary(self) -> list[dict[str, float]]:
         t = bm.STEPS
@@ -427,13 +437,18 @@ def main(argv: list[str] | None = None) -> int:
           f"= {len(train)} windows per epoch")
     print("val:  ", ", ".join(f"{w.name} {len(w)}" for w in vals_full))
     vals_small = [subsample(w, args.val_max, args.seed + 1) for w in vals_full]
-    models = bm.build_models(args.seed, args.init, args.modes)
+    models = bm.build_models(args.seed, args.init, args.modes, args.anchor_input or None)
     modes = models["ar_head"].modes  # --modes, else the --init checkpoint's, else bm.MODES
     anchors = None
     if args.select == "anchor":
         fit_on = once if args.anchor_data is None else dataset.concat(
             [dataset.load(f) for f in dataset.expand_paths(args.anchor_data)], "anchor-data")
         anchors = Anchors.fit(fit_on, modes, args.seed, args.lateral_weight)
+    if models["ar_head"].anchor_input:
+        if anchors is None:
+            raise SystemExit("error: the AR head has anchor inputs (its --init checkpoint does), which need --select anchor")
+        with torch.no_grad():
+            models["ar_head"].anchor_y.copy_(anchors.lateral() / bm.TRAJ_SCALE[1])
     if anchors is not None:
         print("anchors (deviation from constant speed, lateral offset at 2 s, m):",
               ", ".join(f"({a['dx_end_m']:+.1f}, {a['y_end_m']:+.1f})" for a in anchors.summary()))
