@@ -262,6 +262,17 @@ fn optimized(graph: &str) -> Graph {
     g
 }
 
+/// The FLOPs of a graph after folding, before the fusion rewrites (the first figure of
+/// `blindc inspect`'s FLOPs line): what an implementation without our algebra rewrites and
+/// hoisting computes, as onnxruntime and tract do.
+fn folded_flops(graph: &str) -> u64 {
+    let path = model_path(&format!("models/blind/{graph}.onnx"));
+    let mut g = import::load(&path, &ImportOptions::default())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    passes::simplify(&mut g).unwrap_or_else(|e| panic!("{graph}: {e}"));
+    passes::flops(&g)
+}
+
 /// The graph the generated int8 module was made from: `optimized`, then quantised as
 /// `build.rs` does it (calibrated on `data/calib/<graph>.npz`, the default method).
 fn quantized(graph: &str) -> Graph {
@@ -426,11 +437,26 @@ fn tract(c: &mut Criterion) {
 }
 
 /// With `BENCH_WORK_JSON=FILE`: each module case's FLOPs and the part done in int8 GEMMs
-/// (`graph/<case>` and `pipeline/<case>` as in criterion's folders).
+/// (`graph/<case>` and `pipeline/<case>` as in criterion's folders), and for the f32 cases
+/// their FLOPs after folding ([`folded_flops`]; the flow pipeline: the encoder's and ten times
+/// the whole flow graph's, as onnxruntime runs it).
 fn work(_: &mut Criterion) {
     let Some(path) = std::env::var_os("BENCH_WORK_JSON") else {
         return;
     };
+    let (enc_f, ar_f, flow_f) = (
+        folded_flops("encoder"),
+        folded_flops("ar_head"),
+        folded_flops("flow_head"),
+    );
+    let steps = flow_head::EULER_STEPS as u64;
+    let folded = [
+        ("graph/encoder", enc_f),
+        ("graph/ar_head", ar_f),
+        ("graph/flow_step", flow_f),
+        ("pipeline/ar", enc_f + ar_f),
+        ("pipeline/flow", enc_f + steps * flow_f),
+    ];
     let cases: [(&str, u64, u64); 10] = [
         ("graph/encoder", encoder::FLOPS, 0),
         ("graph/ar_head", ar_head::FLOPS, 0),
@@ -466,7 +492,11 @@ fn work(_: &mut Criterion) {
     let rows: Vec<String> = cases
         .iter()
         .map(|(case, flops, int8)| {
-            format!("  \"{case}\": {{\"flops\": {flops}, \"int8_ops\": {int8}}}")
+            let folded = folded
+                .iter()
+                .find(|(c, _)| c == case)
+                .map_or(String::new(), |(_, f)| format!(", \"folded_flops\": {f}"));
+            format!("  \"{case}\": {{\"flops\": {flops}, \"int8_ops\": {int8}{folded}}}")
         })
         .collect();
     let json = format!("{{\n{}\n}}\n", rows.join(",\n"));

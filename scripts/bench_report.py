@@ -160,6 +160,7 @@ def main() -> int:
         the rest of its FLOPs at the f32 peak."""
         return int8_ops / i8_peak + (flops - int8_ops) / f32_peak
 
+    folded_view = []  # (label, folded MFLOP, GFLOP/s, % peak) of the f32 builds
     head = [
         "| case | build | ours (median) | MFLOP | GFLOP/s | % peak | our f32 / ours "
         "| onnxruntime f32 | ort f32 / ours | onnxruntime int8 | ort int8 / ours "
@@ -204,6 +205,9 @@ def main() -> int:
                 pct = gflops * 1e9 / peak if gflops else None
                 orin_ns = ns * scale
                 over_peak |= gflops is not None and gflops * 1e9 > peak
+                folded = work.get(case, {}).get("folded_flops")
+                if folded:
+                    folded_view.append((label, folded / 1e6, folded / ns, folded / ns * 1e9 / peak))
             elif int8_ops is not None and int8_peak and flops:
                 here = model_seconds(flops, int8_ops, peak, int8_peak)
                 orin = model_seconds(flops, int8_ops, ORIN_PEAK, ORIN_INT8_PEAK)
@@ -252,6 +256,25 @@ def main() -> int:
         "% peak, f32 builds: GFLOP/s over the f32 peak. int8 builds: the time the case would "
         "take at peak (its int8 GEMM ops, the generated `INT8_OPS`, at the int8 peak, the rest "
         "of its FLOPs at the f32 peak) over the measured time.",
+        *(
+            [
+                "The same f32 times with FLOPs counted after folding (the graphs as "
+                "`blindc inspect` shows them after folding, before the fusion rewrites "
+                "and the sampler's hoisting, the work onnxruntime and tract do; the flow "
+                "pipeline counts the whole flow graph ten times): "
+                + "; ".join(
+                    f"{label.split(' (')[0]} {mf:.1f} MFLOP, {gf:.1f} GFLOP/s, {100 * p:.1f} %"
+                    for label, mf, gf, p in folded_view
+                )
+                + ". The table's MFLOP column counts only the work the generated code does; the "
+                "difference is what the rewrites removed (the AR head's products turned into "
+                "table lookups, the flow step's keys and values computed once at batch 1 "
+                "instead of per candidate and step), and a share above 100 % shows that this "
+                "count is not what the core executes."
+            ]
+            if folded_view
+            else []
+        ),
         "**The Orin column is an estimate, not a measurement**: the same fraction of peak "
         "there as here (memory behaviour and ISA differences ignored). f32 builds: our time "
         f"here × (f32 peak here / 35.2 GFLOP/s, one Cortex-A78AE core: 16 f32 FLOP/cycle at "
