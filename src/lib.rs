@@ -27,7 +27,7 @@ pub mod models {
         include!(concat!(env!("OUT_DIR"), "/encoder.rs"));
     }
 
-    /// `ar_head.onnx`: tokens → top-10 modes with greedy speed/curvature bin decodes.
+    /// `ar_head.onnx`: tokens → top-10 modes with their speed/curvature bin decodes.
     pub mod ar_head {
         include!(concat!(env!("OUT_DIR"), "/ar_head.rs"));
     }

@@ -3,8 +3,9 @@
 //!
 //! Both run the shared encoder on the [`History`], then their head:
 //!
-//! - **AR**: `ar_head` gives the top-10 intent modes (`mode_prob` descending) with greedy
-//!   speed/curvature bin decodes. The first `k` modes become the candidates, their mode
+//! - **AR**: `ar_head` gives the top-10 intent modes (`mode_prob` descending) with one-pass
+//!   speed/curvature bin decodes (the speed bin by argmax, the curvature bin by the graph's
+//!   `blind.curvature_decode` rule, `models/README.md`). The first `k` modes become the candidates, their mode
 //!   probabilities the weights; bins map to their values in `ar_head::meta` (speed: the bin
 //!   centres with bin 0 at standstill, curvature: the bin centres) and
 //!   [`kinematics::integrate`] turns them into waypoints.

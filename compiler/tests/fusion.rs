@@ -378,8 +378,8 @@ fn inspect_shows_the_fused_graph_and_check_runs_it() {
     let (code, text) = blindc(&["inspect", AR_HEAD]);
     assert_eq!(code, 0, "{text}");
     for want in [
-        "264 after folding, 138 after fusion",
-        "FLOPs       20.12 M (after fusion 7.26 M)",
+        "324 after folding, 198 after fusion",
+        "FLOPs       20.35 M (after fusion 7.49 M)",
         "(after fusion ",
         "rewrites    layer_norm                  0 site(s)",
         "gru_cell                   10 site(s)",

@@ -118,6 +118,44 @@ def curvature_to_bin(k: np.ndarray) -> np.ndarray:
 _SPEED_VALUES = torch.tensor(speed_bin_values(), dtype=torch.float32).unsqueeze(1)  # [64,1]
 _CURV_CENTERS = torch.tensor(curvature_bin_centers(), dtype=torch.float32).unsqueeze(1)  # [256,1]
 
+# How the AR decode picks each step's curvature bin from its logits (models/README.md):
+# "argmax", the most probable bin (the paper's greedy decode), or "expected", the bin whose
+# centre is nearest the curvature the logits' softmax expects. Where a mode's next curvature
+# is spread over many fine bins beside a sharp peak near zero (a lane change that may start
+# now or a little later), the argmax is the peak and the decode stays near the straight
+# path; the expected curvature follows the mass (docs/aeb.md, "The curvature decode").
+CURVATURE_DECODES = ("argmax", "expected")
+CURVATURE_DECODE = "expected"  # the shipped graphs' rule
+
+
+def curvature_choice(rule: str, logits: torch.Tensor) -> torch.Tensor:
+    """The curvature bins [...] the decode rule picks from curvature logits [..., 256]. The
+    "expected" rule is written with ops the compiler lowers: Mul and ReduceSum for the
+    expectation (not a product, so that the int8 head policy still sees the logits reach a
+    decision) and the argmax of minus the squared distance to each centre (no ArgMin, no
+    Abs)."""
+    if rule == "argmax":
+        return torch.argmax(logits, dim=-1)
+    if rule != "expected":
+        raise ValueError(f"curvature decode {rule!r}: expected one of {', '.join(CURVATURE_DECODES)}")
+    centers = _CURV_CENTERS.squeeze(1)
+    e = (torch.softmax(logits, dim=-1) * centers).sum(dim=-1, keepdim=True)  # [..., 1]
+    d = centers - e
+    return torch.argmax(-(d * d), dim=-1)
+
+
+def curvature_margin(rule: str, logits: torch.Tensor) -> float:
+    """How far the rule's choice is from a tie, the smallest over the rows of logits: the
+    gap between the best and the runner-up logit ("argmax"), or the distance (1/m) of the
+    expected curvature from the nearest midpoint of two neighbouring centres ("expected")."""
+    if rule == "argmax":
+        top2 = torch.topk(logits, 2, dim=-1).values
+        return float((top2[..., 0] - top2[..., 1]).min())
+    centers = _CURV_CENTERS.squeeze(1).double()
+    e = (torch.softmax(logits.double(), dim=-1) * centers).sum(-1, keepdim=True)
+    mids = 0.5 * (centers[1:] + centers[:-1])
+    return float((mids - e).abs().min())
+
 
 class FFN(nn.Module):
     def __init__(self) -> None:
@@ -226,11 +264,17 @@ class ARHead(nn.Module):
     GRUCell's (load_gru_cell_weights copies them).
     """
 
-    def __init__(self, use_nn_gru: bool = False, modes: int = MODES, anchor_input: bool = False) -> None:
+    def __init__(
+        self, use_nn_gru: bool = False, modes: int = MODES, anchor_input: bool = False,
+        curvature_decode: str = CURVATURE_DECODE,
+    ) -> None:
         super().__init__()
+        if curvature_decode not in CURVATURE_DECODES:
+            raise ValueError(f"curvature decode {curvature_decode!r}: expected one of {', '.join(CURVATURE_DECODES)}")
         self.use_nn_gru = use_nn_gru
         self.modes = modes
         self.anchor_input = anchor_input
+        self.curvature_decode = curvature_decode
         self.ctx_proj = nn.Linear(D_MODEL, D_MODEL)
         self.mode_head = nn.Linear(D_MODEL, modes)
         self.mode_emb = nn.Embedding(modes, D_MODEL)
@@ -280,7 +324,7 @@ class ARHead(nn.Module):
             x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k, *lat.features(j)), dim=-1)
             h = self.step(x, h)
             s = torch.argmax(self.speed_head(h), dim=-1)
-            c = torch.argmax(self.curv_head(torch.cat((h, self.speed_cond_emb(s)), dim=-1)), dim=-1)
+            c = curvature_choice(self.curvature_decode, self.curv_head(torch.cat((h, self.speed_cond_emb(s)), dim=-1)))
             speeds.append(s)
             curvs.append(c)
             prev_s, prev_c = s, c
@@ -292,8 +336,10 @@ class ARHead(nn.Module):
     @torch.no_grad()
     def decode_margins(self, tokens: torch.Tensor) -> dict[str, float]:
         """Smallest gap between the chosen and the runner-up score at every discrete
-        choice (top-K ranks incl. the K-th vs the (K+1)-th, and every argmax).
-        Large margins mean other implementations will pick the same indices."""
+        choice: top-K ranks incl. the K-th vs the (K+1)-th, every argmax, and under the
+        "expected" curvature rule the expected curvature's distance from a tie
+        (curvature_margin). Large margins mean other implementations will pick the same
+        indices."""
         ctx = F.gelu(self.ctx_proj(tokens.mean(dim=1)))
         probs = torch.softmax(self.mode_head(ctx), dim=-1)
         sp = torch.sort(probs, dim=-1, descending=True).values[0]
@@ -306,6 +352,7 @@ class ARHead(nn.Module):
         prev_c = torch.full((K,), N_CURV_BINS, dtype=torch.long)
         lat = _Lateral(self, mode_idx.reshape(K))
         gap = math.inf
+        curv_gap = math.inf  # the "expected" rule's margin (1/m); inf under "argmax"
         for j in range(STEPS):
             x = torch.cat((self.speed_emb(prev_s), self.curv_emb(prev_c), mode, ctx_k, *lat.features(j)), dim=-1)
             h = self.step(x, h)
@@ -314,11 +361,13 @@ class ARHead(nn.Module):
             gap = min(gap, float((top2[:, 0] - top2[:, 1]).min()))
             s = torch.argmax(sl, dim=-1)
             cl = self.curv_head(torch.cat((h, self.speed_cond_emb(s)), dim=-1))
-            top2 = torch.topk(cl, 2, dim=-1).values
-            gap = min(gap, float((top2[:, 0] - top2[:, 1]).min()))
-            prev_s, prev_c = s, torch.argmax(cl, dim=-1)
+            if self.curvature_decode == "argmax":
+                gap = min(gap, curvature_margin("argmax", cl))
+            else:
+                curv_gap = min(curv_gap, curvature_margin(self.curvature_decode, cl))
+            prev_s, prev_c = s, curvature_choice(self.curvature_decode, cl)
             lat.advance(prev_s, prev_c)
-        return {"topk_prob_gap": topk_gap, "argmax_logit_gap": gap}
+        return {"topk_prob_gap": topk_gap, "argmax_logit_gap": gap, "expected_curvature_gap": curv_gap}
 
 
 # ---------------------------------------------------------------------------
@@ -406,7 +455,8 @@ def _modes_of(ckpt: dict) -> int:
 
 
 def build_models(
-    seed: int = 0, weights: str | None = None, modes: int | None = None, anchor_input: bool | None = None
+    seed: int = 0, weights: str | None = None, modes: int | None = None, anchor_input: bool | None = None,
+    curvature_decode: str = CURVATURE_DECODE,
 ) -> dict[str, nn.Module]:
     """The models in eval mode: random-init for a seed (deterministic), or the
     trained weights of a checkpoint written by train.py (``weights``).
@@ -417,7 +467,8 @@ def build_models(
     ``anchor_input``: ARHead(anchor_input=...); by default whether the checkpoint's head has
     it. Turned on for a checkpoint without it, the GRU's input weights for the anchor inputs
     start at zero (the head decodes as the checkpoint's until trained) and anchor_y at zero
-    (train.py fills it in)."""
+    (train.py fills it in). ``curvature_decode``: the AR decode's curvature rule
+    (CURVATURE_DECODES), a choice at inference, not a weight."""
     ckpt = None if weights is None else torch.load(weights, map_location="cpu", weights_only=True)
     if modes is None:
         modes = MODES if ckpt is None else _modes_of(ckpt)
@@ -425,7 +476,7 @@ def build_models(
         anchor_input = ckpt is not None and "anchor_y" in ckpt["ar_head"]
     torch.manual_seed(seed)
     enc = Encoder().eval()
-    ar = ARHead(modes=modes, anchor_input=anchor_input).eval()
+    ar = ARHead(modes=modes, anchor_input=anchor_input, curvature_decode=curvature_decode).eval()
     flow = FlowHead().eval()
     if weights is None:
         # Untrained logits are nearly flat, so top-k ranks and argmaxes would sit
@@ -449,7 +500,7 @@ def build_models(
                   f"{', '.join(sorted(fresh))} start afresh")
         ar.load_state_dict({k: own[k] if k in fresh else v for k, v in loaded.items()})
         flow.load_state_dict(ckpt["flow_head"])
-    ar_gru = ARHead(use_nn_gru=True, modes=modes, anchor_input=anchor_input).eval()
+    ar_gru = ARHead(use_nn_gru=True, modes=modes, anchor_input=anchor_input, curvature_decode=curvature_decode).eval()
     ar_gru.load_gru_cell_weights(ar)
     return {"encoder": enc, "ar_head": ar, "flow_head": flow, "ar_head_nngru": ar_gru}
 
@@ -592,7 +643,7 @@ def ar_own_inputs(
         if j + 1 < t_steps:
             with torch.no_grad():
                 s_hat = sl.argmax(-1)
-                c_hat = (ch + F.linear(ar.speed_cond_emb(s_hat), w_cs, ar.curv_head.bias)).argmax(-1)
+                c_hat = curvature_choice(ar.curvature_decode, ch + F.linear(ar.speed_cond_emb(s_hat), w_cs, ar.curv_head.bias))
             use = own[:, j + 1]
             prev_s = torch.where(use, s_hat, speed_bin[:, j])
             prev_c = torch.where(use, c_hat, curvature_bin[:, j])
@@ -627,7 +678,7 @@ def ar_greedy_modes(ar: ARHead, ctx: torch.Tensor, mode_idx: torch.Tensor) -> tu
         x = torch.cat((ar.speed_emb(prev_s), ar.curv_emb(prev_c), mode, ctx_k, *lat.features(j)), dim=-1)
         h = ar.step(x, h)
         s = torch.argmax(ar.speed_head(h), dim=-1)
-        c = torch.argmax(ar.curv_head(torch.cat((h, ar.speed_cond_emb(s)), dim=-1)), dim=-1)
+        c = curvature_choice(ar.curvature_decode, ar.curv_head(torch.cat((h, ar.speed_cond_emb(s)), dim=-1)))
         speeds.append(s)
         curvs.append(c)
         prev_s, prev_c = s, c

@@ -82,7 +82,8 @@ def training_note() -> str:
         return " ".join(f.read().split())
 
 
-def metadata(key: str, exporter: str, opset: int, trained: bool = False, modes: int = bm.MODES) -> dict[str, str]:
+def metadata(key: str, exporter: str, opset: int, trained: bool = False, modes: int = bm.MODES,
+             curvature_decode: str = bm.CURVATURE_DECODE) -> dict[str, str]:
     graph = "ar_head" if key.startswith("ar_head") else key
     md = {
         "blind.graph": graph,
@@ -115,6 +116,7 @@ def metadata(key: str, exporter: str, opset: int, trained: bool = False, modes: 
                 "blind.speed_bin_values": floats_json(bm.speed_bin_values()),
                 "blind.curvature_bin_centers": floats_json(bm.curvature_bin_centers()),
                 "blind.curvature_bin_edges": floats_json(bm.curvature_bin_edges()),
+                "blind.curvature_decode": curvature_decode,
             }
         )
     if graph == "flow_head":
@@ -248,19 +250,23 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Export the BLInD graphs, fixtures and goldens.")
     ap.add_argument("--weights", default=None,
                     help="train.py checkpoint (default models/training/blind_weights.pt); 'random' for random init")
+    ap.add_argument("--curvature-decode", choices=bm.CURVATURE_DECODES, default=bm.CURVATURE_DECODE,
+                    help="how the AR decode picks each curvature bin: the most probable one (argmax, the paper's "
+                         "greedy decode) or the one nearest the expected curvature (expected); default %(default)s")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     weights = weights_path(args.weights)
     for d in OUT_DIRS:
         shutil.rmtree(os.path.join(MODELS_DIR, d), ignore_errors=True)
-    models = bm.build_models(SEED, weights)
+    models = bm.build_models(SEED, weights, curvature_decode=args.curvature_decode)
     print("weights:", os.path.relpath(weights, REPO_ROOT) if weights else "random-init (seed 0)")
 
     all_ops: collections.Counter[str] = collections.Counter()
     written: list[tuple[str, str]] = []
     for rel, key, exporter, opset in EXPORTS:
         m = export_one(models[key], key, exporter, opset)
-        m = postprocess(m, metadata(key, exporter, opset, trained=weights is not None, modes=models["ar_head"].modes))
+        m = postprocess(m, metadata(key, exporter, opset, trained=weights is not None, modes=models["ar_head"].modes,
+                                    curvature_decode=args.curvature_decode))
         path = os.path.join(MODELS_DIR, rel)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         data = m.SerializeToString(deterministic=True)

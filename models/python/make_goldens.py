@@ -17,8 +17,9 @@ Inputs are realistic and deterministic (numpy PCG64, fixed seeds):
     x1 a constant-speed/curvature rollout of the history scaled by TRAJ_SCALE;
     set 0 candidate 0 is the sampler's deterministic start (x_t = 0, t = 0).
 Histories whose AR decode has a near tie (a top-k rank or an argmax decided
-by less than MIN_LOGIT_GAP / MIN_PROB_GAP in PyTorch) are skipped, so every
-correct implementation must reproduce the integer outputs.
+by less than MIN_LOGIT_GAP / MIN_PROB_GAP in PyTorch, or an expected curvature
+within MIN_CURV_GAP of a tie between two bins) are skipped, so every correct
+implementation must reproduce the integer outputs.
 
 Normally run through export.py; standalone (goldens only, files must exist):
     models/python/.venv/bin/python models/python/make_goldens.py [--weights CKPT | --weights random]
@@ -26,6 +27,7 @@ Normally run through export.py; standalone (goldens only, files must exist):
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import sys
@@ -43,6 +45,7 @@ HISTORY_SEED = 20240
 FLOW_SEED = 20241
 MIN_LOGIT_GAP = 1e-3
 MIN_PROB_GAP = 1e-4
+MIN_CURV_GAP = 1e-6  # 1/m: the "expected" curvature rule's distance from a tie (blind_model.curvature_margin)
 
 
 def session(path: str) -> ort.InferenceSession:
@@ -125,7 +128,8 @@ def make_inputs(models_dir: str, models: dict[str, torch.nn.Module]) -> dict[str
         h = history(rng, vehicle_type=len(hists) % bm.N_VEHICLE_TYPES)
         tok = enc.run(["tokens"], h)[0]
         gaps = models["ar_head"].decode_margins(torch.from_numpy(tok))
-        if gaps["argmax_logit_gap"] < MIN_LOGIT_GAP or gaps["topk_prob_gap"] < MIN_PROB_GAP:
+        if (gaps["argmax_logit_gap"] < MIN_LOGIT_GAP or gaps["topk_prob_gap"] < MIN_PROB_GAP
+                or gaps["expected_curvature_gap"] < MIN_CURV_GAP):
             skipped += 1
             continue
         hists.append(h)
@@ -133,7 +137,9 @@ def make_inputs(models_dir: str, models: dict[str, torch.nn.Module]) -> dict[str
         print(f"   set {len(hists) - 1}: vehicle {int(h['vehicle_type'][0])}, "
               f"speed {h['speed'][0, 0]:.1f}->{h['speed'][0, -1]:.1f} m/s, "
               f"curv {h['curvature'][0, -1]:+.4f} 1/m, indicator {h['indicator'][0].tolist()}, "
-              f"AR margins: argmax logit gap {gaps['argmax_logit_gap']:.2e}, top-k prob gap {gaps['topk_prob_gap']:.2e}")
+              f"AR margins: argmax logit gap {gaps['argmax_logit_gap']:.2e}, top-k prob gap {gaps['topk_prob_gap']:.2e}"
+              + (f", expected curvature gap {gaps['expected_curvature_gap']:.2e} 1/m"
+                 if math.isfinite(gaps["expected_curvature_gap"]) else ""))
     print(f"   ({skipped} candidate histories skipped for near ties)")
     frng = np.random.default_rng(FLOW_SEED)
     flows = [flow_inputs(h, tok, frng, first=(i == 0)) for i, (h, tok) in enumerate(zip(hists, tokens))]
@@ -190,7 +196,10 @@ def main() -> int:
     ap.add_argument("--weights", default=None, help="as for export.py: the weights the .onnx files were exported with")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    models = bm.build_models(export.SEED, export.weights_path(args.weights))
+    # The curvature rule the files were exported with ("argmax" before it was recorded).
+    meta = onnx.load(os.path.join(export.MODELS_DIR, "blind", "ar_head.onnx"), load_external_data=False).metadata_props
+    decode = next((p.value for p in meta if p.key == "blind.curvature_decode"), "argmax")
+    models = bm.build_models(export.SEED, export.weights_path(args.weights), curvature_decode=decode)
     write_all(export.MODELS_DIR, [(rel, key) for rel, key, _, _ in export.EXPORTS], models)
     return 0
 

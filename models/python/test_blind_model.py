@@ -1,6 +1,7 @@
 """Checks of the AR head's decodes in blind_model: ARHead.forward, the batched greedy decode,
 the teacher-forced decode and the scheduled-sampling decode train.py uses, with and without
-the anchor inputs (train.py --anchor-input). Run from the repository root:
+the anchor inputs (train.py --anchor-input), under both curvature rules (blind_model.CURVATURE_DECODES),
+and the "expected" rule against a float64 computation. Run from the repository root:
 
     models/python/.venv/bin/python models/python/test_blind_model.py
 
@@ -21,10 +22,10 @@ def check(cond: bool, what: str) -> None:
         raise SystemExit(f"FAILED: {what}")
 
 
-def random_anchor_head(seed: int) -> bm.ARHead:
+def random_anchor_head(seed: int, decode: str) -> bm.ARHead:
     """A random-init head with anchor inputs, every one of them in use."""
     torch.manual_seed(seed)
-    ar = bm.ARHead(anchor_input=True).eval()
+    ar = bm.ARHead(anchor_input=True, curvature_decode=decode).eval()
     with torch.no_grad():
         ar.anchor_y.normal_()
         ar.gru.weight_ih[:, 4 * bm.D_MODEL :].normal_(0.0, 0.5)
@@ -49,7 +50,8 @@ def decodes_agree(ar: bm.ARHead, tokens: torch.Tensor, label: str) -> None:
         modes = idx[:, r : r + 1]
         sl, cl = bm.ar_teacher_forced(ar, ctx, modes, sb[0, r : r + 1], cb[0, r : r + 1])
         check(torch.equal(sl.argmax(-1)[0, 0], sb[0, r]), f"{label}: teacher-forced speed bins, mode rank {r}")
-        check(torch.equal(cl.argmax(-1)[0, 0], cb[0, r]), f"{label}: teacher-forced curvature bins, mode rank {r}")
+        picked = bm.curvature_choice(ar.curvature_decode, cl)[0, 0]
+        check(torch.equal(picked, cb[0, r]), f"{label}: teacher-forced curvature bins, mode rank {r}")
         gen = torch.Generator().manual_seed(r)
         sl2, cl2 = bm.ar_own_inputs(ar, ctx, modes, sb[0, r : r + 1], cb[0, r : r + 1], 0.5, gen)
         err = max(float((sl2 - sl).abs().max()), float((cl2 - cl).abs().max()))
@@ -73,15 +75,36 @@ def zero_anchor_weights_change_nothing(tokens: torch.Tensor) -> None:
         check(torch.equal(a, b), "zero anchor weights: outputs differ from the head without anchor inputs")
 
 
+def expected_rule_picks_the_nearest_centre() -> None:
+    """The "expected" rule against a direct computation in float64, on random logits and on
+    logits that put all the mass on one bin (the rule then picks that bin)."""
+    centers = torch.tensor(bm.curvature_bin_centers(), dtype=torch.float64)
+    torch.manual_seed(5)
+    logits = torch.randn(200, bm.N_CURV_BINS) * 3.0
+    e = (torch.softmax(logits.double(), -1) * centers).sum(-1)
+    want = (centers[None, :] - e[:, None]).abs().argmin(-1)
+    got = bm.curvature_choice("expected", logits)
+    # Away from ties the float32 graph and the float64 reference agree.
+    far = torch.tensor([bm.curvature_margin("expected", row) > 1e-6 for row in logits])
+    check(bool(far.any()), "expected rule: no row away from a tie")
+    check(torch.equal(got[far], want[far]), "expected rule: a bin other than the one nearest the expected curvature")
+    one_hot = torch.full((bm.N_CURV_BINS, bm.N_CURV_BINS), -50.0).fill_diagonal_(50.0)
+    check(torch.equal(bm.curvature_choice("expected", one_hot), torch.arange(bm.N_CURV_BINS)),
+          "expected rule: all the mass on one bin does not pick that bin")
+
+
 def main() -> int:
     torch.manual_seed(0)
     tokens = [torch.randn(1, 37, bm.D_MODEL) for _ in range(3)]
-    plain = bm.build_models(0)["ar_head"]
-    for i, t in enumerate(tokens):
-        decodes_agree(plain, t, f"head without anchor inputs, tokens {i}")
-        decodes_agree(random_anchor_head(i), t, f"head with anchor inputs, tokens {i}")
+    for decode in bm.CURVATURE_DECODES:
+        plain = bm.build_models(0, curvature_decode=decode)["ar_head"]
+        for i, t in enumerate(tokens):
+            decodes_agree(plain, t, f"{decode} decode, head without anchor inputs, tokens {i}")
+            decodes_agree(random_anchor_head(i, decode), t, f"{decode} decode, head with anchor inputs, tokens {i}")
+    for t in tokens:
         zero_anchor_weights_change_nothing(t)
-    print("blind_model AR decodes: all checks passed")
+    expected_rule_picks_the_nearest_centre()
+    print("blind_model AR decodes (argmax and expected curvature rules): all checks passed")
     return 0
 
 

@@ -347,8 +347,9 @@ impl std::fmt::Display for KeepPolicy {
 }
 
 /// Ops a layer's output may pass through on its way to a decision, a graph output or a
-/// recurrent cell: they move values or act element-wise, so the layer's error reaches it
-/// undiluted by another product.
+/// recurrent cell: they move values, act element-wise or sum (the AR head's expected
+/// curvature, a `ReduceSum` of the softmax times the bin centres), so the layer's error
+/// reaches it undiluted by another product.
 const PASS_THROUGH: &[&str] = &[
     "Tanh",
     "Sigmoid",
@@ -372,6 +373,7 @@ const PASS_THROUGH: &[&str] = &[
     "Div",
     "Neg",
     "Softmax",
+    "ReduceSum",
 ];
 
 /// The `Linear` nodes (indices) of [`KeepRoles::Heads`]: those from which an `ArgMax`,

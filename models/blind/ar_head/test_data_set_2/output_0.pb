@@ -1,2 +1,2 @@
 
-B	mode_probJ(õû>lÉo>–9y=&BE=R·=Ì6ö<‹®<E/š<a¶ƒ<	F<
+B	mode_probJ(rô»=Åˆ=…=}\=ñ«U=w“S=¬ S=¨:L=Y-J=àmD=

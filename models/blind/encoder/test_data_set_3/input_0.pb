@@ -1,1 +1,2 @@
-BspeedJ0‚ì–@#“™@¼ëœ@ZZ @­& @Äo¢@M @¬‰¢@pf¥@£ýª@{:«@\{«@
+BspeedJ0
+	DAÃ·BAËWCA2ðDAåwFA!žFAlGAIAÑRJA¡ÏKA‚ôLA¹µMA
