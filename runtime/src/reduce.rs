@@ -6,7 +6,11 @@ use core::cmp::Ordering;
 
 use crate::strided::sub_mut;
 
-/// `out[o][i] = Σ_a x[o][a][i]`, summed in ascending `a` from 0 (an empty axis gives 0).
+/// `out[o][i] = Σ_a x[o][a][i]`, summed in ascending `a` from 0 (an empty axis gives 0);
+/// with `inner == 1` (the sum of contiguous rows, such as the AR head's expected curvature
+/// over 256 bins) in the fixed order of [`crate::norm::lane_sum`] instead, whose sixteen
+/// independent lanes do not wait on one addition chain (a serial sum was half of that AR
+/// head's time).
 ///
 /// Contract: `x.len() == outer·axis·inner`, `out.len() == outer·inner`.
 pub fn reduce_sum(x: &[f32], out: &mut [f32], outer: usize, axis: usize, inner: usize) {
@@ -43,6 +47,12 @@ fn sum_body(x: &[f32], out: &mut [f32], outer: usize, axis: usize, inner: usize)
         out.iter_mut()
             .take(outer.saturating_mul(inner))
             .for_each(|o| *o = 0.0);
+        return;
+    }
+    if inner == 1 {
+        for (o, row) in out.iter_mut().zip(x.chunks_exact(axis)).take(outer) {
+            *o = crate::norm::lane_sum(row, |v| v);
+        }
         return;
     }
     for (os, xs) in out
@@ -349,10 +359,35 @@ mod tests {
     #[test]
     fn sum_and_mean() {
         let mut rng = Rng::new(30);
-        for &(outer, axis, inner) in &[(1, 1, 1), (2, 3, 4), (3, 12, 1), (1, 5, 7), (2, 0, 3)] {
+        let shapes = [
+            (1, 1, 1),
+            (2, 3, 4),
+            (3, 12, 1),
+            (1, 5, 7),
+            (2, 0, 3),
+            (10, 256, 1),
+            (2, 37, 1),
+        ];
+        for &(outer, axis, inner) in &shapes {
             let x = rng.vec(outer * axis * inner);
             let mut want = vec![0.0f32; outer * inner];
             for o in 0..outer {
+                if inner == 1 {
+                    // Sixteen lanes in ascending order, folded in halves, then the tail.
+                    let row = &x[o * axis..(o + 1) * axis];
+                    let full = axis / 16 * 16;
+                    let mut lanes = [0.0f32; 16];
+                    for (i, &v) in row[..full].iter().enumerate() {
+                        lanes[i % 16] += v;
+                    }
+                    for half in [8, 4, 2, 1] {
+                        for l in 0..half {
+                            lanes[l] += lanes[l + half];
+                        }
+                    }
+                    want[o] = row[full..].iter().fold(lanes[0], |s, &v| s + v);
+                    continue;
+                }
                 for a in 0..axis {
                     for i in 0..inner {
                         want[o * inner + i] += x[(o * axis + a) * inner + i];
