@@ -10,7 +10,8 @@ way. It runs the ONNX graphs with onnxruntime.
 the predictor does), so its draws are not the predictor's; it needs only onnxruntime and
 NumPy. --head ar takes the AR head's top-k decodes (bin values integrated as the predictor
 does, by blind_model's integrator, so it needs torch as well); with --weights (a train.py
-checkpoint) it also decodes every one of the M modes greedily and prints each
+checkpoint) it also decodes every one of the M modes (by the curvature rule of --curvature-decode,
+default the shipped graphs') and prints each
 mode's mean lateral offset at 2 s next to its anchor's (the checkpoint's metrics.json beside
 it, `anchors`), and how often a mode outside the top k would have got 70 % of the way. With
 --windows (dataset .npz files, e.g. held-out training windows) and --anchor-data (the files
@@ -45,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--head", choices=("flow", "ar"), default="flow", help="which head's candidates (default flow; ar needs torch)")
     p.add_argument("--weights", default=None,
                    help="--head ar: also decode every mode of this train.py checkpoint")
+    p.add_argument("--curvature-decode", default=None, metavar="RULE",
+                   help="--weights: decode the modes with this curvature rule (argmax or expected; default "
+                        "blind_model.CURVATURE_DECODE, the shipped graphs' rule)")
     p.add_argument("--windows", nargs="+", default=None, metavar="NPZ",
                    help="--weights: each lateral mode's decode on these windows' futures nearest its anchor")
     p.add_argument("--anchor-data", nargs="+", default=None, metavar="NPZ",
@@ -52,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.weights is not None and args.head != "ar":
         p.error("--weights goes with --head ar")
+    if args.curvature_decode is not None and args.weights is None:
+        p.error("--curvature-decode goes with --weights")
     if (args.windows is None) != (args.anchor_data is None) or (args.windows is not None and args.weights is None):
         p.error("--windows and --anchor-data go together, with --weights")
 
@@ -65,7 +71,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.weights is not None:
             import blind_model as bm
 
-            models = bm.build_models(0, args.weights)
+            try:
+                models = bm.build_models(0, args.weights, curvature_decode=args.curvature_decode or bm.CURVATURE_DECODE)
+            except ValueError as e:
+                sys.exit(f"aeb_reach.py: --curvature-decode: {e}")
         ar_reach(z, enc, ort.InferenceSession(os.path.join(args.models, "ar_head.onnx")), models, args.weights)
         if args.windows is not None:
             decode_on_windows(models, args.windows, args.anchor_data)
