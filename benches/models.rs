@@ -254,10 +254,15 @@ fn model_path(rel: &str) -> PathBuf {
 }
 
 /// The graph the generated f32 module was made from (imported and optimised).
-fn optimized(graph: &str) -> Graph {
+/// The shipped ONNX graph `graph` as imported.
+fn imported(graph: &str) -> Graph {
     let path = model_path(&format!("models/blind/{graph}.onnx"));
-    let mut g = import::load(&path, &ImportOptions::default())
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    import::load(&path, &ImportOptions::default())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn optimized(graph: &str) -> Graph {
+    let mut g = imported(graph);
     passes::optimize(&mut g).unwrap_or_else(|e| panic!("{graph}: {e}"));
     g
 }
@@ -266,9 +271,7 @@ fn optimized(graph: &str) -> Graph {
 /// `blindc inspect`'s FLOPs line): what an implementation without our algebra rewrites and
 /// hoisting computes, as onnxruntime and tract do.
 fn folded_flops(graph: &str) -> u64 {
-    let path = model_path(&format!("models/blind/{graph}.onnx"));
-    let mut g = import::load(&path, &ImportOptions::default())
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut g = imported(graph);
     passes::simplify(&mut g).unwrap_or_else(|e| panic!("{graph}: {e}"));
     passes::flops(&g)
 }
