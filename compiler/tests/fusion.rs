@@ -281,6 +281,16 @@ fn gather_add() {
 }
 
 #[test]
+fn expected_bin() {
+    // Per AR head: the curvature decode of each of the ten steps (the bin nearest the
+    // softmax-expected curvature, `blind.curvature_decode = expected`). The fused op's
+    // reference is the seven ops it replaces: the decodes are identical.
+    for (model, n) in MODELS.iter().zip([0, 10, 0, 0, 10, 0, 10, 0, 0]) {
+        check_after_prefix(model, "expected_bin", n);
+    }
+}
+
+#[test]
 fn ar_head_flops_drop_by_two_thirds() {
     // The AR head's GRU input products and the speed conditioning of the curvature logits
     // become table lookups, and the decode-invariant parts are computed once.
@@ -378,8 +388,8 @@ fn inspect_shows_the_fused_graph_and_check_runs_it() {
     let (code, text) = blindc(&["inspect", AR_HEAD]);
     assert_eq!(code, 0, "{text}");
     for want in [
-        "324 after folding, 198 after fusion",
-        "FLOPs       20.35 M (after fusion 7.49 M)",
+        "324 after folding, 138 after fusion",
+        "FLOPs       20.35 M (after fusion 7.39 M)",
         "(after fusion ",
         "rewrites    layer_norm                  0 site(s)",
         "gru_cell                   10 site(s)",
@@ -387,6 +397,8 @@ fn inspect_shows_the_fused_graph_and_check_runs_it() {
         "GruGates                    0        0       10",
         "Split                      20       20        0",
         "GatherAdd                   0        0       18",
+        "ExpectedBin                 0        0       10",
+        "Softmax                    11       11        1",
     ] {
         assert!(text.contains(want), "missing '{want}' in:\n{text}");
     }

@@ -206,6 +206,83 @@ fn first_extreme(xs: &[f32], replaces: &impl Fn(f32, f32) -> bool) -> Option<usi
         .map(|p| done + p)
 }
 
+/// The bin whose centre is nearest the expectation of `centers` under the softmax of each row
+/// of `x` (`[rows, n]`; `out` gets one index per row): ONNX's
+/// `ArgMax(−(c − ReduceSum(Softmax(x) · c))²)` along the last axis, which the AR head writes
+/// for its curvature decode and the compiler fuses into one `ExpectedBin` op.
+///
+/// Per row, in this order: `m` = the row's maximum; `s = Σ exp(x_j − m)` and
+/// `t = Σ exp(x_j − m) · c_j`, both in the fixed lane order of [`crate::norm::lane_sum`], the
+/// exponential [`crate::math::exp_score`] (the softmax's); `e = t / s`; then the `j` with the
+/// smallest `(c_j − e)²`, the first one on ties, as the `ArgMax` picks. The softmax divides
+/// each element by `s`; dividing the sum once instead changes `e` by rounding only (below
+/// 1e-6 relative), so the chosen bin can differ from the unfused graph's only when `e` lies
+/// that close to the midpoint of two centres. `centers` must ascend (the compiler checks it):
+/// the nearest centre is found by binary search. A row holding a NaN, or all −inf, gives 0, as
+/// the `ArgMax` of its softmax (all NaN) does.
+///
+/// Contract: `x.len() == rows·n`, `centers.len() == n`, `out.len() == rows`, `n > 0`.
+pub fn expected_bin(x: &[f32], centers: &[f32], out: &mut [i64], rows: usize, n: usize) {
+    contract!(
+        n > 0 && centers.len() == n && out.len() == rows && x.len() == rows.saturating_mul(n)
+    );
+    if n == 0 || centers.len() != n {
+        return;
+    }
+    for (o, row) in out.iter_mut().zip(x.chunks_exact(n)) {
+        let e = softmax_mean(row, centers);
+        *o = if e.is_nan() {
+            0
+        } else {
+            nearest(centers, e) as i64
+        };
+    }
+}
+
+/// `Σ exp(x_j − m) · c_j / Σ exp(x_j − m)` over a row (see [`expected_bin`]).
+#[inline]
+fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
+    use crate::math::{exp_score, exp_score16};
+    let m = crate::norm::row_max(x);
+    let (xc, xt) = x.as_chunks::<16>();
+    let (cc, ct) = centers.as_chunks::<16>();
+    let (mut s, mut t) = ([0.0f32; 16], [0.0f32; 16]);
+    for (xs, cs) in xc.iter().zip(cc) {
+        let p = exp_score16(xs.map(|v| v - m));
+        for j in 0..16 {
+            s[j] += p[j];
+            t[j] += p[j] * cs[j];
+        }
+    }
+    let add = |a: f32, b: f32| a + b;
+    let (mut s, mut t) = (crate::norm::tree16(s, add), crate::norm::tree16(t, add));
+    for (&v, &c) in xt.iter().zip(ct) {
+        let p = exp_score(v - m);
+        s += p;
+        t += p * c;
+    }
+    t / s
+}
+
+/// The first `j` with the smallest `(centers[j] − e)²`, for ascending `centers` (not empty)
+/// and a number `e`. Left of the first centre `≥ e` the squares do not increase towards `e`,
+/// from it on they do not decrease, so the smallest is at one of those two; equal squares
+/// further left (rounding can make neighbours' squares equal) come first.
+fn nearest(centers: &[f32], e: f32) -> usize {
+    let d2 = |j: usize| centers.get(j).map_or(f32::INFINITY, |&c| (c - e) * (c - e));
+    let p = centers.partition_point(|&c| c < e);
+    let mut best = p.min(centers.len().saturating_sub(1));
+    let mut v = d2(best);
+    if p > 0 && d2(p - 1) <= v {
+        best = p - 1;
+        v = d2(best);
+    }
+    while best > 0 && d2(best - 1) == v {
+        best -= 1;
+    }
+    best
+}
+
 /// Value order used by [`topk`]: NaN above every number (NaNs equal), −0 equal to +0.
 #[inline]
 fn value_cmp(a: f32, b: f32) -> Ordering {
@@ -602,6 +679,97 @@ mod tests {
         }
     }
 
+    /// The unfused graph's decode, composed from the runtime's own kernels: softmax, times the
+    /// centres, the row sum, minus the centres, squared, negated, argmax.
+    fn unfused_expected_bin(x: &[f32], c: &[f32], rows: usize, n: usize) -> Vec<i64> {
+        let mut p = x.to_vec();
+        crate::norm::softmax_inplace(&mut p, rows, n, 1);
+        let q: Vec<f32> = p.iter().enumerate().map(|(i, v)| v * c[i % n]).collect();
+        let mut e = vec![0.0f32; rows];
+        reduce_sum(&q, &mut e, rows, n, 1);
+        let negd2: Vec<f32> = (0..rows * n)
+            .map(|i| {
+                let d = c[i % n] - e[i / n];
+                -(d * d)
+            })
+            .collect();
+        let mut out = vec![0i64; rows];
+        argmax(&negd2, &mut out, rows, n, 1, false);
+        out
+    }
+
+    #[test]
+    fn expected_bin_is_the_unfused_decode() {
+        let mut rng = Rng::new(41);
+        // Uneven centres (fine near 0 as the AR head's curvature bins), widths with and without
+        // a tail after the chunks of sixteen, logits from flat to peaked.
+        for (rows, n) in [(10, 256), (3, 37), (4, 16), (2, 5), (1, 1)] {
+            let c: Vec<f32> = (0..n)
+                .map(|j| {
+                    let u = (j as f32 + 0.5) / n as f32 * 2.0 - 1.0;
+                    0.25 * u * u * u
+                })
+                .collect();
+            for scale in [0.1f32, 3.0, 30.0] {
+                let x: Vec<f32> = rng.vec(rows * n).iter().map(|v| v * scale).collect();
+                let mut got = vec![-1i64; rows];
+                ok(|| expected_bin(&x, &c, &mut got, rows, n));
+                assert_eq!(
+                    got,
+                    unfused_expected_bin(&x, &c, rows, n),
+                    "rows {rows}, n {n}, scale {scale}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn expected_bin_ties_and_non_numbers() {
+        let c = [0.0f32, 1.0, 2.0, 4.0];
+        let mut out = [-1i64; 6];
+        let ninf = f32::NEG_INFINITY;
+        let x = [
+            0.0, 0.0, ninf, ninf, // e = 0.5 exactly: the first of the two
+            ninf, 0.0, 0.0, ninf, // e = 1.5: bin 1
+            ninf, ninf, ninf, 0.0, // one-hot on the last bin
+            -5.0, 2.0, NAN, 0.0, // a NaN: 0
+            ninf, ninf, ninf, ninf, // all −inf: 0
+            1e30, -1e30, 0.0, 0.0, // peaked: bin 0
+        ];
+        ok(|| expected_bin(&x, &c, &mut out, 6, 4));
+        assert_eq!(out, [0, 1, 3, 0, 0, 0]);
+        assert_eq!(unfused_expected_bin(&x, &c, 6, 4), out);
+    }
+
+    #[test]
+    fn nearest_is_the_first_smallest_square() {
+        let naive = |c: &[f32], e: f32| {
+            let mut best = 0;
+            for j in 1..c.len() {
+                if (c[j] - e) * (c[j] - e) < (c[best] - e) * (c[best] - e) {
+                    best = j;
+                }
+            }
+            best
+        };
+        // Far from the centres their differences round to one value: the first wins.
+        let wide = [0.0f32, 1.0, 1.000_000_1, 3.0];
+        let cases: Vec<f32> = vec![-1e9, -2.0, 0.0, 0.5, 0.9, 1.000_000_05, 2.0, 2.5, 1e8, 1e9];
+        for &e in &cases {
+            assert_eq!(nearest(&wide, e), naive(&wide, e), "e = {e}");
+        }
+        assert_eq!(nearest(&wide, 1e9), 0);
+        let mut rng = Rng::new(42);
+        let mut c: Vec<f32> = rng.vec(50);
+        c.sort_by(f32::total_cmp);
+        c.dedup();
+        for _ in 0..2000 {
+            let e = rng.f32() * 1.5;
+            assert_eq!(nearest(&c, e), naive(&c, e), "e = {e}");
+        }
+        assert_eq!(nearest(&[7.0], -3.0), 0);
+    }
+
     #[test]
     fn short_slices_do_not_panic() {
         let x = [1.0; 12];
@@ -613,6 +781,9 @@ mod tests {
         violates(|| argmax(&x[..5], &mut idx[..4], 2, 3, 2, false));
         violates(|| argmax(&x, &mut idx[..4], 2, 0, 2, true));
         violates(|| argmin(&x, &mut idx, usize::MAX, 2, usize::MAX, true));
+        violates(|| expected_bin(&x[..5], &x[..3], &mut idx[..2], 2, 3));
+        violates(|| expected_bin(&x, &x[..3], &mut idx[..3], 4, 3));
+        violates(|| expected_bin(&x, &x[..0], &mut idx[..0], 0, 0));
         violates(|| topk(&x[..3], &mut out[..4], &mut idx[..4], 2, 3, 1, 2, true));
         violates(|| topk(&x[..4], &mut out[..6], &mut idx[..6], 1, 4, 1, 6, true));
         violates(|| topk(&x, &mut out[..4], &mut idx[..1], 2, 6, 1, 2, false));

@@ -239,6 +239,7 @@ registry! {
     Where => where_op,
     }
     internal: {
+    ExpectedBin => expected_bin,
     GatherAdd => gather_add,
     GruGates => gru_gates,
     Linear => linear,

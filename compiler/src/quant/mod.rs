@@ -270,7 +270,7 @@ pub struct KeepPolicy {
 pub enum KeepRoles {
     /// Every eligible layer int8.
     None,
-    /// The output heads stay f32: every `Linear` whose output reaches an `ArgMax` or `TopK`
+    /// The output heads stay f32: every `Linear` whose output reaches an `ArgMax`, `ExpectedBin` or `TopK`
     /// (a logits layer: speed, curvature and mode heads) or a graph output (a regression head:
     /// the flow velocity) through data movement and element-wise ops only ([`head_layers`]).
     Heads,
@@ -377,9 +377,10 @@ const PASS_THROUGH: &[&str] = &[
 ];
 
 /// The `Linear` nodes (indices) of [`KeepRoles::Heads`]: those from which an `ArgMax`,
-/// a `TopK` or a graph output is reached through `PASS_THROUGH` ops only.
+/// an `ExpectedBin` (the fused curvature decode), a `TopK` or a graph output is reached
+/// through `PASS_THROUGH` ops only.
 pub fn head_layers(g: &Graph) -> Vec<usize> {
-    layers_reaching(g, &["ArgMax", "TopK"], true)
+    layers_reaching(g, &["ArgMax", "ExpectedBin", "TopK"], true)
 }
 
 /// The `Linear` nodes (indices) from which a `GRU` or `GruGates` is reached through

@@ -17,13 +17,15 @@
 //! | [`qkv`] | `Attention` of three `Linear`s of one input (through order-keeping layout ops) → one `Linear` on `[Wq \| Wk \| Wv]`, the attention reading its column blocks |
 //! | [`cse`] | nodes with the same op and inputs (constants compared by value) → one |
 //! | [`gather_add`] | `Add` of a value and a single-use lookup in a constant table → `GatherAdd` (one pass over the rows) |
+//! | [`expected_bin`] | ArgMax(−(c − ReduceSum(Softmax(x) · c))²) for ascending constant centres `c` → `ExpectedBin` (the AR head's curvature decode) |
 //!
 //! The first four turn exporter decompositions back into ONNX ops; they run before `linear`,
 //! which would otherwise take the GRU cell's `Gemm`s, and which can then absorb a `Gelu` as its
 //! activation. The next six are algebra on the fused graph: they remove FLOPs and copies
 //! rather than kernel launches, and `cse` runs after them so that it sees every copy the others
-//! left. `gather_add` runs last: after `cse` has shared the decode-invariant sums, it folds the
-//! lookups that remain into the sums that read them.
+//! left. `gather_add` runs after `cse`: once the decode-invariant sums are shared, it folds the
+//! lookups that remain into the sums that read them. `expected_bin`, last, is a decode, not
+//! algebra: it replaces seven passes over each step's logits by one kernel.
 //! [`pattern`] holds the matching helpers they share.
 //!
 //! Each rewrite is tested equal to the unfused graph by the reference interpreter.
@@ -31,6 +33,7 @@
 pub mod attention;
 pub mod broadcast;
 pub mod cse;
+pub mod expected_bin;
 pub mod gather_add;
 pub mod gather_linear;
 pub mod gelu;
@@ -101,6 +104,10 @@ pub const REWRITES: &[Rewrite] = &[
     Rewrite {
         name: "gather_add",
         run: gather_add::run,
+    },
+    Rewrite {
+        name: "expected_bin",
+        run: expected_bin::run,
     },
 ];
 
