@@ -218,7 +218,7 @@ fn first_extreme(xs: &[f32], replaces: &impl Fn(f32, f32) -> bool) -> Option<usi
 /// each element by `s`; dividing the sum once instead changes `e` by rounding only (below
 /// 1e-6 relative), so the chosen bin can differ from the unfused graph's only when `e` lies
 /// that close to the midpoint of two centres. `centers` must ascend (the compiler checks it):
-/// the nearest centre is found by binary search. A row holding a NaN, or all −inf, gives 0, as
+/// the nearest centre is one of the two around the count of centres below `e`. A row holding a NaN, or all −inf, gives 0, as
 /// the `ArgMax` of its softmax (all NaN) does.
 ///
 /// Contract: `x.len() == rows·n`, `centers.len() == n`, `out.len() == rows`, `n > 0`.
@@ -242,18 +242,11 @@ pub fn expected_bin(x: &[f32], centers: &[f32], out: &mut [i64], rows: usize, n:
 /// `Σ exp(x_j − m) · c_j / Σ exp(x_j − m)` over a row (see [`expected_bin`]).
 #[inline]
 fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
-    use crate::math::{exp_score, exp_score16};
+    use crate::math::exp_score;
     let m = crate::norm::row_max(x);
     let (xc, xt) = x.as_chunks::<16>();
     let (cc, ct) = centers.as_chunks::<16>();
-    let (mut s, mut t) = ([0.0f32; 16], [0.0f32; 16]);
-    for (xs, cs) in xc.iter().zip(cc) {
-        let p = exp_score16(xs.map(|v| v - m));
-        for j in 0..16 {
-            s[j] += p[j];
-            t[j] += p[j] * cs[j];
-        }
-    }
+    let (s, t) = exp_lane_sums(xc, cc, m);
     let add = |a: f32, b: f32| a + b;
     let (mut s, mut t) = (crate::norm::tree16(s, add), crate::norm::tree16(t, add));
     for (&v, &c) in xt.iter().zip(ct) {
@@ -264,13 +257,31 @@ fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
     t / s
 }
 
+/// Lane-wise `Σ exp(x − m)` and `Σ exp(x − m) · c` over the chunks. Not inlined: inlined next
+/// to the reductions, LLVM keeps the sums in scalar registers and moves every lane out of the
+/// vector of exponentials.
+#[inline(never)]
+fn exp_lane_sums(xc: &[[f32; 16]], cc: &[[f32; 16]], m: f32) -> ([f32; 16], [f32; 16]) {
+    let (mut s, mut t) = ([0.0f32; 16], [0.0f32; 16]);
+    for (xs, cs) in xc.iter().zip(cc) {
+        let p = crate::math::exp_score16(xs.map(|v| v - m));
+        for j in 0..16 {
+            s[j] += p[j];
+            t[j] += p[j] * cs[j];
+        }
+    }
+    (s, t)
+}
+
 /// The first `j` with the smallest `(centers[j] − e)²`, for ascending `centers` (not empty)
 /// and a number `e`. Left of the first centre `≥ e` the squares do not increase towards `e`,
 /// from it on they do not decrease, so the smallest is at one of those two; equal squares
 /// further left (rounding can make neighbours' squares equal) come first.
 fn nearest(centers: &[f32], e: f32) -> usize {
     let d2 = |j: usize| centers.get(j).map_or(f32::INFINITY, |&c| (c - e) * (c - e));
-    let p = centers.partition_point(|&c| c < e);
+    // The partition point, as a count that vectorises: a binary search over 256 centres is a
+    // chain of dependent loads, longer than the count.
+    let p = centers.iter().filter(|&&c| c < e).count();
     let mut best = p.min(centers.len().saturating_sub(1));
     let mut v = d2(best);
     if p > 0 && d2(p - 1) <= v {

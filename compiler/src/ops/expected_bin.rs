@@ -12,8 +12,8 @@
 //!
 //! and the reference evaluation is exactly those seven ops' (the same bits as the unfused
 //! graph in the interpreter). The generated code calls `rt::reduce::expected_bin`, which
-//! divides the softmax's sum once instead of every element and finds the nearest centre by
-//! binary search: the index can differ from the reference only where the expectation lies
+//! divides the softmax's sum once instead of every element and finds the nearest centre among
+//! the two around it: the index can differ from the reference only where the expectation lies
 //! within rounding (1e-6 relative) of the midpoint of two centres.
 
 use super::argmax::ArgMax;
@@ -113,7 +113,7 @@ impl Operator for ExpectedBin {
     }
 
     /// Per element: the subtraction of the maximum, the exponential, two additions and a
-    /// product (the search for the nearest centre is a few steps per row).
+    /// product (and a comparison with each centre, to find the nearest).
     fn flops(&self, inputs: &[Option<&TensorType>], _outputs: &[TensorType]) -> u64 {
         inputs
             .first()
