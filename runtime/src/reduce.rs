@@ -215,11 +215,11 @@ fn first_extreme(xs: &[f32], replaces: &impl Fn(f32, f32) -> bool) -> Option<usi
 /// `t = Σ exp(x_j − m) · c_j`, both in the fixed lane order of [`crate::norm::lane_sum`], the
 /// exponential [`crate::math::exp_score`] (the softmax's); `e = t / s`; then the `j` with the
 /// smallest `(c_j − e)²`, the first one on ties, as the `ArgMax` picks. The softmax divides
-/// each element by `s`; dividing the sum once instead changes `e` by rounding only (below
-/// 1e-6 relative), so the chosen bin can differ from the unfused graph's only when `e` lies
-/// that close to the midpoint of two centres. `centers` must ascend (the compiler checks it):
-/// the nearest centre is one of the two around the count of centres below `e`. A row holding a NaN, or all −inf, gives 0, as
-/// the `ArgMax` of its softmax (all NaN) does.
+/// each element by `s`; dividing the sum once instead changes `e` by rounding only, so the
+/// chosen bin can differ from the unfused graph's only where `e` lies within rounding of the
+/// midpoint of two centres. `centers` must ascend (the compiler checks it): the nearest centre
+/// is one of the two around the count of centres below `e`. A row holding a NaN, or all −inf,
+/// gives 0, as the `ArgMax` of its softmax (all NaN) does.
 ///
 /// Contract: `x.len() == rows·n`, `centers.len() == n`, `out.len() == rows`, `n > 0`.
 pub fn expected_bin(x: &[f32], centers: &[f32], out: &mut [i64], rows: usize, n: usize) {

@@ -14,7 +14,8 @@
 //! graph in the interpreter). The generated code calls `rt::reduce::expected_bin`, which
 //! divides the softmax's sum once instead of every element and finds the nearest centre among
 //! the two around it: the index can differ from the reference only where the expectation lies
-//! within rounding (1e-6 relative) of the midpoint of two centres.
+//! within rounding of the midpoint of two centres (the AR head's golden sets keep every
+//! expectation at least 1e-6 1/m from one, `models/python/make_goldens.py`).
 
 use super::argmax::ArgMax;
 use super::common::{FLOATS, check_dtype, fact, numel_u64, tensor};
