@@ -52,6 +52,12 @@ fn is_last(axis: i64, r: usize) -> bool {
     r > 0 && norm_axis(axis, r).ok() == Some(r - 1)
 }
 
+/// The node writing `x`, if its op satisfies `is` and `reader` is the only reader of `x`.
+fn fed_by(v: &View, x: ValueId, reader: usize, is: impl Fn(&Op) -> bool) -> Option<usize> {
+    v.sole_reader(x).filter(|&r| r == reader)?;
+    v.def_if(x, is)
+}
+
 fn find(v: &View, at: usize) -> Option<Match> {
     let Op::ArgMax(am) = v.op(at) else {
         return None;
@@ -63,11 +69,8 @@ fn find(v: &View, at: usize) -> Option<Match> {
     if am.select_last_index || !is_last(am.axis, r) || n < 2 {
         return None;
     }
-    let neg = v.def_if(neg_out, |o| matches!(o, Op::Neg(_)))?;
-    v.sole_reader(neg_out).filter(|&x| x == at)?;
-    let sq_out = v.input(neg, 0)?;
-    let sq = v.def_if(sq_out, |o| matches!(o, Op::Mul(_)))?;
-    v.sole_reader(sq_out).filter(|&x| x == neg)?;
+    let neg = fed_by(v, neg_out, at, |o| matches!(o, Op::Neg(_)))?;
+    let sq = fed_by(v, v.input(neg, 0)?, neg, |o| matches!(o, Op::Mul(_)))?;
     let (d, d_again) = v.operands(sq)?;
     // `d` is read twice by the square and by nothing else.
     if d != d_again || v.readers(d) != [sq] || v.is_output(d) {
@@ -76,18 +79,20 @@ fn find(v: &View, at: usize) -> Option<Match> {
     let sub = v.def_if(d, |o| matches!(o, Op::Sub(_)))?;
     let (c, e) = v.operands(sub)?;
     let centres = centres_of(v, c, n)?;
-    let rs = v.def_if(e, |o| matches!(o, Op::ReduceSum(_)))?;
-    v.sole_reader(e).filter(|&x| x == sub)?;
+    let rs = fed_by(v, e, sub, |o| matches!(o, Op::ReduceSum(_)))?;
     let prod_out = v.input(rs, 0)?;
-    let prod = v.def_if(prod_out, |o| matches!(o, Op::Mul(_)))?;
-    v.sole_reader(prod_out).filter(|&x| x == rs)?;
+    let prod = fed_by(v, prod_out, rs, |o| matches!(o, Op::Mul(_)))?;
     let (a, b) = v.operands(prod)?;
     let (p, c2) = if v.konst(b).is_some() { (a, b) } else { (b, a) };
     if centres_of(v, c2, n)? != centres {
         return None;
     }
-    let sm = v.def_if(p, |o| matches!(o, Op::Softmax(s) if is_last(s.axis, r)))?;
-    v.sole_reader(p).filter(|&x| x == prod)?;
+    let sm = fed_by(
+        v,
+        p,
+        prod,
+        |o| matches!(o, Op::Softmax(s) if is_last(s.axis, r)),
+    )?;
     let logits = v.input(sm, 0)?;
     // Types: the softmax, its product and `d` are `[.., n]`, the expectation `[.., 1]`.
     let mut row = ty.shape.clone();
