@@ -270,9 +270,10 @@ pub struct KeepPolicy {
 pub enum KeepRoles {
     /// Every eligible layer int8.
     None,
-    /// The output heads stay f32: every `Linear` whose output reaches an `ArgMax`, `ExpectedBin` or `TopK`
-    /// (a logits layer: speed, curvature and mode heads) or a graph output (a regression head:
-    /// the flow velocity) through data movement and element-wise ops only ([`head_layers`]).
+    /// The output heads stay f32: every `Linear` whose output reaches an `ArgMax`,
+    /// `ExpectedBin` or `TopK` (a logits layer: speed, curvature and mode heads) or a graph
+    /// output (a regression head: the flow velocity) through data movement and element-wise
+    /// ops only ([`head_layers`]).
     Heads,
     /// [`KeepRoles::Heads`], and the products that feed a recurrent cell: every `Linear` whose
     /// output reaches a `GRU` or `GruGates` that way ([`recurrent_layers`]: the AR decoder's
@@ -347,9 +348,9 @@ impl std::fmt::Display for KeepPolicy {
 }
 
 /// Ops a layer's output may pass through on its way to a decision, a graph output or a
-/// recurrent cell: they move values, act element-wise or sum (the AR head's expected
-/// curvature, a `ReduceSum` of the softmax times the bin centres), so the layer's error
-/// reaches it undiluted by another product.
+/// recurrent cell: they move values, act element-wise or sum (an expected curvature that the
+/// `expected_bin` rewrite did not fuse: a `ReduceSum` of the softmax times the bin centres),
+/// so the layer's error reaches it undiluted by another product.
 const PASS_THROUGH: &[&str] = &[
     "Tanh",
     "Sigmoid",

@@ -12,7 +12,8 @@
 //! difference), finite and strictly ascending, each intermediate read by the next node only.
 //! Each decode step of the AR head runs these seven ops over `[K, 256]`: seven passes over
 //! memory, one of them a division per element, and two broadcasting kernels. The fused op
-//! reads the logits twice (maximum, then both sums) and searches the centres.
+//! reads the logits twice (maximum, then both sums) and compares the expectation with the
+//! centres once.
 //! The interpreter evaluates it as the seven ops (the same bits); the generated kernel's index
 //! is tested equal to theirs.
 
@@ -139,8 +140,9 @@ mod tests {
     use crate::ops::softmax::Softmax;
     use crate::ops::sub::Sub;
 
-    /// The decode as the AR head exports it, with the product's operands in `order`, centres
-    /// `c` in the product and `c2` in the difference. Returns the ArgMax output.
+    /// The decode as the AR head exports it, over `axis`, with the product's operands swapped
+    /// when `swap`, centres `c` in the product and `c2` in the difference. Returns the ArgMax
+    /// output.
     fn decode(t: &mut G, x: ValueId, c: ValueId, c2: ValueId, swap: bool, axis: i64) -> ValueId {
         let p = t.node(
             Op::Softmax(Softmax {
