@@ -253,7 +253,6 @@ fn model_path(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 
-/// The graph the generated f32 module was made from (imported and optimised).
 /// The shipped ONNX graph `graph` as imported.
 fn imported(graph: &str) -> Graph {
     let path = model_path(&format!("models/blind/{graph}.onnx"));
@@ -261,6 +260,7 @@ fn imported(graph: &str) -> Graph {
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// The graph the generated f32 module was made from (imported and optimised).
 fn optimized(graph: &str) -> Graph {
     let mut g = imported(graph);
     passes::optimize(&mut g).unwrap_or_else(|e| panic!("{graph}: {e}"));

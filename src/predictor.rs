@@ -5,10 +5,10 @@
 //!
 //! - **AR**: `ar_head` gives the top-10 intent modes (`mode_prob` descending) with one-pass
 //!   speed/curvature bin decodes (the speed bin by argmax, the curvature bin by the graph's
-//!   `blind.curvature_decode` rule, `models/README.md`). The first `k` modes become the candidates, their mode
-//!   probabilities the weights; bins map to their values in `ar_head::meta` (speed: the bin
-//!   centres with bin 0 at standstill, curvature: the bin centres) and
-//!   [`kinematics::integrate`] turns them into waypoints.
+//!   `blind.curvature_decode` rule, `models/README.md`). The first `k` modes become the
+//!   candidates, their mode probabilities the weights; bins map to their values in
+//!   `ar_head::meta` (speed: the bin centres with bin 0 at standstill, curvature: the bin
+//!   centres) and [`kinematics::integrate`] turns them into waypoints.
 //! - **Flow**: candidate 0 starts from a zero base, candidates 1..9 from N(0,1) bases drawn
 //!   from a PCG64 stream seeded with [`history_seed`] of the predictor's seed and the
 //!   (sanitised) history: the output depends only on the history and the seed, and every
