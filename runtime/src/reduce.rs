@@ -239,9 +239,40 @@ pub fn expected_bin(x: &[f32], centers: &[f32], out: &mut [i64], rows: usize, n:
     }
 }
 
-/// `Σ exp(x_j − m) · c_j / Σ exp(x_j − m)` over a row (see [`expected_bin`]).
+/// `Σ exp(x_j − m) · c_j / Σ exp(x_j − m)` over a row (see [`expected_bin`]): in registers on
+/// AVX-512 builds, the same operations in the same order (tested).
 #[inline]
 fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ))]
+    {
+        wide::softmax_mean(x, centers)
+    }
+    #[cfg(not(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    )))]
+    {
+        softmax_mean_portable(x, centers)
+    }
+}
+
+/// [`softmax_mean`] on every build, row by row through arrays.
+#[cfg_attr(
+    all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma",
+        not(test)
+    ),
+    allow(dead_code)
+)]
+#[inline]
+fn softmax_mean_portable(x: &[f32], centers: &[f32]) -> f32 {
     use crate::math::exp_score;
     let m = crate::norm::row_max(x);
     let (xc, xt) = x.as_chunks::<16>();
@@ -281,7 +312,7 @@ fn nearest(centers: &[f32], e: f32) -> usize {
     let d2 = |j: usize| centers.get(j).map_or(f32::INFINITY, |&c| (c - e) * (c - e));
     // The partition point, as a count that vectorises: a binary search over 256 centres is a
     // chain of dependent loads, longer than the count.
-    let p = centers.iter().filter(|&&c| c < e).count();
+    let p = count_below(centers, e);
     let mut best = p.min(centers.len().saturating_sub(1));
     let mut v = d2(best);
     if p > 0 && d2(p - 1) <= v {
@@ -292,6 +323,113 @@ fn nearest(centers: &[f32], e: f32) -> usize {
         best -= 1;
     }
     best
+}
+
+/// How many of `centers` are below `e` (0 for a NaN `e`). On AVX-512 builds sixteen
+/// comparisons to a mask at a time (the count of the scalar loop widened each comparison to
+/// 64-bit lanes; a count in 32-bit lanes LLVM turned into gathers across the chunks).
+#[inline]
+fn count_below(centers: &[f32], e: f32) -> usize {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    ))]
+    {
+        wide::count_below(centers, e)
+    }
+    #[cfg(not(all(
+        target_arch = "x86_64",
+        target_feature = "avx512f",
+        target_feature = "fma"
+    )))]
+    {
+        centers.iter().filter(|&&c| c < e).count()
+    }
+}
+
+/// [`softmax_mean`] in 512-bit registers.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+))]
+mod wide {
+    use crate::math::exp_score;
+    use crate::math::wide::exp_score_512;
+    use crate::norm::wide::tree16;
+    use core::arch::x86_64::*;
+
+    #[inline(always)]
+    pub(super) fn count_below(centers: &[f32], e: f32) -> usize {
+        // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
+        unsafe { count_below_512(centers, e) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn count_below_512(centers: &[f32], e: f32) -> usize {
+        let (chunks, tail) = centers.as_chunks::<16>();
+        let ev = _mm512_set1_ps(e);
+        let mut n = 0;
+        for c in chunks {
+            // SAFETY: a chunk is sixteen floats.
+            let v = unsafe { _mm512_loadu_ps(c.as_ptr()) };
+            n += _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, ev).count_ones() as usize;
+        }
+        n + tail.iter().filter(|&&c| c < e).count()
+    }
+
+    #[inline(always)]
+    pub(super) fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
+        // SAFETY: this module is compiled only when the build enables AVX-512F and FMA.
+        unsafe { softmax_mean_512(x, centers) }
+    }
+
+    /// The operations of [`super::softmax_mean_portable`] in their order: the lane maxima as
+    /// `chunk_max` takes them (`m > v ? m : v`, one `vmaxps`), folded as `row_max` folds them
+    /// (a row holding a NaN gives NaN, as its fallback's maximum does); the lane sums of
+    /// `exp_score(x − m)` and of its products with the centres as `exp_lane_sums`, folded by
+    /// `tree16`; then the serial tail.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    fn softmax_mean_512(x: &[f32], centers: &[f32]) -> f32 {
+        let (xc, xt) = x.as_chunks::<16>();
+        let (cc, ct) = centers.as_chunks::<16>();
+        // SAFETY (each load): a chunk is sixteen floats.
+        let load = |c: &[f32; 16]| unsafe { _mm512_loadu_ps(c.as_ptr()) };
+        let mut lanes = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut nan: __mmask16 = 0;
+        for c in xc {
+            let v = load(c);
+            nan |= _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
+            lanes = _mm512_max_ps(lanes, v);
+        }
+        let mut m = tree16(lanes, |a, b| _mm512_max_ps(a, b));
+        let mut nan = nan != 0;
+        for &v in xt {
+            nan |= v.is_nan();
+            m = if m > v { m } else { v };
+        }
+        if nan {
+            return f32::NAN;
+        }
+        let (mv, zero) = (_mm512_set1_ps(m), _mm512_setzero_ps());
+        let (mut s, mut t) = (zero, zero);
+        for (c, k) in xc.iter().zip(cc) {
+            let p = exp_score_512(_mm512_sub_ps(load(c), mv));
+            s = _mm512_add_ps(s, p);
+            t = _mm512_add_ps(t, _mm512_mul_ps(p, load(k)));
+        }
+        let add = |a, b| _mm512_add_ps(a, b);
+        let (mut s, mut t) = (tree16(s, add), tree16(t, add));
+        for (&v, &c) in xt.iter().zip(ct) {
+            let p = exp_score(v - m);
+            s += p;
+            t += p * c;
+        }
+        t / s
+    }
 }
 
 /// Value order used by [`topk`]: NaN above every number (NaNs equal), −0 equal to +0.
@@ -731,6 +869,43 @@ mod tests {
                     "rows {rows}, n {n}, scale {scale}"
                 );
             }
+        }
+    }
+
+    /// The register form (AVX-512 builds) gives the bits of the portable one; elsewhere both
+    /// are the same function.
+    #[test]
+    fn softmax_mean_is_the_portable_one() {
+        let mut rng = Rng::new(43);
+        let ninf = f32::NEG_INFINITY;
+        for n in [256, 37, 16, 5, 1] {
+            let c: Vec<f32> = (0..n).map(|j| j as f32 * 0.01 - 0.5).collect();
+            for scale in [0.1f32, 3.0, 60.0] {
+                for row in 0..4 {
+                    let mut x: Vec<f32> = rng.vec(n).iter().map(|v| v * scale).collect();
+                    // A NaN, an infinity and −infs in some rows, in a chunk and in the tail.
+                    match row {
+                        1 => x[n - 1] = NAN,
+                        2 => x[0] = f32::INFINITY,
+                        3 => x.iter_mut().step_by(2).for_each(|v| *v = ninf),
+                        _ => {}
+                    }
+                    let (got, want) = (softmax_mean(&x, &c), softmax_mean_portable(&x, &c));
+                    assert!(
+                        got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                        "n {n}, scale {scale}, row {row}: {got:e} vs {want:e}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn count_below_counts() {
+        let c: Vec<f32> = (0..37).map(|j| j as f32).collect();
+        for e in [-1.0, 0.0, 0.5, 15.5, 16.0, 35.9, 36.0, 100.0, NAN] {
+            let want = c.iter().filter(|&&v| v < e).count();
+            assert_eq!(count_below(&c, e), want, "e {e}");
         }
     }
 
