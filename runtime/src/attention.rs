@@ -1562,7 +1562,8 @@ mod wide {
         // -p blind-runtime --example gemm_speed attn`, fastest of ten alternating runs) the
         // flow head's cross-attention took 11.3 µs instead of 12.1 (100 queries) and 17.7
         // instead of 19.6 (10 × 10 queries); the encoder's and the flow's self-attention
-        // were unchanged within the noise.
+        // were unchanged within the noise. Eight keys per step were no faster (the encoder's
+        // self-attention 4.4 µs against 4.3 with four, the flow head's unchanged).
         let mut scores = [const { MaybeUninit::<__m512>::uninit() }; super::FUSED_MAX];
         let (quads, rest) = keys[..n].as_chunks::<4>();
         let (s4, s1) = scores.split_at_mut(quads.len() * 4);

@@ -245,7 +245,10 @@ pub fn gemm_packed(
 ) {
     contract!(packed_ok(a, m, k, b_packed, n, &ep, out));
     // An activation that nothing follows runs as one pass over the output: applied tile row by
-    // tile row, each call covered only 16 values and cost more than the product.
+    // tile row, each call covered only 16 values and cost more than the product. GELU on the
+    // AVX-512 tile's accumulators before the store was slower still on a Zen 5 core
+    // (`scripts/ab-runtime.sh`: encoder +1.0 %, and the AR head, which has no GELU, +4.6 %:
+    // the larger epilogue cost the 20-accumulator tile its registers).
     let (tile_ep, act_after) = if ep.residual.is_none() && !ep.accumulate {
         (
             Epilogue {

@@ -481,7 +481,9 @@ fn cell_with(
         if !merged {
             wts.h_gates(hs, g, hidden, GateCols::Zr, hg);
         }
-        // z and r, their terms added and activated in one pass, in place of their h·Rᵀ.
+        // z and r, their terms added and activated in one pass, in place of their h·Rᵀ. The
+        // sigmoids in a pass of their own, four registers' chains side by side, timed the same
+        // on a Zen 5 core (`scripts/ab-runtime.sh`, AR head ±0.0 %).
         for lo in (0..h2).step_by(CHUNK) {
             let w = CHUNK.min(h2 - lo);
             let (bw, br) = (bias_chunk(wb, lo, w), bias_chunk(rb, lo, w));

@@ -580,6 +580,11 @@ fn fma(a: f32, b: f32, c: f32) -> f32 {
 /// `[−1, 1]`. Max abs error vs `libm::erff` ≤ 5e-7 over
 /// all `f32` (tested, 4.8e-7 seen: the rounding of the `f32` evaluation near ±1).
 /// NaN → NaN, ±inf → ±1. Not bit-identical to `libm::erff`.
+///
+/// The division is not what bounds GELU here: sixteen degree-5 polynomials on intervals of
+/// 1/4, each coefficient looked up by one lane permutation, had no division and 8× less error,
+/// and timed the same (`scripts/ab-runtime.sh` on a Zen 5 core: encoder −1.2 %, within what
+/// the method resolves).
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {
     // `clamp` keeps NaN (`f32::min`/`max` would drop it); its bound check folds away.
