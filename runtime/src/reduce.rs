@@ -390,7 +390,8 @@ mod wide {
     /// `chunk_max` takes them (`m > v ? m : v`, one `vmaxps`), folded as `row_max` folds them
     /// (a row holding a NaN gives NaN, as its fallback's maximum does); the lane sums of
     /// `exp_score(x − m)` and of its products with the centres as `exp_lane_sums`, folded by
-    /// `tree16`; then the serial tail.
+    /// `tree16`; then the serial tail. Two rows side by side, each step on both before the
+    /// next, timed the same as one after the other (`scripts/ab-runtime.sh`, AR head −0.1 %).
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     fn softmax_mean_512(x: &[f32], centers: &[f32]) -> f32 {
