@@ -348,7 +348,7 @@ fn count_below(centers: &[f32], e: f32) -> usize {
     }
 }
 
-/// [`softmax_mean`] in 512-bit registers.
+/// [`softmax_mean`] and [`count_below`] in 512-bit registers.
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx512f",
