@@ -243,22 +243,7 @@ pub fn expected_bin(x: &[f32], centers: &[f32], out: &mut [i64], rows: usize, n:
 /// AVX-512 builds, the same operations in the same order (tested).
 #[inline]
 fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    ))]
-    {
-        wide::softmax_mean(x, centers)
-    }
-    #[cfg(not(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    )))]
-    {
-        softmax_mean_portable(x, centers)
-    }
+    wide::softmax_mean(x, centers)
 }
 
 /// [`softmax_mean`] on every build, row by row through arrays.
@@ -330,20 +315,23 @@ fn nearest(centers: &[f32], e: f32) -> usize {
 /// 64-bit lanes; a count in 32-bit lanes LLVM turned into gathers across the chunks).
 #[inline]
 fn count_below(centers: &[f32], e: f32) -> usize {
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    ))]
-    {
-        wide::count_below(centers, e)
+    wide::count_below(centers, e)
+}
+
+/// [`softmax_mean`] and [`count_below`] on builds without AVX-512.
+#[cfg(not(all(
+    target_arch = "x86_64",
+    target_feature = "avx512f",
+    target_feature = "fma"
+)))]
+mod wide {
+    #[inline(always)]
+    pub(super) fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
+        super::softmax_mean_portable(x, centers)
     }
-    #[cfg(not(all(
-        target_arch = "x86_64",
-        target_feature = "avx512f",
-        target_feature = "fma"
-    )))]
-    {
+
+    #[inline(always)]
+    pub(super) fn count_below(centers: &[f32], e: f32) -> usize {
         centers.iter().filter(|&&c| c < e).count()
     }
 }
