@@ -1,7 +1,10 @@
 //! Times the GEMM kernels on the BLInD shapes and an FMA-bound peak loop (std example, not a
 //! test): `cargo run --release -p blind-runtime --example gemm_speed`, with and without
 //! `RUSTFLAGS="-C target-cpu=native"`. Prints GFLOP/s (best of several timed batches) and the
-//! share of the measured peak. A single argument filters the shapes by name.
+//! share of the measured peak. A single argument filters the shapes by name. The GEMM columns:
+//! time and GFLOP/s of `gemm_packed` (B hot in L1), then GFLOP/s of the strided
+//! `linalg::gemm`, of the portable packed kernel, and of `gemm_packed` with B streaming from L2
+//! (twelve copies used in turn, as a model's layers).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -108,8 +111,8 @@ fn main() {
     println!("peak loop: FMA {fma:.1} GFLOP/s, separate mul+add {muladd:.1} GFLOP/s");
     let peak = fma.max(muladd);
     println!(
-        "{:<34} {:>9} {:>8} {:>7} {:>9} {:>9}",
-        "shape m×k·k×n", "µs/call", "GFLOP/s", "%peak", "strided", "portable"
+        "{:<34} {:>9} {:>8} {:>7} {:>9} {:>9} {:>9}",
+        "shape m×k·k×n", "µs/call", "GFLOP/s", "%peak", "strided", "portable", "B from L2"
     );
     let shapes: &[(&str, usize, usize, usize)] = &[
         ("encoder qkv", 37, 64, 192),
