@@ -246,7 +246,8 @@ fn softmax_mean(x: &[f32], centers: &[f32]) -> f32 {
     wide::softmax_mean(x, centers)
 }
 
-/// [`softmax_mean`] on every build, row by row through arrays.
+/// [`softmax_mean`] through arrays: the path of builds without AVX-512, and the reference
+/// that the register form is tested against.
 #[cfg_attr(
     all(
         target_arch = "x86_64",
@@ -861,8 +862,8 @@ mod tests {
         }
     }
 
-    /// The register form (AVX-512 builds) gives the bits of the portable one; elsewhere both
-    /// are the same function.
+    /// The register form (AVX-512 builds: `tests/simd_builds.rs` runs this on them) gives the
+    /// bits of the portable one; elsewhere both are the same function.
     #[test]
     fn softmax_mean_is_the_portable_one() {
         let mut rng = Rng::new(43);
